@@ -1,0 +1,45 @@
+# vio_ros: `make demo` and `make test` work on a fresh clone (they create .venv themselves).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.vio_ros_installed
+SOURCES := $(shell find vio_ros -name '*.py') setup.py setup.cfg package.xml $(wildcard config/*.yaml) $(wildcard lib/vio_ros/*)
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_LOG_DIR := $(abspath build/ros_log)
+export MPLBACKEND := Agg
+VIO_DATA_DIR ?= ../shared/data
+export VIO_DATA_DIR
+
+.PHONY: install demo test lint bench sweeps clean
+
+$(VENV)/.deps: requirements/ros.txt requirements/base.txt requirements/dev.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -r requirements/ros.txt -r requirements/base.txt -r requirements/dev.txt
+	touch $@
+
+$(STAMP): $(VENV)/.deps $(SOURCES)
+	$(PY) -m pip install -q --no-deps --no-build-isolation .
+	touch $@
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/vio_demo --out build/demo
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check vio_ros test bench
+	$(VENV)/bin/mypy
+
+test: lint
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/run_bench.py --out build/bench.json
+
+# the full 42-case sweeps of the foundation issue (real data in $(VIO_DATA_DIR))
+sweeps: $(STAMP)
+	$(PY) bench/run_sweeps.py --out build/sweeps
+
+clean:
+	rm -rf build $(VENV) *.egg-info

@@ -1,0 +1,348 @@
+"""Error-state Kalman filter: IMU propagation, VO pose updates, delayed updates, re-anchoring.
+
+The filter knows no ROS and no files. Time is integer nanoseconds. The covariance ``P`` is kept
+over the *active* error dimensions only (fixed states such as the vision-frame yaw have exactly
+zero variance and are never corrected); :attr:`Eskf.active` maps them into the 28-dim layout of
+:mod:`vio_ros.core.state`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy.stats import chi2
+
+from vio_ros.core import measurement
+from vio_ros.core import state as st
+from vio_ros.core.geometry import (
+    Array,
+    quat_conjugate,
+    quat_exp,
+    quat_multiply,
+    quat_normalize,
+    quat_to_rot,
+)
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import FilterOptions, ImuNoise
+from vio_ros.core.state import NominalState
+
+NS = 1e-9  # seconds per nanosecond: the one place int ns become float seconds in the filter
+
+
+class ImuSample(NamedTuple):
+    """One IMU sample: stamp [ns], angular rate (3,) [rad/s] and specific force (3,) [m/s^2],
+    both in the IMU frame I."""
+
+    t_ns: int
+    w: Array
+    a: Array
+
+
+@dataclass
+class UpdateResult:
+    """Diagnostics of one VO update: innovation r (6,), its covariance S (6x6), NIS, outcome."""
+
+    t_ns: int
+    r: Array
+    S: Array
+    nis: float
+    accepted: bool
+    reason: str = ""  # "" when accepted, else "gated", "too_old", "future", "not_initialized"
+
+
+class FilterError(RuntimeError):
+    """The filter was used out of order (e.g. an IMU stamp going back)."""
+
+
+def interpolate_imu(s0: ImuSample, s1: ImuSample, t_ns: int) -> ImuSample:
+    """Linear interpolation of two IMU samples at ``t_ns`` (s0.t_ns <= t_ns <= s1.t_ns)."""
+    span = s1.t_ns - s0.t_ns
+    alpha = 0.0 if span <= 0 else (t_ns - s0.t_ns) / span
+    return ImuSample(t_ns, s0.w + alpha * (s1.w - s0.w), s0.a + alpha * (s1.a - s0.a))
+
+
+class Eskf:
+    """Loosely coupled IMU + VO-pose ESKF with metric scale ``s = ln(lambda)``.
+
+    Use :meth:`initialize`, then :meth:`propagate` for every IMU sample in time order and
+    :meth:`update_pose` for VO poses (at or before the latest IMU stamp; older ones are applied at
+    their stamp from the state buffer and the newer IMU samples are re-propagated).
+    """
+
+    def __init__(self, options: FilterOptions, noise: ImuNoise) -> None:
+        options.validate()
+        noise.validate()
+        self.options = options
+        self.noise = noise
+        self.g_W = np.array([0.0, 0.0, -options.gravity])
+        k = options.imu_noise_inflation
+        self._q_a = (k * noise.accel_noise_density) ** 2
+        self._q_g = (k * noise.gyro_noise_density) ** 2
+        self._q_ba = (k * noise.accel_random_walk) ** 2
+        self._q_bg = (k * noise.gyro_random_walk) ** 2
+        self._q_s = options.scale_random_walk**2
+        self._q_vw = options.vision_rollpitch_random_walk**2
+        active = list(range(16))
+        if options.estimate_vision_rollpitch:
+            active += [st.TH_VW.start, st.TH_VW.start + 1]
+        if options.estimate_vision_yaw:
+            active += [st.TH_VW.start + 2]
+        if options.estimate_vision_position:
+            active += list(range(st.P_VW.start, st.P_VW.stop))
+        if options.estimate_cam_rotation:
+            active += list(range(st.TH_IC.start, st.TH_IC.stop))
+        if options.estimate_cam_position:
+            active += list(range(st.P_IC.start, st.P_IC.stop))
+        self.active = np.array(active, dtype=int)  # active error dims in the 28-dim layout
+        n = len(active)
+        self._qdiag = np.zeros(n)  # continuous noise density per active dim [unit^2/s]
+        self._qdiag[3:6] = self._q_a
+        self._qdiag[6:9] = self._q_g
+        self._qdiag[9:12] = self._q_ba
+        self._qdiag[12:15] = self._q_bg
+        self._qdiag[15] = self._q_s
+        for i, dim in enumerate(active):
+            if st.TH_VW.start <= dim < st.TH_VW.start + 2:
+                self._qdiag[i] = self._q_vw
+        self._gate = (float(chi2.ppf(options.nis_gate_probability, 6))
+                      if options.nis_gate_probability > 0.0 else math.inf)
+        self.x = NominalState()
+        self.P = np.zeros((n, n))
+        self.t_ns: int | None = None
+        self._last: ImuSample | None = None
+        self._imu_buffer: deque[ImuSample] = deque()
+        self._snapshots: deque[tuple[int, NominalState, Array, ImuSample]] = deque()
+        self._since_snapshot = 0
+        self.snapshot_every = 10  # IMU samples between buffered states
+        self.consecutive_rejections = 0
+        self.updates = 0
+        self.rejected = 0
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def initialized(self) -> bool:
+        """True once :meth:`initialize` was called."""
+        return self.t_ns is not None
+
+    def initialize(self, sample: ImuSample, x: NominalState, sigmas: Array) -> None:
+        """Start at ``sample.t_ns`` with nominal state ``x`` and std devs ``sigmas`` (28,).
+
+        Entries for inactive (fixed) dims are ignored.
+        """
+        self.x = x.copy()
+        self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
+        self.t_ns = sample.t_ns
+        self._last = sample
+        self._imu_buffer.clear()
+        self._snapshots.clear()
+        self._snapshots.append((sample.t_ns, self.x.copy(), self.P.copy(), sample))
+        self._since_snapshot = 0
+
+    def default_sigmas(self, sigma_s: float, sigma_v: float | None = None) -> Array:
+        """Initial std devs (28,) from the options, with ``sigma_s`` for s = ln(lambda)."""
+        o = self.options
+        sig = np.zeros(st.N_ERR)
+        sig[st.P] = o.sigma_p0
+        sig[st.V] = o.sigma_v0 if sigma_v is None else sigma_v
+        sig[st.TH] = [o.sigma_rollpitch0, o.sigma_rollpitch0, o.sigma_yaw0]
+        sig[st.BA] = o.sigma_ba0
+        sig[st.BG] = o.sigma_bg0
+        sig[st.S] = sigma_s
+        sig[st.TH_VW] = [o.sigma_vision_rollpitch0, o.sigma_vision_rollpitch0, 1e-6]
+        sig[st.P_VW] = 1e-6
+        sig[st.TH_IC] = o.sigma_cam_rotation0
+        sig[st.P_IC] = o.sigma_cam_position0
+        return sig
+
+    # ------------------------------------------------------------------ propagation
+    def propagate(self, sample: ImuSample) -> None:
+        """Integrate from the last IMU sample to ``sample`` (midpoint rule) and propagate P."""
+        if self._last is None or self.t_ns is None:
+            raise FilterError("propagate() before initialize()")
+        if sample.t_ns <= self.t_ns:
+            raise FilterError(f"IMU stamp {sample.t_ns} ns is not after {self.t_ns} ns")
+        self._integrate(self._last, sample)
+        self._last = sample
+        self.t_ns = sample.t_ns
+        self._imu_buffer.append(sample)
+        self._since_snapshot += 1
+        if self._since_snapshot >= self.snapshot_every:
+            self._snapshots.append((sample.t_ns, self.x.copy(), self.P.copy(), sample))
+            self._since_snapshot = 0
+            self._trim_buffer()
+
+    def _integrate(self, s0: ImuSample, s1: ImuSample) -> None:
+        x = self.x
+        dt = (s1.t_ns - s0.t_ns) * NS
+        R0 = quat_to_rot(x.q_WI)
+        w_mid = 0.5 * (s0.w + s1.w) - x.b_g
+        q1 = quat_normalize(quat_multiply(x.q_WI, quat_exp(w_mid * dt)))
+        R1 = quat_to_rot(q1)
+        f0 = R0 @ (s0.a - x.b_a)
+        f1 = R1 @ (s1.a - x.b_a)
+        f_W = 0.5 * (f0 + f1)  # mean specific force in W
+        a_W = f_W + self.g_W
+        x.p_WI = x.p_WI + x.v_WI * dt + 0.5 * dt * dt * a_W
+        x.v_WI = x.v_WI + a_W * dt
+        x.q_WI = q1
+        # Error-state transition (global attitude error), F = I + blocks:
+        Rm = 0.5 * (R0 + R1)
+        F = np.eye(15)
+        F[0:3, 3:6] = np.eye(3) * dt  # F[dp, dv] = I dt
+        F[3:6, 6:9] = np.array([[0.0, f_W[2], -f_W[1]],
+                                [-f_W[2], 0.0, f_W[0]],
+                                [f_W[1], -f_W[0], 0.0]]) * dt  # -[R a]x dt
+        F[3:6, 9:12] = -Rm * dt  # F[dv, dba] = -R dt
+        F[6:9, 12:15] = -Rm * dt  # F[dth, dbg] = -R dt
+        # second-order terms (p from v's dependence within the step)
+        F[0:3, 6:9] = 0.5 * dt * F[3:6, 6:9]
+        F[0:3, 9:12] = 0.5 * dt * F[3:6, 9:12]
+        P = self.P
+        P11 = P[:15, :15]
+        P12 = P[:15, 15:]
+        FP12 = F @ P12
+        P[:15, :15] = F @ P11 @ F.T
+        P[:15, 15:] = FP12
+        P[15:, :15] = FP12.T
+        # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
+        idx = np.arange(P.shape[0])
+        P[idx, idx] += self._qdiag * dt
+
+    def _trim_buffer(self) -> None:
+        horizon = self.t_ns - int(self.options.buffer_duration_s * 1e9) if self.t_ns else 0
+        while len(self._snapshots) > 1 and self._snapshots[1][0] <= horizon:
+            self._snapshots.popleft()
+        first = self._snapshots[0][0]
+        while self._imu_buffer and self._imu_buffer[0].t_ns <= first:
+            self._imu_buffer.popleft()
+
+    # ------------------------------------------------------------------ updates
+    def update_pose(self, z: PoseMeasurement) -> UpdateResult:
+        """Apply the VO pose ``z`` at its stamp (re-propagating newer IMU samples if delayed)."""
+        if self.t_ns is None or self._last is None:
+            return UpdateResult(z.t_ns, np.zeros(6), np.eye(6), math.nan, False,
+                                "not_initialized")
+        if z.t_ns > self.t_ns:
+            return self._reject(z, "future")
+        if z.t_ns == self.t_ns:
+            return self._update_now(z)
+        # Delayed: rewind to the latest snapshot at or before z.t_ns.
+        snap = None
+        for entry in reversed(self._snapshots):
+            if entry[0] <= z.t_ns:
+                snap = entry
+                break
+        if snap is None:
+            return self._reject(z, "too_old")
+        later = [s for s in self._imu_buffer if s.t_ns > snap[0]]
+        t_now, last_now = self.t_ns, self._last
+        self.x, self.P = snap[1].copy(), snap[2].copy()
+        self.t_ns, self._last = snap[0], snap[3]
+        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0]]
+        replay: list[ImuSample] = []
+        for s in later:
+            if s.t_ns <= z.t_ns:
+                self._integrate(self._last, s)
+                self._last, self.t_ns = s, s.t_ns
+            else:
+                replay.append(s)
+        if self.t_ns < z.t_ns and replay:
+            mid = interpolate_imu(self._last, replay[0], z.t_ns)
+            self._integrate(self._last, mid)
+            self._last, self.t_ns = mid, mid.t_ns
+        result = self._update_now(z)
+        self._snapshots = deque(kept_snapshots)
+        self._snapshots.append((self.t_ns, self.x.copy(), self.P.copy(), self._last))
+        for s in replay:
+            self._integrate(self._last, s)
+            self._last, self.t_ns = s, s.t_ns
+        assert self.t_ns == t_now and self._last is last_now
+        self._since_snapshot = 0
+        return result
+
+    def _reject(self, z: PoseMeasurement, reason: str) -> UpdateResult:
+        self.rejected += 1
+        return UpdateResult(z.t_ns, np.zeros(6), np.eye(6), math.nan, False, reason)
+
+    def measurement_noise(self, z: PoseMeasurement) -> Array:
+        """Measurement covariance R (6x6): VO-supplied, or from vo_sigma_p [m] * lambda."""
+        if self.options.use_vo_covariance and z.R is not None:
+            return np.asarray(z.R, dtype=np.float64)
+        sp = self.options.vo_sigma_p * self.x.scale
+        st_ = self.options.vo_sigma_theta
+        return np.diag([sp * sp] * 3 + [st_ * st_] * 3)
+
+    def _update_now(self, z: PoseMeasurement) -> UpdateResult:
+        """Joseph-form update at the current time; NIS gate; inject and reset."""
+        H = measurement.jacobian(self.x)[:, self.active]
+        r = measurement.residual(self.x, z)  # y = z - h(x)
+        R = self.measurement_noise(z)
+        PHt = self.P @ H.T
+        S = H @ PHt + R  # S = H P H^T + R
+        S = 0.5 * (S + S.T)
+        try:
+            S_inv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return self._reject(z, "singular")
+        nis = float(r @ S_inv @ r)  # NIS = y^T S^-1 y
+        if not np.isfinite(nis) or nis > self._gate:
+            self.rejected += 1
+            self.consecutive_rejections += 1
+            return UpdateResult(z.t_ns, r, S, nis, False, "gated")
+        K = PHt @ S_inv  # K = P H^T S^-1
+        dx_a = K @ r
+        IKH = np.eye(self.P.shape[0]) - K @ H
+        P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
+        self.P = 0.5 * (P + P.T)
+        dx = np.zeros(st.N_ERR)
+        dx[self.active] = dx_a
+        self.x.inject(dx)  # x <- x ⊞ dx, then dx = 0
+        self.updates += 1
+        self.consecutive_rejections = 0
+        return UpdateResult(z.t_ns, r, S, nis, True)
+
+    # ------------------------------------------------------------------ vision frame
+    def anchor_vision_frame(self, z: PoseMeasurement) -> None:
+        """Set q_VW, p_VW so that the current state predicts ``z`` exactly (keeps lambda)."""
+        x = self.x
+        q_WC = quat_multiply(x.q_WI, x.q_IC)
+        x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
+        p_WC = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
+        x.p_VW = z.p_VC - x.scale * (quat_to_rot(x.q_VW) @ p_WC)
+
+    def reanchor(self, z: PoseMeasurement) -> None:
+        """New vision frame (VO re-initialised or persistent rejections): re-anchor V at ``z``,
+        reset the V-frame covariance and inflate the scale's variance."""
+        self.anchor_vision_frame(z)
+        o = self.options
+        for i, dim in enumerate(self.active):
+            if st.TH_VW.start <= dim < st.P_IC.start:
+                self.P[i, :] = 0.0
+                self.P[:, i] = 0.0
+                self.P[i, i] = o.sigma_vision_rollpitch0**2
+        self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
+        self.consecutive_rejections = 0
+        if self.t_ns is not None and self._last is not None:
+            self._snapshots = deque([(self.t_ns, self.x.copy(), self.P.copy(), self._last)])
+            self._imu_buffer.clear()
+            self._since_snapshot = 0
+
+    # ------------------------------------------------------------------ read-out
+    def sigma(self) -> Array:
+        """Std devs (28,) of the error state (0 for fixed dims)."""
+        out = np.zeros(st.N_ERR)
+        out[self.active] = np.sqrt(np.maximum(np.diag(self.P), 0.0))
+        return out
+
+    @property
+    def scale(self) -> float:
+        """Current lambda [VO units per metre]."""
+        return self.x.scale
+
+    def scale_sigma(self) -> float:
+        """Std of lambda [VO units per metre] (first order: lambda * std(s))."""
+        return self.x.scale * math.sqrt(max(self.P[st.S, st.S], 0.0))

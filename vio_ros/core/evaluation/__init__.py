@@ -1,0 +1,1 @@
+"""Evaluation: trajectory alignment, ATE, scale metrics, sweeps and plots (no ROS)."""

@@ -1,0 +1,178 @@
+"""Offline fusion of an IMU file and a VO trajectory, and its metrics (shared by vio_fuse/sweep)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vio_ros.core.eskf import ImuSample
+from vio_ros.core.evaluation.alignment import ate_rms, umeyama
+from vio_ros.core.geometry import Array, quat_to_rot, quats_to_rots
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import CameraConfig, ImuData
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import ImuNoise, PipelineOptions
+from vio_ros.core.pipeline import FusionPipeline, FusionRecord
+from vio_ros.core.trajectory import Trajectory
+
+
+@dataclass
+class FusionInputs:
+    """Everything one fusion run reads: IMU, VO camera poses (VO units), sensors, optional truth
+    (body pose in its own world frame)."""
+
+    imu: ImuData
+    vo: Trajectory
+    camera: CameraConfig
+    noise: ImuNoise
+    gt: Trajectory | None = None
+    imu_name: str = "imu"
+    vo_name: str = "vo"
+
+
+@dataclass
+class FusionResult:
+    """Records of the run, the pipeline (for counters) and the wall time."""
+
+    records: list[FusionRecord]
+    pipeline: FusionPipeline
+    runtime_s: float
+    vo: Trajectory  # the VO actually fused (after --vo-scale)
+
+
+def check_overlap(inputs: FusionInputs) -> None:
+    """Raise DataError unless the VO poses overlap the IMU by at least 1 s."""
+    imu, vo = inputs.imu, inputs.vo
+    lo = max(int(imu.t_ns[0]), int(vo.t_ns[0]))
+    hi = min(int(imu.t_ns[-1]), int(vo.t_ns[-1]))
+    if hi - lo < 1_000_000_000:
+        raise DataError(inputs.vo_name,
+                        f"VO ({vo.t_ns[0] * 1e-9:.3f}..{vo.t_ns[-1] * 1e-9:.3f} s) and IMU "
+                        f"({imu.t_ns[0] * 1e-9:.3f}..{imu.t_ns[-1] * 1e-9:.3f} s, "
+                        f"{inputs.imu_name}) overlap by less than 1 s")
+
+
+def scaled(vo: Trajectory, factor: float) -> Trajectory:
+    """VO with positions multiplied by ``factor`` (the thesis' way of setting the true scale)."""
+    return Trajectory(vo.t_ns.copy(), vo.p * factor, vo.q.copy())
+
+
+def run_fusion(inputs: FusionInputs, options: PipelineOptions,
+               vo_scale: float = 1.0) -> FusionResult:
+    """Fuse every IMU sample and VO pose in stamp order through :class:`FusionPipeline`."""
+    check_overlap(inputs)
+    vo = scaled(inputs.vo, vo_scale) if vo_scale != 1.0 else inputs.vo
+    pipe = FusionPipeline(options, inputs.noise, q_IC=inputs.camera.q_IC,
+                          p_IC=inputs.camera.p_IC)
+    start = time.perf_counter()
+    vo_t = vo.t_ns.tolist()
+    j = 0
+    imu = inputs.imu
+    for t, w, a in zip(imu.t_ns.tolist(), imu.w, imu.a):
+        while j < len(vo_t) and vo_t[j] <= t:
+            pipe.add_vo(PoseMeasurement(vo_t[j], vo.p[j], vo.q[j]))
+            j += 1
+        pipe.add_imu(ImuSample(t, w, a))
+    return FusionResult(pipe.records, pipe, time.perf_counter() - start, vo)
+
+
+def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig) -> float:
+    """Sim(3) scale of the VO camera positions to the ground-truth camera positions
+    (VO units per metre), over their common time span."""
+    vo_c, gt_c = common_camera_positions(vo, gt, camera)
+    return umeyama(gt_c, vo_c, with_scale=True).scale
+
+
+def common_camera_positions(vo: Trajectory, gt: Trajectory,
+                            camera: CameraConfig) -> tuple[Array, Array]:
+    """(VO positions, GT camera positions p_WI + R_WI p_IC) at the VO stamps inside the GT."""
+    mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
+    if mask.sum() < 3:
+        raise DataError("ground truth", "fewer than 3 VO poses inside the ground truth's span")
+    g = gt.interpolate(vo.t_ns[mask])
+    gt_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), camera.p_IC)
+    return vo.p[mask], gt_c
+
+
+def _t_within(t: Array, err: Array, band: float) -> float | None:
+    """Earliest t from which err stays < band to the end (None if the last is outside)."""
+    outside = np.nonzero(err >= band)[0]
+    if len(outside) == 0:
+        return float(t[0])
+    last = int(outside[-1])
+    if last == len(err) - 1:
+        return None
+    return float(t[last + 1])
+
+
+def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
+    """The metrics.json dictionary (truth-dependent keys only when inputs.gt is set)."""
+    pipe = result.pipeline
+    recs = [r for r in result.records if not r.replayed]
+    stats = pipe.stats
+    out: dict[str, Any] = {
+        "updates": stats.updates,
+        "rejected_updates": stats.rejected_updates,
+        "reanchors": stats.reanchors,
+        "nis_mean": stats.nis_sum / stats.updates if stats.updates else None,
+        "runtime_s": result.runtime_s,
+        "final_scale": recs[-1].scale if recs else None,
+        "final_scale_sigma": recs[-1].scale_sigma if recs else None,
+        "init_delay_s": ((pipe.init_ns - pipe.first_vo_ns) * 1e-9
+                         if pipe.init_ns is not None and pipe.first_vo_ns is not None else None),
+        "initial_scale": pipe.alignment.scale if pipe.alignment else None,
+        "rejection_reasons": dict(stats.reasons),
+    }
+    gt = inputs.gt
+    if gt is None or not recs or pipe.first_vo_ns is None:
+        return out
+    lam = true_scale(result.vo, gt, inputs.camera)
+    t = np.array([(r.t_ns - pipe.first_vo_ns) * 1e-9 for r in recs])
+    s = np.array([r.scale for r in recs])
+    sig = np.array([r.scale_sigma for r in recs])
+    err = np.abs(s - lam) / lam
+    t5 = _t_within(t, err, 0.05)
+    t2 = _t_within(t, err, 0.02)
+    cov = None
+    if t5 is not None:
+        sel = t >= t5
+        cov = float(np.mean(np.abs(s[sel] - lam) <= 3.0 * sig[sel]))
+    all_recs = [r for r in result.records if gt.t_ns[0] <= r.t_ns <= gt.t_ns[-1]]
+    fused = np.array([r.p_WI for r in all_recs]).reshape(-1, 3)
+    g_body = gt.interpolate(np.array([r.t_ns for r in all_recs], dtype=np.int64))
+    vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera)
+    out.update({
+        "true_scale": lam,
+        "final_scale_error": float(err[-1]),
+        "scale_rms_error_abs": float(np.sqrt(np.mean((s - lam) ** 2))),
+        "t_within_5pct": t5,
+        "t_within_2pct": t2,
+        "sigma_coverage": cov,
+        "ate_se3_m": ate_rms(fused, g_body.p, umeyama(fused, g_body.p, with_scale=False))
+        if len(fused) >= 3 else None,
+        "ate_posyaw_m": ate_rms(fused, g_body.p, umeyama(fused, g_body.p, yaw_only=True))
+        if len(fused) >= 3 else None,
+        "vo_ate_sim3_m": ate_rms(vo_c, gt_c, umeyama(vo_c, gt_c, with_scale=True)),
+        "path_length_m": float(np.sum(np.linalg.norm(np.diff(g_body.p, axis=0), axis=1))),
+    })
+    return out
+
+
+def records_to_trajectory(records: list[FusionRecord]) -> Trajectory:
+    """Fused body poses T_WI at the VO stamps."""
+    return Trajectory(np.array([r.t_ns for r in records], dtype=np.int64),
+                      np.array([r.p_WI for r in records]).reshape(-1, 3),
+                      np.array([r.q_WI for r in records]).reshape(-1, 4))
+
+
+def yaw_series(records: list[FusionRecord]) -> Array:
+    """Heading [rad] of the body x axis for each record (N,)."""
+    out = []
+    for r in records:
+        R = quat_to_rot(r.q_WI)
+        out.append(math.atan2(R[1, 0], R[0, 0]))
+    return np.array(out)

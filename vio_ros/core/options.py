@@ -1,0 +1,168 @@
+"""Options dataclasses: one per component, every field with its default and unit.
+
+The ROS node declares its parameters from these; the offline tools read them from a YAML file
+(``--config``) whose top-level keys are ``filter``, ``init`` and ``pipeline``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+
+class OptionsError(ValueError):
+    """An option has an invalid value; the message names it."""
+
+
+@dataclass
+class ImuNoise:
+    """Continuous-time IMU noise densities (Kalibr / EuRoC ``imu.yaml`` convention)."""
+
+    accel_noise_density: float = 2.0e-3  # sigma_a [m/s^2/sqrt(Hz)] white accelerometer noise
+    gyro_noise_density: float = 1.7e-4  # sigma_g [rad/s/sqrt(Hz)] white gyroscope noise
+    accel_random_walk: float = 3.0e-3  # sigma_ba [m/s^3/sqrt(Hz)] accelerometer bias diffusion
+    gyro_random_walk: float = 2.0e-5  # sigma_bg [rad/s^2/sqrt(Hz)] gyroscope bias diffusion
+    rate_hz: float = 200.0  # nominal sample rate [Hz]
+
+    def validate(self) -> None:
+        """Raise OptionsError naming the first non-positive field."""
+        _require_positive(self, "imu")
+
+
+@dataclass
+class FilterOptions:
+    """ESKF options (see docs: state, noise, gating, delayed updates)."""
+
+    gravity: float = 9.81  # magnitude of gravitational acceleration [m/s^2]
+    imu_noise_inflation: float = 3.0  # multiplies every IMU density (datasheet figures are
+    # optimistic for a moving platform; Kalibr advises inflating them) [-]
+    scale_random_walk: float = 2.0e-3  # random walk of s = ln(lambda) [1/sqrt(s)]
+    vision_rollpitch_random_walk: float = 1.0e-4  # random walk of roll/pitch of q_VW [rad/sqrt(s)]
+    estimate_vision_rollpitch: bool = True  # estimate roll/pitch of q_VW (observable: gravity)
+    estimate_vision_yaw: bool = False  # estimate yaw of q_VW (unobservable: keep False)
+    estimate_vision_position: bool = False  # estimate p_VW (unobservable: keep False)
+    estimate_cam_rotation: bool = False  # estimate q_IC (camera-IMU rotation)
+    estimate_cam_position: bool = False  # estimate p_IC (camera-IMU lever arm)
+    sigma_p0: float = 0.01  # initial position std [m]
+    sigma_v0: float = 0.3  # initial velocity std when not aligned [m/s]
+    sigma_rollpitch0: float = 0.02  # initial roll/pitch std [rad]
+    sigma_yaw0: float = 0.01  # initial yaw std [rad]
+    sigma_ba0: float = 0.1  # initial accelerometer-bias std [m/s^2]
+    sigma_bg0: float = 0.005  # initial gyro-bias std [rad/s]
+    sigma_s0: float = 0.3  # initial std of s = ln(lambda) for a configured lambda0 [-]
+    sigma_vision_rollpitch0: float = 0.02  # initial std of q_VW roll/pitch [rad]
+    sigma_cam_rotation0: float = 0.01  # initial std of q_IC when estimated [rad]
+    sigma_cam_position0: float = 0.02  # initial std of p_IC when estimated [m]
+    vo_sigma_p: float = 0.1  # VO position noise [m], scaled by lambda into VO units
+    vo_sigma_theta: float = 0.05  # VO orientation noise [rad] (covers slow VO heading drift)
+    use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
+    nis_gate_probability: float = 0.999  # chi-square gate on the update NIS (0 disables) [-]
+    max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
+    reanchor_sigma_s: float = 0.1  # std of s after a re-anchoring [-]
+    buffer_duration_s: float = 5.0  # how far back a delayed VO pose may be applied [s]
+
+    def validate(self) -> None:
+        """Raise OptionsError naming the first invalid field."""
+        for name in ("gravity", "imu_noise_inflation", "vo_sigma_p", "vo_sigma_theta",
+                     "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
+                     "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s"):
+            _require(self, name, getattr(self, name) > 0.0, "must be > 0")
+        for name in ("scale_random_walk", "vision_rollpitch_random_walk"):
+            _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
+        _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,
+                 "must be in [0, 1)")
+        _require(self, "max_consecutive_rejections", self.max_consecutive_rejections >= 1,
+                 "must be >= 1")
+
+
+@dataclass
+class InitOptions:
+    """Static initialisation and VO-IMU alignment (automatic lambda0)."""
+
+    initial_scale: float = 0.0  # lambda0 [VO units / m]; 0 = automatic (VO-IMU alignment)
+    static_window_s: float = 0.5  # IMU window tested for standstill at the start [s]
+    static_gyro_std: float = 0.02  # max gyro std for standstill [rad/s]
+    static_accel_std: float = 0.2  # max accelerometer std (norm and per axis) at rest [m/s^2]
+    align_min_window_s: float = 2.0  # shortest VO window used for the alignment [s]
+    align_max_window_s: float = 15.0  # alignment accepted at this window length at the latest [s]
+    align_target_rel_sigma: float = 0.02  # accept once std(lambda)/lambda is below this [-]
+    align_sigma_inflation: float = 3.0  # initial std of s = inflation * alignment std [-]
+    align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
+    align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
+
+    def validate(self) -> None:
+        """Raise OptionsError naming the first invalid field."""
+        _require(self, "initial_scale", self.initial_scale >= 0.0, "must be >= 0 (0 = auto)")
+        for name in ("static_window_s", "static_gyro_std", "static_accel_std",
+                     "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",
+                     "align_accel_bias_prior"):
+            _require(self, name, getattr(self, name) > 0.0, "must be > 0")
+        _require(self, "align_max_window_s", self.align_max_window_s >= self.align_min_window_s,
+                 "must be >= align_min_window_s")
+
+
+@dataclass
+class PipelineOptions:
+    """Everything the fusion pipeline needs, as one object."""
+
+    filter: FilterOptions = field(default_factory=FilterOptions)
+    init: InitOptions = field(default_factory=InitOptions)
+
+    def validate(self) -> None:
+        """Validate every component."""
+        self.filter.validate()
+        self.init.validate()
+
+
+def _require(obj: object, name: str, ok: bool, what: str) -> None:
+    if not ok:
+        section = type(obj).__name__
+        raise OptionsError(f"{section}.{name} = {getattr(obj, name)!r}: {what}")
+
+
+def _require_positive(obj: object, section: str) -> None:
+    for f in fields(obj):  # type: ignore[arg-type]
+        value = getattr(obj, f.name)
+        if not (isinstance(value, (int, float)) and value > 0.0):
+            raise OptionsError(f"{section}.{f.name} = {value!r}: must be a number > 0")
+
+
+def apply_overrides(obj: Any, values: dict[str, Any], where: str) -> None:
+    """Set dataclass fields of ``obj`` from ``values``, checking names and types.
+
+    ``where`` names the source (file and section) in error messages.
+    """
+    known = {f.name: f for f in fields(obj)}
+    for key, value in values.items():
+        if key not in known:
+            raise OptionsError(f"{where}: unknown option '{key}' (known: {', '.join(known)})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise OptionsError(f"{where}.{key}: expected a mapping")
+            apply_overrides(current, value, f"{where}.{key}")
+            continue
+        if isinstance(current, bool):
+            if not isinstance(value, bool):
+                raise OptionsError(f"{where}.{key} = {value!r}: expected true/false")
+        elif isinstance(current, int):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise OptionsError(f"{where}.{key} = {value!r}: expected an integer")
+        elif isinstance(current, float):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise OptionsError(f"{where}.{key} = {value!r}: expected a number")
+            value = float(value)
+        setattr(obj, key, value)
+
+
+def describe(obj: Any, prefix: str = "") -> list[str]:
+    """Lines ``name = value`` for every field (recursively), for printing the option set."""
+    lines: list[str] = []
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            lines.extend(describe(value, f"{prefix}{f.name}."))
+        else:
+            lines.append(f"{prefix}{f.name} = {value!r}")
+    return lines

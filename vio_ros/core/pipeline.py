@@ -1,0 +1,309 @@
+"""Time-ordered fusion of IMU samples and VO poses: initialisation, filter, records.
+
+The node and the offline tools share this class. Feed IMU samples with :meth:`add_imu` and VO poses
+with :meth:`add_vo` (a pose may arrive after newer IMU samples: it is applied at its stamp). The
+pipeline detects standstill, initialises lambda (configured or by VO-IMU alignment), anchors the
+vision frame, runs the ESKF and re-anchors when the VO starts a new map or keeps being rejected.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
+from vio_ros.core.geometry import (
+    Array,
+    quat_multiply,
+    quat_to_rot,
+    rot_between,
+    rot_to_quat,
+    so3_exp,
+)
+from vio_ros.core.initialization import (
+    AlignmentResult,
+    StaticInit,
+    align,
+    detect_static,
+    world_from_vision,
+)
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import ImuNoise, PipelineOptions
+from vio_ros.core.state import NominalState
+
+
+class Phase(Enum):
+    """Pipeline life cycle."""
+
+    WAITING = "waiting"  # no VO pose yet
+    ALIGNING = "aligning"  # collecting the alignment window
+    RUNNING = "running"  # filter initialised
+
+
+@dataclass
+class FusionRecord:
+    """Filter state right after a VO pose was processed (accepted or not)."""
+
+    t_ns: int
+    p_WI: Array  # (3,) [m]
+    q_WI: Array  # (4,) [w, x, y, z]
+    v_WI: Array  # (3,) [m/s]
+    b_a: Array  # (3,) [m/s^2]
+    b_g: Array  # (3,) [rad/s]
+    sigma: Array  # (28,) std devs of the error state
+    scale: float  # lambda [VO units / m]
+    scale_sigma: float  # std of lambda
+    nis: float
+    accepted: bool
+    replayed: bool  # produced while replaying the initialisation window (not causal output)
+
+
+@dataclass
+class PipelineStats:
+    """Counters for diagnostics."""
+
+    imu_samples: int = 0
+    imu_rejected: int = 0
+    vo_poses: int = 0
+    updates: int = 0
+    rejected_updates: int = 0
+    reanchors: int = 0
+    nis_sum: float = 0.0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+class FusionPipeline:
+    """IMU + VO pose fusion with metric scale. ``q_IC``/``p_IC``: camera in the IMU frame."""
+
+    def __init__(self, options: PipelineOptions, noise: ImuNoise, *, q_IC: Array,
+                 p_IC: Array) -> None:
+        options.validate()
+        self.options = options
+        self.noise = noise
+        self.q_IC = np.asarray(q_IC, dtype=np.float64)
+        self.p_IC = np.asarray(p_IC, dtype=np.float64)
+        self.filter = Eskf(options.filter, noise)
+        self.phase = Phase.WAITING
+        self.stats = PipelineStats()
+        self.records: list[FusionRecord] = []
+        self.alignment: AlignmentResult | None = None
+        self.static: StaticInit | None = None
+        self.first_vo_ns: int | None = None
+        self.init_ns: int | None = None  # when the filter became available (causal time)
+        self._imu: deque[ImuSample] = deque()
+        self._pending: list[PoseMeasurement] = []  # VO poses newer than the newest IMU sample
+        self._window: list[PoseMeasurement] = []
+        self._last_imu_ns: int | None = None
+        self._last_attempt_ns: int | None = None
+        self._map_id: int | None = None
+        self._static_checked = False
+
+    # ------------------------------------------------------------------ input
+    def add_imu(self, sample: ImuSample) -> bool:
+        """Add one IMU sample; returns False (and counts it) if its stamp does not increase or
+        its values are not finite."""
+        if (self._last_imu_ns is not None and sample.t_ns <= self._last_imu_ns) or not (
+                np.all(np.isfinite(sample.w)) and np.all(np.isfinite(sample.a))):
+            self.stats.imu_rejected += 1
+            return False
+        self._last_imu_ns = sample.t_ns
+        self.stats.imu_samples += 1
+        if self.phase is Phase.RUNNING:
+            self.filter.propagate(sample)
+        else:
+            self._imu.append(sample)
+            self._trim_pre_buffer()
+            self._check_static()
+        self._flush_pending()
+        return True
+
+    def add_vo(self, pose: PoseMeasurement) -> None:
+        """Add one VO camera pose (applied once the IMU has reached its stamp)."""
+        if not (np.all(np.isfinite(pose.p_VC)) and np.all(np.isfinite(pose.q_VC))):
+            self._count("non_finite")
+            return
+        self.stats.vo_poses += 1
+        self._pending.append(pose)
+        self._pending.sort(key=lambda p: p.t_ns)
+        self._flush_pending()
+
+    # ------------------------------------------------------------------ internals
+    def _count(self, reason: str) -> None:
+        self.stats.reasons[reason] = self.stats.reasons.get(reason, 0) + 1
+
+    def _trim_pre_buffer(self) -> None:
+        """Before the first VO pose keep only what the static test and alignment need."""
+        if self.phase is Phase.WAITING and self._imu:
+            keep = int((self.options.init.static_window_s + 1.0) * 1e9)
+            while len(self._imu) > 2 and self._imu[-1].t_ns - self._imu[1].t_ns > keep \
+                    and self._static_checked:
+                self._imu.popleft()
+
+    def _check_static(self) -> None:
+        if self._static_checked or not self._imu:
+            return
+        span = self._imu[-1].t_ns - self._imu[0].t_ns
+        if span >= int(self.options.init.static_window_s * 1e9):
+            self.static = detect_static(list(self._imu), self.options.init,
+                                        self.options.filter.gravity)
+            self._static_checked = True
+
+    def _flush_pending(self) -> None:
+        while self._pending and self._last_imu_ns is not None \
+                and self._pending[0].t_ns <= self._last_imu_ns:
+            pose = self._pending.pop(0)
+            self._process_vo(pose)
+
+    def _process_vo(self, pose: PoseMeasurement) -> None:
+        if self.phase is Phase.RUNNING:
+            self._update(pose, replayed=False)
+            return
+        if not self._imu or pose.t_ns < self._imu[0].t_ns:
+            self._count("before_imu")
+            return
+        if self.phase is Phase.WAITING:
+            self.first_vo_ns = pose.t_ns
+            self.phase = Phase.ALIGNING
+            self._map_id = pose.map_id
+            self._window = []
+        if pose.map_id != self._map_id:  # VO restarted during the window: start again
+            self._window = []
+            self._map_id = pose.map_id
+        self._window.append(pose)
+        self._try_initialize()
+
+    def _gravity_in_vision(self) -> Array | None:
+        """g in V at the first window pose from the standstill attitude, if there was one."""
+        if self.static is None:
+            return None
+        R_WI = rot_between(self.static.accel_mean, np.array([0.0, 0.0, 1.0]))
+        t_end = self._window[0].t_ns
+        prev: ImuSample | None = None
+        for s in self._imu:
+            if s.t_ns > t_end:
+                break
+            if prev is not None and s.t_ns > self.static.t_ns:
+                dt = (s.t_ns - prev.t_ns) * NS
+                w = 0.5 * (s.w + prev.w) - self.static.gyro_bias
+                R_WI = R_WI @ so3_exp(w * dt)
+            prev = s
+        R_VI = quat_to_rot(self._window[0].q_VC) @ quat_to_rot(self.q_IC).T
+        g_W = np.array([0.0, 0.0, -self.options.filter.gravity])
+        return R_VI @ R_WI.T @ g_W
+
+    def _try_initialize(self) -> None:
+        init = self.options.init
+        first, last = self._window[0], self._window[-1]
+        span_s = (last.t_ns - first.t_ns) * NS
+        fixed = init.initial_scale if init.initial_scale > 0.0 else None
+        if span_s < init.align_min_window_s or len(self._window) < 3:
+            return
+        if self._last_attempt_ns is not None and last.t_ns - self._last_attempt_ns < 250_000_000 \
+                and span_s < init.align_max_window_s:
+            return
+        self._last_attempt_ns = last.t_ns
+        b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
+        result = align(list(self._imu), self._window, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
+                       gravity=self.options.filter.gravity,
+                       accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
+                       g_V_fixed=self._gravity_in_vision())
+        if result is None:
+            if span_s >= init.align_max_window_s:  # give up on this window, slide it
+                self._window = self._window[len(self._window) // 2:]
+            return
+        disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
+        good = (fixed is not None or result.rel_sigma < init.align_target_rel_sigma) \
+            and disp_m >= init.align_min_displacement_m
+        if not good and span_s < init.align_max_window_s:
+            return
+        if not good and disp_m < init.align_min_displacement_m:
+            self._window = self._window[len(self._window) // 2:]
+            return
+        self.alignment = result
+        self._start_filter(result)
+
+    def _start_filter(self, a: AlignmentResult) -> None:
+        first = self._window[0]
+        R_VI0 = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
+        R_WV = world_from_vision(a.g_V, R_VI0)
+        f = self.filter
+        x = NominalState()
+        x.q_WI = rot_to_quat(R_WV @ R_VI0)
+        x.p_WI = np.zeros(3)
+        x.v_WI = R_WV @ a.v0_V
+        x.b_a = a.b_a.copy()
+        x.b_g = self.static.gyro_bias.copy() if self.static is not None else np.zeros(3)
+        x.s = math.log(a.scale)
+        x.q_VW = rot_to_quat(R_WV.T)
+        x.q_IC = self.q_IC.copy()
+        x.p_IC = self.p_IC.copy()
+        init = self.options.init
+        if init.initial_scale > 0.0:
+            sigma_s = self.options.filter.sigma_s0
+        else:
+            sigma_s = max(init.align_sigma_inflation * a.rel_sigma, 0.01)
+        samples = [s for s in self._imu if s.t_ns >= first.t_ns]
+        before = [s for s in self._imu if s.t_ns < first.t_ns]
+        if before:  # start exactly at the first pose's stamp
+            start = interpolate_imu(before[-1], samples[0], first.t_ns) if samples else before[-1]
+        else:
+            start = samples.pop(0)
+        f.initialize(start, x, f.default_sigmas(sigma_s))
+        f.anchor_vision_frame(first)
+        self.phase = Phase.RUNNING
+        self.init_ns = self._window[-1].t_ns
+        window = self._window[1:]
+        self._window = []
+        self._imu.clear()
+        # replay: IMU samples and VO poses of the window in time order
+        wi = 0
+        for s in samples:
+            if s.t_ns > f.t_ns:  # type: ignore[operator]
+                f.propagate(s)
+            while wi < len(window) and window[wi].t_ns <= s.t_ns:
+                self._update(window[wi], replayed=True)
+                wi += 1
+        for pose in window[wi:]:
+            self._pending.append(pose)
+
+    def _update(self, pose: PoseMeasurement, *, replayed: bool) -> None:
+        f = self.filter
+        if self._map_id is not None and pose.map_id != self._map_id:
+            self._map_id = pose.map_id
+            f.reanchor(pose)
+            self.stats.reanchors += 1
+            self._record(pose.t_ns, math.nan, True, replayed)
+            return
+        result = f.update_pose(pose)
+        if result.accepted:
+            self.stats.updates += 1
+            self.stats.nis_sum += result.nis
+        else:
+            self.stats.rejected_updates += 1
+            self._count(result.reason)
+            if f.consecutive_rejections >= self.options.filter.max_consecutive_rejections:
+                f.reanchor(pose)
+                self.stats.reanchors += 1
+        self._record(pose.t_ns, result.nis, result.accepted, replayed)
+
+    def _record(self, t_ns: int, nis: float, accepted: bool, replayed: bool) -> None:
+        f = self.filter
+        x = f.x
+        self.records.append(FusionRecord(
+            t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
+            f.sigma(), f.scale, f.scale_sigma(), nis, accepted, replayed))
+
+    # ------------------------------------------------------------------ read-out
+    def body_pose(self) -> tuple[Array, Array] | None:
+        """Current (p_WI (3,), q_WI (4,)) or None before initialisation."""
+        if self.phase is not Phase.RUNNING:
+            return None
+        return self.filter.x.p_WI.copy(), self.filter.x.q_WI.copy()
+
+    def camera_in_world(self) -> Array:
+        """q_WC (4,) of the current state (for evaluation)."""
+        return quat_multiply(self.filter.x.q_WI, self.filter.x.q_IC)

@@ -1,0 +1,1 @@
+"""Simulation: trajectories, IMU synthesis, simulated VO (no ROS)."""

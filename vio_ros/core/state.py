@@ -1,0 +1,73 @@
+"""Nominal state and error-state layout of the ESKF.
+
+Error state (28): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC.
+
+``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
+component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
+while roll/pitch (gravity direction in V) stay estimable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vio_ros.core.geometry import Array, quat_exp, quat_multiply, quat_normalize, quat_to_rot
+
+P = slice(0, 3)  # position p_WI [m]
+V = slice(3, 6)  # velocity v_WI [m/s]
+TH = slice(6, 9)  # attitude error of q_WI (global, W) [rad]
+BA = slice(9, 12)  # accelerometer bias [m/s^2]
+BG = slice(12, 15)  # gyroscope bias [rad/s]
+S = 15  # s = ln(lambda) [-]
+TH_VW = slice(16, 19)  # attitude error of q_VW (right, W) [rad]
+P_VW = slice(19, 22)  # p_VW [VO units]
+TH_IC = slice(22, 25)  # attitude error of q_IC (local, C) [rad]
+P_IC = slice(25, 28)  # p_IC [m]
+N_ERR = 28
+
+
+@dataclass
+class NominalState:
+    """Nominal ESKF state. Quaternions Hamilton [w, x, y, z]; all vectors shape (3,)."""
+
+    p_WI: Array = field(default_factory=lambda: np.zeros(3))  # IMU position in W [m]
+    v_WI: Array = field(default_factory=lambda: np.zeros(3))  # IMU velocity in W [m/s]
+    q_WI: Array = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))  # IMU in W
+    b_a: Array = field(default_factory=lambda: np.zeros(3))  # accelerometer bias [m/s^2]
+    b_g: Array = field(default_factory=lambda: np.zeros(3))  # gyroscope bias [rad/s]
+    s: float = 0.0  # ln(lambda), lambda = VO units per metre
+    q_VW: Array = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))  # W in V
+    p_VW: Array = field(default_factory=lambda: np.zeros(3))  # W origin in V [VO units]
+    q_IC: Array = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))  # camera in I
+    p_IC: Array = field(default_factory=lambda: np.zeros(3))  # camera position in I [m]
+
+    @property
+    def scale(self) -> float:
+        """lambda = exp(s) [VO units per metre]."""
+        return float(np.exp(self.s))
+
+    def copy(self) -> NominalState:
+        """Deep copy."""
+        return NominalState(self.p_WI.copy(), self.v_WI.copy(), self.q_WI.copy(),
+                            self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
+                            self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy())
+
+    def inject(self, dx: Array) -> None:
+        """Apply an error-state correction ``dx`` (28,) to the nominal state in place."""
+        self.p_WI = self.p_WI + dx[P]
+        self.v_WI = self.v_WI + dx[V]
+        self.q_WI = quat_normalize(quat_multiply(quat_exp(dx[TH]), self.q_WI))
+        self.b_a = self.b_a + dx[BA]
+        self.b_g = self.b_g + dx[BG]
+        self.s = self.s + float(dx[S])
+        self.q_VW = quat_normalize(quat_multiply(self.q_VW, quat_exp(dx[TH_VW])))
+        self.p_VW = self.p_VW + dx[P_VW]
+        self.q_IC = quat_normalize(quat_multiply(self.q_IC, quat_exp(dx[TH_IC])))
+        self.p_IC = self.p_IC + dx[P_IC]
+
+    @property
+    def R_WI(self) -> Array:
+        """Rotation matrix of q_WI (3x3)."""
+        return quat_to_rot(self.q_WI)
