@@ -306,25 +306,33 @@ class Eskf:
         return UpdateResult(z.t_ns, r, S, nis, True)
 
     # ------------------------------------------------------------------ vision frame
-    def anchor_vision_frame(self, z: PoseMeasurement) -> None:
-        """Set q_VW, p_VW so that the current state predicts ``z`` exactly (keeps lambda)."""
+    def anchor_vision_frame(self, z: PoseMeasurement, rotation: bool = True) -> None:
+        """Set q_VW (if ``rotation``) and p_VW so that the current state predicts ``z``'s
+        position (and orientation) exactly; keeps lambda."""
         x = self.x
-        q_WC = quat_multiply(x.q_WI, x.q_IC)
-        x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
+        if rotation:
+            q_WC = quat_multiply(x.q_WI, x.q_IC)
+            x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
         p_WC = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
         x.p_VW = z.p_VC - x.scale * (quat_to_rot(x.q_VW) @ p_WC)
 
-    def reanchor(self, z: PoseMeasurement) -> None:
-        """New vision frame (VO re-initialised or persistent rejections): re-anchor V at ``z``,
-        reset the V-frame covariance and inflate the scale's variance."""
-        self.anchor_vision_frame(z)
+    def reanchor(self, z: PoseMeasurement, new_map: bool = True) -> None:
+        """Re-anchor the vision frame at ``z``.
+
+        ``new_map=True`` (the VO re-initialised: a new V with a new unit): re-anchor rotation and
+        position, reset the V-frame covariance and inflate the scale's variance.
+        ``new_map=False`` (persistent rejections: the VO jumped within its map): re-anchor the
+        position only, so a VO glitch cannot rotate the rest of the trajectory.
+        """
+        self.anchor_vision_frame(z, rotation=new_map)
         o = self.options
-        for i, dim in enumerate(self.active):
-            if st.TH_VW.start <= dim < st.P_IC.start:
-                self.P[i, :] = 0.0
-                self.P[:, i] = 0.0
-                self.P[i, i] = o.sigma_vision_rollpitch0**2
-        self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
+        if new_map:
+            for i, dim in enumerate(self.active):
+                if st.TH_VW.start <= dim < st.P_IC.start:
+                    self.P[i, :] = 0.0
+                    self.P[:, i] = 0.0
+                    self.P[i, i] = o.sigma_vision_rollpitch0**2
+            self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
         self.consecutive_rejections = 0
         if self.t_ns is not None and self._last is not None:
             self._snapshots = deque([(self.t_ns, self.x.copy(), self.P.copy(), self._last)])

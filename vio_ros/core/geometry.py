@@ -125,7 +125,7 @@ def so3_log(R: Array) -> Array:
 
 
 def small_angle_error(q_a: Array, q_b: Array) -> Array:
-    """Global (left) rotation error ``Log(q_a ⊗ q_b⁻¹)`` (3,) [rad], expressed in the outer frame."""
+    """Global (left) rotation error ``Log(q_a ⊗ q_b⁻¹)`` (3,) [rad], in the outer frame."""
     return quat_log(quat_multiply(q_a, quat_conjugate(q_b)))
 
 

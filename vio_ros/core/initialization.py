@@ -14,6 +14,7 @@ metric, so no attitude guess is needed.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,7 +94,7 @@ def _integrals(imu: list[ImuSample], poses: list[PoseMeasurement], R_CI: Array,
     first = before[-1] if before[-1].t_ns == t0 else interpolate_imu(
         before[-1], inside[0] if inside else after[0], t0)
     samples = [first, *inside, after[0]]
-    for s0, s1 in zip(samples[:-1], samples[1:]):
+    for s0, s1 in itertools.pairwise(samples):
         while k + 1 < n and poses[k + 1].t_ns <= s0.t_ns:
             k += 1
             R = R_VI[k].copy()
@@ -138,7 +139,7 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
     rows = 3 * (n - 1)
 
     def solve(g_dir: Array | None, free_g: bool) -> tuple[Array, Array, Array] | None:
-        cols: list[Array] = []
+        cols: list[np.ndarray] = []
         if fixed_scale is None:
             cols.append(dz[1:].reshape(-1, 1))  # mu
         cols.append(np.kron(-t[1:].reshape(-1, 1), np.eye(3)))  # v0

@@ -286,7 +286,7 @@ class FusionPipeline:
             self.stats.rejected_updates += 1
             self._count(result.reason)
             if f.consecutive_rejections >= self.options.filter.max_consecutive_rejections:
-                f.reanchor(pose)
+                f.reanchor(pose, new_map=False)
                 self.stats.reanchors += 1
         self._record(pose.t_ns, result.nis, result.accepted, replayed)
 

@@ -11,7 +11,7 @@ import os
 import re
 import tempfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -175,7 +175,8 @@ def read_euroc_groundtruth(path: str | Path) -> Trajectory:
         nums.append(n)
     _check_increasing(path, t, nums)
     arr = np.array(rows)
-    return Trajectory(np.array(t, dtype=np.int64), arr[:, :3], _check_quats(path, arr[:, 3:7], nums))
+    return Trajectory(np.array(t, dtype=np.int64), arr[:, :3],
+                      _check_quats(path, arr[:, 3:7], nums))
 
 
 def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
@@ -267,6 +268,9 @@ def _number(path: Path, data: dict[str, Any], key: str, positive: bool = True) -
     if key not in data:
         raise DataError(path, f"missing '{key}'")
     value = data[key]
+    if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+        with suppress(ValueError):
+            value = float(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
         raise DataError(path, f"'{key}' = {value!r} is not a finite number")
     if positive and value <= 0.0:
@@ -339,6 +343,9 @@ def atomic_write(path: str | Path) -> Iterator[IO[str]]:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             yield fh
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -1,0 +1,31 @@
+"""Shared fixtures: the real-data folder (fails in CI when missing) and small simulations."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.tools.vio_demo import simulated_inputs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """$VIO_DATA_DIR (default ../shared/data); missing data fails under CI=true, else skips."""
+    d = Path(os.environ.get("VIO_DATA_DIR", str(REPO / ".." / "shared" / "data")))
+    if not (d / "euroc_v102" / "imu0.csv").exists():
+        msg = f"real data not found in {d} (set VIO_DATA_DIR)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return d
+
+
+@pytest.fixture(scope="session")
+def sim_drive() -> FusionInputs:
+    """A 40 s simulated drive: noisy IMU with biases, VO at scale 2.5."""
+    return simulated_inputs(40.0, 2.5, 3)

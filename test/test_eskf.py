@@ -1,0 +1,218 @@
+"""ESKF maths and behaviour: numerical Jacobians (H blocks and F), propagation against an
+analytic motion, delayed updates, gating, and Monte-Carlo consistency (NEES) of the scale."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from vio_ros.core import measurement
+from vio_ros.core import state as st
+from vio_ros.core.eskf import Eskf, ImuSample
+from vio_ros.core.evaluation.fusion import run_fusion, true_scale
+from vio_ros.core.geometry import (
+    quat_exp,
+    quat_multiply,
+    quat_normalize,
+    quat_to_rot,
+    small_angle_error,
+    so3_exp,
+)
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import FilterOptions, ImuNoise, PipelineOptions
+from vio_ros.core.state import NominalState
+from vio_ros.tools.vio_demo import simulated_inputs
+
+RNG = np.random.default_rng(7)
+
+
+def random_state() -> NominalState:
+    x = NominalState()
+    x.p_WI = RNG.normal(size=3) * 3
+    x.v_WI = RNG.normal(size=3)
+    x.q_WI = quat_normalize(RNG.normal(size=4))
+    x.b_a = RNG.normal(size=3) * 0.1
+    x.b_g = RNG.normal(size=3) * 0.01
+    x.s = float(np.log(2.7))
+    x.q_VW = quat_normalize(RNG.normal(size=4))
+    x.p_VW = RNG.normal(size=3) * 5
+    x.q_IC = quat_normalize(RNG.normal(size=4))
+    x.p_IC = RNG.normal(size=3) * 0.5
+    return x
+
+
+def predicted_error(x0: NominalState, dx: np.ndarray) -> np.ndarray:
+    """Residual-convention difference of the prediction after injecting dx."""
+    x1 = x0.copy()
+    x1.inject(dx)
+    p0, q0 = measurement.predict(x0)
+    p1, q1 = measurement.predict(x1)
+    return np.concatenate([p1 - p0, small_angle_error(q1, q0)])
+
+
+BLOCKS = {"p": st.P, "theta": st.TH, "s": slice(st.S, st.S + 1), "theta_VW": st.TH_VW,
+          "p_VW": st.P_VW, "theta_IC": st.TH_IC, "p_IC": st.P_IC, "v": st.V, "b_a": st.BA,
+          "b_g": st.BG}
+
+
+@pytest.mark.parametrize("block", list(BLOCKS))
+def test_measurement_jacobian_block_matches_numerical(block: str) -> None:
+    x = random_state()
+    H = measurement.jacobian(x)
+    eps = 1e-6
+    sl = BLOCKS[block]
+    for i in range(sl.start, sl.stop):
+        dx = np.zeros(st.N_ERR)
+        dx[i] = eps
+        num = (predicted_error(x, dx) - predicted_error(x, -dx)) / (2 * eps)
+        np.testing.assert_allclose(H[:, i], num, atol=1e-6, rtol=1e-5,
+                                   err_msg=f"column {i} ({block})")
+
+
+def imu_error(x1: NominalState, x0: NominalState) -> np.ndarray:
+    return np.concatenate([x1.p_WI - x0.p_WI, x1.v_WI - x0.v_WI,
+                           small_angle_error(x1.q_WI, x0.q_WI), x1.b_a - x0.b_a,
+                           x1.b_g - x0.b_g])
+
+
+def test_transition_matrix_matches_numerical() -> None:
+    f = Eskf(FilterOptions(), ImuNoise())
+    x = random_state()
+    dt_ns = 5_000_000
+    s0 = ImuSample(0, np.array([0.3, -0.2, 0.5]), np.array([1.0, 2.0, 9.0]))
+    s1 = ImuSample(dt_ns, np.array([0.35, -0.1, 0.45]), np.array([1.2, 1.8, 9.3]))
+
+    def step(x_in: NominalState) -> NominalState:
+        f.initialize(s0, x_in, f.default_sigmas(0.1))
+        f._integrate(s0, s1)
+        return f.x.copy()
+
+    # capture F by propagating a P that is the identity on the 15 IMU dims
+    f.initialize(s0, x, f.default_sigmas(0.1))
+    f.P = np.zeros_like(f.P)
+    f.P[:15, :15] = np.eye(15)
+    f._qdiag = np.zeros_like(f._qdiag)
+    f._integrate(s0, s1)
+    FFt = f.P[:15, :15].copy()
+    ref = step(x)
+    eps = 1e-6
+    F_num = np.zeros((15, 15))
+    for i in range(15):
+        dx = np.zeros(st.N_ERR)
+        dx[i] = eps
+        xp, xm = x.copy(), x.copy()
+        xp.inject(dx)
+        xm.inject(-dx)
+        F_num[:, i] = (imu_error(step(xp), ref) - imu_error(step(xm), ref)) / (2 * eps)
+    # the filter's F is first order in dt: compare F F^T to the numerical one within O(dt^2)
+    np.testing.assert_allclose(FFt, F_num @ F_num.T, atol=2e-4)
+    np.testing.assert_allclose(np.diag(F_num), np.ones(15), atol=1e-3)
+
+
+def test_propagation_reproduces_analytic_motion() -> None:
+    """Constant body rate and constant world acceleration: p = p0 + v0 t + a t^2 / 2."""
+    g_W = np.array([0.0, 0.0, -9.81])
+    a_W = np.array([0.5, -0.3, 0.2])
+    w_I = np.array([0.1, -0.05, 0.3])
+    f = Eskf(FilterOptions(), ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([2.0, 1.0, 0.0])
+    q0 = x.q_WI.copy()
+
+    def sample(k: int) -> ImuSample:
+        t = k * 0.005
+        R = quat_to_rot(q0) @ so3_exp(w_I * t)
+        return ImuSample(k * 5_000_000, w_I.copy(), R.T @ (a_W - g_W))
+
+    f.initialize(sample(0), x, f.default_sigmas(0.1))
+    for k in range(1, 401):
+        f.propagate(sample(k))
+    T = 2.0
+    np.testing.assert_allclose(f.x.p_WI, x.v_WI * T + 0.5 * a_W * T * T, atol=2e-4)
+    np.testing.assert_allclose(f.x.v_WI, x.v_WI + a_W * T, atol=2e-4)
+    q_true = quat_multiply(q0, quat_exp(w_I * T))
+    assert np.linalg.norm(small_angle_error(f.x.q_WI, q_true)) < 1e-9
+
+
+def _filter_with_motion() -> tuple[Eskf, list[ImuSample]]:
+    f = Eskf(FilterOptions(), ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([1.0, 0.0, 0.0])
+    samples = [ImuSample(k * 5_000_000, np.array([0.0, 0.0, 0.1]),
+                         np.array([0.2, 0.0, 9.81])) for k in range(200)]
+    f.initialize(samples[0], x, f.default_sigmas(0.2))
+    return f, samples
+
+
+def test_delayed_update_equals_in_order_update() -> None:
+    f_a, samples = _filter_with_motion()
+    f_b = copy.deepcopy(f_a)
+    z = PoseMeasurement(samples[100].t_ns + 2_000_000, np.array([0.52, 0.01, 0.0]),
+                        np.array([1.0, 0.0, 0.0, 0.0]))
+    # a: in order (the update is applied as soon as the IMU passed its stamp)
+    for s in samples[1:]:
+        f_a.propagate(s)
+        if s.t_ns == samples[101].t_ns:
+            ra = f_a.update_pose(z)
+    # b: the pose arrives 60 samples late
+    for s in samples[1:]:
+        f_b.propagate(s)
+        if s.t_ns == samples[161].t_ns:
+            rb = f_b.update_pose(z)
+    assert ra.accepted and rb.accepted
+    np.testing.assert_allclose(ra.r, rb.r, atol=1e-12)
+    np.testing.assert_allclose(f_a.x.p_WI, f_b.x.p_WI, atol=1e-12)
+    np.testing.assert_allclose(f_a.P, f_b.P, atol=1e-12)
+
+
+def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
+    f, samples = _filter_with_motion()
+    for s in samples[1:]:
+        f.propagate(s)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    assert f.update_pose(PoseMeasurement(samples[-1].t_ns + 1, np.zeros(3), q)).reason \
+        == "future"
+    f.options.buffer_duration_s = 0.1
+    for k in range(200, 260):
+        f.propagate(ImuSample(k * 5_000_000, samples[0].w, samples[0].a))
+    assert f.update_pose(PoseMeasurement(samples[1].t_ns, np.zeros(3), q)).reason == "too_old"
+    assert f.rejected == 2
+
+
+def test_nis_gate_rejects_a_spike() -> None:
+    f, samples = _filter_with_motion()
+    for s in samples[1:51]:
+        f.propagate(s)
+    x = f.x
+    p_pred, q_pred = measurement.predict(x)
+    ok = f.update_pose(PoseMeasurement(samples[50].t_ns, p_pred + 0.01, q_pred))
+    assert ok.accepted and ok.nis < 22.46
+    for s in samples[51:60]:
+        f.propagate(s)
+    p_pred, q_pred = measurement.predict(f.x)
+    spike = f.update_pose(PoseMeasurement(samples[59].t_ns, p_pred + 5.0, q_pred))
+    assert not spike.accepted and spike.reason == "gated" and spike.nis > 22.46
+    assert f.rejected == 1 and f.consecutive_rejections == 1
+
+
+def test_scale_nees_is_consistent_over_monte_carlo_runs() -> None:
+    """20 seeded simulated drives with known lambda: the mean NEES of s at the end of each run
+    is that of a 1-dof chi-square (95 % interval of the mean of 20: [0.48, 1.71])."""
+    options = PipelineOptions()  # the filter's noise model matched to the simulation's
+    options.filter.imu_noise_inflation = 1.0
+    options.filter.vo_sigma_p = 0.02
+    options.filter.vo_sigma_theta = 0.003
+    options.filter.scale_random_walk = 1e-5
+    nees = []
+    for seed in range(20):
+        inputs = simulated_inputs(25.0, 1.7, 100 + seed)
+        result = run_fusion(inputs, options)
+        assert inputs.gt is not None
+        lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
+        r = result.records[-1]
+        s_err = np.log(r.scale) - np.log(lam)
+        nees.append(s_err**2 / (r.sigma[st.S] ** 2))
+    mean = float(np.mean(nees))
+    assert 0.3 < mean < 2.0, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"

@@ -1,0 +1,166 @@
+"""Readers and writers: round trips and every error case names the file and line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vio_ros.core.geometry import quat_normalize
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    ImuData,
+    atomic_write,
+    read_camera_yaml,
+    read_euroc_groundtruth,
+    read_euroc_imu,
+    read_imu_yaml,
+    read_kitti,
+    read_tum,
+    write_camera_yaml,
+    write_euroc_imu,
+    write_imu_yaml,
+    write_tum,
+)
+from vio_ros.core.options import ImuNoise
+from vio_ros.core.trajectory import Trajectory
+
+RNG = np.random.default_rng(3)
+
+
+def traj(n: int = 20) -> Trajectory:
+    t = 1_403_715_523_000_000_000 + np.arange(n, dtype=np.int64) * 50_000_001
+    q = np.array([quat_normalize(RNG.normal(size=4)) for _ in range(n)])
+    return Trajectory(t, RNG.normal(size=(n, 3)), q)
+
+
+def test_tum_round_trip_keeps_nanoseconds(tmp_path: Path) -> None:
+    a = traj()
+    write_tum(tmp_path / "a.tum", a)
+    b = read_tum(tmp_path / "a.tum")
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_allclose(a.p, b.p, atol=1e-9)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-8)
+
+
+def test_euroc_imu_round_trip(tmp_path: Path) -> None:
+    imu = ImuData(np.arange(10, dtype=np.int64) * 5_000_000 + 7, RNG.normal(size=(10, 3)),
+                  RNG.normal(size=(10, 3)))
+    write_euroc_imu(tmp_path / "imu.csv", imu)
+    back = read_euroc_imu(tmp_path / "imu.csv")
+    np.testing.assert_array_equal(back.t_ns, imu.t_ns)
+    np.testing.assert_allclose(back.w, imu.w, rtol=1e-11)
+
+
+def test_yaml_round_trips(tmp_path: Path) -> None:
+    noise = ImuNoise(1e-3, 2e-4, 3e-3, 4e-5, 100.0)
+    write_imu_yaml(tmp_path / "imu.yaml", noise)
+    assert read_imu_yaml(tmp_path / "imu.yaml") == noise
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    cam = CameraConfig(T_BS=T, intrinsics=np.array([500.0, 501.0, 320.0, 240.0]))
+    write_camera_yaml(tmp_path / "cam.yaml", cam)
+    back = read_camera_yaml(tmp_path / "cam.yaml")
+    np.testing.assert_allclose(back.T_BS, T)
+    np.testing.assert_allclose(back.intrinsics, cam.intrinsics)
+
+
+def test_kitti_reader_pairs_poses_and_times(tmp_path: Path) -> None:
+    (tmp_path / "p.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0 2 0 0 1 3\n")
+    (tmp_path / "t.txt").write_text("0.0\n0.1\n")
+    k = read_kitti(tmp_path / "p.txt", tmp_path / "t.txt")
+    np.testing.assert_allclose(k.p[1], [1, 2, 3])
+    assert k.t_ns[1] == 100_000_000
+
+
+BAD_TUM = {
+    "columns": ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n", 2, "expected 8 values"),
+    "number": ("1.0 0 0 0 0 0 0 1\n2.0 0 x 0 0 0 0 1\n", 2, "not a number"),
+    "nan": ("1.0 0 0 0 0 0 0 1\n2.0 0 nan 0 0 0 0 1\n", 2, "NaN"),
+    "back": ("# c\n2.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", 3, "does not increase"),
+    "duplicate": ("1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", 2, "does not increase"),
+    "quaternion": ("1.0 0 0 0 0 0 0 2\n", 1, "norm"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_TUM))
+def test_tum_errors_name_file_and_line(tmp_path: Path, case: str) -> None:
+    text, line, what = BAD_TUM[case]
+    path = tmp_path / "bad.tum"
+    path.write_text(text)
+    with pytest.raises(DataError) as err:
+        read_tum(path)
+    assert err.value.line == line
+    assert str(err.value).startswith(f"{path}:{line}:")
+    assert what in str(err.value)
+
+
+def test_tum_duplicates_can_keep_the_last(tmp_path: Path) -> None:
+    path = tmp_path / "dup.tum"
+    path.write_text("1.0 0 0 0 0 0 0 1\n1.0 5 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n")
+    t = read_tum(path, duplicates="last")
+    assert len(t) == 2 and t.p[0, 0] == 5.0
+
+
+def test_imu_and_groundtruth_errors(tmp_path: Path) -> None:
+    p = tmp_path / "imu.csv"
+    p.write_text("#h\n100,0,0,0,0,0,9.8\n90,0,0,0,0,0,9.8\n")
+    with pytest.raises(DataError, match=r"imu.csv:3: time stamp"):
+        read_euroc_imu(p)
+    p.write_text("100,0,0,0,0,9.8\n")
+    with pytest.raises(DataError, match=r"imu.csv:1: expected 7"):
+        read_euroc_imu(p)
+    p.write_text("1.5,0,0,0,0,0,9.8\n")
+    with pytest.raises(DataError, match=r"integer nanosecond"):
+        read_euroc_imu(p)
+    g = tmp_path / "gt.csv"
+    g.write_text("100,0,0,0,1,0,0\n")
+    with pytest.raises(DataError, match=r"gt.csv:1: expected at least 8"):
+        read_euroc_groundtruth(g)
+    with pytest.raises(DataError, match="file not found"):
+        read_euroc_imu(tmp_path / "missing.csv")
+    (tmp_path / "empty.csv").write_text("# only a header\n")
+    with pytest.raises(DataError, match="no data lines"):
+        read_euroc_imu(tmp_path / "empty.csv")
+
+
+def test_kitti_errors(tmp_path: Path) -> None:
+    (tmp_path / "p.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n2 0 0 0 0 1 0 0 0 0 1 0\n")
+    (tmp_path / "t.txt").write_text("0.0\n0.1\n")
+    with pytest.raises(DataError, match=r"p.txt:2: rotation part"):
+        read_kitti(tmp_path / "p.txt", tmp_path / "t.txt")
+    (tmp_path / "t.txt").write_text("0.0\n")
+    with pytest.raises(DataError, match="1 stamps for 2 poses"):
+        read_kitti(tmp_path / "p.txt", tmp_path / "t.txt")
+
+
+def test_yaml_errors(tmp_path: Path) -> None:
+    y = tmp_path / "imu.yaml"
+    y.write_text("gyroscope_noise_density: 1e-4\n")
+    with pytest.raises(DataError, match="missing 'accelerometer_noise_density'"):
+        read_imu_yaml(y)
+    y.write_text("accelerometer_noise_density: -1\n")
+    with pytest.raises(DataError, match="must be > 0"):
+        read_imu_yaml(y)
+    y.write_text("a: [1, 2\n")
+    with pytest.raises(DataError, match="invalid YAML"):
+        read_imu_yaml(y)
+    c = tmp_path / "cam.yaml"
+    c.write_text("T_BS: {data: [1, 2, 3]}\n")
+    with pytest.raises(DataError, match="16 numbers"):
+        read_camera_yaml(c)
+    c.write_text("T_BS: {data: [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}\n")
+    with pytest.raises(DataError, match="not a rotation"):
+        read_camera_yaml(c)
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    target = tmp_path / "out.txt"
+    target.write_text("previous\n")
+    with pytest.raises(RuntimeError), atomic_write(target) as fh:
+        fh.write("partial")
+        raise RuntimeError("interrupted")
+    assert target.read_text() == "previous\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]

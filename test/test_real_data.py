@@ -1,0 +1,74 @@
+"""The filter on the shared real recordings (short sweeps with the acceptance thresholds).
+
+The full 42-case sweeps run with ``make sweeps`` (bench/run_sweeps.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.core.evaluation.sweep import SweepCase, run_case
+from vio_ros.core.io.formats import (
+    read_camera_yaml,
+    read_euroc_groundtruth,
+    read_euroc_imu,
+    read_imu_yaml,
+    read_kitti,
+    read_tum,
+)
+from vio_ros.core.options import PipelineOptions
+from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
+
+
+def euroc_inputs(d: Path) -> FusionInputs:
+    e = d / "euroc_v102"
+    return FusionInputs(read_euroc_imu(e / "imu0.csv"), read_tum(e / "estimate.tum", "last"),
+                        read_camera_yaml(e / "imu_sensor.yaml"),
+                        read_imu_yaml(e / "imu_sensor.yaml"),
+                        read_euroc_groundtruth(e / "groundtruth.csv"))
+
+
+def kitti_inputs(d: Path, repo: Path) -> FusionInputs:
+    k = d / "kitti00"
+    noise = read_imu_yaml(repo / "config" / "xsens_mti.yaml")
+    body, T_BS = kitti_to_body(read_kitti(k / "poses_gt.txt", k / "times.txt"),
+                               __import__("numpy").zeros(3))
+    imu, truth = synthesize_imu(body, noise, SynthOptions(rate_hz=100.0, seed=0,
+                                                          initial_accel_bias=0.05,
+                                                          initial_gyro_bias=0.002))
+    from vio_ros.core.io.formats import CameraConfig
+
+    return FusionInputs(imu, read_kitti(k / "sptam.txt", k / "times.txt"),
+                        CameraConfig(T_BS=T_BS), noise, truth)
+
+
+EUROC_CASES = [SweepCase(3.0, 0.8), SweepCase(0.5, 1.3), SweepCase(5.0, 0.7),
+               SweepCase(1.0, None), SweepCase(4.0, None)]
+
+
+@pytest.mark.parametrize("case", EUROC_CASES, ids=lambda c: f"x{c.vo_scale}-{c.offset}")
+def test_euroc_v102_scale(data_dir: Path, case: SweepCase) -> None:
+    m = run_case(case, euroc_inputs(data_dir), PipelineOptions()).metrics
+    assert m["final_scale_error"] < 0.02
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 10.0
+    assert m["sigma_coverage"] >= 0.95
+    assert m["ate_se3_m"] <= 1.7 * m["vo_ate_sim3_m"]
+    assert m["rejected_updates"] <= 5
+
+
+KITTI_CASES = [SweepCase(2.0, 0.8), SweepCase(1.0, None)]
+
+
+@pytest.fixture(scope="module")
+def kitti(data_dir: Path) -> FusionInputs:
+    return kitti_inputs(data_dir, Path(__file__).resolve().parents[1])
+
+
+@pytest.mark.parametrize("case", KITTI_CASES, ids=lambda c: f"x{c.vo_scale}-{c.offset}")
+def test_kitti00_scale(kitti: FusionInputs, case: SweepCase) -> None:
+    m = run_case(case, kitti, PipelineOptions()).metrics
+    assert m["final_scale_error"] < 0.02
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 30.0
+    assert m["ate_se3_m"] <= 2.5 * m["vo_ate_sim3_m"]

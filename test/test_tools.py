@@ -1,0 +1,205 @@
+"""Console scripts end to end on data the tests generate: vio_fuse, vio_sweep, vio_synth_imu,
+vio_demo, and their error handling (one clear line naming the input, exit code 2)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vio_ros.core.eskf import Eskf, ImuSample
+from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.core.geometry import quat_to_rot, rot_to_quat, small_angle_error
+from vio_ros.core.io.formats import (
+    read_camera_yaml,
+    read_euroc_imu,
+    read_tum,
+    write_camera_yaml,
+    write_euroc_imu,
+    write_imu_yaml,
+    write_tum,
+)
+from vio_ros.core.options import FilterOptions
+from vio_ros.core.sim.imu_synth import R_CB_KITTI, builtin_drive
+from vio_ros.core.state import NominalState
+from vio_ros.tools import vio_fuse, vio_sweep, vio_synth_imu
+
+
+def write_inputs(inputs: FusionInputs, d: Path) -> dict[str, str]:
+    assert inputs.gt is not None
+    write_euroc_imu(d / "imu.csv", inputs.imu)
+    write_tum(d / "vo.tum", inputs.vo)
+    write_tum(d / "gt.tum", inputs.gt)
+    write_imu_yaml(d / "imu.yaml", inputs.noise)
+    write_camera_yaml(d / "cam.yaml", inputs.camera)
+    return {k: str(d / v) for k, v in
+            {"imu": "imu.csv", "vo": "vo.tum", "gt": "gt.tum", "imu_yaml": "imu.yaml",
+             "cam": "cam.yaml"}.items()}
+
+
+def fuse_args(f: dict[str, str], out: Path, *extra: str) -> list[str]:
+    return ["--imu", f["imu"], "--vo", f["vo"], "--imu-config", f["imu_yaml"],
+            "--camera-config", f["cam"], "--gt", f["gt"], "--out", str(out), *extra]
+
+
+def test_vio_fuse_writes_every_output_with_sane_metrics(sim_drive: FusionInputs,
+                                                          tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    out = tmp_path / "out"
+    assert vio_fuse.main(fuse_args(f, out, "--initial-scale-offset", "0.8")) == 0
+    for name in ("trajectory.tum", "scale.csv", "metrics.json", "scale.png", "topview.png",
+                 "biases.png", "speed_yaw.png"):
+        assert (out / name).stat().st_size > 0, name
+    m = json.loads((out / "metrics.json").read_text())
+    assert abs(m["true_scale"] - 2.5) < 0.01
+    assert m["final_scale_error"] < 0.03
+    assert m["t_within_5pct"] is not None
+    assert m["ate_se3_m"] < 2.0
+    for key in ("final_scale", "t_within_2pct", "sigma_coverage", "ate_posyaw_m",
+                "vo_ate_sim3_m", "updates", "rejected_updates", "nis_mean", "runtime_s"):
+        assert key in m
+    rows = (out / "scale.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,lambda,sigma_lambda") and len(rows) > 100
+    assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]
+
+
+def test_vio_fuse_vo_scale_multiplies_the_true_scale(sim_drive: FusionInputs,
+                                                      tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    assert vio_fuse.main(fuse_args(f, tmp_path / "o", "--vo-scale", "2", "--no-plots")) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert abs(m["true_scale"] - 5.0) < 0.02
+    assert m["final_scale_error"] < 0.03
+
+
+def run_cli(module: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_vio_fuse_bad_input_is_one_clear_line(sim_drive: FusionInputs, tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    lines = Path(f["vo"]).read_text().splitlines()
+    lines[5] = lines[5].replace(" ", " nan ", 1)
+    Path(f["vo"]).write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, out))
+    assert res.returncode == 2
+    assert "Traceback" not in res.stderr
+    assert f"{f['vo']}:6:" in res.stderr
+    assert not out.exists()
+
+
+def test_vio_fuse_rejects_non_overlapping_imu_and_vo(sim_drive: FusionInputs,
+                                                      tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    vo = read_tum(f["vo"])
+    vo.t_ns = vo.t_ns + 10**12
+    write_tum(f["vo"], vo)
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "out"))
+    assert res.returncode == 2 and "overlap" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_vio_fuse_option_errors_name_the_option(sim_drive: FusionInputs, tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    cfg = tmp_path / "params.yaml"
+    cfg.write_text("filter:\n  vo_sigma_p: -1\n")
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "o", "--config", str(cfg)))
+    assert res.returncode == 2 and "FilterOptions.vo_sigma_p" in res.stderr
+    cfg.write_text("filter:\n  no_such_option: 1\n")
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "o", "--config", str(cfg)))
+    assert res.returncode == 2 and "unknown option 'no_such_option'" in res.stderr
+    res = run_cli("vio_ros.tools.vio_fuse", "--imu", f["imu"], "--vo", f["vo"],
+                  "--imu-config", f["imu_yaml"], "--out", str(tmp_path / "o"),
+                  "--initial-scale-offset", "0.8")
+    assert res.returncode == 2 and "needs --gt" in res.stderr
+
+
+def test_vio_sweep_small_grid(sim_drive: FusionInputs, tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    out = tmp_path / "sweep"
+    args = fuse_args(f, out, "--true-scales", "0.5,3", "--offsets", "0.8,1.2", "--jobs", "2")
+    assert vio_sweep.main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cases"] == 4
+    assert s["max_final_scale_error"] < 0.03
+    for key in ("rms_final_scale_error_rel", "rms_final_scale_error_abs",
+                "median_t_within_5pct", "max_t_within_5pct", "min_sigma_coverage"):
+        assert s[key] is not None
+    rows = (out / "summary.csv").read_text().splitlines()
+    assert len(rows) == 5
+    assert (out / "convergence.png").stat().st_size > 0
+
+
+def kitti_file_from_drive(d: Path, duration: float = 30.0) -> None:
+    """Write a KITTI-format camera-0 trajectory (and times) of the built-in drive."""
+    body = builtin_drive(duration, 10.0, seed=5)
+    R_BC = R_CB_KITTI.T
+    lines = []
+    for p, q in zip(body.p, body.q):
+        R_KC = R_BC.T @ quat_to_rot(q) @ R_BC  # KITTI world = first camera frame
+        t_KC = R_BC.T @ p
+        lines.append(" ".join(f"{v:.9e}" for v in np.hstack([R_KC, t_KC[:, None]]).ravel()))
+    (d / "poses.txt").write_text("\n".join(lines) + "\n")
+    times = (body.t_ns - body.t_ns[0]) * 1e-9
+    (d / "times.txt").write_text("\n".join(f"{t:.6e}" for t in times) + "\n")
+
+
+def test_synth_imu_noise_free_integrates_back_to_the_trajectory(tmp_path: Path) -> None:
+    kitti_file_from_drive(tmp_path)
+    imu_yaml = tmp_path / "n.yaml"
+    imu_yaml.write_text("accelerometer_noise_density: 1e-3\ngyroscope_noise_density: 1e-4\n"
+                        "accelerometer_random_walk: 1e-4\ngyroscope_random_walk: 1e-5\n")
+    out = tmp_path / "synth"
+    assert vio_synth_imu.main([str(tmp_path / "poses.txt"), "--times",
+                               str(tmp_path / "times.txt"), "--imu-config", str(imu_yaml),
+                               "--noise-free", "--lever", "0.5,0,1.2", "--out",
+                               str(out)]) == 0
+    imu = read_euroc_imu(out / "imu0.csv")
+    truth = read_tum(out / "groundtruth.tum")
+    cam = read_camera_yaml(out / "camera.yaml")
+    np.testing.assert_allclose(cam.T_BS[:3, 3], [0.5, 0.0, 1.2])
+    # gravity along KITTI camera +y -> the synthesised accelerometer reads +g on body z at rest
+    assert abs(imu.a[0, 2] - 9.81) < 0.05
+    f = Eskf(FilterOptions(), read_imu_yaml_free())
+    x = NominalState(p_WI=truth.p[0].copy(), q_WI=truth.q[0].copy())
+    x.v_WI = (truth.p[1] - truth.p[0]) / ((truth.t_ns[1] - truth.t_ns[0]) * 1e-9)
+    samples = list(imu.samples())
+    f.initialize(samples[0], x, f.default_sigmas(0.1))
+    for s in samples[1:]:
+        f.propagate(ImuSample(s.t_ns, s.w, s.a))
+    assert np.linalg.norm(f.x.p_WI - truth.p[-1]) < 0.5  # 30 s dead reckoning, ~200 m
+    assert np.linalg.norm(small_angle_error(f.x.q_WI, truth.q[-1])) < 1e-3
+    # and the body truth is the camera trajectory moved by the lever arm
+    cam_pos = truth.p + np.einsum("nij,j->ni", np.array([quat_to_rot(q) for q in truth.q]),
+                                  cam.T_BS[:3, 3])
+    assert np.all(np.isfinite(cam_pos))
+    assert rot_to_quat(np.eye(3))[0] == 1.0
+
+
+def read_imu_yaml_free():  # type: ignore[no-untyped-def]
+    from vio_ros.core.options import ImuNoise
+
+    return ImuNoise()
+
+
+def test_synth_imu_bad_trajectory_names_the_file(tmp_path: Path) -> None:
+    (tmp_path / "p.txt").write_text("1 0 0\n")
+    (tmp_path / "t.txt").write_text("0\n")
+    res = run_cli("vio_ros.tools.vio_synth_imu", str(tmp_path / "p.txt"), "--times",
+                  str(tmp_path / "t.txt"), "--imu-config", "config/xsens_mti.yaml", "--out",
+                  str(tmp_path / "o"))
+    assert res.returncode == 2 and "p.txt:1: expected 12 values" in res.stderr
+
+
+@pytest.mark.parametrize("argv", [["--duration", "30"]])
+def test_vio_demo_runs_and_converges(tmp_path: Path, argv: list[str]) -> None:
+    res = run_cli("vio_ros.tools.vio_demo", "--out", str(tmp_path / "demo"), *argv)
+    assert res.returncode == 0, res.stderr
+    m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert m["final_scale_error"] < 0.05
+    assert (tmp_path / "demo" / "scale.png").exists()

@@ -1,0 +1,131 @@
+"""The thesis' scale sweep: true scales x initial offsets (or automatic lambda0), in parallel."""
+
+from __future__ import annotations
+
+import copy
+import math
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vio_ros.core.evaluation.fusion import (
+    FusionInputs,
+    metrics,
+    run_fusion,
+    scaled,
+    true_scale,
+)
+from vio_ros.core.geometry import Array
+from vio_ros.core.options import PipelineOptions
+
+DEFAULT_TRUE_SCALES = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0)
+DEFAULT_OFFSETS = (0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
+
+
+@dataclass
+class SweepCase:
+    """One run: VO positions multiplied by ``vo_scale``; lambda0 = offset x true (None: auto)."""
+
+    vo_scale: float
+    offset: float | None
+
+
+@dataclass
+class CaseResult:
+    """Metrics of a case and its scale curve (t [s] since first VO, relative error)."""
+
+    case: SweepCase
+    metrics: dict[str, Any]
+    t: Array
+    rel_error: Array
+
+
+_INPUTS: FusionInputs | None = None
+_OPTIONS: PipelineOptions | None = None
+
+
+def run_case(case: SweepCase, inputs: FusionInputs | None = None,
+             options: PipelineOptions | None = None) -> CaseResult:
+    """Run one case (uses the process-global inputs in pool workers)."""
+    inputs = inputs or _INPUTS
+    options = copy.deepcopy(options or _OPTIONS)
+    assert inputs is not None and options is not None and inputs.gt is not None
+    lam = true_scale(scaled(inputs.vo, case.vo_scale), inputs.gt, inputs.camera)
+    options.init.initial_scale = 0.0 if case.offset is None else case.offset * lam
+    result = run_fusion(inputs, options, case.vo_scale)
+    m = metrics(result, inputs)
+    m["vo_scale"] = case.vo_scale
+    m["offset"] = case.offset
+    first = result.pipeline.first_vo_ns or 0
+    recs = [r for r in result.records if not r.replayed]
+    t = np.array([(r.t_ns - first) * 1e-9 for r in recs])
+    rel = np.array([abs(r.scale / lam - 1.0) for r in recs])
+    return CaseResult(case, m, t, rel)
+
+
+def _init_worker(inputs: FusionInputs, options: PipelineOptions) -> None:
+    global _INPUTS, _OPTIONS
+    _INPUTS, _OPTIONS = inputs, options
+
+
+def run_sweep(inputs: FusionInputs, options: PipelineOptions, cases: Sequence[SweepCase],
+              jobs: int, progress: Callable[[int], None] | None = None) -> list[CaseResult]:
+    """Run every case with ``jobs`` worker processes; results in case order."""
+    if inputs.gt is None:
+        raise ValueError("a sweep needs ground truth")
+    results: list[CaseResult | None] = [None] * len(cases)
+    if jobs <= 1:
+        for i, c in enumerate(cases):
+            results[i] = run_case(c, inputs, options)
+            if progress:
+                progress(1)
+    else:
+        ctx = mp.get_context("fork")
+        with ctx.Pool(jobs, initializer=_init_worker, initargs=(inputs, options)) as pool:
+            for i, res in pool.imap_unordered(_indexed, list(enumerate(cases))):
+                results[i] = res
+                if progress:
+                    progress(1)
+    return [r for r in results if r is not None]
+
+
+def _indexed(item: tuple[int, SweepCase]) -> tuple[int, CaseResult]:
+    return item[0], run_case(item[1])
+
+
+def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
+    """summary.json: worst/RMS final errors, convergence times, minimum sigma coverage."""
+    def vals(key: str) -> list[float]:
+        return [r.metrics[key] for r in results if r.metrics.get(key) is not None]
+
+    fe = vals("final_scale_error")
+    abs_err = [abs(r.metrics["final_scale"] - r.metrics["true_scale"]) for r in results
+               if r.metrics.get("final_scale") is not None]
+    t5 = [r.metrics.get("t_within_5pct") for r in results]
+    t5_num = [math.inf if v is None else v for v in t5]
+    cov = [r.metrics.get("sigma_coverage") for r in results]
+    ate_ratio = [r.metrics["ate_se3_m"] / r.metrics["vo_ate_sim3_m"] for r in results
+                 if r.metrics.get("ate_se3_m") is not None and r.metrics.get("vo_ate_sim3_m")]
+    return {
+        "cases": len(results),
+        "max_final_scale_error": max(fe) if len(fe) == len(results) and fe else None,
+        "rms_final_scale_error_rel": float(np.sqrt(np.mean(np.square(fe)))) if fe else None,
+        "rms_final_scale_error_abs": float(np.sqrt(np.mean(np.square(abs_err))))
+        if abs_err else None,
+        "mean_scale_rms_error_abs": float(np.mean(vals("scale_rms_error_abs")))
+        if vals("scale_rms_error_abs") else None,
+        "median_t_within_5pct": _finite_or_none(float(np.median(t5_num))) if t5_num else None,
+        "max_t_within_5pct": _finite_or_none(float(np.max(t5_num))) if t5_num else None,
+        "cases_never_within_5pct": sum(v is None for v in t5),
+        "min_sigma_coverage": (min(0.0 if c is None else c for c in cov) if cov else None),
+        "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
+        "max_ate_se3_m": max(vals("ate_se3_m")) if vals("ate_se3_m") else None,
+        "vo_ate_sim3_m": vals("vo_ate_sim3_m")[0] if vals("vo_ate_sim3_m") else None,
+    }
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None

@@ -1,0 +1,1 @@
+"""Console scripts (thin argparse front ends over vio_ros.core)."""

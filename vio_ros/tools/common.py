@@ -1,0 +1,141 @@
+"""Shared CLI plumbing: input loading, option files, error reporting."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, check_overlap
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    atomic_write,
+    read_camera_yaml,
+    read_euroc_imu,
+    read_imu_yaml,
+    read_trajectory,
+    write_tum,
+)
+from vio_ros.core.options import OptionsError, PipelineOptions, apply_overrides
+from vio_ros.core.trajectory import Trajectory
+
+
+def data_dir() -> Path:
+    """The shared real-data folder: env VIO_DATA_DIR, default ../shared/data."""
+    return Path(os.environ.get("VIO_DATA_DIR", "../shared/data"))
+
+
+def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
+    """Turn input errors into one clear line on stderr and exit code 2 (no traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(argv: list[str] | None = None) -> int:
+        prog = fn.__module__.rsplit(".", 1)[-1]
+        try:
+            return fn(argv)
+        except (DataError, OptionsError) as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return 130
+
+    return wrapper
+
+
+def add_input_args(p: argparse.ArgumentParser) -> None:
+    """The IMU / VO / sensor / truth arguments shared by vio_fuse and vio_sweep."""
+    p.add_argument("--imu", required=True, help="EuRoC/ASL IMU CSV")
+    p.add_argument("--vo", required=True, help="VO camera poses (VO units)")
+    p.add_argument("--vo-format", choices=["tum", "kitti"], default="tum")
+    p.add_argument("--vo-times", help="times file for --vo-format kitti")
+    p.add_argument("--vo-duplicates", choices=["error", "last"], default="last",
+                   help="VO rows with equal stamps: keep the last (default) or fail")
+    p.add_argument("--imu-config", required=True, help="Kalibr-style imu.yaml (noise)")
+    p.add_argument("--camera-config", help="camera yaml with T_BS (default: identity)")
+    p.add_argument("--gt", help="ground truth: body (IMU) pose")
+    p.add_argument("--gt-format", choices=["tum", "kitti", "euroc"])
+    p.add_argument("--gt-times", help="times file for --gt-format kitti")
+    p.add_argument("--config", help="YAML with 'filter:' and 'init:' option sections")
+    p.add_argument("--out", required=True, help="output directory")
+
+
+def load_options(path: str | None) -> PipelineOptions:
+    """PipelineOptions from defaults overridden by a YAML file."""
+    options = PipelineOptions()
+    if path is None:
+        return options
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except yaml.YAMLError as exc:
+        raise DataError(path, f"invalid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise DataError(path, "expected a mapping with 'filter' and/or 'init' sections")
+    apply_overrides(options, data, path)
+    options.validate()
+    return options
+
+
+def load_inputs(args: argparse.Namespace) -> FusionInputs:
+    """Read every input named on the command line (errors name the file and line)."""
+    imu = read_euroc_imu(args.imu)
+    if args.vo_format == "kitti" and not args.vo_times:
+        raise DataError(args.vo, "--vo-format kitti needs --vo-times")
+    vo = read_trajectory(args.vo, args.vo_format, args.vo_times, duplicates=args.vo_duplicates)
+    noise = read_imu_yaml(args.imu_config)
+    camera = read_camera_yaml(args.camera_config) if args.camera_config else CameraConfig()
+    gt: Trajectory | None = None
+    if args.gt:
+        fmt = args.gt_format or ("euroc" if args.gt.endswith(".csv") else "tum")
+        gt = read_trajectory(args.gt, fmt, args.gt_times)
+    inputs = FusionInputs(imu, vo, camera, noise, gt, imu_name=args.imu, vo_name=args.vo)
+    check_overlap(inputs)
+    if gt is not None and int(np.sum((vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1]))) < 3:
+        raise DataError(args.gt, "ground truth and VO overlap by fewer than 3 VO poses")
+    return inputs
+
+
+def write_outputs(out: Path, result: FusionResult, metrics: dict[str, Any]) -> None:
+    """trajectory.tum, scale.csv and metrics.json (each written atomically)."""
+    from vio_ros.core.evaluation.fusion import records_to_trajectory
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "trajectory.tum", records_to_trajectory(result.records))
+    with atomic_write(out / "scale.csv") as fh:
+        fh.write("t_s,lambda,sigma_lambda,accepted,nis\n")
+        for r in result.records:
+            if r.replayed:
+                continue
+            fh.write(f"{r.t_ns // 1_000_000_000}.{r.t_ns % 1_000_000_000:09d},{r.scale:.9g},"
+                     f"{r.scale_sigma:.9g},{int(r.accepted)},{r.nis:.6g}\n")
+    with atomic_write(out / "metrics.json") as fh:
+        json.dump(jsonable(metrics), fh, indent=2)
+        fh.write("\n")
+
+
+def jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays and NaN to JSON-friendly values."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj

@@ -1,0 +1,76 @@
+"""vio_fuse: fuse an IMU file with a VO trajectory file; write trajectory, scale, metrics, plots."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vio_ros.core.evaluation.fusion import metrics, run_fusion, scaled, true_scale
+from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.io.errors import DataError
+from vio_ros.tools.common import add_input_args, cli, load_inputs, load_options, write_outputs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface."""
+    p = argparse.ArgumentParser(prog="vio_fuse", description=__doc__)
+    add_input_args(p)
+    p.add_argument("--vo-scale", type=float, default=1.0,
+                   help="multiply the VO positions by S (sets the true scale, thesis protocol)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--initial-scale", default=None,
+                   help="lambda0 [VO units per metre], or 'auto' (VO-IMU alignment)")
+    g.add_argument("--initial-scale-offset", type=float,
+                   help="lambda0 = K x true lambda (needs --gt)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    return p
+
+
+def resolve_initial_scale(args: argparse.Namespace, lam_true: float | None) -> float:
+    """lambda0 from the flags; 0 means automatic."""
+    if args.initial_scale_offset is not None:
+        if lam_true is None:
+            raise DataError("--initial-scale-offset", "needs --gt to know the true scale")
+        if args.initial_scale_offset <= 0:
+            raise DataError("--initial-scale-offset", "must be > 0")
+        return float(args.initial_scale_offset * lam_true)
+    if args.initial_scale is None or args.initial_scale == "auto":
+        return 0.0
+    try:
+        value = float(args.initial_scale)
+    except ValueError:
+        raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") from None
+    if not value > 0.0:
+        raise DataError("--initial-scale", f"{value} must be > 0")
+    return value
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    args = build_parser().parse_args(argv)
+    if not args.vo_scale > 0.0:
+        raise DataError("--vo-scale", f"{args.vo_scale} must be > 0")
+    options = load_options(args.config)
+    inputs = load_inputs(args)
+    lam_true = (true_scale(scaled(inputs.vo, args.vo_scale), inputs.gt, inputs.camera)
+                if inputs.gt is not None else None)
+    options.init.initial_scale = resolve_initial_scale(args, lam_true)
+    result = run_fusion(inputs, options, args.vo_scale)
+    m = metrics(result, inputs)
+    out = Path(args.out)
+    write_outputs(out, result, m)
+    if not args.no_plots:
+        fusion_plots(result, inputs, out, lam_true)
+    fs = m.get("final_scale")
+    print(f"vio_fuse: {m['updates']} updates, {m['rejected_updates']} rejected, "
+          f"final lambda = {fs if fs is None else f'{fs:.4f}'}"
+          + (f", true {lam_true:.4f}, error {100 * m['final_scale_error']:.2f} %, "
+             f"within 5 % after {m['t_within_5pct']} s, ATE {m['ate_se3_m']:.3f} m"
+             if lam_true is not None and m.get("final_scale_error") is not None else "")
+          + f" -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

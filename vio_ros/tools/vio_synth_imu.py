@@ -1,0 +1,82 @@
+"""vio_synth_imu: synthesise an IMU (EuRoC CSV) from a ground-truth trajectory (KITTI or TUM).
+
+Writes to OUT: imu0.csv, groundtruth.tum (body pose T_WI at the IMU rate), camera.yaml (T_BS of
+the camera whose poses were given, in the body), imu.yaml (the noise used).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    read_imu_yaml,
+    read_trajectory,
+    write_camera_yaml,
+    write_euroc_imu,
+    write_imu_yaml,
+    write_tum,
+)
+from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
+from vio_ros.tools.common import cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface."""
+    p = argparse.ArgumentParser(prog="vio_synth_imu", description=__doc__)
+    p.add_argument("trajectory", help="KITTI poses (camera 0) or TUM body poses")
+    p.add_argument("--format", choices=["kitti", "tum"], default="kitti")
+    p.add_argument("--times", help="KITTI times file")
+    p.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise to add")
+    p.add_argument("--rate", type=float, default=100.0, help="IMU rate [Hz] (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lever", default="0,0,0",
+                   help="KITTI: camera position in the body, x,y,z [m] (default 0,0,0)")
+    p.add_argument("--initial-accel-bias", type=float, default=0.05,
+                   help="std of the initial accelerometer bias [m/s^2]")
+    p.add_argument("--initial-gyro-bias", type=float, default=0.002,
+                   help="std of the initial gyro bias [rad/s]")
+    p.add_argument("--noise-free", action="store_true", help="exact IMU: no noise, no bias")
+    p.add_argument("--out", required=True)
+    return p
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    args = build_parser().parse_args(argv)
+    if not args.rate > 0:
+        raise DataError("--rate", f"{args.rate} must be > 0")
+    try:
+        lever = np.array([float(v) for v in args.lever.split(",")])
+    except ValueError:
+        raise DataError("--lever", f"{args.lever!r} is not x,y,z") from None
+    if lever.shape != (3,):
+        raise DataError("--lever", f"{args.lever!r} is not x,y,z")
+    traj = read_trajectory(args.trajectory, args.format, args.times)
+    noise = read_imu_yaml(args.imu_config)
+    noise.rate_hz = args.rate
+    if args.format == "kitti":
+        body, T_BS = kitti_to_body(traj, lever)
+    else:
+        body, T_BS = traj, np.eye(4)
+    imu, truth = synthesize_imu(body, noise, SynthOptions(
+        rate_hz=args.rate, seed=args.seed, initial_accel_bias=args.initial_accel_bias,
+        initial_gyro_bias=args.initial_gyro_bias, noise_free=args.noise_free))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_euroc_imu(out / "imu0.csv", imu)
+    write_tum(out / "groundtruth.tum", truth)
+    write_camera_yaml(out / "camera.yaml", CameraConfig(T_BS=T_BS), "camera in body")
+    write_imu_yaml(out / "imu.yaml", noise, "noise used by vio_synth_imu")
+    print(f"vio_synth_imu: {len(imu)} samples at {args.rate:g} Hz over "
+          f"{(imu.t_ns[-1] - imu.t_ns[0]) * 1e-9:.1f} s -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
