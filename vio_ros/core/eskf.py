@@ -21,7 +21,6 @@ from vio_ros.core import state as st
 from vio_ros.core.geometry import (
     Array,
     quat_conjugate,
-    quat_exp,
     quat_multiply,
     quat_normalize,
     quat_to_rot,
@@ -31,6 +30,24 @@ from vio_ros.core.options import FilterOptions, ImuNoise
 from vio_ros.core.state import NominalState
 
 NS = 1e-9  # seconds per nanosecond: the one place int ns become float seconds in the filter
+
+
+def _rot(w: float, x: float, y: float, z: float) -> list[float]:
+    """Row-major rotation matrix (9 floats) of a unit quaternion (same as quat_to_rot)."""
+    return [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+
+
+def _block_idx(r0: int, c0: int, diag_only: bool = False) -> list[int]:
+    if diag_only:
+        return [(r0 + i) * 15 + c0 + i for i in range(3)]
+    return [(r0 + i) * 15 + c0 + j for i in range(3) for j in range(3)]
+
+
+# flat indices into the 15x15 F buffer, in the order _integrate writes the values
+_F_IDX = np.array(_block_idx(0, 3, True) + _block_idx(3, 6) + _block_idx(3, 9)
+                  + _block_idx(6, 12) + _block_idx(0, 6) + _block_idx(0, 9))
 
 
 class ImuSample(NamedTuple):
@@ -79,6 +96,10 @@ class Eskf:
         self.options = options
         self.noise = noise
         self.g_W = np.array([0.0, 0.0, -options.gravity])
+        self._g = (0.0, 0.0, -options.gravity)
+        self._F = np.eye(15)
+        self._q_last: Array | None = None  # q_WI object whose rotation is cached in _R_last
+        self._R_last: list[float] = []
         k = options.imu_noise_inflation
         self._q_a = (k * noise.accel_noise_density) ** 2
         self._q_g = (k * noise.gyro_noise_density) ** 2
@@ -117,7 +138,7 @@ class Eskf:
         self._imu_buffer: deque[ImuSample] = deque()
         self._snapshots: deque[tuple[int, NominalState, Array, ImuSample]] = deque()
         self._since_snapshot = 0
-        self.snapshot_every = 10  # IMU samples between buffered states
+        self.snapshot_every = 20  # IMU samples between buffered states
         self.consecutive_rejections = 0
         self.updates = 0
         self.rejected = 0
@@ -176,41 +197,78 @@ class Eskf:
             self._trim_buffer()
 
     def _integrate(self, s0: ImuSample, s1: ImuSample) -> None:
+        """One midpoint step s0 -> s1 of the nominal state and of P.
+
+        The hot path: nominal maths on Python floats (numpy calls on 3-vectors cost more than
+        the arithmetic), F written into a preallocated buffer with one indexed store.
+        """
         x = self.x
         dt = (s1.t_ns - s0.t_ns) * NS
-        R0 = quat_to_rot(x.q_WI)
-        w_mid = 0.5 * (s0.w + s1.w) - x.b_g
-        q1 = quat_normalize(quat_multiply(x.q_WI, quat_exp(w_mid * dt)))
-        R1 = quat_to_rot(q1)
-        f0 = R0 @ (s0.a - x.b_a)
-        f1 = R1 @ (s1.a - x.b_a)
-        f_W = 0.5 * (f0 + f1)  # mean specific force in W
-        a_W = f_W + self.g_W
-        x.p_WI = x.p_WI + x.v_WI * dt + 0.5 * dt * dt * a_W
-        x.v_WI = x.v_WI + a_W * dt
-        x.q_WI = q1
+        qw, qx, qy, qz = x.q_WI.tolist()
+        bgx, bgy, bgz = x.b_g.tolist()
+        bax, bay, baz = x.b_a.tolist()
+        w0x, w0y, w0z = s0.w.tolist()
+        w1x, w1y, w1z = s1.w.tolist()
+        # q1 = q0 ⊗ Exp((0.5 (w0 + w1) - b_g) dt)
+        rx = (0.5 * (w0x + w1x) - bgx) * dt
+        ry = (0.5 * (w0y + w1y) - bgy) * dt
+        rz = (0.5 * (w0z + w1z) - bgz) * dt
+        ang = math.sqrt(rx * rx + ry * ry + rz * rz)
+        if ang < 1e-12:
+            dw, k = 1.0, 0.5
+        else:
+            dw, k = math.cos(0.5 * ang), math.sin(0.5 * ang) / ang
+        dx_, dy_, dz_ = k * rx, k * ry, k * rz
+        nw = qw * dw - qx * dx_ - qy * dy_ - qz * dz_
+        nx = qw * dx_ + qx * dw + qy * dz_ - qz * dy_
+        ny = qw * dy_ - qx * dz_ + qy * dw + qz * dx_
+        nz = qw * dz_ + qx * dy_ - qy * dx_ + qz * dw
+        inv = 1.0 / math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        if nw < 0.0:
+            inv = -inv
+        nw, nx, ny, nz = nw * inv, nx * inv, ny * inv, nz * inv
+        # R0 is the previous step's R1 unless an update replaced q_WI since
+        R0 = self._R_last if x.q_WI is self._q_last else _rot(qw, qx, qy, qz)
+        R1 = _rot(nw, nx, ny, nz)
+        a0x, a0y, a0z = s0.a.tolist()
+        a1x, a1y, a1z = s1.a.tolist()
+        a0x -= bax
+        a0y -= bay
+        a0z -= baz
+        a1x -= bax
+        a1y -= bay
+        a1z -= baz
+        # mean specific force in W: 0.5 (R0 (a0 - b_a) + R1 (a1 - b_a))
+        fx = 0.5 * (R0[0] * a0x + R0[1] * a0y + R0[2] * a0z + R1[0] * a1x + R1[1] * a1y
+                    + R1[2] * a1z)
+        fy = 0.5 * (R0[3] * a0x + R0[4] * a0y + R0[5] * a0z + R1[3] * a1x + R1[4] * a1y
+                    + R1[5] * a1z)
+        fz = 0.5 * (R0[6] * a0x + R0[7] * a0y + R0[8] * a0z + R1[6] * a1x + R1[7] * a1y
+                    + R1[8] * a1z)
+        gx, gy, gz = self._g
+        ax_, ay_, az_ = fx + gx, fy + gy, fz + gz
+        px, py, pz = x.p_WI.tolist()
+        vx, vy, vz = x.v_WI.tolist()
+        h = 0.5 * dt * dt
+        x.p_WI = np.array([px + vx * dt + h * ax_, py + vy * dt + h * ay_, pz + vz * dt + h * az_])
+        x.v_WI = np.array([vx + ax_ * dt, vy + ay_ * dt, vz + az_ * dt])
+        x.q_WI = np.array([nw, nx, ny, nz])
+        self._q_last, self._R_last = x.q_WI, R1
         # Error-state transition (global attitude error), F = I + blocks:
-        Rm = 0.5 * (R0 + R1)
-        F = np.eye(15)
-        F[0:3, 3:6] = np.eye(3) * dt  # F[dp, dv] = I dt
-        F[3:6, 6:9] = np.array([[0.0, f_W[2], -f_W[1]],
-                                [-f_W[2], 0.0, f_W[0]],
-                                [f_W[1], -f_W[0], 0.0]]) * dt  # -[R a]x dt
-        F[3:6, 9:12] = -Rm * dt  # F[dv, dba] = -R dt
-        F[6:9, 12:15] = -Rm * dt  # F[dth, dbg] = -R dt
-        # second-order terms (p from v's dependence within the step)
-        F[0:3, 6:9] = 0.5 * dt * F[3:6, 6:9]
-        F[0:3, 9:12] = 0.5 * dt * F[3:6, 9:12]
+        #   F[dp,dv] = I dt, F[dv,dth] = -[R a]x dt, F[dv,dba] = -R dt, F[dth,dbg] = -R dt,
+        #   and the dt^2/2 terms of p: F[dp,dth] = dt/2 F[dv,dth], F[dp,dba] = dt/2 F[dv,dba].
+        m = [-0.5 * (u + w) * dt for u, w in zip(R0, R1)]  # -R_mid dt, row-major
+        vth = [0.0, fz * dt, -fy * dt, -fz * dt, 0.0, fx * dt, fy * dt, -fx * dt, 0.0]
+        hdt = 0.5 * dt
+        self._F.flat[_F_IDX] = [dt, dt, dt, *vth, *m, *m, *[hdt * v for v in vth],
+                                *[hdt * v for v in m]]
+        F = self._F
         P = self.P
-        P11 = P[:15, :15]
-        P12 = P[:15, 15:]
-        FP12 = F @ P12
-        P[:15, :15] = F @ P11 @ F.T
-        P[:15, 15:] = FP12
-        P[15:, :15] = FP12.T
+        # P <- blockdiag(F, I) P blockdiag(F, I)^T: F on the IMU rows, then on the IMU columns
+        P[:15, :] = F @ P[:15, :]
+        P[:, :15] = P[:, :15] @ F.T
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
-        idx = np.arange(P.shape[0])
-        P[idx, idx] += self._qdiag * dt
+        P.flat[:: P.shape[0] + 1] += self._qdiag * dt
 
     def _trim_buffer(self) -> None:
         horizon = self.t_ns - int(self.options.buffer_duration_s * 1e9) if self.t_ns else 0

@@ -1,0 +1,90 @@
+"""make sweeps: the foundation issue's acceptance sweeps on the shared real data.
+
+EuRoC V1_02 and KITTI 00, each with the 42 offset cases and with automatic lambda0 (6 cases).
+Writes build/sweeps/<name>/{summary.json,summary.csv,convergence.png} and prints a table of the
+acceptance criteria (final error < 2 %, median t_within_5pct < 10 s, min sigma coverage >= 0.95,
+ATE_se3 <= 1.5 x VO oracle ATE)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import euroc_v102, kitti00
+from vio_ros.core.evaluation.plots import sweep_plot
+from vio_ros.core.evaluation.sweep import (
+    DEFAULT_OFFSETS,
+    DEFAULT_TRUE_SCALES,
+    SweepCase,
+    run_sweep,
+    summarize,
+)
+from vio_ros.core.io.formats import atomic_write
+from vio_ros.core.options import PipelineOptions
+from vio_ros.tools.common import jsonable
+from vio_ros.tools.vio_sweep import COLUMNS
+
+
+def check(s: dict[str, object]) -> dict[str, bool]:
+    """The acceptance criteria of the foundation issue."""
+    def num(k: str) -> float:
+        v = s.get(k)
+        return float("inf") if v is None else float(v)  # type: ignore[arg-type]
+
+    return {
+        "final<2%": num("max_final_scale_error") < 0.02,
+        "median_t5<10s": num("median_t_within_5pct") < 10.0,
+        "coverage>=0.95": -num("min_sigma_coverage") <= -0.95,
+        "ate<=1.5xVO": num("max_ate_ratio") <= 1.5,
+    }
+
+
+def main() -> int:
+    """Run the sweeps."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="build/sweeps")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--only", choices=["euroc", "kitti"])
+    args = ap.parse_args()
+    out = Path(args.out)
+    offsets = [SweepCase(s, o) for s in DEFAULT_TRUE_SCALES for o in DEFAULT_OFFSETS]
+    auto = [SweepCase(s, None) for s in DEFAULT_TRUE_SCALES]
+    table = {}
+    for dataset, loader in (("euroc", euroc_v102), ("kitti", kitti00)):
+        if args.only and args.only != dataset:
+            continue
+        inputs = loader()
+        for mode, cases in (("offsets", offsets), ("auto", auto)):
+            name = f"{dataset}_{mode}"
+            t = time.perf_counter()
+            results = run_sweep(inputs, PipelineOptions(), cases, args.jobs)
+            wall = time.perf_counter() - t
+            s = summarize(results)
+            s["wall_s"] = wall
+            d = out / name
+            d.mkdir(parents=True, exist_ok=True)
+            with atomic_write(d / "summary.json") as fh:
+                json.dump(jsonable(s), fh, indent=2)
+            with atomic_write(d / "summary.csv") as fh:
+                fh.write(",".join(COLUMNS) + "\n")
+                for r in results:
+                    fh.write(",".join("" if r.metrics.get(c) is None else str(r.metrics[c])
+                                      for c in COLUMNS) + "\n")
+            sweep_plot([(f"x{r.case.vo_scale:g} @{r.case.offset}", r.t, r.rel_error)
+                        for r in results], d / "convergence.png")
+            table[name] = (s, check(s))
+            print(f"{name}: {json.dumps(jsonable(s))}", flush=True)
+    print()
+    for name, (_s, ok) in table.items():
+        print(f"{name:15s} " + "  ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in ok.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
