@@ -34,7 +34,9 @@ from vio_ros.tools.vio_demo import simulated_inputs
 def bench_propagate(n: int = 40_000, repeats: int = 5) -> float:
     """Median microseconds per Eskf.propagate (200 Hz samples, default options)."""
     rng = np.random.default_rng(0)
-    samples = [ImuSample(k * 5_000_000, rng.normal(0, 0.1, 3), [*rng.normal(0, 0.5, 3), 0, 0, 9.81]) for k in range(n + 1)]
+    g = np.array([0.0, 0.0, 9.81])
+    samples = [ImuSample(k * 5_000_000, rng.normal(0, 0.1, 3), rng.normal(0, 0.5, 3) + g)
+               for k in range(n + 1)]
     times = []
     for _ in range(repeats):
         f = Eskf(FilterOptions(), ImuNoise())
