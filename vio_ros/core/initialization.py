@@ -119,11 +119,12 @@ def _integrals(imu: list[ImuSample], poses: list[PoseMeasurement], R_CI: Array,
 def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_IC: Array,
           b_g: Array, gravity: float, accel_bias_prior: float,
           fixed_scale: float | None = None, g_V_fixed: Array | None = None,
-          ) -> AlignmentResult | None:
+          position_sigma_floor: float = 0.0) -> AlignmentResult | None:
     """Solve the VO-IMU alignment over ``poses`` (>= 3) and the IMU samples spanning them.
 
     ``fixed_scale`` fixes lambda (then only v0, g, b_a are solved); ``g_V_fixed`` fixes gravity
-    in V. Returns None when the problem is degenerate or gives a non-positive scale.
+    in V. ``position_sigma_floor`` [m] is the smallest per-axis residual std used for the
+    covariance. Returns None when the problem is degenerate or gives a non-positive scale.
     """
     if len(poses) < 3:
         return None
@@ -204,7 +205,8 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
             g_dir = g_new / np.linalg.norm(g_new)
         # final solve exactly on the refined direction, tangent unknowns kept for the covariance
     dof = max(res.size - M.shape[1], 1)
-    sigma2 = float(res @ res) / dof
+    # residuals of a double integration are not white: never trust them below the floor
+    sigma2 = max(float(res @ res) / dof, position_sigma_floor**2)
     try:
         cov = sigma2 * np.linalg.inv(M.T @ M)
     except np.linalg.LinAlgError:

@@ -79,3 +79,54 @@ def jacobian(x: NominalState) -> Array:
     H[3:6, st.TH_VW] = R_VW  # dr_th/ddth_VW
     H[3:6, st.TH_IC] = R_VW @ R_WI @ R_IC  # dr_th/ddth_IC (local)
     return H
+
+
+# ---------------------------------------------------------------------- relative pose updates
+def relative_measurement(z_prev: PoseMeasurement, z: PoseMeasurement) -> tuple[Array, Array]:
+    """VO motion between two poses in the earlier camera frame C': ``(dp (3,) [VO units],
+    dq (4,))`` with ``dp = R_VC'^T (p_VC - p_VC')`` and ``dq = q_VC'^-1 ⊗ q_VC``."""
+    R_prev = quat_to_rot(z_prev.q_VC)
+    return R_prev.T @ (z.p_VC - z_prev.p_VC), quat_multiply(_conj(z_prev.q_VC), z.q_VC)
+
+
+def _conj(q: Array) -> Array:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def predict_relative(x: NominalState) -> tuple[Array, Array]:
+    """Predicted camera motion from the clone (previous VO pose) to now, in the clone's camera
+    frame: ``lambda R_IC^T R_c^T (p_WC - p_WC')`` and ``q_IC^-1 ⊗ q_c^-1 ⊗ q_WI ⊗ q_IC``."""
+    R_IC = quat_to_rot(x.q_IC)
+    R_c = quat_to_rot(x.q_clone)
+    d = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC - x.p_clone - R_c @ x.p_IC
+    dp = x.scale * (R_IC.T @ (R_c.T @ d))
+    dq = quat_multiply(quat_multiply(_conj(x.q_IC), _conj(x.q_clone)),
+                       quat_multiply(x.q_WI, x.q_IC))
+    return dp, dq
+
+
+def relative_residual(x: NominalState, dp: Array, dq: Array) -> Array:
+    """Residual (6,) of a measured relative motion; rotation part in the clone's camera frame."""
+    dp_hat, dq_hat = predict_relative(x)
+    return np.concatenate([dp - dp_hat, small_angle_error(dq, dq_hat)])
+
+
+def relative_jacobian(x: NominalState) -> Array:
+    """Jacobian H (6 x N_ERR) of the relative prediction (q_IC, p_IC treated as fixed)."""
+    lam = x.scale
+    R_IC = quat_to_rot(x.q_IC)
+    R_c = quat_to_rot(x.q_clone)
+    R_WI = quat_to_rot(x.q_WI)
+    Rp = R_WI @ x.p_IC
+    Rcp = R_c @ x.p_IC
+    d = x.p_WI + Rp - x.p_clone - Rcp
+    A = R_IC.T @ R_c.T  # W -> clone camera frame
+    H = np.zeros((6, st.N_ERR))
+    H[0:3, st.P] = lam * A  # dr_p/ddp
+    H[0:3, st.TH] = -lam * A @ skew(Rp)  # dr_p/ddth
+    H[0:3, st.S] = lam * (A @ d)  # dr_p/dds
+    H[0:3, st.CL_P] = -lam * A  # dr_p/ddp_c
+    H[0:3, st.CL_TH] = lam * A @ (skew(d) + skew(Rcp))  # dr_p/ddth_c
+    H[3:6, st.TH] = A  # dr_th/ddth
+    H[3:6, st.CL_TH] = -A  # dr_th/ddth_c
+    return H

@@ -76,6 +76,19 @@ class PipelineStats:
     reasons: dict[str, int] = field(default_factory=dict)
 
 
+def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:
+    """Velocity (3,) [VO units/s] in V at the first pose: quadratic fit over ``span_s``."""
+    t0 = poses[0].t_ns
+    sel = [p for p in poses if (p.t_ns - t0) * NS <= span_s]
+    if len(sel) < 3:
+        sel = poses[:3]
+    t = np.array([(p.t_ns - t0) * NS for p in sel])
+    z = np.array([p.p_VC for p in sel])
+    A = np.column_stack([np.ones_like(t), t, t * t])
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    return np.asarray(coef[1], dtype=np.float64)
+
+
 class FusionPipeline:
     """IMU + VO pose fusion with metric scale. ``q_IC``/``p_IC``: camera in the IMU frame."""
 
@@ -101,6 +114,9 @@ class FusionPipeline:
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
         self._static_checked = False
+        self._R_att: Array | None = None  # R_WI gyro-propagated from the standstill
+        self._att_prev: ImuSample | None = None
+        self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -118,6 +134,7 @@ class FusionPipeline:
             self._imu.append(sample)
             self._trim_pre_buffer()
             self._check_static()
+            self._propagate_attitude(sample)
         self._flush_pending()
         return True
 
@@ -152,6 +169,21 @@ class FusionPipeline:
                                         self.options.filter.gravity)
             self._static_checked = True
 
+    def _propagate_attitude(self, sample: ImuSample) -> None:
+        """Before the filter starts: carry the standstill attitude forward with the gyro."""
+        if self.static is None:
+            return
+        if self._R_att is None:
+            self._R_att = rot_between(self.static.accel_mean, np.array([0.0, 0.0, 1.0]))
+            self._att_prev = sample
+            return
+        prev = self._att_prev
+        assert prev is not None
+        dt = (sample.t_ns - prev.t_ns) * NS
+        self._R_att = self._R_att @ so3_exp((0.5 * (sample.w + prev.w)
+                                             - self.static.gyro_bias) * dt)
+        self._att_prev = sample
+
     def _flush_pending(self) -> None:
         while self._pending and self._last_imu_ns is not None \
                 and self._pending[0].t_ns <= self._last_imu_ns:
@@ -174,23 +206,15 @@ class FusionPipeline:
             self._window = []
             self._map_id = pose.map_id
         self._window.append(pose)
+        if self._R_att is not None:
+            self._att_at[pose.t_ns] = self._R_att.copy()
         self._try_initialize()
 
     def _gravity_in_vision(self) -> Array | None:
         """g in V at the first window pose from the standstill attitude, if there was one."""
-        if self.static is None:
+        R_WI = self._att_at.get(self._window[0].t_ns)
+        if self.static is None or R_WI is None:
             return None
-        R_WI = rot_between(self.static.accel_mean, np.array([0.0, 0.0, 1.0]))
-        t_end = self._window[0].t_ns
-        prev: ImuSample | None = None
-        for s in self._imu:
-            if s.t_ns > t_end:
-                break
-            if prev is not None and s.t_ns > self.static.t_ns:
-                dt = (s.t_ns - prev.t_ns) * NS
-                w = 0.5 * (s.w + prev.w) - self.static.gyro_bias
-                R_WI = R_WI @ so3_exp(w * dt)
-            prev = s
         R_VI = quat_to_rot(self._window[0].q_VC) @ quat_to_rot(self.q_IC).T
         g_W = np.array([0.0, 0.0, -self.options.filter.gravity])
         return R_VI @ R_WI.T @ g_W
@@ -200,7 +224,8 @@ class FusionPipeline:
         first, last = self._window[0], self._window[-1]
         span_s = (last.t_ns - first.t_ns) * NS
         fixed = init.initial_scale if init.initial_scale > 0.0 else None
-        if span_s < init.align_min_window_s or len(self._window) < 3:
+        min_window = init.align_min_window_s if fixed is None else init.align_min_window_fixed_s
+        if span_s < min_window or len(self._window) < 3:
             return
         if self._last_attempt_ns is not None and last.t_ns - self._last_attempt_ns < 250_000_000 \
                 and span_s < init.align_max_window_s:
@@ -210,19 +235,28 @@ class FusionPipeline:
         result = align(list(self._imu), self._window, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
                        gravity=self.options.filter.gravity,
                        accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
-                       g_V_fixed=self._gravity_in_vision())
+                       g_V_fixed=self._gravity_in_vision(),
+                       position_sigma_floor=init.align_position_sigma)
         if result is None:
             if span_s >= init.align_max_window_s:  # give up on this window, slide it
                 self._window = self._window[len(self._window) // 2:]
             return
         disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
-        good = (fixed is not None or result.rel_sigma < init.align_target_rel_sigma) \
+        fits = result.residual_rms_m < init.align_max_residual
+        good = (fixed is not None or (result.rel_sigma < init.align_target_rel_sigma and fits)) \
             and disp_m >= init.align_min_displacement_m
         if not good and span_s < init.align_max_window_s:
             return
-        if not good and disp_m < init.align_min_displacement_m:
+        if not good and (disp_m < init.align_min_displacement_m or not fits):
+            # no motion, or a window the model cannot explain (a VO transient): slide it
             self._window = self._window[len(self._window) // 2:]
             return
+        if fixed is not None:
+            # With lambda0 given, the alignment's v0 and b_a absorb the lambda0 error; start
+            # from the VO's own velocity in metres instead (v = v_VO / lambda0, exactly the
+            # correlation the filter is initialised with) and a zero bias.
+            result.v0_V = vo_velocity(self._window) / fixed
+            result.b_a = np.zeros(3)
         self.alignment = result
         self._start_filter(result)
 
@@ -245,7 +279,7 @@ class FusionPipeline:
         if init.initial_scale > 0.0:
             sigma_s = self.options.filter.sigma_s0
         else:
-            sigma_s = max(init.align_sigma_inflation * a.rel_sigma, 0.01)
+            sigma_s = max(init.align_sigma_inflation * a.rel_sigma, init.align_min_sigma_s)
         samples = [s for s in self._imu if s.t_ns >= first.t_ns]
         before = [s for s in self._imu if s.t_ns < first.t_ns]
         if before:  # start exactly at the first pose's stamp
@@ -253,7 +287,13 @@ class FusionPipeline:
         else:
             start = samples.pop(0)
         f.initialize(start, x, f.default_sigmas(sigma_s))
-        f.anchor_vision_frame(first)
+        # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
+        # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
+        v0 = x.v_WI
+        f.P[3:6, 3:6] += np.outer(v0, v0) * sigma_s**2
+        f.P[3:6, 15] = -v0 * sigma_s**2
+        f.P[15, 3:6] = -v0 * sigma_s**2
+        f.anchor(first)
         self.phase = Phase.RUNNING
         self.init_ns = self._window[-1].t_ns
         window = self._window[1:]
@@ -279,6 +319,9 @@ class FusionPipeline:
             self._record(pose.t_ns, math.nan, True, replayed)
             return
         result = f.update_pose(pose)
+        if result.reason == "anchor":  # first pose of a relative-update chain: no information
+            self._record(pose.t_ns, math.nan, True, replayed)
+            return
         if result.accepted:
             self.stats.updates += 1
             self.stats.nis_sum += result.nis
