@@ -197,22 +197,25 @@ def test_nis_gate_rejects_a_spike() -> None:
     assert f.rejected == 1 and f.consecutive_rejections == 1
 
 
-def test_scale_nees_is_consistent_over_monte_carlo_runs() -> None:
-    """20 seeded simulated drives with known lambda: the mean NEES of s at the end of each run
-    is that of a 1-dof chi-square (95 % interval of the mean of 20: [0.48, 1.71])."""
-    options = PipelineOptions()  # the filter's noise model matched to the simulation's
-    options.filter.imu_noise_inflation = 1.0
-    options.filter.vo_sigma_p = 0.02
-    options.filter.vo_sigma_theta = 0.003
-    options.filter.scale_random_walk = 1e-5
+def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
+    """20 seeded simulated drives (noisy MEMS IMU with biases, noisy VO) with known lambda and
+    the initial error drawn from the filter's prior (sigma_s0), default options: the mean NEES
+    of s at the end must not exceed that of a 1-dof chi-square (95 % upper bound of the mean of
+    20 draws: 1.71), i.e. the true lambda sits inside the filter's own uncertainty."""
+    options = PipelineOptions()
+    options.filter.sigma_s0 = 0.1
+    rng = np.random.default_rng(5)
     nees = []
     for seed in range(20):
         inputs = simulated_inputs(25.0, 1.7, 100 + seed)
-        result = run_fusion(inputs, options)
         assert inputs.gt is not None
         lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
+        run_options = copy.deepcopy(options)
+        run_options.init.initial_scale = lam * float(np.exp(rng.normal(0.0, 0.1)))
+        result = run_fusion(inputs, run_options)
         r = result.records[-1]
         s_err = np.log(r.scale) - np.log(lam)
         nees.append(s_err**2 / (r.sigma[st.S] ** 2))
     mean = float(np.mean(nees))
-    assert 0.3 < mean < 2.0, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"
+    assert mean < 1.71, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"
+    assert max(nees) < 9.0  # no run with the truth outside 3 sigma

@@ -196,10 +196,10 @@ def test_synth_imu_bad_trajectory_names_the_file(tmp_path: Path) -> None:
     assert res.returncode == 2 and "p.txt:1: expected 12 values" in res.stderr
 
 
-@pytest.mark.parametrize("argv", [["--duration", "30"]])
+@pytest.mark.parametrize("argv", [["--duration", "60"]])
 def test_vio_demo_runs_and_converges(tmp_path: Path, argv: list[str]) -> None:
     res = run_cli("vio_ros.tools.vio_demo", "--out", str(tmp_path / "demo"), *argv)
     assert res.returncode == 0, res.stderr
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
-    assert m["final_scale_error"] < 0.05
+    assert m["final_scale_error"] < 0.03
     assert (tmp_path / "demo" / "scale.png").exists()

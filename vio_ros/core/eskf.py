@@ -107,23 +107,18 @@ class Eskf:
         self._q_bg = (k * noise.gyro_random_walk) ** 2
         self._q_s = options.scale_random_walk**2
         self._q_vw = options.vision_rollpitch_random_walk**2
-        self.relative = options.update_mode == "relative"
         active = list(range(16))
-        if self.relative:  # translation relative to the clone of the previous pose
-            active += list(range(st.CL_P.start, st.CL_TH.stop))
         if options.estimate_vision_rollpitch:
             active += [st.TH_VW.start, st.TH_VW.start + 1]
         if options.estimate_vision_yaw:
             active += [st.TH_VW.start + 2]
-        if options.estimate_vision_position and not self.relative:
+        if options.estimate_vision_position:
             active += list(range(st.P_VW.start, st.P_VW.stop))
-        if options.estimate_cam_rotation and not self.relative:
+        if options.estimate_cam_rotation:
             active += list(range(st.TH_IC.start, st.TH_IC.stop))
-        if options.estimate_cam_position and not self.relative:
+        if options.estimate_cam_position:
             active += list(range(st.P_IC.start, st.P_IC.stop))
         self.active = np.array(active, dtype=int)  # active error dims in the N_ERR layout
-        self._pos = {dim: i for i, dim in enumerate(active)}  # layout dim -> row of P
-        self.last_vo: PoseMeasurement | None = None  # previous VO pose (relative updates)
         n = len(active)
         self._qdiag = np.zeros(n)  # continuous noise density per active dim [unit^2/s]
         self._qdiag[3:6] = self._q_a
@@ -150,6 +145,8 @@ class Eskf:
         self._since_snapshot = 0
         self.snapshot_every = 20  # IMU samples between buffered states
         self.consecutive_rejections = 0
+        # (stamp, state, sigmas) right after the latest update, before any re-propagation
+        self.state_at_update: tuple[int, NominalState, Array] | None = None
         self.updates = 0
         self.rejected = 0
 
@@ -187,8 +184,6 @@ class Eskf:
         sig[st.P_VW] = 1e-6
         sig[st.TH_IC] = o.sigma_cam_rotation0
         sig[st.P_IC] = o.sigma_cam_position0
-        sig[st.CL_P] = o.sigma_p0
-        sig[st.CL_TH] = sig[st.TH]
         return sig
 
     # ------------------------------------------------------------------ propagation
@@ -350,34 +345,11 @@ class Eskf:
         st_ = self.options.vo_sigma_theta
         return np.diag([sp * sp] * 3 + [st_ * st_] * 3)
 
-    def relative_noise(self, dp: Array, z: PoseMeasurement) -> Array:
-        """R (6x6) of a relative VO motion: floor and step-proportional parts [VO units]."""
-        if self.options.use_vo_covariance and z.R is not None:
-            return np.asarray(z.R, dtype=np.float64)
-        o = self.options
-        sp2 = (o.vo_rel_sigma_p * self.x.scale) ** 2 + (o.vo_rel_sigma_frac
-                                                         * float(np.linalg.norm(dp))) ** 2
-        st2 = o.vo_sigma_theta**2
-        return np.diag([sp2, sp2, sp2, st2, st2, st2])
-
     def _update_now(self, z: PoseMeasurement) -> UpdateResult:
         """Joseph-form update at the current time; NIS gate; inject and reset."""
-        if self.relative:
-            if self.last_vo is None:
-                self.anchor(z)
-                return UpdateResult(z.t_ns, np.zeros(6), np.eye(6), math.nan, True, "anchor")
-            # translation: VO motion since the previous pose (scale-drift robust);
-            # orientation: absolute in the vision frame (keeps the heading locked to the VO)
-            dp, dq = measurement.relative_measurement(self.last_vo, z)
-            H = np.vstack([measurement.relative_jacobian(self.x)[0:3],
-                           measurement.jacobian(self.x)[3:6]])[:, self.active]
-            r = np.concatenate([measurement.relative_residual(self.x, dp, dq)[0:3],
-                                measurement.residual(self.x, z)[3:6]])  # y = z - h(x)
-            R = self.relative_noise(dp, z)
-        else:
-            H = measurement.jacobian(self.x)[:, self.active]
-            r = measurement.residual(self.x, z)  # y = z - h(x)
-            R = self.measurement_noise(z)
+        H = measurement.jacobian(self.x)[:, self.active]
+        r = measurement.residual(self.x, z)  # y = z - h(x)
+        R = self.measurement_noise(z)
         PHt = self.P @ H.T
         S = H @ PHt + R  # S = H P H^T + R
         S = 0.5 * (S + S.T)
@@ -389,6 +361,7 @@ class Eskf:
         if not np.isfinite(nis) or nis > self._gate:
             self.rejected += 1
             self.consecutive_rejections += 1
+            self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
             return UpdateResult(z.t_ns, r, S, nis, False, "gated")
         K = PHt @ S_inv  # K = P H^T S^-1
         dx_a = K @ r
@@ -400,32 +373,13 @@ class Eskf:
         self.x.inject(dx)  # x <- x ⊞ dx, then dx = 0
         self.updates += 1
         self.consecutive_rejections = 0
-        if self.relative:  # the next motion is measured from here
-            self.clone_pose()
-            self.last_vo = z
+        self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
         return UpdateResult(z.t_ns, r, S, nis, True)
 
     # ------------------------------------------------------------------ vision frame
     def anchor(self, z: PoseMeasurement) -> None:
-        """Start measuring VO from ``z``: anchor the vision frame and, for relative updates,
-        clone the current IMU pose."""
+        """Start measuring VO from ``z``: anchor the vision frame at it."""
         self.anchor_vision_frame(z)
-        if self.relative:
-            self.clone_pose()
-            self.last_vo = z
-
-    def clone_pose(self) -> None:
-        """Stochastic cloning: copy (p_WI, q_WI) and their covariance into the clone slots."""
-        x = self.x
-        x.p_clone = x.p_WI.copy()
-        x.q_clone = x.q_WI.copy()
-        src = [self._pos[d] for d in range(st.P.start, st.P.stop)] + \
-              [self._pos[d] for d in range(st.TH.start, st.TH.stop)]
-        dst = [self._pos[d] for d in range(st.CL_P.start, st.CL_TH.stop)]
-        P = self.P
-        P[dst, :] = P[src, :]
-        P[:, dst] = P[:, src]
-        P[np.ix_(dst, dst)] = P[np.ix_(src, src)]
 
     def anchor_vision_frame(self, z: PoseMeasurement, rotation: bool = True) -> None:
         """Set q_VW (if ``rotation``) and p_VW so that the current state predicts ``z``'s
@@ -434,8 +388,8 @@ class Eskf:
         if rotation:
             q_WC = quat_multiply(x.q_WI, x.q_IC)
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
-        p_WC = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
-        x.p_VW = z.p_VC - x.scale * (quat_to_rot(x.q_VW) @ p_WC)
+        x.p_pivot = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
+        x.p_VW = z.p_VC.copy()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True) -> None:
         """Re-anchor the vision frame at ``z``.
@@ -447,9 +401,6 @@ class Eskf:
         """
         o = self.options
         self.anchor_vision_frame(z, rotation=new_map)
-        if self.relative:  # measure the next motion from z
-            self.clone_pose()
-            self.last_vo = z
         if new_map:
             for i, dim in enumerate(self.active):
                 if st.TH_VW.start <= dim < st.P_IC.start:

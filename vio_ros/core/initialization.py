@@ -1,15 +1,9 @@
 """Filter initialisation: standstill detection and VO-IMU alignment (lambda, v0, gravity).
 
-Alignment (VINS-Mono / Kneip 2011 style, linear least squares): over a window of VO camera poses
-``(z_k, q_VC,k)`` and the IMU samples between them, with mu = 1/lambda,
-
-    mu (z_k - z_0) - v0 t_k - 1/2 g_V t_k^2 + B_k b_a = A_k + R_VI,k p_IC - R_VI,0 p_IC
-
-where ``A_k``/``B_k`` double-integrate the specific force / the rotation from t_0 to t_k using the
-VO orientations ``R_VI,k = R_VC,k R_CI`` and the gyro between frames. Unknowns: mu, v0 (in V,
-metric), g_V (|g_V| constrained to the gravity magnitude by tangent-space refinement) and the
-accelerometer bias (with a zero-mean prior). Everything is expressed in the VO frame rotated but
-metric, so no attitude guess is needed.
+Alignment (VINS-Mono / Kneip 2011 style, linear least squares) over a window of VO camera poses
+and the IMU samples between them, with mu = 1/lambda and one velocity per frame (see
+:func:`align`). Everything is expressed in the VO frame, rotated but metric, so no attitude guess
+is needed.
 """
 
 from __future__ import annotations
@@ -68,164 +62,187 @@ class AlignmentResult:
         return self.scale_sigma / self.scale
 
 
-def _integrals(imu: list[ImuSample], poses: list[PoseMeasurement], R_CI: Array,
-               b_g: Array) -> tuple[Array, Array, Array, Array, Array]:
-    """Per VO frame k: t_k [s], A_k (3,), B_k (3x3), R_VI,k (3x3), rows ordered like poses."""
-    t0 = poses[0].t_ns
-    n = len(poses)
-    times = np.array([(p.t_ns - t0) * NS for p in poses])
-    A = np.zeros((n, 3))
-    B = np.zeros((n, 3, 3))
-    R_VI = np.array([quat_to_rot(p.q_VC) @ R_CI for p in poses])
-    # cumulative double integrals: position-like (A, B) and velocity-like (dA, dB)
-    pos = np.zeros(3)
-    vel = np.zeros(3)
-    posB = np.zeros((3, 3))
-    velB = np.zeros((3, 3))
-    k = 0  # index of the VO frame whose rotation anchors the current interval
-    R = R_VI[0].copy()
-    j = 1  # next VO frame to record
-    t_end = poses[-1].t_ns
-    inside = [s for s in imu if t0 < s.t_ns < t_end]
-    before = [s for s in imu if s.t_ns <= t0]
-    after = [s for s in imu if s.t_ns >= t_end]
+def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array,
+                  ) -> list[tuple[float, Array, Array, Array, Array]]:
+    """Per consecutive pose pair: (dt [s], alpha (3,), beta (3,), J_alpha (3x3), J_beta (3x3))
+    in the IMU frame of the earlier pose; alpha/beta integrate the raw specific force, the J's
+    the rotation (so the bias enters as ``alpha - J_alpha b_a``)."""
+    t_first, t_last = poses[0].t_ns, poses[-1].t_ns
+    before = [s for s in imu if s.t_ns <= t_first]
+    after = [s for s in imu if s.t_ns >= t_last]
     if not before or not after:
         raise ValueError("IMU samples do not span the VO window")
-    first = before[-1] if before[-1].t_ns == t0 else interpolate_imu(
-        before[-1], inside[0] if inside else after[0], t0)
-    samples = [first, *inside, after[0]]
-    for s0, s1 in itertools.pairwise(samples):
-        while k + 1 < n and poses[k + 1].t_ns <= s0.t_ns:
-            k += 1
-            R = R_VI[k].copy()
-        dt = (s1.t_ns - s0.t_ns) * NS
-        R1 = R @ so3_exp((0.5 * (s0.w + s1.w) - b_g) * dt)
-        Rm = 0.5 * (R + R1)
-        f = 0.5 * (R @ s0.a + R1 @ s1.a)
-        pos = pos + vel * dt + 0.5 * f * dt * dt
-        vel = vel + f * dt
-        posB = posB + velB * dt + 0.5 * Rm * dt * dt
-        velB = velB + Rm * dt
-        R = R1
-        # record at the frames whose stamps fall inside this step
-        while j < n and poses[j].t_ns <= s1.t_ns:
-            back = (s1.t_ns - poses[j].t_ns) * NS  # step back to the frame stamp
-            A[j] = pos - vel * back
-            B[j] = posB - velB * back
+    inside = [s for s in imu if t_first < s.t_ns < t_last]
+    stream = [before[-1], *inside, after[0]]
+    out = []
+    j = 0
+    for k in range(len(poses) - 1):
+        t0, t1 = poses[k].t_ns, poses[k + 1].t_ns
+        while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
             j += 1
-    return times, A, B, R_VI, np.array([p.p_VC for p in poses])
+        # samples spanning [t0, t1], cut exactly at the pose stamps
+        seg = [interpolate_imu(stream[j], stream[j + 1], t0)]
+        i = j + 1
+        while i < len(stream) and stream[i].t_ns < t1:
+            seg.append(stream[i])
+            i += 1
+        seg.append(interpolate_imu(stream[i - 1], stream[min(i, len(stream) - 1)], t1))
+        R = np.eye(3)
+        alpha = np.zeros(3)
+        beta = np.zeros(3)
+        Ja = np.zeros((3, 3))
+        Jb = np.zeros((3, 3))
+        for s0, s1 in itertools.pairwise(seg):
+            dt = (s1.t_ns - s0.t_ns) * NS
+            if dt <= 0.0:
+                continue
+            R1 = R @ so3_exp((0.5 * (s0.w + s1.w) - b_g) * dt)
+            f = 0.5 * (R @ s0.a + R1 @ s1.a)
+            Rm = 0.5 * (R + R1)
+            alpha = alpha + beta * dt + 0.5 * f * dt * dt
+            beta = beta + f * dt
+            Ja = Ja + Jb * dt + 0.5 * Rm * dt * dt
+            Jb = Jb + Rm * dt
+            R = R1
+        out.append(((t1 - t0) * NS, alpha, beta, Ja, Jb))
+    return out
+
+
+def _tangent_basis(g_dir: Array) -> Array:
+    """(3, 2) orthonormal basis of the plane perpendicular to ``g_dir``."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(g_dir[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(g_dir, a)
+    b1 /= np.linalg.norm(b1)
+    return np.stack([b1, np.cross(g_dir, b1)], axis=1)
 
 
 def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_IC: Array,
           b_g: Array, gravity: float, accel_bias_prior: float,
           fixed_scale: float | None = None, g_V_fixed: Array | None = None,
-          position_sigma_floor: float = 0.0) -> AlignmentResult | None:
+          position_sigma_floor: float = 0.02, velocity_sigma: float = 0.05,
+          keyframe_interval_s: float = 0.0) -> AlignmentResult | None:
     """Solve the VO-IMU alignment over ``poses`` (>= 3) and the IMU samples spanning them.
 
-    ``fixed_scale`` fixes lambda (then only v0, g, b_a are solved); ``g_V_fixed`` fixes gravity
-    in V. ``position_sigma_floor`` [m] is the smallest per-axis residual std used for the
-    covariance. Returns None when the problem is degenerate or gives a non-positive scale.
+    Per-frame velocities (VINS-Mono style), so no error accumulates over the window: for every
+    consecutive pair k, k+1 (V metric-rotated, R_k = R_VI,k from the VO orientations)
+
+        mu dz_k - v_k dt - g dt^2/2 + R_k J_a b_a = R_k alpha_k + (R_k+1 - R_k) p_IC
+        v_k+1 - v_k - g dt          + R_k J_b b_a = R_k beta_k
+
+    weighted by ``position_sigma_floor`` [m] and ``velocity_sigma`` [m/s], with a zero-mean prior
+    of std ``accel_bias_prior`` on b_a. Unknowns: mu = 1/lambda (unless ``fixed_scale``), g_V
+    (unless ``g_V_fixed``; |g| = gravity by tangent-space refinement), b_a, every v_k. Returns
+    None when degenerate or when the scale comes out non-positive.
+
+    ``keyframe_interval_s``: use only poses at least this far apart. VO noise on the short
+    displacements ``dz`` (a noisy regressor) biases mu towards 0 (lambda too large); longer
+    baselines make that bias negligible.
     """
+    if keyframe_interval_s > 0.0 and poses:
+        kept = [poses[0]]
+        for p in poses[1:]:
+            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
+                kept.append(p)
+        poses = kept
     if len(poses) < 3:
         return None
-    R_IC = quat_to_rot(q_IC)
     try:
-        t, A, B, R_VI, z = _integrals(imu, poses, R_IC.T, b_g)
+        pre = _preintegrate(imu, poses, b_g)
     except ValueError:
         return None
+    R_CI = quat_to_rot(q_IC).T
+    R = [quat_to_rot(p.q_VC) @ R_CI for p in poses]
+    z = np.array([p.p_VC for p in poses])
     n = len(poses)
-    dz = z - z[0]
-    lever = np.einsum("kij,j->ki", R_VI, p_IC) - R_VI[0] @ p_IC
-    rhs0 = (A + lever)[1:].reshape(-1)
-    rows = 3 * (n - 1)
+    m = n - 1
+    # column layout: [mu?] [g (3) or tangent (2)] [b_a (3)] [v_0 .. v_n-1 (3n)]
+    i_mu = 0 if fixed_scale is None else -1
 
-    def solve(g_dir: Array | None, free_g: bool) -> tuple[Array, Array, Array] | None:
-        cols: list[np.ndarray] = []
-        if fixed_scale is None:
-            cols.append(dz[1:].reshape(-1, 1))  # mu
-        cols.append(np.kron(-t[1:].reshape(-1, 1), np.eye(3)))  # v0
-        basis = np.zeros((3, 0))
-        rhs = rhs0.copy()
-        if fixed_scale is not None:
-            rhs = rhs - (dz[1:] / fixed_scale).reshape(-1)
-        if free_g:
-            cols.append(np.kron(-0.5 * t[1:].reshape(-1, 1) ** 2, np.eye(3)))
-        elif g_dir is not None:
-            g0 = gravity * g_dir
-            rhs = rhs + (0.5 * t[1:, None] ** 2 * g0[None, :]).reshape(-1)
-            if g_V_fixed is None:
-                # tangent basis of the gravity direction: 2 unknowns
-                a = np.array([1.0, 0.0, 0.0]) if abs(g_dir[0]) < 0.9 else np.array([0, 1.0, 0])
-                b1 = np.cross(g_dir, a)
-                b1 /= np.linalg.norm(b1)
-                b2 = np.cross(g_dir, b1)
-                basis = gravity * np.stack([b1, b2], axis=1)
-                cols.append(np.kron(-0.5 * t[1:].reshape(-1, 1) ** 2, np.eye(3)) @ basis)
-        cols.append(B[1:].reshape(rows, 3))  # b_a
-        M = np.hstack(cols)
-        # prior on b_a (zero mean), as extra rows
-        w = 1.0 / accel_bias_prior
-        prior = np.zeros((3, M.shape[1]))
-        prior[:, -3:] = w * np.eye(3)
-        M_aug = np.vstack([M, prior])
-        rhs_aug = np.concatenate([rhs, np.zeros(3)])
-        sol, *_ = np.linalg.lstsq(M_aug, rhs_aug, rcond=None)
+    def solve(g_dir: Array | None) -> tuple[Array, Array, Array, int] | None:
+        free_g = g_dir is None
+        ng = 3 if free_g else (0 if g_V_fixed is not None else 2)
+        c_g = 1 if fixed_scale is None else 0
+        c_ba = c_g + ng
+        c_v = c_ba + 3
+        ncol = c_v + 3 * n
+        rows = 6 * m + 3
+        A = np.zeros((rows, ncol))
+        y = np.zeros(rows)
+        wp = 1.0 / (np.sqrt(2.0) * position_sigma_floor)  # dz differences two positions
+        wv = 1.0 / velocity_sigma
+        g0 = np.zeros(3) if g_dir is None else gravity * g_dir
+        basis = _tangent_basis(g_dir) * gravity if (g_dir is not None and ng == 2) else None
+        for k, (dt, alpha, beta, Ja, Jb) in enumerate(pre):
+            r = 6 * k
+            dz = z[k + 1] - z[k]
+            rhs_p = R[k] @ alpha + (R[k + 1] - R[k]) @ p_IC + 0.5 * g0 * dt * dt
+            rhs_v = R[k] @ beta + g0 * dt
+            if fixed_scale is None:
+                A[r:r + 3, 0] = dz * wp
+            else:
+                rhs_p = rhs_p - dz / fixed_scale
+            A[r:r + 3, c_v + 3 * k:c_v + 3 * k + 3] = -dt * np.eye(3) * wp
+            A[r + 3:r + 6, c_v + 3 * k:c_v + 3 * k + 3] = -np.eye(3) * wv
+            A[r + 3:r + 6, c_v + 3 * k + 3:c_v + 3 * k + 6] = np.eye(3) * wv
+            if ng == 3:
+                A[r:r + 3, c_g:c_g + 3] = -0.5 * dt * dt * np.eye(3) * wp
+                A[r + 3:r + 6, c_g:c_g + 3] = -dt * np.eye(3) * wv
+            elif ng == 2 and basis is not None:
+                A[r:r + 3, c_g:c_g + 2] = -0.5 * dt * dt * basis * wp
+                A[r + 3:r + 6, c_g:c_g + 2] = -dt * basis * wv
+            A[r:r + 3, c_ba:c_ba + 3] = R[k] @ Ja * wp
+            A[r + 3:r + 6, c_ba:c_ba + 3] = R[k] @ Jb * wv
+            y[r:r + 3] = rhs_p * wp
+            y[r + 3:r + 6] = rhs_v * wv
+        A[6 * m:, c_ba:c_ba + 3] = np.eye(3) / accel_bias_prior
+        sol, *_ = np.linalg.lstsq(A, y, rcond=None)
         if not np.all(np.isfinite(sol)):
             return None
-        res = M @ sol - rhs
-        return sol, res, M_aug
+        return np.asarray(sol, dtype=np.float64), A, np.asarray(A @ sol - y, dtype=np.float64), c_g
 
-    # 1) free gravity, 2) refine on the sphere |g| = gravity (or use the fixed direction)
     if g_V_fixed is not None:
         g_dir = g_V_fixed / np.linalg.norm(g_V_fixed)
-        out = solve(g_dir, free_g=False)
-        if out is None:
-            return None
-        sol, res, M = out
+        out = solve(g_dir)
     else:
-        out = solve(None, free_g=True)
+        out = solve(None)
         if out is None:
             return None
-        sol, res, M = out
-        g_est = sol[-6:-3]
-        if not np.all(np.isfinite(g_est)) or np.linalg.norm(g_est) < 1e-3:
+        g_est = out[0][out[3]:out[3] + 3]
+        if np.linalg.norm(g_est) < 1e-3:
             return None
         g_dir = g_est / np.linalg.norm(g_est)
-        for _ in range(4):
-            out = solve(g_dir, free_g=False)
+        for _ in range(4):  # refine on the sphere |g| = gravity
+            out = solve(g_dir)
             if out is None:
                 return None
-            sol, res, M = out
-            dg = sol[-5:-3]
-            a = np.array([1.0, 0.0, 0.0]) if abs(g_dir[0]) < 0.9 else np.array([0, 1.0, 0])
-            b1 = np.cross(g_dir, a)
-            b1 /= np.linalg.norm(b1)
-            b2 = np.cross(g_dir, b1)
-            g_new = g_dir + b1 * dg[0] + b2 * dg[1]
+            sol, _, _, c_g = out
+            g_new = g_dir + _tangent_basis(g_dir) @ sol[c_g:c_g + 2]
             g_dir = g_new / np.linalg.norm(g_new)
-        # final solve exactly on the refined direction, tangent unknowns kept for the covariance
-    dof = max(res.size - M.shape[1], 1)
-    # residuals of a double integration are not white: never trust them below the floor
-    sigma2 = max(float(res @ res) / dof, position_sigma_floor**2)
+        out = solve(g_dir)
+    if out is None:
+        return None
+    sol, A, res, c_g = out
+    dof = max(len(res) - A.shape[1], 1)
+    chi2_dof = float(res @ res) / dof  # residuals are normalised: ~1 if the noise model holds
     try:
-        cov = sigma2 * np.linalg.inv(M.T @ M)
+        cov = np.linalg.inv(A.T @ A) * max(chi2_dof, 1.0)
     except np.linalg.LinAlgError:
         return None
-    i = 0
     if fixed_scale is None:
-        mu = float(sol[0])
+        mu = float(sol[i_mu])
         if not np.isfinite(mu) or mu <= 0.0:
             return None
-        sigma_mu = float(np.sqrt(max(cov[0, 0], 0.0)))
-        scale = 1.0 / mu
-        scale_sigma = sigma_mu / mu**2
-        i = 1
+        scale, scale_sigma = 1.0 / mu, float(np.sqrt(max(cov[0, 0], 0.0))) / mu**2
     else:
         scale, scale_sigma = fixed_scale, 0.0
-    v0 = sol[i:i + 3]
-    b_a = sol[-3:]
+    ng = A.shape[1] - 3 * n - 3 - (1 if fixed_scale is None else 0)
+    c_ba = c_g + ng
+    c_v = c_ba + 3
+    b_a = sol[c_ba:c_ba + 3]
+    v0 = sol[c_v:c_v + 3]
+    pos_res = np.concatenate([res[6 * k:6 * k + 3] for k in range(m)]) * position_sigma_floor
     return AlignmentResult(scale, scale_sigma, v0, gravity * g_dir, b_a,
-                           float(np.sqrt(float(res @ res) / max(res.size, 1))), n)
+                           float(np.sqrt(np.mean(pos_res**2))), n)
 
 
 def world_from_vision(g_V: Array, R_VI0: Array) -> Array:

@@ -34,9 +34,6 @@ class ImuNoise:
 class FilterOptions:
     """ESKF options (see docs: state, noise, gating, delayed updates)."""
 
-    update_mode: str = "absolute"  # "relative": VO translation since the previous pose
-    # (stochastic cloning) + absolute orientation; "absolute": the whole VO pose in the
-    # anchored vision frame (a drifting VO makes it over-confident about lambda)
     gravity: float = 9.81  # magnitude of gravitational acceleration [m/s^2]
     imu_noise_inflation: float = 3.0  # multiplies every IMU density (datasheet figures are
     # optimistic for a moving platform; Kalibr advises inflating them) [-]
@@ -62,12 +59,10 @@ class FilterOptions:
     sigma_cam_position0: float = 0.02  # initial std of p_IC when estimated [m]
     vo_sigma_p: float = 0.1  # VO position noise [m], scaled by lambda into VO units
     vo_sigma_theta: float = 0.05  # VO orientation noise [rad] (covers slow VO heading drift)
-    vo_rel_sigma_p: float = 0.02  # relative: VO step noise floor [m], scaled by lambda
-    vo_rel_sigma_frac: float = 0.02  # relative: VO step noise as a fraction of the step [-]
     use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
     nis_gate_probability: float = 0.999  # chi-square gate on the update NIS (0 disables) [-]
     max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
-    reanchor_sigma_s: float = 0.1  # std of s after a re-anchoring [-]
+    reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit) [-]
     buffer_duration_s: float = 5.0  # how far back a delayed VO pose may be applied [s]
 
     def validate(self) -> None:
@@ -78,10 +73,6 @@ class FilterOptions:
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         for name in ("scale_random_walk", "vision_rollpitch_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
-        _require(self, "update_mode", self.update_mode in ("relative", "absolute"),
-                 "must be 'relative' or 'absolute'")
-        _require(self, "vo_rel_sigma_p", self.vo_rel_sigma_p > 0.0, "must be > 0")
-        _require(self, "vo_rel_sigma_frac", self.vo_rel_sigma_frac >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,
                  "must be in [0, 1)")
         _require(self, "max_consecutive_rejections", self.max_consecutive_rejections >= 1,
@@ -96,13 +87,17 @@ class InitOptions:
     static_window_s: float = 0.5  # IMU window tested for standstill at the start [s]
     static_gyro_std: float = 0.02  # max gyro std for standstill [rad/s]
     static_accel_std: float = 0.2  # max accelerometer std (norm and per axis) at rest [m/s^2]
-    align_min_window_s: float = 5.0  # shortest VO window for the automatic lambda0 [s]
+    align_min_window_s: float = 2.0  # shortest VO window for the automatic lambda0 [s]
     align_min_window_fixed_s: float = 2.0  # shortest window with a configured lambda0 [s]
     align_max_window_s: float = 15.0  # alignment accepted at this window length at the latest [s]
     align_target_rel_sigma: float = 0.1  # accept once std(lambda)/lambda is below this [-]
     align_sigma_inflation: float = 3.0  # initial std of s = inflation * alignment std [-]
     align_min_sigma_s: float = 0.3  # ... but never below this (the filter refines lambda) [-]
-    align_position_sigma: float = 0.02  # residual std floor of the alignment's positions [m]
+    align_position_sigma: float = 0.02  # VO position noise assumed by the alignment [m]
+    align_velocity_sigma: float = 0.05  # IMU/VO-rotation velocity noise per keyframe step [m/s]
+    align_keyframe_interval_s: float = 0.5  # spacing of the poses used by the alignment [s]
+    vo_settle_s: float = 1.0  # automatic lambda0: VO poses this soon after the VO (re)starts
+    # are not used (a VO's first frames carry its start-up transient) [s]
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
@@ -113,12 +108,14 @@ class InitOptions:
         for name in ("static_window_s", "static_gyro_std", "static_accel_std",
                      "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",
                      "align_accel_bias_prior", "align_min_sigma_s", "align_position_sigma",
-                     "align_max_residual"):
+                     "align_max_residual", "align_velocity_sigma",
+                     "align_keyframe_interval_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "align_max_window_s", self.align_max_window_s >= self.align_min_window_s,
                  "must be >= align_min_window_s")
         _require(self, "align_min_window_fixed_s", self.align_min_window_fixed_s > 0.0,
                  "must be > 0")
+        _require(self, "vo_settle_s", self.vo_settle_s >= 0.0, "must be >= 0")
 
 
 @dataclass

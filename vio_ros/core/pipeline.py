@@ -113,10 +113,12 @@ class FusionPipeline:
         self._last_imu_ns: int | None = None
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
+        self._map_start_ns = 0
         self._static_checked = False
         self._R_att: Array | None = None  # R_WI gyro-propagated from the standstill
         self._att_prev: ImuSample | None = None
         self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
+        self._att_hist: deque[tuple[int, Array]] = deque()  # recent (t_ns, R_WI)
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -183,6 +185,9 @@ class FusionPipeline:
         self._R_att = self._R_att @ so3_exp((0.5 * (sample.w + prev.w)
                                              - self.static.gyro_bias) * dt)
         self._att_prev = sample
+        self._att_hist.append((sample.t_ns, self._R_att))
+        while self._att_hist and sample.t_ns - self._att_hist[0][0] > 2_000_000_000:
+            self._att_hist.popleft()
 
     def _flush_pending(self) -> None:
         while self._pending and self._last_imu_ns is not None \
@@ -201,13 +206,19 @@ class FusionPipeline:
             self.first_vo_ns = pose.t_ns
             self.phase = Phase.ALIGNING
             self._map_id = pose.map_id
+            self._map_start_ns = pose.t_ns
             self._window = []
         if pose.map_id != self._map_id:  # VO restarted during the window: start again
             self._window = []
             self._map_id = pose.map_id
+            self._map_start_ns = pose.t_ns
+        if self.options.init.initial_scale <= 0.0 and \
+                (pose.t_ns - self._map_start_ns) * NS < self.options.init.vo_settle_s:
+            return  # the VO's start-up transient would bias the automatic lambda0
         self._window.append(pose)
-        if self._R_att is not None:
-            self._att_at[pose.t_ns] = self._R_att.copy()
+        if self._R_att is not None:  # the attitude at the pose's stamp (it may come late)
+            earlier = [R for t, R in self._att_hist if t <= pose.t_ns]
+            self._att_at[pose.t_ns] = (earlier[-1] if earlier else self._R_att).copy()
         self._try_initialize()
 
     def _gravity_in_vision(self) -> Array | None:
@@ -236,7 +247,9 @@ class FusionPipeline:
                        gravity=self.options.filter.gravity,
                        accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
                        g_V_fixed=self._gravity_in_vision(),
-                       position_sigma_floor=init.align_position_sigma)
+                       position_sigma_floor=init.align_position_sigma,
+                       velocity_sigma=init.align_velocity_sigma,
+                       keyframe_interval_s=init.align_keyframe_interval_s)
         if result is None:
             if span_s >= init.align_max_window_s:  # give up on this window, slide it
                 self._window = self._window[len(self._window) // 2:]
@@ -319,9 +332,6 @@ class FusionPipeline:
             self._record(pose.t_ns, math.nan, True, replayed)
             return
         result = f.update_pose(pose)
-        if result.reason == "anchor":  # first pose of a relative-update chain: no information
-            self._record(pose.t_ns, math.nan, True, replayed)
-            return
         if result.accepted:
             self.stats.updates += 1
             self.stats.nis_sum += result.nis
@@ -334,11 +344,16 @@ class FusionPipeline:
         self._record(pose.t_ns, result.nis, result.accepted, replayed)
 
     def _record(self, t_ns: int, nis: float, accepted: bool, replayed: bool) -> None:
+        """Record the state at the pose's stamp (not the newer, re-propagated one)."""
         f = self.filter
-        x = f.x
+        at = f.state_at_update
+        if at is not None and at[0] == t_ns:
+            x, sigma = at[1], at[2]
+        else:
+            x, sigma = f.x, f.sigma()
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
-            f.sigma(), f.scale, f.scale_sigma(), nis, accepted, replayed))
+            sigma, x.scale, x.scale * float(sigma[15]), nis, accepted, replayed))
 
     # ------------------------------------------------------------------ read-out
     def body_pose(self) -> tuple[Array, Array] | None:

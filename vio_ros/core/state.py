@@ -1,8 +1,6 @@
 """Nominal state and error-state layout of the ESKF.
 
-Error state (34): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
-and the stochastic clone dp_c, dth_c (global) of the IMU pose at the previous VO pose, used by
-relative (pose-to-pose) updates.
+Error state (28): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -27,9 +25,7 @@ TH_VW = slice(16, 19)  # attitude error of q_VW (right, W) [rad]
 P_VW = slice(19, 22)  # p_VW [VO units]
 TH_IC = slice(22, 25)  # attitude error of q_IC (local, C) [rad]
 P_IC = slice(25, 28)  # p_IC [m]
-CL_P = slice(28, 31)  # clone of p_WI at the previous VO pose [m]
-CL_TH = slice(31, 34)  # clone of q_WI at the previous VO pose (global error) [rad]
-N_ERR = 34
+N_ERR = 28
 
 
 @dataclass
@@ -46,8 +42,8 @@ class NominalState:
     p_VW: Array = field(default_factory=lambda: np.zeros(3))  # W origin in V [VO units]
     q_IC: Array = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))  # camera in I
     p_IC: Array = field(default_factory=lambda: np.zeros(3))  # camera position in I [m]
-    p_clone: Array = field(default_factory=lambda: np.zeros(3))  # p_WI at the previous VO pose
-    q_clone: Array = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))  # its q_WI
+    p_pivot: Array = field(default_factory=lambda: np.zeros(3))  # W point the scale pivots
+    # about (a constant of the measurement model, not estimated) [m]
 
     @property
     def scale(self) -> float:
@@ -59,7 +55,7 @@ class NominalState:
         return NominalState(self.p_WI.copy(), self.v_WI.copy(), self.q_WI.copy(),
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
-                            self.p_clone.copy(), self.q_clone.copy())
+                            self.p_pivot.copy())
 
     def inject(self, dx: Array) -> None:
         """Apply an error-state correction ``dx`` (28,) to the nominal state in place."""
@@ -73,8 +69,6 @@ class NominalState:
         self.p_VW = self.p_VW + dx[P_VW]
         self.q_IC = quat_normalize(quat_multiply(self.q_IC, quat_exp(dx[TH_IC])))
         self.p_IC = self.p_IC + dx[P_IC]
-        self.p_clone = self.p_clone + dx[CL_P]
-        self.q_clone = quat_normalize(quat_multiply(quat_exp(dx[CL_TH]), self.q_clone))
 
     @property
     def R_WI(self) -> Array:

@@ -128,7 +128,12 @@ def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
         "rejection_reasons": dict(stats.reasons),
     }
     gt = inputs.gt
-    if gt is None or not recs or pipe.first_vo_ns is None:
+    if gt is None:
+        return out
+    if not recs or pipe.first_vo_ns is None:  # never initialised: every truth metric is null
+        out.update({k: None for k in ("true_scale", "final_scale_error", "scale_rms_error_abs",
+                                      "t_within_5pct", "t_within_2pct", "sigma_coverage",
+                                      "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")})
         return out
     lam = true_scale(result.vo, gt, inputs.camera)
     t = np.array([(r.t_ns - pipe.first_vo_ns) * 1e-9 for r in recs])

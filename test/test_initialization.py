@@ -1,0 +1,88 @@
+"""Standstill detection and the VO-IMU alignment (automatic lambda0)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vio_ros.core.eskf import ImuSample
+from vio_ros.core.initialization import align, detect_static, world_from_vision
+from vio_ros.core.io.formats import ImuData
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import ImuNoise, InitOptions
+from vio_ros.core.sim.imu_synth import (
+    R_CB_KITTI,
+    SynthOptions,
+    VoSimOptions,
+    builtin_drive,
+    simulate_vo,
+    synthesize_imu,
+)
+
+
+def drive(noise_free: bool, vo_noise: float) -> tuple[ImuData, list[PoseMeasurement], np.ndarray]:
+    body = builtin_drive(20.0, 200.0, seed=2, standstill_s=0.0)
+    imu, truth = synthesize_imu(body, ImuNoise(), SynthOptions(rate_hz=200.0,
+                                                               noise_free=noise_free))
+    T = np.eye(4)
+    T[:3, :3] = R_CB_KITTI.T
+    T[:3, 3] = [0.8, 0.1, 1.2]
+    vo = simulate_vo(truth, T, VoSimOptions(scale=2.0, sigma_p=vo_noise,
+                                            sigma_theta=vo_noise / 10, seed=4))
+    poses = [PoseMeasurement(int(t), p, q) for t, p, q in zip(vo.t_ns, vo.p, vo.q)]
+    return imu, poses, T
+
+
+def test_alignment_recovers_scale_and_gravity_exactly_without_noise() -> None:
+    imu, poses, T = drive(True, 0.0)
+    from vio_ros.core.geometry import rot_to_quat
+
+    a = align(list(imu.samples()), poses[30:70], q_IC=rot_to_quat(T[:3, :3]), p_IC=T[:3, 3],
+              b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
+    assert a is not None
+    assert abs(a.scale - 2.0) < 1e-3
+    assert abs(np.linalg.norm(a.g_V) - 9.81) < 1e-9
+    assert np.linalg.norm(a.b_a) < 1e-3
+
+
+def test_alignment_sigma_is_honest_with_noise() -> None:
+    imu, poses, T = drive(False, 0.02)
+    from vio_ros.core.geometry import rot_to_quat
+
+    errors = []
+    for start in range(10, 110, 20):
+        a = align(list(imu.samples()), poses[start:start + 40], q_IC=rot_to_quat(T[:3, :3]),
+                  p_IC=T[:3, 3], b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
+        assert a is not None
+        errors.append((a.scale - 2.0) / a.scale_sigma)
+    assert np.sqrt(np.mean(np.square(errors))) < 3.0, errors
+
+
+def test_alignment_refuses_a_degenerate_window() -> None:
+    imu, poses, _ = drive(True, 0.0)
+    assert align(list(imu.samples()), poses[:2], q_IC=np.array([1.0, 0, 0, 0]),
+                 p_IC=np.zeros(3), b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1) is None
+
+
+def test_static_detection() -> None:
+    rng = np.random.default_rng(0)
+    still = [ImuSample(k * 5_000_000, rng.normal(0, 0.002, 3) + [0.01, 0, 0],
+                       rng.normal(0, 0.02, 3) + [0.5, 0.0, 9.797]) for k in range(100)]
+    s = detect_static(still, InitOptions(), 9.81)
+    assert s is not None
+    np.testing.assert_allclose(s.gyro_bias, [0.01, 0, 0], atol=2e-3)
+    accel_ramp = [ImuSample(k * 5_000_000, np.zeros(3), np.array([k * 0.02, 0.0, 9.81]))
+                  for k in range(100)]
+    assert detect_static(accel_ramp, InitOptions(), 9.81) is None  # constant-ish accel ramp
+    turning = [ImuSample(k * 5_000_000, np.array([0, 0, 0.3 * np.sin(k / 10)]),
+                         np.array([0, 0, 9.81])) for k in range(100)]
+    assert detect_static(turning, InitOptions(), 9.81) is None
+
+
+def test_world_from_vision_levels_gravity_and_zeroes_the_heading() -> None:
+    g_V = np.array([1.0, -9.0, 3.0])
+    g_V *= 9.81 / np.linalg.norm(g_V)
+    R_VI0 = np.eye(3)
+    R_WV = world_from_vision(g_V, R_VI0)
+    np.testing.assert_allclose(R_WV @ g_V, [0, 0, -9.81], atol=1e-9)
+    x_body = R_WV @ R_VI0[:, 0]
+    assert abs(np.arctan2(x_body[1], x_body[0])) < 1e-9

@@ -1,0 +1,96 @@
+"""FusionPipeline behaviour: input validation, initialisation, re-anchoring, delayed VO."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vio_ros.core.eskf import ImuSample
+from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import OptionsError, PipelineOptions
+from vio_ros.core.pipeline import FusionPipeline, Phase
+
+
+def make(inputs: FusionInputs, options: PipelineOptions | None = None) -> FusionPipeline:
+    return FusionPipeline(options or PipelineOptions(), inputs.noise, q_IC=inputs.camera.q_IC,
+                          p_IC=inputs.camera.p_IC)
+
+
+def test_bad_imu_samples_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
+    p = make(sim_drive)
+    s = list(sim_drive.imu.samples())
+    assert p.add_imu(s[0])
+    assert not p.add_imu(s[0])  # duplicate stamp
+    assert not p.add_imu(ImuSample(s[1].t_ns, np.array([np.nan, 0, 0]), s[1].a))
+    assert p.add_imu(s[1])
+    assert p.stats.imu_rejected == 2 and p.stats.imu_samples == 2
+
+
+def test_initialises_runs_and_detects_the_standstill(sim_drive: FusionInputs) -> None:
+    r = run_fusion(sim_drive, PipelineOptions())
+    p = r.pipeline
+    assert p.phase is Phase.RUNNING and p.static is not None
+    assert p.alignment is not None and abs(p.alignment.scale / 2.5 - 1) < 0.3
+    assert p.init_ns is not None and p.first_vo_ns is not None
+    assert [rec.replayed for rec in r.records].count(False) > 200
+
+
+def test_delayed_vo_gives_the_same_result_as_in_order(sim_drive: FusionInputs) -> None:
+    """Every VO pose delivered 60 ms late (as from a VO thread) changes nothing."""
+    a = run_fusion(sim_drive, PipelineOptions())
+    p = make(sim_drive)
+    vo = sim_drive.vo
+    j = 0
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] + 60_000_000 <= s.t_ns:
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        p.add_imu(s)
+    assert abs(p.records[-1].scale - a.records[-1].scale) < 1e-6
+    np.testing.assert_allclose(p.records[-1].p_WI, a.records[-1].p_WI, atol=1e-6)
+
+
+def test_new_vo_map_reanchors_and_inflates_the_scale_sigma(sim_drive: FusionInputs) -> None:
+    p = make(sim_drive)
+    vo = sim_drive.vo
+    j = 0
+    sig_before = None
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            new_map = j >= 250
+            pos = vo.p[j] * (1.5 if new_map else 1.0) + (100.0 if new_map else 0.0)
+            if j == 250:
+                sig_before = p.filter.scale_sigma()
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), pos, vo.q[j], map_id=1 if new_map else 0))
+            j += 1
+        p.add_imu(s)
+    assert p.stats.reanchors == 1
+    assert sig_before is not None
+    # the new map's unit is 1.5x the old one: the filter follows without rejections
+    assert abs(p.records[-1].scale / (2.5 * 1.5) - 1.0) < 0.05
+    assert p.stats.rejected_updates < 5
+
+
+def test_vo_spike_is_gated_and_counted(sim_drive: FusionInputs) -> None:
+    p = make(sim_drive)
+    vo = sim_drive.vo
+    j = 0
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            pos = vo.p[j] + (np.array([20.0, 0, 0]) if j == 300 else 0.0)
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), pos, vo.q[j]))
+            j += 1
+        p.add_imu(s)
+    assert p.stats.rejected_updates == 1 and p.stats.reasons == {"gated": 1}
+    assert p.stats.reanchors == 0
+
+
+def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None:
+    o = PipelineOptions()
+    o.filter.nis_gate_probability = 1.5
+    try:
+        make(sim_drive, o)
+    except OptionsError as err:
+        assert "FilterOptions.nis_gate_probability" in str(err)
+    else:
+        raise AssertionError("no error")
