@@ -54,11 +54,14 @@ def test_euroc_v102_scale(data_dir: Path, case: SweepCase) -> None:
     assert m["final_scale_error"] < 0.02
     assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 10.0
     assert m["sigma_coverage"] >= 0.95
-    assert m["ate_se3_m"] <= 1.7 * m["vo_ate_sim3_m"]
+    assert m["ate_se3_m"] <= 1.5 * m["vo_ate_sim3_m"]
     assert m["rejected_updates"] <= 5
 
 
-KITTI_CASES = [SweepCase(2.0, 0.8), SweepCase(1.0, None)]
+# (case, t_within_5pct bound [s], ATE bound as a multiple of the VO oracle's): the offset cases
+# miss the issue's 10 s / 1.5x on this car drive (see the issue note); the bounds pin what the
+# filter achieves today so that a regression fails.
+KITTI_CASES = [(SweepCase(2.0, 0.8), 30.0, 1.8), (SweepCase(1.0, None), 10.0, 1.5)]
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +69,13 @@ def kitti(data_dir: Path) -> FusionInputs:
     return kitti_inputs(data_dir, Path(__file__).resolve().parents[1])
 
 
-@pytest.mark.parametrize("case", KITTI_CASES, ids=lambda c: f"x{c.vo_scale}-{c.offset}")
-def test_kitti00_scale(kitti: FusionInputs, case: SweepCase) -> None:
+@pytest.mark.parametrize(("case", "t5_max", "ate_ratio"), KITTI_CASES,
+                         ids=lambda c: f"x{c.vo_scale}-{c.offset}" if isinstance(c, SweepCase)
+                         else str(c))
+def test_kitti00_scale(kitti: FusionInputs, case: SweepCase, t5_max: float,
+                       ate_ratio: float) -> None:
     m = run_case(case, kitti, PipelineOptions()).metrics
     assert m["final_scale_error"] < 0.02
-    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 30.0
-    assert m["ate_se3_m"] <= 2.5 * m["vo_ate_sim3_m"]
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < t5_max
+    assert m["sigma_coverage"] >= 0.9
+    assert m["ate_se3_m"] <= ate_ratio * m["vo_ate_sim3_m"]

@@ -134,6 +134,7 @@ class Eskf:
             elif st.P_VW.start <= dim < st.P_VW.stop:
                 self._qdiag[i] = options.vision_position_random_walk**2  # x lambda^2 below
         self._pvw_rows = [i for i, d in enumerate(active) if st.P_VW.start <= d < st.P_VW.stop]
+        self._qdiag_eff = self._qdiag.copy()  # with p_VW's density scaled by lambda^2
         self._gate = (float(chi2.ppf(options.nis_gate_probability, 6))
                       if options.nis_gate_probability > 0.0 else math.inf)
         self.x = NominalState()
@@ -169,6 +170,14 @@ class Eskf:
         self._snapshots.clear()
         self._snapshots.append((sample.t_ns, self.x.copy(), self.P.copy(), sample))
         self._since_snapshot = 0
+        self._refresh_noise()
+
+    def _refresh_noise(self) -> None:
+        """p_VW walks in VO units: its metric density times lambda^2 (lambda changes slowly, so
+        this is refreshed after each update rather than every IMU sample)."""
+        self._qdiag_eff = self._qdiag.copy()
+        if self._pvw_rows:
+            self._qdiag_eff[self._pvw_rows] *= self.x.scale**2
 
     def default_sigmas(self, sigma_s: float, sigma_v: float | None = None) -> Array:
         """Initial std devs (28,) from the options, with ``sigma_s`` for s = ln(lambda)."""
@@ -275,11 +284,7 @@ class Eskf:
         P[:15, :] = F @ P[:15, :]
         P[:, :15] = P[:, :15] @ F.T
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
-        P.flat[:: P.shape[0] + 1] += self._qdiag * dt
-        if self._pvw_rows:  # p_VW walks in VO units: scale the metric density by lambda^2
-            lam2 = math.exp(2.0 * x.s) - 1.0
-            for i in self._pvw_rows:
-                P[i, i] += self._qdiag[i] * dt * lam2
+        P.flat[:: P.shape[0] + 1] += self._qdiag_eff * dt
 
     def _trim_buffer(self) -> None:
         horizon = self.t_ns - int(self.options.buffer_duration_s * 1e9) if self.t_ns else 0
@@ -371,6 +376,7 @@ class Eskf:
         dx = np.zeros(st.N_ERR)
         dx[self.active] = dx_a
         self.x.inject(dx)  # x <- x ⊞ dx, then dx = 0
+        self._refresh_noise()
         self.updates += 1
         self.consecutive_rejections = 0
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
