@@ -14,7 +14,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import data_dir, euroc_v102
 from vio_ros.core import measurement
 from vio_ros.core.eskf import Eskf, ImuSample
 from vio_ros.core.evaluation.fusion import run_fusion
@@ -28,6 +27,7 @@ from vio_ros.core.evaluation.sweep import (
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise, PipelineOptions
 from vio_ros.core.state import NominalState
+from vio_ros.tools.datasets import data_dir, euroc_v102
 from vio_ros.tools.vio_demo import simulated_inputs
 
 

@@ -16,7 +16,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import euroc_v102, kitti00
 from vio_ros.core.evaluation.plots import sweep_plot
 from vio_ros.core.evaluation.sweep import (
     DEFAULT_OFFSETS,
@@ -28,6 +27,7 @@ from vio_ros.core.evaluation.sweep import (
 from vio_ros.core.io.formats import atomic_write
 from vio_ros.core.options import PipelineOptions
 from vio_ros.tools.common import jsonable
+from vio_ros.tools.datasets import euroc_v102, kitti00
 from vio_ros.tools.vio_sweep import COLUMNS
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.tools import datasets
 from vio_ros.tools.vio_demo import simulated_inputs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -16,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """$VIO_DATA_DIR (default ../shared/data); missing data fails under CI=true, else skips."""
-    d = Path(os.environ.get("VIO_DATA_DIR", str(REPO / ".." / "shared" / "data")))
+    d = datasets.data_dir()
     if not (d / "euroc_v102" / "imu0.csv").exists():
         msg = f"real data not found in {d} (set VIO_DATA_DIR)"
         if os.environ.get("CI", "").lower() == "true":

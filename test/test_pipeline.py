@@ -94,3 +94,31 @@ def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None
         assert "FilterOptions.nis_gate_probability" in str(err)
     else:
         raise AssertionError("no error")
+
+
+def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
+    """With q_IC, p_IC estimated and started 2 deg / 5 cm off, the filter still converges and
+    moves the extrinsics towards the truth."""
+    from vio_ros.core.geometry import quat_exp, quat_multiply, small_angle_error
+
+    true_q, true_p = sim_drive.camera.q_IC, sim_drive.camera.p_IC
+    o = PipelineOptions()
+    o.filter.estimate_cam_rotation = True
+    o.filter.estimate_cam_position = True
+    o.filter.sigma_cam_rotation0 = 0.05
+    o.filter.sigma_cam_position0 = 0.1
+    q0 = quat_multiply(true_q, quat_exp(np.array([0.0, 0.035, 0.0])))
+    p0 = true_p + np.array([0.05, 0.0, 0.0])
+    p = FusionPipeline(o, sim_drive.noise, q_IC=q0, p_IC=p0)
+    vo = sim_drive.vo
+    j = 0
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        p.add_imu(s)
+    x = p.filter.x
+    assert np.linalg.norm(small_angle_error(x.q_IC, true_q)) < 0.5 * 0.035
+    assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
+    assert p.stats.rejected_updates <= 2
+    assert np.all(p.filter.sigma()[22:28] > 0.0)

@@ -10,38 +10,12 @@ import pytest
 
 from vio_ros.core.evaluation.fusion import FusionInputs
 from vio_ros.core.evaluation.sweep import SweepCase, run_case
-from vio_ros.core.io.formats import (
-    read_camera_yaml,
-    read_euroc_groundtruth,
-    read_euroc_imu,
-    read_imu_yaml,
-    read_kitti,
-    read_tum,
-)
 from vio_ros.core.options import PipelineOptions
-from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
+from vio_ros.tools.datasets import euroc_v102, kitti00
 
 
 def euroc_inputs(d: Path) -> FusionInputs:
-    e = d / "euroc_v102"
-    return FusionInputs(read_euroc_imu(e / "imu0.csv"), read_tum(e / "estimate.tum", "last"),
-                        read_camera_yaml(e / "imu_sensor.yaml"),
-                        read_imu_yaml(e / "imu_sensor.yaml"),
-                        read_euroc_groundtruth(e / "groundtruth.csv"))
-
-
-def kitti_inputs(d: Path, repo: Path) -> FusionInputs:
-    k = d / "kitti00"
-    noise = read_imu_yaml(repo / "config" / "xsens_mti.yaml")
-    body, T_BS = kitti_to_body(read_kitti(k / "poses_gt.txt", k / "times.txt"),
-                               __import__("numpy").zeros(3))
-    imu, truth = synthesize_imu(body, noise, SynthOptions(rate_hz=100.0, seed=0,
-                                                          initial_accel_bias=0.05,
-                                                          initial_gyro_bias=0.002))
-    from vio_ros.core.io.formats import CameraConfig
-
-    return FusionInputs(imu, read_kitti(k / "sptam.txt", k / "times.txt"),
-                        CameraConfig(T_BS=T_BS), noise, truth)
+    return euroc_v102(d)
 
 
 EUROC_CASES = [SweepCase(3.0, 0.8), SweepCase(0.5, 1.3), SweepCase(5.0, 0.7),
@@ -66,7 +40,7 @@ KITTI_CASES = [(SweepCase(2.0, 0.8), 30.0, 1.8), (SweepCase(1.0, None), 10.0, 1.
 
 @pytest.fixture(scope="module")
 def kitti(data_dir: Path) -> FusionInputs:
-    return kitti_inputs(data_dir, Path(__file__).resolve().parents[1])
+    return kitti00(data_dir)
 
 
 @pytest.mark.parametrize(("case", "t5_max", "ate_ratio"), KITTI_CASES,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -26,11 +25,6 @@ from vio_ros.core.io.formats import (
 )
 from vio_ros.core.options import OptionsError, PipelineOptions, apply_overrides
 from vio_ros.core.trajectory import Trajectory
-
-
-def data_dir() -> Path:
-    """The shared real-data folder: env VIO_DATA_DIR, default ../shared/data."""
-    return Path(os.environ.get("VIO_DATA_DIR", "../shared/data"))
 
 
 def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
