@@ -78,6 +78,9 @@ def imu_error(x1: NominalState, x0: NominalState) -> np.ndarray:
 
 
 def test_transition_matrix_matches_numerical() -> None:
+    """F of one 5 ms midpoint step against central differences of the nominal integration.
+    F is first order in dt (plus the dt^2/2 position terms), so the omitted terms are O(dt^2):
+    ~|a| dt^2 = 2.5e-4."""
     f = Eskf(FilterOptions(), ImuNoise())
     x = random_state()
     dt_ns = 5_000_000
@@ -89,14 +92,8 @@ def test_transition_matrix_matches_numerical() -> None:
         f._integrate(s0, s1)
         return f.x.copy()
 
-    # capture F by propagating a P that is the identity on the 15 IMU dims
-    f.initialize(s0, x, f.default_sigmas(0.1))
-    f.P = np.zeros_like(f.P)
-    f.P[:15, :15] = np.eye(15)
-    f._qdiag = np.zeros_like(f._qdiag)
-    f._integrate(s0, s1)
-    FFt = f.P[:15, :15].copy()
     ref = step(x)
+    F = f._F.copy()  # the transition the filter used for this step
     eps = 1e-6
     F_num = np.zeros((15, 15))
     for i in range(15):
@@ -106,9 +103,11 @@ def test_transition_matrix_matches_numerical() -> None:
         xp.inject(dx)
         xm.inject(-dx)
         F_num[:, i] = (imu_error(step(xp), ref) - imu_error(step(xm), ref)) / (2 * eps)
-    # the filter's F is first order in dt: compare F F^T to the numerical one within O(dt^2)
-    np.testing.assert_allclose(FFt, F_num @ F_num.T, atol=2e-4)
-    np.testing.assert_allclose(np.diag(F_num), np.ones(15), atol=1e-3)
+    np.testing.assert_allclose(F, F_num, atol=5e-4)
+    np.testing.assert_allclose(F[6:9, 12:15], F_num[6:9, 12:15], atol=5e-5)  # dth/dbg
+    np.testing.assert_allclose(F[0:6, 0:6], F_num[0:6, 0:6], atol=1e-9)  # dp/dv, identities
+    # and the blocks that matter are far from zero, so the comparison is not vacuous
+    assert np.abs(F[3:6, 6:9]).max() > 0.01 and np.abs(F[6:9, 12:15]).max() > 0.003
 
 
 def test_propagation_reproduces_analytic_motion() -> None:
