@@ -35,11 +35,11 @@ test: lint
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
-	$(PY) bench/run_bench.py --out build/bench.json
+	$(PY) -m bench.run_bench --out build/bench.json
 
 # the full 42-case sweeps of the foundation issue (real data in $(VIO_DATA_DIR))
 sweeps: $(STAMP)
-	$(PY) bench/run_sweeps.py --out build/sweeps
+	$(PY) -m bench.run_sweeps --out build/sweeps
 
 clean:
 	rm -rf build $(VENV) *.egg-info

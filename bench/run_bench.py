@@ -12,8 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from vio_ros.core import measurement
 from vio_ros.core.eskf import Eskf, ImuSample
 from vio_ros.core.evaluation.fusion import run_fusion

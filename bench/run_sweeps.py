@@ -1,20 +1,19 @@
-"""make sweeps: the foundation issue's acceptance sweeps on the shared real data.
+"""
+make sweeps: the foundation issue's acceptance sweeps on the shared real data.
 
 EuRoC V1_02 and KITTI 00, each with the 42 offset cases and with automatic lambda0 (6 cases).
 Writes build/sweeps/<name>/{summary.json,summary.csv,convergence.png} and prints a table of the
 acceptance criteria (final error < 2 %, median t_within_5pct < 10 s, min sigma coverage >= 0.95,
-ATE_se3 <= 1.5 x VO oracle ATE)."""
+ATE_se3 <= 1.5 x VO oracle ATE).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vio_ros.core.evaluation.plots import sweep_plot
 from vio_ros.core.evaluation.sweep import (
@@ -32,7 +31,7 @@ from vio_ros.tools.vio_sweep import COLUMNS
 
 
 def check(s: dict[str, object]) -> dict[str, bool]:
-    """The acceptance criteria of the foundation issue."""
+    """Check the acceptance criteria of the foundation issue."""
     def num(k: str) -> float:
         v = s.get(k)
         return float("inf") if v is None else float(v)  # type: ignore[arg-type]

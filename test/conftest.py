@@ -28,5 +28,5 @@ def data_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def sim_drive() -> FusionInputs:
-    """A 40 s simulated drive: noisy IMU with biases, VO at scale 2.5."""
+    """Simulate a 40 s drive: noisy IMU with biases, VO at scale 2.5."""
     return simulated_inputs(40.0, 2.5, 3)

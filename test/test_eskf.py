@@ -1,5 +1,9 @@
-"""ESKF maths and behaviour: numerical Jacobians (H blocks and F), propagation against an
-analytic motion, delayed updates, gating, and Monte-Carlo consistency (NEES) of the scale."""
+"""
+ESKF maths and behaviour.
+
+Numerical Jacobians (H blocks and F), propagation against an analytic motion, delayed updates,
+gating, and Monte-Carlo consistency (NEES) of the scale.
+"""
 
 from __future__ import annotations
 
@@ -78,9 +82,12 @@ def imu_error(x1: NominalState, x0: NominalState) -> np.ndarray:
 
 
 def test_transition_matrix_matches_numerical() -> None:
-    """F of one 5 ms midpoint step against central differences of the nominal integration.
-    F is first order in dt (plus the dt^2/2 position terms), so the omitted terms are O(dt^2):
-    ~|a| dt^2 = 2.5e-4."""
+    """
+    F of one 5 ms midpoint step against central differences of the nominal integration.
+
+    F is first order in dt (plus the dt^2/2 position terms), so the omitted terms are O(dt^2): ~|a|
+    dt^2 = 2.5e-4.
+    """
     f = Eskf(FilterOptions(), ImuNoise())
     x = random_state()
     dt_ns = 5_000_000
@@ -197,10 +204,14 @@ def test_nis_gate_rejects_a_spike() -> None:
 
 
 def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
-    """20 seeded simulated drives (noisy MEMS IMU with biases, noisy VO) with known lambda and
-    the initial error drawn from the filter's prior (sigma_s0), default options: the mean NEES
-    of s at the end must not exceed that of a 1-dof chi-square (95 % upper bound of the mean of
-    20 draws: 1.71), i.e. the true lambda sits inside the filter's own uncertainty."""
+    """
+    Check the scale's NEES over 20 seeded simulated drives.
+
+    Noisy MEMS IMU with biases, noisy VO, known lambda, the initial error drawn from the
+    filter's prior (sigma_s0), default options: the mean NEES of s
+    at the end must not exceed that of a 1-dof chi-square (95 % upper bound of the mean of 20
+    draws: 1.71), i.e. the true lambda sits inside the filter's own uncertainty.
+    """
     options = PipelineOptions()
     options.filter.sigma_s0 = 0.1
     rng = np.random.default_rng(5)

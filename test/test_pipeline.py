@@ -97,8 +97,11 @@ def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None
 
 
 def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
-    """With q_IC, p_IC estimated and started 2 deg / 5 cm off, the filter still converges and
-    moves the extrinsics towards the truth."""
+    """
+    Estimate q_IC and p_IC from a start 2 deg / 5 cm off.
+
+    The filter still converges and moves the extrinsics towards the truth.
+    """
     from vio_ros.core.geometry import quat_exp, quat_multiply, small_angle_error
 
     true_q, true_p = sim_drive.camera.q_IC, sim_drive.camera.p_IC

@@ -1,6 +1,8 @@
-"""The filter on the shared real recordings (short sweeps with the acceptance thresholds).
+"""
+The filter on the shared real recordings (short sweeps with the acceptance thresholds).
 
-The full 42-case sweeps run with ``make sweeps`` (bench/run_sweeps.py)."""
+The full 42-case sweeps run with ``make sweeps`` (bench/run_sweeps.py).
+"""
 
 from __future__ import annotations
 

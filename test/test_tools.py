@@ -1,5 +1,9 @@
-"""Console scripts end to end on data the tests generate: vio_fuse, vio_sweep, vio_synth_imu,
-vio_demo, and their error handling (one clear line naming the input, exit code 2)."""
+"""
+Console scripts end to end on data the tests generate.
+
+Covers vio_fuse, vio_sweep, vio_synth_imu, vio_demo, and their error handling (one clear line
+naming the input, exit code 2).
+"""
 
 from __future__ import annotations
 
@@ -46,8 +50,8 @@ def fuse_args(f: dict[str, str], out: Path, *extra: str) -> list[str]:
             "--camera-config", f["cam"], "--gt", f["gt"], "--out", str(out), *extra]
 
 
-def test_vio_fuse_writes_every_output_with_sane_metrics(sim_drive: FusionInputs,
-                                                          tmp_path: Path) -> None:
+def test_vio_fuse_writes_every_output_with_sane_metrics(
+        sim_drive: FusionInputs, tmp_path: Path) -> None:
     f = write_inputs(sim_drive, tmp_path)
     out = tmp_path / "out"
     assert vio_fuse.main(fuse_args(f, out, "--initial-scale-offset", "0.8")) == 0
@@ -67,8 +71,8 @@ def test_vio_fuse_writes_every_output_with_sane_metrics(sim_drive: FusionInputs,
     assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]
 
 
-def test_vio_fuse_vo_scale_multiplies_the_true_scale(sim_drive: FusionInputs,
-                                                      tmp_path: Path) -> None:
+def test_vio_fuse_vo_scale_multiplies_the_true_scale(
+        sim_drive: FusionInputs, tmp_path: Path) -> None:
     f = write_inputs(sim_drive, tmp_path)
     assert vio_fuse.main(fuse_args(f, tmp_path / "o", "--vo-scale", "2", "--no-plots")) == 0
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
@@ -94,8 +98,8 @@ def test_vio_fuse_bad_input_is_one_clear_line(sim_drive: FusionInputs, tmp_path:
     assert not out.exists()
 
 
-def test_vio_fuse_rejects_non_overlapping_imu_and_vo(sim_drive: FusionInputs,
-                                                      tmp_path: Path) -> None:
+def test_vio_fuse_rejects_non_overlapping_imu_and_vo(
+        sim_drive: FusionInputs, tmp_path: Path) -> None:
     f = write_inputs(sim_drive, tmp_path)
     vo = read_tum(f["vo"])
     vo.t_ns = vo.t_ns + 10**12

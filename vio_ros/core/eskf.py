@@ -1,4 +1,5 @@
-"""Error-state Kalman filter: IMU propagation, VO pose updates, delayed updates, re-anchoring.
+"""
+Error-state Kalman filter: IMU propagation, VO pose updates, delayed updates, re-anchoring.
 
 The filter knows no ROS and no files. Time is integer nanoseconds. The covariance ``P`` is kept
 over the *active* error dimensions only (fixed states such as the vision-frame yaw have exactly
@@ -51,8 +52,11 @@ _F_IDX = np.array(_block_idx(0, 3, True) + _block_idx(3, 6) + _block_idx(3, 9)
 
 
 class ImuSample(NamedTuple):
-    """One IMU sample: stamp [ns], angular rate (3,) [rad/s] and specific force (3,) [m/s^2],
-    both in the IMU frame I."""
+    """
+    One IMU sample.
+
+    Stamp [ns], angular rate (3,) [rad/s] and specific force (3,) [m/s^2], both in the IMU frame I.
+    """
 
     t_ns: int
     w: Array
@@ -83,7 +87,8 @@ def interpolate_imu(s0: ImuSample, s1: ImuSample, t_ns: int) -> ImuSample:
 
 
 class Eskf:
-    """Loosely coupled IMU + VO-pose ESKF with metric scale ``s = ln(lambda)``.
+    """
+    Loosely coupled IMU + VO-pose ESKF with metric scale ``s = ln(lambda)``.
 
     Use :meth:`initialize`, then :meth:`propagate` for every IMU sample in time order and
     :meth:`update_pose` for VO poses (at or before the latest IMU stamp; older ones are applied at
@@ -154,11 +159,12 @@ class Eskf:
     # ------------------------------------------------------------------ set-up
     @property
     def initialized(self) -> bool:
-        """True once :meth:`initialize` was called."""
+        """Tell whether :meth:`initialize` was called."""
         return self.t_ns is not None
 
     def initialize(self, sample: ImuSample, x: NominalState, sigmas: Array) -> None:
-        """Start at ``sample.t_ns`` with nominal state ``x`` and std devs ``sigmas`` (28,).
+        """
+        Start at ``sample.t_ns`` with nominal state ``x`` and std devs ``sigmas`` (28,).
 
         Entries for inactive (fixed) dims are ignored.
         """
@@ -173,14 +179,18 @@ class Eskf:
         self._refresh_noise()
 
     def _refresh_noise(self) -> None:
-        """p_VW walks in VO units: its metric density times lambda^2 (lambda changes slowly, so
-        this is refreshed after each update rather than every IMU sample)."""
+        """
+        Scale the p_VW random walk to VO units.
+
+        p_VW walks in VO units: its metric density times lambda^2 (lambda changes slowly, so
+        this is refreshed after each update rather than every IMU sample).
+        """
         self._qdiag_eff = self._qdiag.copy()
         if self._pvw_rows:
             self._qdiag_eff[self._pvw_rows] *= self.x.scale**2
 
     def default_sigmas(self, sigma_s: float, sigma_v: float | None = None) -> Array:
-        """Initial std devs (28,) from the options, with ``sigma_s`` for s = ln(lambda)."""
+        """Return initial std devs (28,) from the options, ``sigma_s`` for s = ln(lambda)."""
         o = self.options
         sig = np.zeros(st.N_ERR)
         sig[st.P] = o.sigma_p0
@@ -213,7 +223,8 @@ class Eskf:
             self._trim_buffer()
 
     def _integrate(self, s0: ImuSample, s1: ImuSample) -> None:
-        """One midpoint step s0 -> s1 of the nominal state and of P.
+        """
+        One midpoint step s0 -> s1 of the nominal state and of P.
 
         The hot path: nominal maths on Python floats (numpy calls on 3-vectors cost more than
         the arithmetic), F written into a preallocated buffer with one indexed store.
@@ -388,8 +399,12 @@ class Eskf:
         self.anchor_vision_frame(z)
 
     def anchor_vision_frame(self, z: PoseMeasurement, rotation: bool = True) -> None:
-        """Set q_VW (if ``rotation``) and p_VW so that the current state predicts ``z``'s
-        position (and orientation) exactly; keeps lambda."""
+        """
+        Anchor the vision frame at ``z``.
+
+        Set q_VW (if ``rotation``) and p_VW so that the current state predicts ``z``'s position
+        (and orientation) exactly; keeps lambda.
+        """
         x = self.x
         if rotation:
             q_WC = quat_multiply(x.q_WI, x.q_IC)
@@ -398,7 +413,8 @@ class Eskf:
         x.p_VW = z.p_VC.copy()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True) -> None:
-        """Re-anchor the vision frame at ``z``.
+        """
+        Re-anchor the vision frame at ``z``.
 
         ``new_map=True`` (the VO re-initialised: a new V with a new unit): re-anchor rotation and
         position, reset the V-frame covariance and inflate the scale's variance.
@@ -429,7 +445,7 @@ class Eskf:
 
     @property
     def scale(self) -> float:
-        """Current lambda [VO units per metre]."""
+        """Return the current lambda [VO units per metre]."""
         return self.x.scale
 
     def scale_sigma(self) -> float:

@@ -1,4 +1,5 @@
-"""Rotation and pose maths: the one owner of the quaternion convention.
+"""
+Rotation and pose maths: the one owner of the quaternion convention.
 
 Convention: Hamilton quaternions stored as ``[w, x, y, z]`` (shape (4,)). ``q_AB`` rotates
 B-frame vectors into A: ``v_A = R(q_AB) @ v_B``. Rotation vectors ("phi") are axis * angle [rad].
@@ -63,7 +64,7 @@ def quat_to_rot(q: Array) -> Array:
 
 
 def rot_to_quat(R: Array) -> Array:
-    """Unit [w, x, y, z] quaternion (w >= 0) of a 3x3 rotation matrix (Shepperd's method)."""
+    """Convert a 3x3 rotation matrix to a unit [w, x, y, z] quaternion, w >= 0 (Shepperd)."""
     R = np.asarray(R, dtype=np.float64)
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     if tr > 0.0:

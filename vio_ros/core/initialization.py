@@ -1,4 +1,5 @@
-"""Filter initialisation: standstill detection and VO-IMU alignment (lambda, v0, gravity).
+"""
+Filter initialisation: standstill detection and VO-IMU alignment (lambda, v0, gravity).
 
 Alignment (VINS-Mono / Kneip 2011 style, linear least squares) over a window of VO camera poses
 and the IMU samples between them, with mu = 1/lambda and one velocity per frame (see
@@ -64,9 +65,13 @@ class AlignmentResult:
 
 def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array,
                   ) -> list[tuple[float, Array, Array, Array, Array]]:
-    """Per consecutive pose pair: (dt [s], alpha (3,), beta (3,), J_alpha (3x3), J_beta (3x3))
-    in the IMU frame of the earlier pose; alpha/beta integrate the raw specific force, the J's
-    the rotation (so the bias enters as ``alpha - J_alpha b_a``)."""
+    """
+    Per consecutive pose pair.
+
+    (dt [s], alpha (3,), beta (3,), J_alpha (3x3), J_beta (3x3)) in the IMU frame of the earlier
+    pose; alpha/beta integrate the raw specific force, the J's the rotation (so the bias enters as
+    ``alpha - J_alpha b_a``).
+    """
     t_first, t_last = poses[0].t_ns, poses[-1].t_ns
     before = [s for s in imu if s.t_ns <= t_first]
     after = [s for s in imu if s.t_ns >= t_last]
@@ -121,7 +126,8 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
           fixed_scale: float | None = None, g_V_fixed: Array | None = None,
           position_sigma_floor: float = 0.02, velocity_sigma: float = 0.05,
           keyframe_interval_s: float = 0.0) -> AlignmentResult | None:
-    """Solve the VO-IMU alignment over ``poses`` (>= 3) and the IMU samples spanning them.
+    """
+    Solve the VO-IMU alignment over ``poses`` (>= 3) and the IMU samples spanning them.
 
     Per-frame velocities (VINS-Mono style), so no error accumulates over the window: for every
     consecutive pair k, k+1 (V metric-rotated, R_k = R_VI,k from the VO orientations)

@@ -1,4 +1,5 @@
-"""The VO pose measurement model: camera pose in the VO frame V, position in VO units.
+"""
+The VO pose measurement model: camera pose in the VO frame V, position in VO units.
 
 ``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW`` with ``p_WC = p_WI + R_WI p_IC``, and
 ``z_q = q_VW ⊗ q_WI ⊗ q_IC``. Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
@@ -31,7 +32,8 @@ from vio_ros.core.state import NominalState
 
 @dataclass
 class PoseMeasurement:
-    """One VO camera pose ``T_VC``.
+    """
+    One VO camera pose ``T_VC``.
 
     ``p_VC`` (3,) in VO units, ``q_VC`` [w, x, y, z], ``R`` optional 6x6 covariance of the
     residual (position in VO units^2 first, then rotation in rad^2, rotation expressed in V),

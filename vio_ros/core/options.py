@@ -1,4 +1,5 @@
-"""Options dataclasses: one per component, every field with its default and unit.
+"""
+Options dataclasses: one per component, every field with its default and unit.
 
 The ROS node declares its parameters from these; the offline tools read them from a YAML file
 (``--config``) whose top-level keys are ``filter``, ``init`` and ``pipeline``.
@@ -145,7 +146,8 @@ def _require_positive(obj: object, section: str) -> None:
 
 
 def apply_overrides(obj: Any, values: dict[str, Any], where: str) -> None:
-    """Set dataclass fields of ``obj`` from ``values``, checking names and types.
+    """
+    Set dataclass fields of ``obj`` from ``values``, checking names and types.
 
     ``where`` names the source (file and section) in error messages.
     """

@@ -1,4 +1,5 @@
-"""Time-ordered fusion of IMU samples and VO poses: initialisation, filter, records.
+"""
+Time-ordered fusion of IMU samples and VO poses: initialisation, filter, records.
 
 The node and the offline tools share this class. Feed IMU samples with :meth:`add_imu` and VO poses
 with :meth:`add_vo` (a pose may arrive after newer IMU samples: it is applied at its stamp). The
@@ -122,8 +123,11 @@ class FusionPipeline:
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
-        """Add one IMU sample; returns False (and counts it) if its stamp does not increase or
-        its values are not finite."""
+        """
+        Add one IMU sample.
+
+        Returns False (and counts it) if its stamp does not increase or its values are not finite.
+        """
         if (self._last_imu_ns is not None and sample.t_ns <= self._last_imu_ns) or not (
                 np.all(np.isfinite(sample.w)) and np.all(np.isfinite(sample.a))):
             self.stats.imu_rejected += 1
@@ -222,7 +226,7 @@ class FusionPipeline:
         self._try_initialize()
 
     def _gravity_in_vision(self) -> Array | None:
-        """g in V at the first window pose from the standstill attitude, if there was one."""
+        """Gravity in V at the first window pose from the standstill attitude, if any."""
         R_WI = self._att_at.get(self._window[0].t_ns)
         if self.static is None or R_WI is None:
             return None
@@ -357,7 +361,7 @@ class FusionPipeline:
 
     # ------------------------------------------------------------------ read-out
     def body_pose(self) -> tuple[Array, Array] | None:
-        """Current (p_WI (3,), q_WI (4,)) or None before initialisation."""
+        """Return the current (p_WI (3,), q_WI (4,)), None before initialisation."""
         if self.phase is not Phase.RUNNING:
             return None
         return self.filter.x.p_WI.copy(), self.filter.x.q_WI.copy()

@@ -1,4 +1,5 @@
-"""Nominal state and error-state layout of the ESKF.
+"""
+Nominal state and error-state layout of the ESKF.
 
 Error state (28): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC.
 
@@ -47,7 +48,7 @@ class NominalState:
 
     @property
     def scale(self) -> float:
-        """lambda = exp(s) [VO units per metre]."""
+        """Return lambda = exp(s) [VO units per metre]."""
         return float(np.exp(self.s))
 
     def copy(self) -> NominalState:

@@ -12,8 +12,12 @@ from vio_ros.core.geometry import Array, quat_slerp
 
 @dataclass
 class Trajectory:
-    """Poses T_AB over time: ``t_ns`` (N,) int64 [ns], ``p`` (N, 3) position of B in A,
-    ``q`` (N, 4) Hamilton [w, x, y, z] orientation q_AB."""
+    """
+    Poses T_AB over time.
+
+    ``t_ns`` (N,) int64 [ns], ``p`` (N, 3) position of B in A, ``q`` (N, 4) Hamilton [w, x, y, z]
+    orientation q_AB.
+    """
 
     t_ns: NDArray[np.int64]
     p: Array
@@ -33,10 +37,6 @@ class Trajectory:
     def t_s(self) -> Array:
         """Stamps in seconds relative to the first pose (N,)."""
         return (self.t_ns - self.t_ns[0]).astype(np.float64) * 1e-9
-
-    def slice(self, mask: NDArray[np.bool_]) -> Trajectory:
-        """Subset selected by a boolean mask (N,)."""
-        return Trajectory(self.t_ns[mask], self.p[mask], self.q[mask])
 
     def interpolate(self, t_ns: NDArray[np.int64]) -> Trajectory:
         """Poses at ``t_ns`` (inside the span): linear position, slerp orientation."""

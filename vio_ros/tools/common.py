@@ -46,7 +46,7 @@ def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
 
 
 def add_input_args(p: argparse.ArgumentParser) -> None:
-    """The IMU / VO / sensor / truth arguments shared by vio_fuse and vio_sweep."""
+    """Add the IMU / VO / sensor / truth arguments shared by vio_fuse and vio_sweep."""
     p.add_argument("--imu", required=True, help="EuRoC/ASL IMU CSV")
     p.add_argument("--vo", required=True, help="VO camera poses (VO units)")
     p.add_argument("--vo-format", choices=["tum", "kitti"], default="tum")
@@ -63,7 +63,7 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
 
 
 def load_options(path: str | None) -> PipelineOptions:
-    """PipelineOptions from defaults overridden by a YAML file."""
+    """Build PipelineOptions from the defaults overridden by a YAML file."""
     options = PipelineOptions()
     if path is None:
         return options

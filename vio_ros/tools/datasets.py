@@ -1,4 +1,5 @@
-"""The shared real recordings as fusion inputs (used by the real-data tests, bench and sweeps).
+"""
+The shared real recordings as fusion inputs (used by the real-data tests, bench and sweeps).
 
 The folder comes from one setting: env ``VIO_DATA_DIR`` (default ``../shared/data``).
 """

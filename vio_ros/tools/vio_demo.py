@@ -1,4 +1,5 @@
-"""vio_demo: the fusion on a simulated drive the project generates itself.
+"""
+vio_demo: the fusion on a simulated drive the project generates itself.
 
 Builds a 90 s car drive, synthesises a noisy MEMS IMU along it, simulates a drifting-free but noisy
 VO black box with an unknown scale (lambda = 2.5 VO units per metre) in an arbitrary frame, runs

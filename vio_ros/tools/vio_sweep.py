@@ -77,9 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     with atomic_write(out / "summary.json") as fh:
         json.dump(jsonable(summary), fh, indent=2)
         fh.write("\n")
-    sweep_plot([(f"×{r.case.vo_scale:g}" + ("" if r.case.offset is None
-                                             else f" @{r.case.offset:g}"), r.t, r.rel_error)
-                for r in results], out / "convergence.png")
+    labels = [f"×{r.case.vo_scale:g}" + ("" if r.case.offset is None else f" @{r.case.offset:g}")
+              for r in results]
+    sweep_plot([(label, r.t, r.rel_error) for label, r in zip(labels, results)],
+               out / "convergence.png")
     print(json.dumps(jsonable(summary), indent=2))
     return 0
 

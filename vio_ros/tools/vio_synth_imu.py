@@ -1,4 +1,5 @@
-"""vio_synth_imu: synthesise an IMU (EuRoC CSV) from a ground-truth trajectory (KITTI or TUM).
+"""
+vio_synth_imu: synthesise an IMU (EuRoC CSV) from a ground-truth trajectory (KITTI or TUM).
 
 Writes to OUT: imu0.csv, groundtruth.tum (body pose T_WI at the IMU rate), camera.yaml (T_BS of
 the camera whose poses were given, in the body), imu.yaml (the noise used).

@@ -23,7 +23,8 @@ class Alignment:
 
 
 def umeyama(x: Array, y: Array, with_scale: bool = True, yaw_only: bool = False) -> Alignment:
-    """Best ``y ≈ s R x + t`` for (N, 3) point sets (N >= 3).
+    """
+    Best ``y ≈ s R x + t`` for (N, 3) point sets (N >= 3).
 
     ``with_scale=False`` gives SE(3); ``yaw_only=True`` restricts R to rotations about z
     (position + yaw alignment of gravity-aligned frames, 4 DoF; implies no scale).

@@ -22,8 +22,11 @@ from vio_ros.core.trajectory import Trajectory
 
 @dataclass
 class FusionInputs:
-    """Everything one fusion run reads: IMU, VO camera poses (VO units), sensors, optional truth
-    (body pose in its own world frame)."""
+    """
+    Everything one fusion run reads.
+
+    IMU, VO camera poses (VO units), sensors, optional truth (body pose in its own world frame).
+    """
 
     imu: ImuData
     vo: Trajectory
@@ -81,8 +84,11 @@ def run_fusion(inputs: FusionInputs, options: PipelineOptions,
 
 
 def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig) -> float:
-    """Sim(3) scale of the VO camera positions to the ground-truth camera positions
-    (VO units per metre), over their common time span."""
+    """
+    Sim(3) scale of the VO camera positions to the ground-truth camera positions.
+
+    (VO units per metre), over their common time span.
+    """
     vo_c, gt_c = common_camera_positions(vo, gt, camera)
     return umeyama(gt_c, vo_c, with_scale=True).scale
 
@@ -110,7 +116,7 @@ def _t_within(t: Array, err: Array, band: float) -> float | None:
 
 
 def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
-    """The metrics.json dictionary (truth-dependent keys only when inputs.gt is set)."""
+    """Compute the metrics.json dictionary (truth keys only when inputs.gt is set)."""
     pipe = result.pipeline
     recs = [r for r in result.records if not r.replayed]
     stats = pipe.stats
@@ -131,9 +137,9 @@ def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
     if gt is None:
         return out
     if not recs or pipe.first_vo_ns is None:  # never initialised: every truth metric is null
-        out.update({k: None for k in ("true_scale", "final_scale_error", "scale_rms_error_abs",
-                                      "t_within_5pct", "t_within_2pct", "sigma_coverage",
-                                      "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")})
+        out.update(dict.fromkeys(("true_scale", "final_scale_error", "scale_rms_error_abs",
+                                  "t_within_5pct", "t_within_2pct", "sigma_coverage",
+                                  "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")))
         return out
     lam = true_scale(result.vo, gt, inputs.camera)
     t = np.array([(r.t_ns - pipe.first_vo_ns) * 1e-9 for r in recs])

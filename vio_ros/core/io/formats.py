@@ -1,4 +1,5 @@
-"""Readers and writers of the standard formats: EuRoC/ASL CSV, TUM, KITTI, Kalibr YAML.
+"""
+Readers and writers of the standard formats: EuRoC/ASL CSV, TUM, KITTI, Kalibr YAML.
 
 Readers validate as they parse and raise :class:`DataError` naming the file and line for a wrong
 column count, a non-number, NaN/Inf, a non-unit quaternion and stamps that do not increase.
@@ -119,8 +120,11 @@ def _stamp_ns_int(path: Path, n: int, text: str) -> int:
 
 def _check_increasing(path: Path, t_ns: list[int], line_numbers: list[int],
                       duplicates: str = "error") -> list[int]:
-    """Raise on a decreasing stamp; duplicates raise (``"error"``) or keep the last row
-    (``"last"``). Returns the row indices kept."""
+    """
+    Raise on a decreasing stamp.
+
+    Duplicates raise (``"error"``) or keep the last row (``"last"``). Returns the row indices kept.
+    """
     keep: list[int] = []
     for i in range(len(t_ns)):
         if keep and t_ns[i] <= t_ns[keep[-1]]:
@@ -161,7 +165,7 @@ def read_euroc_imu(path: str | Path) -> ImuData:
 
 
 def read_euroc_groundtruth(path: str | Path) -> Trajectory:
-    """EuRoC state ground truth CSV (``t[ns], p xyz, q wxyz, ...``): the body pose in W."""
+    """Read a EuRoC state ground truth CSV (``t[ns], p xyz, q wxyz, ...``): body pose in W."""
     path = Path(path)
     t: list[int] = []
     rows: list[list[float]] = []
@@ -180,7 +184,8 @@ def read_euroc_groundtruth(path: str | Path) -> Trajectory:
 
 
 def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
-    """TUM trajectory: ``t[s] x y z qx qy qz qw`` per line.
+    """
+    TUM trajectory: ``t[s] x y z qx qy qz qw`` per line.
 
     ``duplicates``: "error" (default) or "last" (keep the last of rows with equal stamps).
     """

@@ -1,4 +1,5 @@
-"""IMU synthesis from a body trajectory, simulated VO, and the built-in drive.
+"""
+IMU synthesis from a body trajectory, simulated VO, and the built-in drive.
 
 Body axes: x forward, y left, z up; world W z up, gravity ``[0, 0, -g]``.
 """
@@ -44,7 +45,8 @@ def _scipy_to_wxyz(r: Rotation) -> Array:
 
 def synthesize_imu(body: Trajectory, noise: ImuNoise, options: SynthOptions,
                    ) -> tuple[ImuData, Trajectory]:
-    """IMU samples along the body trajectory T_WI, and the body truth at the IMU stamps.
+    """
+    IMU samples along the body trajectory T_WI, and the body truth at the IMU stamps.
 
     Positions are interpolated with a C2 cubic spline, rotations with scipy's RotationSpline;
     specific force ``R_WI^T (p'' - g_W)``, rate from the spline (body frame). Noise densities and
@@ -80,8 +82,11 @@ def synthesize_imu(body: Trajectory, noise: ImuNoise, options: SynthOptions,
 
 
 def kitti_to_body(cam: Trajectory, p_BC: Array) -> tuple[Trajectory, Array]:
-    """Camera-0 poses (KITTI world = first camera frame, y down) -> body poses T_WI in a z-up
-    W (W = the first body frame), and T_BS (4x4) of the camera in the body."""
+    """
+    Camera-0 poses (KITTI world = first camera frame, y down) -> body poses T_WI in a z-up.
+
+    W (W = the first body frame), and T_BS (4x4) of the camera in the body.
+    """
     R_BC = R_CB_KITTI.T
     R_WK = R_BC  # so that the first body frame is W
     R_KC = quats_to_rots(cam.q)
@@ -97,8 +102,12 @@ def kitti_to_body(cam: Trajectory, p_BC: Array) -> tuple[Trajectory, Array]:
 
 def builtin_drive(duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 0,
                   standstill_s: float = 2.0) -> Trajectory:
-    """A car-like drive (body poses T_WI): a standstill, then speed changes and turns with small
-    pitch/roll from the road, sampled at ``rate_hz``."""
+    """
+    Simulate a car-like drive (body poses T_WI).
+
+    A standstill, then speed changes and turns with small pitch/roll from the road, sampled at
+    ``rate_hz``.
+    """
     rng = np.random.default_rng(seed)
     ph = rng.uniform(0.0, 2.0 * np.pi, 6)
     dt = 1.0 / rate_hz
