@@ -89,7 +89,7 @@ class InitOptions:
     static_gyro_std: float = 0.02  # max gyro std for standstill [rad/s]
     static_accel_std: float = 0.2  # max accelerometer std (norm and per axis) at rest [m/s^2]
     align_min_window_s: float = 2.0  # shortest VO window for the automatic lambda0 [s]
-    align_min_window_fixed_s: float = 2.0  # shortest window with a configured lambda0 [s]
+    align_min_window_fixed_s: float = 4.0  # shortest window with a configured lambda0 [s]
     align_max_window_s: float = 15.0  # alignment accepted at this window length at the latest [s]
     align_target_rel_sigma: float = 0.1  # accept once std(lambda)/lambda is below this [-]
     align_sigma_inflation: float = 3.0  # initial std of s = inflation * alignment std [-]
@@ -99,6 +99,7 @@ class InitOptions:
     align_keyframe_interval_s: float = 0.5  # spacing of the poses used by the alignment [s]
     vo_settle_s: float = 1.0  # automatic lambda0: VO poses this soon after the VO (re)starts
     # are not used (a VO's first frames carry its start-up transient) [s]
+    vo_settle_fixed_s: float = 0.0  # the same with a configured lambda0 [s]
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]

@@ -216,8 +216,9 @@ class FusionPipeline:
             self._window = []
             self._map_id = pose.map_id
             self._map_start_ns = pose.t_ns
-        if self.options.init.initial_scale <= 0.0 and \
-                (pose.t_ns - self._map_start_ns) * NS < self.options.init.vo_settle_s:
+        settle = self.options.init.vo_settle_s if self.options.init.initial_scale <= 0.0 \
+            else self.options.init.vo_settle_fixed_s
+        if (pose.t_ns - self._map_start_ns) * NS < settle:
             return  # the VO's start-up transient would bias the automatic lambda0
         self._window.append(pose)
         if self._R_att is not None:  # the attitude at the pose's stamp (it may come late)
@@ -274,6 +275,17 @@ class FusionPipeline:
             # correlation the filter is initialised with) and a zero bias.
             result.v0_V = vo_velocity(self._window) / fixed
             result.b_a = np.zeros(3)
+            if self.static is None:
+                # no standstill: gravity from the alignment with lambda free, which does not
+                # tilt g to explain the lambda0 error
+                free = align(list(self._imu), self._window, q_IC=self.q_IC, p_IC=self.p_IC,
+                             b_g=b_g, gravity=self.options.filter.gravity,
+                             accel_bias_prior=init.align_accel_bias_prior,
+                             position_sigma_floor=init.align_position_sigma,
+                             velocity_sigma=init.align_velocity_sigma,
+                             keyframe_interval_s=init.align_keyframe_interval_s)
+                if free is not None:
+                    result.g_V = free.g_V
         self.alignment = result
         self._start_filter(result)
 
