@@ -207,3 +207,10 @@ def test_vio_demo_runs_and_converges(tmp_path: Path, argv: list[str]) -> None:
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert m["final_scale_error"] < 0.03
     assert (tmp_path / "demo" / "scale.png").exists()
+
+
+def test_summary_line_survives_missing_metrics() -> None:
+    m = {"updates": 0, "rejected_updates": 0, "final_scale": None, "final_scale_error": None,
+         "t_within_5pct": None, "ate_se3_m": None}
+    line = vio_fuse.summary_line(m, 2.0)
+    assert "final lambda = n/a" in line and "ATE n/a" in line

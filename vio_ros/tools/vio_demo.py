@@ -53,6 +53,11 @@ def simulated_inputs(duration: float, scale: float, seed: int) -> FusionInputs:
                         "simulated VO")
 
 
+def secs(v: float | None) -> str:
+    """Format a duration in seconds, or "never"."""
+    return "never" if v is None else f"{v:.1f} s"
+
+
 @cli
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
@@ -76,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  t = {t:5.1f} s  lambda = {r.scale:.4f} ± {3 * r.scale_sigma:.4f} (3σ)  "
                   f"error {100 * abs(r.scale / m['true_scale'] - 1):.2f} %")
     print(f"  final error {100 * m['final_scale_error']:.2f} %, within 5 % after "
-          f"{m['t_within_5pct']} s, within 2 % after {m['t_within_2pct']} s, "
+          f"{secs(m['t_within_5pct'])}, within 2 % after {secs(m['t_within_2pct'])}, "
           f"ATE {m['ate_se3_m']:.3f} m -> {out}/ (scale.png, topview.png, ...)")
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from vio_ros.core.evaluation.fusion import metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
@@ -45,6 +46,22 @@ def resolve_initial_scale(args: argparse.Namespace, lam_true: float | None) -> f
     return value
 
 
+def _num(v: float | None, fmt: str, unit: str = "") -> str:
+    return "n/a" if v is None else f"{v:{fmt}}{unit}"
+
+
+def summary_line(m: dict[str, Any], lam_true: float | None) -> str:
+    """Return one human-readable line of the run's metrics (None values print as n/a)."""
+    line = (f"vio_fuse: {m['updates']} updates, {m['rejected_updates']} rejected, "
+            f"final lambda = {_num(m.get('final_scale'), '.4f')}")
+    if lam_true is not None:
+        err = m.get("final_scale_error")
+        line += (f", true {lam_true:.4f}, error {_num(None if err is None else 100 * err, '.2f')}"
+                 f" %, within 5 % after {_num(m.get('t_within_5pct'), '.1f', ' s')}, "
+                 f"ATE {_num(m.get('ate_se3_m'), '.3f', ' m')}")
+    return line
+
+
 @cli
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
@@ -62,13 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     write_outputs(out, result, m)
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
-    fs = m.get("final_scale")
-    print(f"vio_fuse: {m['updates']} updates, {m['rejected_updates']} rejected, "
-          f"final lambda = {fs if fs is None else f'{fs:.4f}'}"
-          + (f", true {lam_true:.4f}, error {100 * m['final_scale_error']:.2f} %, "
-             f"within 5 % after {m['t_within_5pct']} s, ATE {m['ate_se3_m']:.3f} m"
-             if lam_true is not None and m.get("final_scale_error") is not None else "")
-          + f" -> {out}")
+    print(summary_line(m, lam_true) + f" -> {out}")
     return 0
 
 

@@ -29,10 +29,19 @@ def _plt() -> Any:
     return plt
 
 
-def _save(fig: Any, path: Path) -> None:
+def _save(fig: Any, path: Path) -> Path:
+    """Lay out, write atomically (temporary name, then rename) and close the figure."""
+    fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)
     os.replace(tmp, path)
+    _plt().close(fig)
+    return path
+
+
+def _decorate(ax: Any) -> None:
+    ax.legend()
+    ax.grid(True)
 
 
 def fusion_plots(result: FusionResult, inputs: FusionInputs, out: Path,
@@ -55,12 +64,8 @@ def fusion_plots(result: FusionResult, inputs: FusionInputs, out: Path,
         ax.axhline(true_scale, color="k", ls="--", label=f"true λ = {true_scale:.4f}")
     ax.set_xlabel("time since first VO pose [s]")
     ax.set_ylabel("scale λ [VO units / m]")
-    ax.legend()
-    ax.grid(True)
-    fig.tight_layout()
-    paths.append(out / "scale.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    _decorate(ax)
+    paths.append(_save(fig, out / "scale.png"))
 
     fig, ax = plt.subplots(figsize=(7, 7))
     fused = np.array([r.p_WI for r in result.records])
@@ -83,12 +88,8 @@ def fusion_plots(result: FusionResult, inputs: FusionInputs, out: Path,
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.axis("equal")
-    ax.legend()
-    ax.grid(True)
-    fig.tight_layout()
-    paths.append(out / "topview.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    _decorate(ax)
+    paths.append(_save(fig, out / "topview.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for ax, sl, name, unit in ((axes[0], BA, "accelerometer bias", "m/s²"),
@@ -100,13 +101,9 @@ def fusion_plots(result: FusionResult, inputs: FusionInputs, out: Path,
             ax.fill_between(t, val[:, i] - 3 * s[:, i], val[:, i] + 3 * s[:, i],
                             color=line.get_color(), alpha=0.15)
         ax.set_ylabel(f"{name} [{unit}]")
-        ax.legend()
-        ax.grid(True)
+        _decorate(ax)
     axes[1].set_xlabel("time since first VO pose [s]")
-    fig.tight_layout()
-    paths.append(out / "biases.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    paths.append(_save(fig, out / "biases.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     speed = np.array([np.linalg.norm(r.v_WI) for r in recs])
@@ -120,10 +117,7 @@ def fusion_plots(result: FusionResult, inputs: FusionInputs, out: Path,
     axes[1].set_ylabel("yaw [deg]")
     axes[1].set_xlabel("time since first VO pose [s]")
     axes[1].grid(True)
-    fig.tight_layout()
-    paths.append(out / "speed_yaw.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
+    paths.append(_save(fig, out / "speed_yaw.png"))
     return paths
 
 
@@ -140,6 +134,4 @@ def sweep_plot(curves: Sequence[tuple[str, Array, Array]], path: Path) -> None:
     ax.set_ylabel("|λ / λ_true − 1| [%]")
     ax.set_title(f"scale convergence, {len(curves)} cases (dashed 5 %, dotted 2 %)")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
