@@ -214,3 +214,14 @@ def test_summary_line_survives_missing_metrics() -> None:
          "t_within_5pct": None, "ate_se3_m": None}
     line = vio_fuse.summary_line(m, 2.0)
     assert "final lambda = n/a" in line and "ATE n/a" in line
+
+
+def test_vio_fuse_warns_when_the_vo_never_moves(sim_drive: FusionInputs, tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    vo = read_tum(f["vo"])
+    vo.p[:] = vo.p[0]
+    write_tum(f["vo"], vo)
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "out", "--no-plots"))
+    assert res.returncode == 1 and "never initialised" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["final_scale"] is None

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
 from vio_ros.core.evaluation.fusion import metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.io.errors import DataError
+from vio_ros.core.pipeline import Phase
 from vio_ros.tools.common import add_input_args, cli, load_inputs, load_options, write_outputs
 
 
@@ -80,6 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
     print(summary_line(m, lam_true) + f" -> {out}")
+    if result.pipeline.phase is not Phase.RUNNING:
+        print(f"vio_fuse: warning: the filter never initialised ({result.pipeline.phase.value}): "
+              f"the VO ({len(result.vo)} poses) never showed enough motion for "
+              "the alignment; the outputs hold no estimate", file=sys.stderr)
+        return 1
     return 0
 
 
