@@ -225,3 +225,19 @@ def test_vio_fuse_warns_when_the_vo_never_moves(sim_drive: FusionInputs, tmp_pat
     assert res.returncode == 1 and "never initialised" in res.stderr
     assert "Traceback" not in res.stderr
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["final_scale"] is None
+
+
+def test_print_options_round_trips_and_matches_the_shipped_defaults(tmp_path: Path) -> None:
+    from vio_ros.core.options import PipelineOptions, to_yaml
+    from vio_ros.tools.common import load_options
+
+    res = run_cli("vio_ros.tools.vio_fuse", "--print-options")
+    assert res.returncode == 0
+    (tmp_path / "o.yaml").write_text(res.stdout)
+    assert load_options(str(tmp_path / "o.yaml")) == PipelineOptions()
+    shipped = Path(__file__).resolve().parents[1] / "config" / "defaults.yaml"
+    assert shipped.read_text() == to_yaml(PipelineOptions()), "regenerate config/defaults.yaml"
+    (tmp_path / "c.yaml").write_text("filter:\n  scale_random_walk: 1e-3\n")
+    res = run_cli("vio_ros.tools.vio_sweep", "--config", str(tmp_path / "c.yaml"),
+                  "--print-options")
+    assert "scale_random_walk: 0.001" in res.stdout

@@ -7,6 +7,7 @@ The ROS node declares its parameters from these; the offline tools read them fro
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -169,10 +170,33 @@ def apply_overrides(obj: Any, values: dict[str, Any], where: str) -> None:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise OptionsError(f"{where}.{key} = {value!r}: expected an integer")
         elif isinstance(current, float):
+            if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+                with contextlib.suppress(ValueError):
+                    value = float(value)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise OptionsError(f"{where}.{key} = {value!r}: expected a number")
             value = float(value)
         setattr(obj, key, value)
+
+
+def to_yaml(options: PipelineOptions) -> str:
+    """Render the option set as a ``--config`` YAML (every field, with its value)."""
+    lines = ["# vio_ros options (vio_fuse/vio_sweep --config); units in vio_ros/core/options.py"]
+    for section in fields(options):
+        lines.append(f"{section.name}:")
+        obj = getattr(options, section.name)
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            if isinstance(value, bool):
+                text = "true" if value else "false"
+            elif isinstance(value, float):
+                text = repr(value)
+                if "e" in text and "." not in text.split("e")[0]:  # YAML 1.1 needs 1.0e-05
+                    text = text.replace("e", ".0e", 1)
+            else:
+                text = repr(value)
+            lines.append(f"  {f.name}: {text}")
+    return "\n".join(lines) + "\n"
 
 
 def describe(obj: Any, prefix: str = "") -> list[str]:

@@ -59,7 +59,27 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt-format", choices=["tum", "kitti", "euroc"])
     p.add_argument("--gt-times", help="times file for --gt-format kitti")
     p.add_argument("--config", help="YAML with 'filter:' and 'init:' option sections")
+    p.add_argument("--print-options", action=PrintOptions,
+                   help="print every option (after --config, if given before) and exit")
     p.add_argument("--out", required=True, help="output directory")
+
+
+class PrintOptions(argparse.Action):
+    """``--print-options``: print the option set (defaults, or with ``--config``) and exit."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        from vio_ros.core.options import to_yaml
+
+        config = getattr(namespace, "config", None)
+        try:
+            print(to_yaml(load_options(config)), end="")
+        except (DataError, OptionsError) as exc:
+            parser.exit(2, f"{parser.prog}: error: {exc}\n")
+        parser.exit(0)
 
 
 def load_options(path: str | None) -> PipelineOptions:
