@@ -1,0 +1,77 @@
+"""
+ROS parameters declared from the core option dataclasses, and read back validated.
+
+The dataclass field comments in :mod:`vio_ros.core.options` are the one source of the
+descriptions: every option becomes a parameter ``<section>.<name>`` (e.g. ``filter.vo_sigma_p``)
+with its default, type and description; invalid values raise :class:`OptionsError` naming the
+parameter, so the node fails at start-up instead of running with a bad setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import re
+from typing import Any
+
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+
+from vio_ros.core import options as core_options
+from vio_ros.core.options import OptionsError, PipelineOptions, apply_overrides
+
+_FIELD = re.compile(r"^\s+(\w+): [^=]+= [^#]+#\s*(.+)$")
+
+
+def option_descriptions() -> dict[str, str]:
+    """Map every option field name to the comment beside it in vio_ros/core/options.py."""
+    out: dict[str, str] = {}
+    for line in inspect.getsource(core_options).splitlines():
+        m = _FIELD.match(line)
+        if m:
+            out.setdefault(m.group(1), m.group(2).strip())
+    return out
+
+
+def _sections(options: PipelineOptions) -> list[tuple[str, Any]]:
+    return [(f.name, getattr(options, f.name)) for f in dataclasses.fields(options)]
+
+
+def declare_options(node: Node, options: PipelineOptions | None = None) -> None:
+    """Declare ``<section>.<field>`` parameters with the defaults of ``options``."""
+    options = options or PipelineOptions()
+    desc = option_descriptions()
+    for section, obj in _sections(options):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            # floats accept integer overrides (``initial_scale:=2``); read_options type-checks
+            node.declare_parameter(f"{section}.{f.name}", value, ParameterDescriptor(
+                description=desc.get(f.name, ""), dynamic_typing=isinstance(value, float)))
+
+
+def read_options(node: Node) -> PipelineOptions:
+    """Read the declared option parameters back into a validated PipelineOptions."""
+    options = PipelineOptions()
+    values: dict[str, dict[str, Any]] = {}
+    for section, obj in _sections(options):
+        values[section] = {}
+        for f in dataclasses.fields(obj):
+            name = f"{section}.{f.name}"
+            value = node.get_parameter(name).value
+            if isinstance(getattr(obj, f.name), float) and isinstance(value, int) \
+                    and not isinstance(value, bool):
+                value = float(value)
+            values[section][f.name] = value
+    try:
+        apply_overrides(options, values, "parameter")
+        options.validate()
+    except OptionsError as exc:
+        raise OptionsError(_parameter_names(str(exc))) from None
+    return options
+
+
+def _parameter_names(message: str) -> str:
+    """Rewrite ``FilterOptions.vo_sigma_p`` as the parameter name ``filter.vo_sigma_p``."""
+    for section, cls in (("filter", "FilterOptions"), ("init", "InitOptions")):
+        message = message.replace(f"{cls}.", f"parameter {section}.")
+    return message.replace("parameter.", "parameter ")
