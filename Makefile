@@ -6,6 +6,8 @@ STAMP := $(VENV)/.vio_ros_installed
 SOURCES := $(shell find vio_ros -name '*.py') setup.py setup.cfg package.xml $(wildcard config/*.yaml) $(wildcard lib/vio_ros/*)
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+# a per-run DDS domain so parallel runs on one machine do not hear each other
+export ROS_DOMAIN_ID ?= $(shell python3 -c "import random; print(random.randint(1, 100))")
 export ROS_LOG_DIR := $(abspath build/ros_log)
 export MPLBACKEND := Agg
 VIO_DATA_DIR ?= ../shared/data

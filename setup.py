@@ -10,6 +10,7 @@ console_scripts = {
     "vio_sweep": "vio_ros.tools.vio_sweep:main",
     "vio_synth_imu": "vio_ros.tools.vio_synth_imu:main",
     "vio_demo": "vio_ros.tools.vio_demo:main",
+    "vio_node": "vio_ros.ros.vio_node:main",
 }
 
 setup(

@@ -1,0 +1,209 @@
+"""
+Test vio_node in-process.
+
+The node under test and a helper node with publishers share one process and one executor, with
+deadlines instead of sleeps (the tf2_ros_py test pattern).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+
+from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.core.options import OptionsError
+from vio_ros.ros.conversions import ns_to_stamp
+from vio_ros.ros.vio_node import VioNode
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+@pytest.fixture
+def context() -> Iterator[Context]:
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=int(os.environ.get("ROS_DOMAIN_ID", "0")) or 42)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Rig:
+    """Node under test + a helper node publishing IMU/VO and recording the outputs."""
+
+    def __init__(self, ctx: Context, inputs: FusionInputs,
+                 overrides: list[Parameter] | None = None) -> None:
+        T = inputs.camera.T_BS
+        params = [Parameter("camera.T_BS", value=[float(v) for v in T.reshape(-1)]),
+                  Parameter("imu.rate_hz", value=200.0), *(overrides or [])]
+        self.node = VioNode(context=ctx, parameter_overrides=params)
+        self.helper = Node("vio_test_helper", context=ctx)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.helper)
+        self.pub_imu = self.helper.create_publisher(Imu, "imu", 50)
+        self.pub_vo = self.helper.create_publisher(PoseWithCovarianceStamped, "vo_pose", 10)
+        self.odom: list[Odometry] = []
+        self.scale: list[Vector3Stamped] = []
+        self.diag: list[DiagnosticArray] = []
+        self.helper.create_subscription(Odometry, "odometry", self.odom.append, 100)
+        self.helper.create_subscription(Vector3Stamped, "vio_node/scale", self.scale.append, 10)
+        self.helper.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 10)
+        deadline = time.monotonic() + 5.0
+        while (self.pub_imu.get_subscription_count() == 0
+               or self.pub_vo.get_subscription_count() == 0) and time.monotonic() < deadline:
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def wait(self, cond, timeout: float = 2.0) -> bool:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            self.ex.spin_once(timeout_sec=0.005)
+        return bool(cond())
+
+    def send_imu(self, t_ns: int, w: np.ndarray, a: np.ndarray) -> bool:
+        msg = Imu()
+        msg.header.stamp = ns_to_stamp(t_ns)
+        msg.header.frame_id = "imu_link"
+        msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = map(float, w)
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = map(
+            float, a)
+        n = self.node.counters.imu + self.node.counters.bad_imu
+        self.pub_imu.publish(msg)
+        return self.wait(lambda: self.node.counters.imu + self.node.counters.bad_imu > n)
+
+    def send_vo(self, t_ns: int, p: np.ndarray, q: np.ndarray) -> bool:
+        msg = PoseWithCovarianceStamped()
+        msg.header.stamp = ns_to_stamp(t_ns)
+        msg.header.frame_id = "vo"
+        pp, o = msg.pose.pose.position, msg.pose.pose.orientation
+        pp.x, pp.y, pp.z = map(float, p)
+        o.w, o.x, o.y, o.z = map(float, q)
+        n = self.node.counters.vo + self.node.counters.bad_vo
+        self.pub_vo.publish(msg)
+        return self.wait(lambda: self.node.counters.vo + self.node.counters.bad_vo > n)
+
+    def play(self, inputs: FusionInputs, until_s: float | None = None) -> None:
+        vo, imu = inputs.vo, inputs.imu
+        t0 = int(imu.t_ns[0])
+        j = 0
+        for t, w, a in zip(imu.t_ns.tolist(), imu.w, imu.a):
+            if until_s is not None and (t - t0) * 1e-9 > until_s:
+                break
+            while j < len(vo) and vo.t_ns[j] <= t:
+                assert self.send_vo(int(vo.t_ns[j]), vo.p[j], vo.q[j])
+                j += 1
+            assert self.send_imu(t, w, a)
+
+    def close(self) -> None:
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.helper.destroy_node()
+
+
+def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInputs) -> None:
+    rig = Rig(context, sim_drive)
+    try:
+        rig.play(sim_drive)
+        ok = rig.wait(lambda: len(rig.diag) > 0 and len(rig.scale) > 10, 3.0)
+        assert ok, (len(rig.diag), len(rig.scale), rig.node.pipeline.phase, rig.node.counters)
+        # odometry at IMU rate once initialised, valid quaternions, covariances, frame ids
+        n_imu = rig.node.counters.imu
+        assert len(rig.odom) > 0.8 * n_imu * 0.85
+        for m in rig.odom[::200]:
+            assert m.header.frame_id == "odom" and m.child_frame_id == "base_link"
+            o = m.pose.pose.orientation
+            assert abs(np.linalg.norm([o.w, o.x, o.y, o.z]) - 1.0) < 1e-9
+            pc = np.array(m.pose.covariance).reshape(6, 6)
+            np.testing.assert_allclose(pc, pc.T, atol=1e-12)
+            assert np.all(np.linalg.eigvalsh(pc) > 0.0)
+            assert np.all(np.linalg.eigvalsh(np.array(m.twist.covariance).reshape(6, 6)) > 0)
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom]
+        assert all(b > a for a, b in itertools.pairwise(stamps))
+        # the scale converges; the diagnostic says so
+        last = rig.scale[-1].vector
+        assert abs(last.x / 2.5 - 1.0) < 0.03 and last.y < 0.05 * last.x and last.z == 1.0
+        rig.node.publish_diagnostics()
+        assert rig.wait(lambda: rig.diag[-1].status[0].level == DiagnosticStatus.OK)
+        values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
+        assert values["converged"] == "true" and int(values["updates"]) > 300
+        assert 150.0 < float(values["imu_rate_hz"]) < 250.0
+    finally:
+        rig.close()
+
+
+def test_bad_messages_are_counted_and_the_node_survives(context: Context,
+                                                        sim_drive: FusionInputs) -> None:
+    rig = Rig(context, sim_drive)
+    try:
+        rig.play(sim_drive, until_s=8.0)
+        c = rig.node.counters
+        t = int(rig.node.pipeline._last_imu_ns or 0)
+        g = np.array([0.0, 0.0, 9.81])
+        assert rig.send_imu(t + 5_000_000, np.array([np.nan, 0, 0]), g)  # NaN
+        assert rig.send_imu(t - 1_000_000, np.zeros(3), g)  # stamp going back
+        assert rig.send_imu(t, np.zeros(3), g)  # duplicate stamp
+        assert c.bad_imu == 3
+        assert rig.send_vo(t, np.array([np.inf, 0, 0]), np.array([1.0, 0, 0, 0]))
+        assert rig.send_vo(t, np.zeros(3), np.array([2.0, 0, 0, 0]))
+        assert c.bad_vo == 2
+        n = len(rig.odom)
+        assert rig.send_imu(t + 100_000_000, np.zeros(3), g)  # a 100 ms gap
+        assert c.imu_gaps == 1
+        assert rig.wait(lambda: len(rig.odom) > n)  # still publishing
+        status = rig.node.diagnostic_status()
+        values = {kv.key: kv.value for kv in status.values}
+        assert values["bad_imu_messages"] == "3" and values["bad_vo_messages"] == "2"
+        assert "vo_pose" in values["last_error"]
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize(("param", "value", "text"), [
+    ("filter.vo_sigma_p", -1.0, "parameter filter.vo_sigma_p"),
+    ("camera.T_BS", [1.0, 2.0], "parameter camera.T_BS"),
+    ("vo_source", "internal", "parameter vo_source"),
+    ("imu.gyro_noise_density", 0.0, "parameter imu.gyro_noise_density"),
+])
+def test_invalid_parameters_fail_at_start_up(context: Context, param: str, value: object,
+                                             text: str) -> None:
+    with pytest.raises(OptionsError, match=text.replace(".", r"\.")):
+        VioNode(context=context, parameter_overrides=[Parameter(param, value=value)])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_clean_shutdown_on_signals(sig: signal.Signals) -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "vio_ros.ros.vio_node"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)  # a separate process: nothing to poll for but its start-up
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+
+
+def test_bad_parameter_exits_2_with_one_line() -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    res = subprocess.run([sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "-p",
+                          "filter.vo_sigma_p:=-1.0"], env=env, capture_output=True, text=True,
+                         timeout=20)
+    assert res.returncode == 2 and "parameter filter.vo_sigma_p" in res.stderr
+    assert "Traceback" not in res.stderr
