@@ -11,6 +11,7 @@ console_scripts = {
     "vio_synth_imu": "vio_ros.tools.vio_synth_imu:main",
     "vio_demo": "vio_ros.tools.vio_demo:main",
     "vio_node": "vio_ros.ros.vio_node:main",
+    "malaga_to_bag": "vio_ros.tools.malaga_to_bag:main",
 }
 
 setup(
