@@ -60,6 +60,27 @@ def bench_update(n: int = 2000) -> float:
     return statistics.median(times)
 
 
+def bench_malaga_to_bag() -> float:
+    """Left images per second converted (800x600 JPEG -> mono8 Image) on a generated extract."""
+    import argparse as ap
+    import tempfile
+
+    from vio_ros.core.sim.imu_synth import SynthOptions, builtin_drive, synthesize_imu
+    from vio_ros.core.sim.malaga_writer import write_malaga_extract
+    from vio_ros.tools import malaga_to_bag
+
+    with tempfile.TemporaryDirectory() as d:
+        body = builtin_drive(20.0, 100.0, seed=1)
+        imu, truth = synthesize_imu(body, ImuNoise(), SynthOptions(rate_hz=100.0))
+        root = write_malaga_extract(Path(d), "malaga-bench-extract", truth, imu,
+                                    image_rate_hz=20.0, stereo=False)
+        args = malaga_to_bag.build_parser().parse_args([str(root), "-o", f"{d}/bag"])
+        assert isinstance(args, ap.Namespace)
+        t = time.perf_counter()
+        counts = malaga_to_bag.convert(args)
+        return counts["/camera/image_raw"] / (time.perf_counter() - t)
+
+
 def main() -> int:
     """Run the benchmarks and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -87,6 +108,7 @@ def main() -> int:
     else:
         res["sweep_euroc_v102_42_cases_wall_s"] = None
         print(f"bench: no real data in {data_dir()}: sweep not timed", file=sys.stderr)
+    res["malaga_to_bag_images_per_s"] = bench_malaga_to_bag()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
