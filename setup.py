@@ -12,6 +12,7 @@ console_scripts = {
     "vio_demo": "vio_ros.tools.vio_demo:main",
     "vio_node": "vio_ros.ros.vio_node:main",
     "malaga_to_bag": "vio_ros.tools.malaga_to_bag:main",
+    "vio_replay": "vio_ros.ros.replay:main",
 }
 
 setup(
