@@ -109,6 +109,9 @@ def main() -> int:
         res["sweep_euroc_v102_42_cases_wall_s"] = None
         print(f"bench: no real data in {data_dir()}: sweep not timed", file=sys.stderr)
     res["malaga_to_bag_images_per_s"] = bench_malaga_to_bag()
+    from bench import node_bench
+
+    res.update(node_bench.run())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")

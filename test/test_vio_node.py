@@ -207,3 +207,19 @@ def test_bad_parameter_exits_2_with_one_line() -> None:
                          timeout=20)
     assert res.returncode == 2 and "parameter filter.vo_sigma_p" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_use_sim_time_follows_clock(context: Context, sim_drive: FusionInputs) -> None:
+    from rosgraph_msgs.msg import Clock
+
+    rig = Rig(context, sim_drive, [Parameter("use_sim_time", value=True)])
+    try:
+        pub = rig.helper.create_publisher(Clock, "/clock", 10)
+        assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
+        pub.publish(Clock(clock=ns_to_stamp(1_234_000_000_000)))
+        assert rig.wait(lambda: rig.node.get_clock().now().nanoseconds == 1_234_000_000_000)
+        rig.node.publish_diagnostics()
+        assert rig.wait(lambda: len(rig.diag) > 0)
+        assert rig.diag[-1].header.stamp.sec == 1234
+    finally:
+        rig.close()
