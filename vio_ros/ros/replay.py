@@ -60,6 +60,13 @@ class Replayer(Node):
                                                        QoSProfile(depth=depth))
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if clock else None
 
+    def flush(self, timeout_s: float = 2.0) -> None:
+        """Wait until reliable subscribers acknowledged everything (before the process ends)."""
+        from rclpy.duration import Duration
+
+        for pub in [*self.pubs.values(), *([self.clock_pub] if self.clock_pub else [])]:
+            pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
     def wait_for_subscribers(self, timeout_s: float = 10.0) -> bool:
         """Wait until every publisher is matched (discovery takes ~0.5 s across processes)."""
         deadline = time.monotonic() + timeout_s
@@ -99,6 +106,7 @@ def play(args: argparse.Namespace) -> dict[str, int]:
                     node.clock_pub.publish(Clock(clock=ns_to_stamp(t)))
                 node.pubs[conn.topic].publish(bytes(raw))  # raw CDR fast path
                 counts[conn.topic] += 1
+            node.flush()
         finally:
             node.destroy_node()
     return counts

@@ -1,0 +1,125 @@
+"""
+A renderer for worlds of textured planes (road, facades, walls), pinhole camera, OpenCV warps.
+
+Each plane is cut into tiles; a tile is drawn with one homography (texture -> image) when it is
+entirely in front of the camera, far tiles first (painter's algorithm). Tiles crossing the near
+plane are skipped, so keep tiles small near the camera's path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.geometry import Array
+
+Image = NDArray[np.uint8]
+
+MALAGA_K = np.array([[621.18428, 0.0, 404.0076], [0.0, 621.18428, 309.05989], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class PinholeCamera:
+    """Pinhole intrinsics K (3x3) [px] and the image size [px]."""
+
+    K: Array = field(default_factory=lambda: MALAGA_K.copy())
+    width: int = 800
+    height: int = 600
+    near_m: float = 0.3  # tiles with a corner closer than this (along z) are not drawn
+
+    def project(self, p_C: Array) -> Array:
+        """Project camera-frame points (N, 3) to pixels (N, 2)."""
+        uvw = p_C @ self.K.T
+        return uvw[:, :2] / uvw[:, 2:3]
+
+
+@dataclass
+class Plane:
+    """
+    A textured rectangle ``origin + a*u + b*v``, a in [0, size[0]], b in [0, size[1]] [m].
+
+    ``texture`` (H, W) uint8 spans the whole rectangle (texel (0, 0) at ``origin``).
+    """
+
+    origin: Array
+    u: Array
+    v: Array
+    size: tuple[float, float]
+    texture: Image
+    tile_m: float = 4.0  # tile edge [m]
+
+    def point(self, a: float, b: float) -> Array:
+        """Return the world point at plane coordinates (a, b) [m]."""
+        return self.origin + a * self.u + b * self.v
+
+
+def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
+           background: int = 0) -> Image:
+    """
+    Render the planes seen by a camera at pose (R_WC, p_WC).
+
+    The camera frame is optical: x right, y down, z forward.
+    """
+    R_CW = R_WC.T
+    out = np.full((camera.height, camera.width), background, dtype=np.uint8)
+    tiles: list[tuple[float, Array, Image]] = []
+    for pl in planes:
+        th, tw = pl.texture.shape[:2]
+        na = max(1, int(np.ceil(pl.size[0] / pl.tile_m)))
+        nb = max(1, int(np.ceil(pl.size[1] / pl.tile_m)))
+        da, db = pl.size[0] / na, pl.size[1] / nb
+        for i in range(na):
+            for j in range(nb):
+                a0, b0 = i * da, j * db
+                corners = np.array([pl.point(a0, b0), pl.point(a0 + da, b0),
+                                    pl.point(a0 + da, b0 + db), pl.point(a0, b0 + db)])
+                c_C = (corners - p_WC) @ R_CW.T
+                if np.any(c_C[:, 2] < camera.near_m):
+                    continue
+                uv = camera.project(c_C)
+                if (uv[:, 0].max() < 0 or uv[:, 0].min() > camera.width
+                        or uv[:, 1].max() < 0 or uv[:, 1].min() > camera.height):
+                    continue
+                # texel rectangle of this tile
+                x0, x1 = a0 / pl.size[0] * tw, (a0 + da) / pl.size[0] * tw
+                y0, y1 = b0 / pl.size[1] * th, (b0 + db) / pl.size[1] * th
+                ix0, iy0 = int(np.floor(x0)), int(np.floor(y0))
+                ix1, iy1 = min(int(np.ceil(x1)), tw), min(int(np.ceil(y1)), th)
+                crop = pl.texture[iy0:iy1, ix0:ix1]  # only this tile's texels get drawn
+                # texel centres: texel k covers [k, k+1) in plane units, its sample is k + 0.5
+                src = np.array([[x0 - ix0, y0 - iy0], [x1 - ix0, y0 - iy0],
+                                [x1 - ix0, y1 - iy0], [x0 - ix0, y1 - iy0]],
+                               dtype=np.float32) - 0.5
+                H = np.asarray(cv2.getPerspectiveTransform(src, uv.astype(np.float32) - 0.5),
+                               dtype=np.float64)
+                tiles.append((float(np.mean(c_C[:, 2])), H, crop))
+    for _, H, tex in sorted(tiles, key=lambda t: -t[0]):
+        cv2.warpPerspective(tex, H, (camera.width, camera.height), dst=out,
+                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+    return out
+
+
+def procedural_texture(seed: int, shape: tuple[int, int] = (256, 256)) -> Image:
+    """Make a grey texture with structure at several scales (corners for ORB to find)."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    acc = np.zeros((h, w), dtype=np.float32)
+    for cells, weight in ((8, 0.5), (32, 0.3), (128, 0.2)):
+        small = rng.random((max(2, h * cells // 256), max(2, w * cells // 256))).astype(np.float32)
+        acc += weight * cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
+    return np.asarray(np.clip(acc * 255.0, 0, 255), dtype=np.uint8)
+
+
+def tiled_texture(tex: Image, size_m: tuple[float, float], texel_m: float) -> Image:
+    """
+    Repeat ``tex`` to cover a plane of ``size_m`` at ``texel_m`` metres per texel.
+
+    Long planes then keep a realistic texture density instead of a stretched one.
+    """
+    w = max(1, round(size_m[0] / texel_m))
+    h = max(1, round(size_m[1] / texel_m))
+    reps = (int(np.ceil(h / tex.shape[0])), int(np.ceil(w / tex.shape[1])))
+    return np.ascontiguousarray(np.tile(tex, reps)[:h, :w])
