@@ -101,7 +101,8 @@ def _floats(path: Path, n: int, fields_: list[str], count: int, what: str) -> li
     return vals
 
 
-def _stamp_ns_from_seconds(path: Path, n: int, text: str) -> int:
+def stamp_ns_from_seconds(path: Path, n: int, text: str) -> int:
+    """Parse a decimal seconds stamp exactly into integer ns (errors name file and line)."""
     try:
         value = Decimal(text)
     except InvalidOperation:
@@ -196,7 +197,7 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
     for n, f in _lines(path):
         if len(f) != 8:
             raise DataError(path, f"expected 8 values (t x y z qx qy qz qw), found {len(f)}", n)
-        t.append(_stamp_ns_from_seconds(path, n, f[0]))
+        t.append(stamp_ns_from_seconds(path, n, f[0]))
         rows.append(_floats(path, n, f[1:], 7, "x y z qx qy qz qw"))
         nums.append(n)
     keep = _check_increasing(path, t, nums, duplicates)
@@ -221,7 +222,7 @@ def read_kitti(path: str | Path, times_path: str | Path) -> Trajectory:
     for n, f in times:
         if len(f) != 1:
             raise DataError(times_path, f"expected 1 value (seconds), found {len(f)}", n)
-        t.append(_stamp_ns_from_seconds(times_path, n, f[0]))
+        t.append(stamp_ns_from_seconds(times_path, n, f[0]))
         nums.append(n)
     _check_increasing(times_path, t, nums)
     p = np.zeros((len(poses), 3))

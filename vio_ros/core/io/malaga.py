@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 import re
 from dataclasses import dataclass, field
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import stamp_ns_from_seconds
 
 IMAGE_RE = re.compile(r"^img_CAMERA1_(\d+\.\d+)_(left|right)\.jpg$")
 DEFAULT_GYRO_COLUMNS = (6, 5, 4)  # gyro x, y, z = ROLL_VEL, PITCH_VEL, YAW_VEL (Time = 0)
@@ -61,16 +61,6 @@ class MalagaGps:
     local: Array
 
 
-def _stamp_ns(path: Path, line: int, text: str) -> int:
-    try:
-        value = Decimal(text)
-    except InvalidOperation:
-        raise DataError(path, f"bad time stamp {text!r}", line) from None
-    if not value.is_finite():
-        raise DataError(path, "NaN or Inf time stamp", line)
-    return int((value * 1_000_000_000).to_integral_value())
-
-
 def find_extract(root: str | Path) -> MalagaExtract:
     """Locate the images folder, the IMU and GPS files and the image stamps of an extract."""
     root = Path(root)
@@ -91,7 +81,7 @@ def find_extract(root: str | Path) -> MalagaExtract:
         m = IMAGE_RE.match(p.name)
         if m is None:
             continue
-        t = _stamp_ns(p, 0, m.group(1))
+        t = stamp_ns_from_seconds(p, 0, m.group(1))
         (ext.left if m.group(2) == "left" else ext.right).append((t, p))
     if not ext.left:
         raise DataError(images, "no img_CAMERA1_<time>_left.jpg images")
@@ -135,6 +125,19 @@ def _numbers(path: Path, n: int, fields: list[str]) -> list[float]:
     return vals
 
 
+def _table(path: Path, columns: int) -> tuple[NDArray[np.int64], Array]:
+    """Stamps (N,) [ns] and the other columns (N, columns - 1) of a whitespace table."""
+    t: list[int] = []
+    rows: list[list[float]] = []
+    for n, f in _rows(path, columns):
+        t_ns = stamp_ns_from_seconds(path, n, f[0])
+        if t and t_ns <= t[-1]:
+            raise DataError(path, f"time stamp {f[0]} s does not increase", n)
+        t.append(t_ns)
+        rows.append(_numbers(path, n, f[1:]))
+    return np.array(t, dtype=np.int64), np.array(rows)
+
+
 def read_malaga_imu(path: str | Path,
                     gyro_columns: tuple[int, int, int] = DEFAULT_GYRO_COLUMNS) -> MalagaImu:
     """
@@ -143,34 +146,16 @@ def read_malaga_imu(path: str | Path,
     ``gyro_columns``: the columns (Time = 0) holding the rates about x, y, z (default ROLL_VEL,
     PITCH_VEL, YAW_VEL); a negative column number flips that axis.
     """
-    path = Path(path)
-    t: list[int] = []
-    rows: list[list[float]] = []
-    for n, f in _rows(path, 16):
-        t_ns = _stamp_ns(path, n, f[0])
-        if t and t_ns <= t[-1]:
-            raise DataError(path, f"time stamp {f[0]} s does not increase", n)
-        t.append(t_ns)
-        rows.append(_numbers(path, n, f[1:]))
-    a = np.array(rows)
+    t, a = _table(Path(path), 16)
     cols = [abs(c) - 1 for c in gyro_columns]
     signs = np.array([1.0 if c > 0 else -1.0 for c in gyro_columns])
-    return MalagaImu(np.array(t, dtype=np.int64), a[:, cols] * signs, a[:, 0:3])
+    return MalagaImu(t, a[:, cols] * signs, a[:, 0:3])
 
 
 def read_malaga_gps(path: str | Path) -> MalagaGps:
     """Read ``*_all-sensors_GPS.txt`` (25 columns)."""
-    path = Path(path)
-    t: list[int] = []
-    rows: list[list[float]] = []
-    for n, f in _rows(path, 25):
-        t_ns = _stamp_ns(path, n, f[0])
-        if t and t_ns <= t[-1]:
-            raise DataError(path, f"time stamp {f[0]} s does not increase", n)
-        t.append(t_ns)
-        rows.append(_numbers(path, n, f[1:]))
-    a = np.array(rows)
-    return MalagaGps(np.array(t, dtype=np.int64), a[:, 0], a[:, 1], a[:, 2],
+    t, a = _table(Path(path), 25)
+    return MalagaGps(t, a[:, 0], a[:, 1], a[:, 2],
                      a[:, 3].astype(np.int64), a[:, 4].astype(np.int64), a[:, 7:10])
 
 
