@@ -156,22 +156,6 @@ def quats_to_rots(qs: Array) -> Array:
     return R
 
 
-def rots_to_quats(Rs: Array) -> Array:
-    """(N, 4) [w, x, y, z] quaternions of (N, 3, 3) rotation matrices."""
-    return np.array([rot_to_quat(R) for R in Rs]).reshape(-1, 4)
-
-
-def yaw_of_rot(R: Array) -> float:
-    """Heading [rad] of a body x axis rotated by ``R`` (z-up world), in (-pi, pi]."""
-    return float(np.arctan2(R[1, 0], R[0, 0]))
-
-
-def rot_z(yaw: float) -> Array:
-    """Rotation matrix about +z by ``yaw`` [rad]."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def rot_between(a: Array, b: Array) -> Array:
     """Smallest rotation R (3x3) with ``R @ a/|a| = b/|b|``."""
     a = np.asarray(a, dtype=np.float64) / np.linalg.norm(a)

@@ -197,15 +197,3 @@ def to_yaml(options: PipelineOptions) -> str:
                 text = repr(value)
             lines.append(f"  {f.name}: {text}")
     return "\n".join(lines) + "\n"
-
-
-def describe(obj: Any, prefix: str = "") -> list[str]:
-    """Lines ``name = value`` for every field (recursively), for printing the option set."""
-    lines: list[str] = []
-    for f in fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            lines.extend(describe(value, f"{prefix}{f.name}."))
-        else:
-            lines.append(f"{prefix}{f.name} = {value!r}")
-    return lines

@@ -19,7 +19,6 @@ import numpy as np
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import (
     Array,
-    quat_multiply,
     quat_to_rot,
     rot_between,
     rot_to_quat,
@@ -370,14 +369,3 @@ class FusionPipeline:
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
             sigma, x.scale, x.scale * float(sigma[15]), nis, accepted, replayed))
-
-    # ------------------------------------------------------------------ read-out
-    def body_pose(self) -> tuple[Array, Array] | None:
-        """Return the current (p_WI (3,), q_WI (4,)), None before initialisation."""
-        if self.phase is not Phase.RUNNING:
-            return None
-        return self.filter.x.p_WI.copy(), self.filter.x.q_WI.copy()
-
-    def camera_in_world(self) -> Array:
-        """q_WC (4,) of the current state (for evaluation)."""
-        return quat_multiply(self.filter.x.q_WI, self.filter.x.q_IC)

@@ -51,7 +51,3 @@ class Trajectory:
         q = np.array([quat_slerp(self.q[i], self.q[i + 1], float(a))
                       for i, a in zip(idx, alpha)]).reshape(-1, 4)
         return Trajectory(t_ns, p, q)
-
-    def path_length(self) -> float:
-        """Sum of position increments [same unit as p]."""
-        return float(np.sum(np.linalg.norm(np.diff(self.p, axis=0), axis=1)))

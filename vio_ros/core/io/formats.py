@@ -70,14 +70,19 @@ class CameraConfig:
 
 
 # ---------------------------------------------------------------------- parsing helpers
-def _lines(path: Path) -> list[tuple[int, list[str]]]:
-    """Non-empty, non-comment lines split into fields, with 1-based line numbers."""
+def read_text(path: Path) -> str:
+    """Read a UTF-8 text file; a missing or unreadable file raises DataError naming it."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(path, f"cannot read: {exc}") from None
+
+
+def _lines(path: Path) -> list[tuple[int, list[str]]]:
+    """Non-empty, non-comment lines split into fields, with 1-based line numbers."""
+    text = read_text(path)
     out = []
     for n, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
@@ -252,12 +257,7 @@ def read_trajectory(path: str | Path, fmt: str, times_path: str | Path | None = 
 
 
 def _load_yaml(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except OSError as exc:
-        raise DataError(path, f"cannot read: {exc}") from None
+    text = read_text(path)
     text = re.sub(r"^%YAML:1\.0\s*$", "", text, count=1, flags=re.MULTILINE)  # OpenCV header
     try:
         data = yaml.safe_load(text)

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.formats import stamp_ns_from_seconds
+from vio_ros.core.io.formats import read_text, stamp_ns_from_seconds
 
 IMAGE_RE = re.compile(r"^img_CAMERA1_(\d+\.\d+)_(left|right)\.jpg$")
 DEFAULT_GYRO_COLUMNS = (6, 5, 4)  # gyro x, y, z = ROLL_VEL, PITCH_VEL, YAW_VEL (Time = 0)
@@ -95,12 +95,7 @@ def find_extract(root: str | Path) -> MalagaExtract:
 
 
 def _rows(path: Path, columns: int) -> list[tuple[int, list[str]]]:
-    try:
-        text = path.read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(path, f"cannot read: {exc}") from None
+    text = read_text(path)
     out = []
     for n, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
