@@ -63,3 +63,27 @@ def test_tiled_texture_keeps_the_density() -> None:
     big = tiled_texture(tex, (200.0, 10.0), 0.05)
     assert big.shape == (200, 4000)
     np.testing.assert_array_equal(big[:100, 100:200], tex)
+
+
+def test_street_world_along_a_drive_is_seamless_and_textured() -> None:
+    import cv2
+
+    from vio_ros.core.geometry import quat_to_rot
+    from vio_ros.core.sim.imu_synth import R_CB_KITTI, builtin_drive
+    from vio_ros.core.sim.world import planes_near, street_world
+
+    body = builtin_drive(40.0, 20.0, seed=0)
+    planes = street_world(body)
+    cam = PinholeCamera()
+    orb = cv2.ORB_create(1000)  # type: ignore[attr-defined]
+    previous = None
+    for i in (100, 300, 500, 600):  # (not the last 5 s: the street ends there)
+        R_WB = quat_to_rot(body.q[i])
+        img = render(planes_near(planes, body.p[i], 80.0), R_WB @ R_CB_KITTI.T, body.p[i], cam)
+        lower = img[cam.height // 2 + 20:]  # the road: no black seams between pieces
+        assert (lower == 0).mean() < 0.01
+        assert (img == 0).mean() < 0.35  # only the sky is empty
+        assert len(orb.detect(img, None)) > 300
+        if previous is not None:
+            assert np.abs(img.astype(int) - previous).mean() > 5
+        previous = img.astype(int)

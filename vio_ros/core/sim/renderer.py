@@ -86,9 +86,10 @@ def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
                 # texel rectangle of this tile
                 x0, x1 = a0 / pl.size[0] * tw, (a0 + da) / pl.size[0] * tw
                 y0, y1 = b0 / pl.size[1] * th, (b0 + db) / pl.size[1] * th
-                ix0, iy0 = int(np.floor(x0)), int(np.floor(y0))
-                ix1, iy1 = min(int(np.ceil(x1)), tw), min(int(np.ceil(y1)), th)
-                crop = pl.texture[iy0:iy1, ix0:ix1]  # only this tile's texels get drawn
+                # this tile's texels plus a one-texel margin (no seams between tiles)
+                ix0, iy0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
+                ix1, iy1 = min(int(np.ceil(x1)) + 1, tw), min(int(np.ceil(y1)) + 1, th)
+                crop = pl.texture[iy0:iy1, ix0:ix1]
                 # texel centres: texel k covers [k, k+1) in plane units, its sample is k + 0.5
                 src = np.array([[x0 - ix0, y0 - iy0], [x1 - ix0, y0 - iy0],
                                 [x1 - ix0, y1 - iy0], [x0 - ix0, y1 - iy0]],

@@ -1,0 +1,93 @@
+"""
+Worlds to render along a trajectory: a street (road and facades) built around a path.
+
+The world is a list of :class:`Plane` with tiled textures: procedural, or photographs when given
+(e.g. the real EuRoC frames in VIO_DATA_DIR).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from vio_ros.core.geometry import Array
+from vio_ros.core.sim.renderer import Image, Plane, procedural_texture, tiled_texture
+from vio_ros.core.trajectory import Trajectory
+
+
+@dataclass
+class StreetOptions:
+    """Geometry of the street built around a path (W z up)."""
+
+    segment_m: float = 10.0  # length of one road/facade piece along the path [m]
+    half_width_m: float = 8.0  # facades this far left and right of the path [m]
+    facade_height_m: float = 12.0  # [m]
+    road_height_m: float = -1.6  # road plane relative to the path (camera height) [m]
+    texel_m: float = 0.04  # texture density [m per texel]
+    road_tile_m: float = 2.0  # small road tiles: the road passes under the camera [m]
+    overlap_m: float = 3.0  # pieces extend this far both ways (closes gaps at bends) [m]
+    lead_m: float = 30.0  # the street starts this far behind the path's start [m]
+
+
+def street_world(path: Trajectory, options: StreetOptions | None = None,
+                 photos: Sequence[Image] = ()) -> list[Plane]:
+    """Road and two facades along the positions of ``path`` (any pose frame, z up)."""
+    o = options or StreetOptions()
+    p = path.p
+    # lead-in: extend the path backwards along its first heading
+    moved = np.nonzero(np.linalg.norm(p - p[0], axis=1) > 1.0)[0]
+    if len(moved):
+        d0 = p[moved[0]] - p[0]
+        d0 = d0 / np.linalg.norm(d0)
+        p = np.vstack([p[0] - o.lead_m * d0, p])
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    planes: list[Plane] = []
+    textures = list(photos) or [procedural_texture(i, (256, 256)) for i in range(8)]
+    k = 0
+    for s0 in np.arange(0.0, dist[-1], o.segment_m):
+        s1 = min(s0 + o.segment_m, dist[-1])
+        if s1 - s0 < 0.5:
+            break
+        a = _at(p, dist, s0)
+        b = _at(p, dist, s1)
+        fwd = b - a  # follows the slope, so consecutive pieces meet without steps
+        n = float(np.linalg.norm(fwd))
+        if n < 1e-6 or np.hypot(fwd[0], fwd[1]) < 1e-6:
+            continue
+        fwd /= n
+        left = np.array([-fwd[1], fwd[0], 0.0]) / np.hypot(fwd[0], fwd[1])
+        up = np.array([0.0, 0.0, 1.0])
+        length = float(np.linalg.norm(b - a)) + 2 * o.overlap_m  # no cracks at bends
+        base = a - fwd * o.overlap_m + up * o.road_height_m
+        road_size = (length, 2 * o.half_width_m)
+        planes.append(Plane(base - left * o.half_width_m, fwd, left, road_size,
+                            tiled_texture(textures[k % len(textures)], road_size, o.texel_m),
+                            tile_m=o.road_tile_m))
+        wall = (length, o.facade_height_m)
+        for side in (1.0, -1.0):
+            planes.append(Plane(base + side * left * o.half_width_m, fwd, up, wall,
+                                tiled_texture(textures[(k + 3) % len(textures)], wall,
+                                              o.texel_m), tile_m=4.0))
+            k += 1
+        k += 1
+    return planes
+
+
+def _at(p: Array, dist: Array, s: float) -> Array:
+    i = int(np.clip(np.searchsorted(dist, s) - 1, 0, len(p) - 2))
+    span = dist[i + 1] - dist[i]
+    alpha = 0.0 if span <= 0 else (s - dist[i]) / span
+    return np.asarray(p[i] + alpha * (p[i + 1] - p[i]), dtype=np.float64)
+
+
+def planes_near(planes: list[Plane], p_W: Array, radius_m: float) -> list[Plane]:
+    """Return the planes with a point within ``radius_m`` of ``p_W`` (cheap culling)."""
+    out = []
+    for pl in planes:
+        c = pl.point(pl.size[0] / 2, pl.size[1] / 2)
+        half = 0.5 * float(np.hypot(*pl.size))
+        if float(np.linalg.norm(c - p_W)) - half <= radius_m:
+            out.append(pl)
+    return out
