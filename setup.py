@@ -13,6 +13,7 @@ console_scripts = {
     "vio_node": "vio_ros.ros.vio_node:main",
     "malaga_to_bag": "vio_ros.tools.malaga_to_bag:main",
     "vio_replay": "vio_ros.ros.replay:main",
+    "vio_simulate": "vio_ros.tools.vio_simulate:main",
 }
 
 setup(

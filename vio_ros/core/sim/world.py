@@ -29,6 +29,7 @@ class StreetOptions:
     road_tile_m: float = 2.0  # small road tiles: the road passes under the camera [m]
     overlap_m: float = 3.0  # pieces extend this far both ways (closes gaps at bends) [m]
     lead_m: float = 30.0  # the street starts this far behind the path's start [m]
+    tail_m: float = 80.0  # ... and ends this far beyond the path's end [m]
 
 
 def street_world(path: Trajectory, options: StreetOptions | None = None,
@@ -41,7 +42,9 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
     if len(moved):
         d0 = p[moved[0]] - p[0]
         d0 = d0 / np.linalg.norm(d0)
-        p = np.vstack([p[0] - o.lead_m * d0, p])
+        d1 = p[-1] - p[moved[-1] - 1] if moved[-1] > 0 else d0
+        d1 = d1 / max(float(np.linalg.norm(d1)), 1e-9)
+        p = np.vstack([p[0] - o.lead_m * d0, p, p[-1] + o.tail_m * d1])
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     planes: list[Plane] = []
     textures = list(photos) or [procedural_texture(i, (256, 256)) for i in range(8)]
