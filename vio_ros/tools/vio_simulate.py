@@ -38,8 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", help="KITTI/TUM/EuRoC trajectory (default: built-in drive)")
     p.add_argument("--format", choices=["kitti", "tum", "euroc"], default="kitti")
     p.add_argument("--times", help="KITTI times file")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds (built-in drive, or "
-                                                                 "a cap for a given trajectory)")
+    p.add_argument("--duration", type=float, default=60.0,
+                   help="seconds (built-in drive, or a cap for a given trajectory)")
     p.add_argument("--rate", type=float, default=20.0, help="camera rate [Hz]")
     p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate [Hz]")
     p.add_argument("--imu-config", help="Kalibr imu.yaml for the IMU noise (default MEMS)")
