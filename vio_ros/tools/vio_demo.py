@@ -19,10 +19,10 @@ from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.sim.imu_synth import (
-    R_CB_KITTI,
     SynthOptions,
     VoSimOptions,
     builtin_drive,
+    forward_camera_T_BS,
     simulate_vo,
     synthesize_imu,
 )
@@ -45,9 +45,7 @@ def simulated_inputs(duration: float, scale: float, seed: int) -> FusionInputs:
     body = builtin_drive(duration, 200.0, seed)
     imu, truth = synthesize_imu(body, noise, SynthOptions(
         rate_hz=200.0, seed=seed, initial_accel_bias=0.05, initial_gyro_bias=0.002))
-    T_BS = np.eye(4)
-    T_BS[:3, :3] = R_CB_KITTI.T  # forward-looking optical camera
-    T_BS[:3, 3] = [1.2, 0.0, 1.5]  # on the cab roof
+    T_BS = forward_camera_T_BS(np.array([1.2, 0.0, 1.5]))  # on the cab roof
     vo = simulate_vo(truth, T_BS, VoSimOptions(scale=scale, seed=seed + 1))
     return FusionInputs(imu, vo, CameraConfig(T_BS=T_BS), noise, truth, "simulated IMU",
                         "simulated VO")

@@ -21,9 +21,9 @@ from vio_ros.core.io.formats import CameraConfig, read_imu_yaml, read_trajectory
 from vio_ros.core.options import ImuNoise
 from vio_ros.core.sim.euroc_writer import write_euroc_folder
 from vio_ros.core.sim.imu_synth import (
-    R_CB_KITTI,
     SynthOptions,
     builtin_drive,
+    forward_camera_T_BS,
     kitti_to_body,
     synthesize_imu,
 )
@@ -66,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     imu, truth = synthesize_imu(body, noise, SynthOptions(
         rate_hz=args.imu_rate, seed=args.seed, initial_accel_bias=0.05,
         initial_gyro_bias=0.002))
-    T_BS = np.eye(4)
-    T_BS[:3, :3] = R_CB_KITTI.T  # forward-looking optical camera
+    T_BS = forward_camera_T_BS()
     cam = PinholeCamera(K=MALAGA_K.copy())
     config = CameraConfig(T_BS=T_BS, intrinsics=np.array(
         [MALAGA_K[0, 0], MALAGA_K[1, 1], MALAGA_K[0, 2], MALAGA_K[1, 2]]),

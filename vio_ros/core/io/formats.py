@@ -94,7 +94,8 @@ def _lines(path: Path) -> list[tuple[int, list[str]]]:
     return out
 
 
-def _floats(path: Path, n: int, fields_: list[str], count: int, what: str) -> list[float]:
+def parse_floats(path: Path, n: int, fields_: list[str], count: int, what: str) -> list[float]:
+    """Parse ``count`` finite numbers of line ``n`` (errors name file, line and ``what``)."""
     if len(fields_) != count:
         raise DataError(path, f"expected {count} values ({what}), found {len(fields_)}", n)
     try:
@@ -163,7 +164,7 @@ def read_euroc_imu(path: str | Path) -> ImuData:
         if len(f) != 7:
             raise DataError(path, f"expected 7 values (t[ns], w xyz, a xyz), found {len(f)}", n)
         t.append(_stamp_ns_int(path, n, f[0]))
-        rows.append(_floats(path, n, f[1:], 6, "w xyz, a xyz"))
+        rows.append(parse_floats(path, n, f[1:], 6, "w xyz, a xyz"))
         nums.append(n)
     _check_increasing(path, t, nums)
     arr = np.array(rows)
@@ -181,7 +182,7 @@ def read_euroc_groundtruth(path: str | Path) -> Trajectory:
             raise DataError(path, f"expected at least 8 values (t, p xyz, q wxyz), "
                                   f"found {len(f)}", n)
         t.append(_stamp_ns_int(path, n, f[0]))
-        rows.append(_floats(path, n, f[1:8], 7, "p xyz, q wxyz"))
+        rows.append(parse_floats(path, n, f[1:8], 7, "p xyz, q wxyz"))
         nums.append(n)
     _check_increasing(path, t, nums)
     arr = np.array(rows)
@@ -203,7 +204,7 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
         if len(f) != 8:
             raise DataError(path, f"expected 8 values (t x y z qx qy qz qw), found {len(f)}", n)
         t.append(stamp_ns_from_seconds(path, n, f[0]))
-        rows.append(_floats(path, n, f[1:], 7, "x y z qx qy qz qw"))
+        rows.append(parse_floats(path, n, f[1:], 7, "x y z qx qy qz qw"))
         nums.append(n)
     keep = _check_increasing(path, t, nums, duplicates)
     arr = np.array(rows)[keep]
@@ -233,7 +234,7 @@ def read_kitti(path: str | Path, times_path: str | Path) -> Trajectory:
     p = np.zeros((len(poses), 3))
     q = np.zeros((len(poses), 4))
     for i, (n, f) in enumerate(poses):
-        m = np.array(_floats(path, n, f, 12, "row-major 3x4 [R|t]")).reshape(3, 4)
+        m = np.array(parse_floats(path, n, f, 12, "row-major 3x4 [R|t]")).reshape(3, 4)
         R = m[:, :3]
         if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-2 or np.linalg.det(R) < 0.0:
             raise DataError(path, "rotation part is not a rotation matrix", n)

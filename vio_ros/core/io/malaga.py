@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.formats import read_text, stamp_ns_from_seconds
+from vio_ros.core.io.formats import parse_floats, read_text, stamp_ns_from_seconds
 
 IMAGE_RE = re.compile(r"^img_CAMERA1_(\d+\.\d+)_(left|right)\.jpg$")
 DEFAULT_GYRO_COLUMNS = (6, 5, 4)  # gyro x, y, z = ROLL_VEL, PITCH_VEL, YAW_VEL (Time = 0)
@@ -110,16 +110,6 @@ def _rows(path: Path, columns: int) -> list[tuple[int, list[str]]]:
     return out
 
 
-def _numbers(path: Path, n: int, fields: list[str]) -> list[float]:
-    try:
-        vals = [float(v) for v in fields]
-    except ValueError:
-        raise DataError(path, f"not a number in {fields!r}", n) from None
-    if not all(np.isfinite(vals)):
-        raise DataError(path, "NaN or Inf value", n)
-    return vals
-
-
 def _table(path: Path, columns: int) -> tuple[NDArray[np.int64], Array]:
     """Stamps (N,) [ns] and the other columns (N, columns - 1) of a whitespace table."""
     t: list[int] = []
@@ -129,7 +119,7 @@ def _table(path: Path, columns: int) -> tuple[NDArray[np.int64], Array]:
         if t and t_ns <= t[-1]:
             raise DataError(path, f"time stamp {f[0]} s does not increase", n)
         t.append(t_ns)
-        rows.append(_numbers(path, n, f[1:]))
+        rows.append(parse_floats(path, n, f[1:], columns - 1, "values after the stamp"))
     return np.array(t, dtype=np.int64), np.array(rows)
 
 

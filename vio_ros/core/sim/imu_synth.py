@@ -81,6 +81,15 @@ def synthesize_imu(body: Trajectory, noise: ImuNoise, options: SynthOptions,
     return ImuData(t_ns, w, a), truth
 
 
+def forward_camera_T_BS(p_BC: Array | None = None) -> Array:
+    """T_BS (4x4) of a forward-looking optical camera (z along body x) at ``p_BC`` [m]."""
+    T = np.eye(4)
+    T[:3, :3] = R_CB_KITTI.T
+    if p_BC is not None:
+        T[:3, 3] = p_BC
+    return T
+
+
 def kitti_to_body(cam: Trajectory, p_BC: Array) -> tuple[Trajectory, Array]:
     """
     Camera-0 poses (KITTI world = first camera frame, y down) -> body poses T_WI in a z-up.
