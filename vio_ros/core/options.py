@@ -2,7 +2,7 @@
 Options dataclasses: one per component, every field with its default and unit.
 
 The ROS node declares its parameters from these; the offline tools read them from a YAML file
-(``--config``) whose top-level keys are ``filter``, ``init`` and ``pipeline``.
+(``--config``) whose top-level keys are ``filter``, ``init`` and ``vo``.
 """
 
 from __future__ import annotations
@@ -122,16 +122,62 @@ class InitOptions:
 
 
 @dataclass
+class VoOptions:
+    """Monocular ORB visual odometry (vio_ros.core.vo); pixel thresholds at full resolution."""
+
+    max_features: int = 400  # tracked features kept per frame [-]
+    orb_features: int = 1000  # cv2.ORB nfeatures when detecting at a keyframe [-]
+    orb_fast_threshold: int = 12  # cv2.ORB fastThreshold [grey levels]
+    min_feature_distance_px: float = 18.0  # new features this far from tracked ones [px]
+    klt_window_px: int = 21  # KLT window edge [px]
+    klt_levels: int = 3  # KLT pyramid levels above the base [-]
+    init_min_parallax_px: float = 20.0  # median feature flow before a two-view init [px]
+    init_min_points: int = 80  # triangulated points needed to initialise [-]
+    init_min_angle_deg: float = 1.0  # median triangulation angle needed to initialise [deg]
+    init_max_homography_ratio: float = 0.6  # wait while S_H / (S_H + S_E) is above this [-]
+    init_max_frames: int = 40  # restart the reference frame after this many frames [-]
+    ransac_threshold_px: float = 1.5  # essential/PnP RANSAC inlier threshold [px]
+    min_tracked_points: int = 25  # fewer PnP inliers than this -> lost [-]
+    keyframe_min_tracked_ratio: float = 0.7  # keyframe when mapped tracks fall below this
+    # fraction of those at the last keyframe [-]
+    keyframe_parallax_px: float = 25.0  # ... or the median flow since it exceeds this [px]
+    keyframe_max_frames: int = 15  # ... or after this many frames [-]
+    triangulation_min_angle_deg: float = 1.0  # new map points need this parallax [deg]
+    max_reprojection_px: float = 2.0  # map points above this after BA are culled [px]
+    descriptor_max_distance: int = 70  # KLT tracks whose ORB descriptor moved farther than
+    # this Hamming distance from the map point's are dropped at keyframes [bits]
+    ba_window: int = 6  # keyframes in the local bundle adjustment [-]
+    ba_fixed: int = 2  # oldest keyframes of the window held fixed (gauge and scale) [-]
+    ba_max_iterations: int = 5  # Levenberg-Marquardt iterations per local BA (bounded, so
+    # tracking never stalls) [-]
+    pixel_sigma: float = 1.0  # reprojection noise for the pose covariance [px]
+    covariance_inflation: float = 4.0  # multiplies the PnP covariance (ignores map error) [-]
+
+    def validate(self) -> None:
+        """Raise OptionsError naming the first invalid field."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            _require(self, f.name, value > 0, "must be > 0")
+        _require(self, "ba_fixed", self.ba_fixed < self.ba_window, "must be < ba_window")
+        _require(self, "keyframe_min_tracked_ratio", self.keyframe_min_tracked_ratio < 1.0,
+                 "must be < 1")
+        _require(self, "init_max_homography_ratio", self.init_max_homography_ratio <= 1.0,
+                 "must be <= 1")
+
+
+@dataclass
 class PipelineOptions:
     """Everything the fusion pipeline needs, as one object."""
 
     filter: FilterOptions = field(default_factory=FilterOptions)
     init: InitOptions = field(default_factory=InitOptions)
+    vo: VoOptions = field(default_factory=VoOptions)
 
     def validate(self) -> None:
         """Validate every component."""
         self.filter.validate()
         self.init.validate()
+        self.vo.validate()
 
 
 def _require(obj: object, name: str, ok: bool, what: str) -> None:

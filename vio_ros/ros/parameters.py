@@ -72,6 +72,7 @@ def read_options(node: Node) -> PipelineOptions:
 
 def _parameter_names(message: str) -> str:
     """Rewrite ``FilterOptions.vo_sigma_p`` as the parameter name ``filter.vo_sigma_p``."""
-    for section, cls in (("filter", "FilterOptions"), ("init", "InitOptions")):
+    for section, cls in (("filter", "FilterOptions"), ("init", "InitOptions"),
+                         ("vo", "VoOptions")):
         message = message.replace(f"{cls}.", f"parameter {section}.")
     return message.replace("parameter.", "parameter ")

@@ -58,7 +58,7 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt", help="ground truth: body (IMU) pose")
     p.add_argument("--gt-format", choices=["tum", "kitti", "euroc"])
     p.add_argument("--gt-times", help="times file for --gt-format kitti")
-    p.add_argument("--config", help="YAML with 'filter:' and 'init:' option sections")
+    p.add_argument("--config", help="YAML with 'filter:', 'init:' and 'vo:' option sections")
     p.add_argument("--print-options", action=PrintOptions,
                    help="print every option (after --config, if given before) and exit")
     p.add_argument("--out", required=True, help="output directory")
@@ -96,7 +96,7 @@ def load_options(path: str | None) -> PipelineOptions:
     except yaml.YAMLError as exc:
         raise DataError(path, f"invalid YAML: {exc}") from None
     if not isinstance(data, dict):
-        raise DataError(path, "expected a mapping with 'filter' and/or 'init' sections")
+        raise DataError(path, "expected a mapping with 'filter', 'init' and/or 'vo' sections")
     apply_overrides(options, data, path)
     options.validate()
     return options

@@ -65,7 +65,7 @@ def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
     """
     R_CW = R_WC.T
     out = np.full((camera.height, camera.width), background, dtype=np.uint8)
-    tiles: list[tuple[float, Array, Image]] = []
+    tiles: list[tuple[float, Array, Image, tuple[int, int, int, int]]] = []
     for pl in planes:
         th, tw = pl.texture.shape[:2]
         na = max(1, int(np.ceil(pl.size[0] / pl.tile_m)))
@@ -96,10 +96,21 @@ def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
                                dtype=np.float32) - 0.5
                 H = np.asarray(cv2.getPerspectiveTransform(src, uv.astype(np.float32) - 0.5),
                                dtype=np.float64)
-                tiles.append((float(np.mean(c_C[:, 2])), H, crop))
-    for _, H, tex in sorted(tiles, key=lambda t: -t[0]):
-        cv2.warpPerspective(tex, H, (camera.width, camera.height), dst=out,
+                # warp into the tile's bounding box only (a full-image warp per tile is slow)
+                bx0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
+                by0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
+                bx1 = min(int(np.ceil(uv[:, 0].max())) + 2, camera.width)
+                by1 = min(int(np.ceil(uv[:, 1].max())) + 2, camera.height)
+                if bx1 <= bx0 or by1 <= by0:
+                    continue
+                shift = np.array([[1.0, 0.0, -bx0], [0.0, 1.0, -by0], [0.0, 0.0, 1.0]])
+                tiles.append((float(np.mean(c_C[:, 2])), shift @ H, crop,
+                              (bx0, by0, bx1, by1)))
+    for _, H, tex, (bx0, by0, bx1, by1) in sorted(tiles, key=lambda t: -t[0]):
+        roi = out[by0:by1, bx0:bx1].copy()
+        cv2.warpPerspective(tex, H, (bx1 - bx0, by1 - by0), dst=roi,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+        out[by0:by1, bx0:bx1] = roi
     return out
 
 

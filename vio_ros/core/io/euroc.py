@@ -1,0 +1,105 @@
+"""
+EuRoC/ASL dataset folders: ``mav0/{cam0,imu0,state_groundtruth_estimate0}``.
+
+A folder may be the dataset root (holding ``mav0``) or ``mav0`` itself. The ground truth is
+``state_groundtruth_estimate0/data.csv`` or, failing that, a ``groundtruth.tum`` next to ``cam0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    ImuData,
+    _lines,
+    _stamp_ns_int,
+    read_camera_yaml,
+    read_euroc_groundtruth,
+    read_euroc_imu,
+    read_imu_yaml,
+    read_tum,
+)
+from vio_ros.core.options import ImuNoise
+from vio_ros.core.trajectory import Trajectory
+
+
+@dataclass
+class EurocDataset:
+    """Camera frames (stamps [ns] and files), IMU, sensors and the optional body truth."""
+
+    root: Path
+    frame_ns: list[int]
+    frame_files: list[Path]
+    camera: CameraConfig
+    imu: ImuData
+    noise: ImuNoise
+    gt: Trajectory | None
+
+    def image(self, k: int) -> NDArray[np.uint8]:
+        """Frame k as a grey (H, W) uint8 image (DataError naming the file if unreadable)."""
+        path = self.frame_files[k]
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise DataError(path, "missing or not a readable image")
+        return np.asarray(img, dtype=np.uint8)
+
+    def window(self, start_s: float, duration_s: float | None) -> EurocDataset:
+        """The frames and IMU samples from ``start_s`` after the first frame, for ``duration_s``."""
+        t0 = self.frame_ns[0] + int(start_s * 1e9)
+        t1 = t0 + int(duration_s * 1e9) if duration_s is not None else None
+        keep = [k for k, t in enumerate(self.frame_ns) if t >= t0 and (t1 is None or t <= t1)]
+        if len(keep) < 2:
+            raise DataError(self.root, f"fewer than 2 frames in --start {start_s} "
+                                       f"--duration {duration_s}")
+        a, b = self.frame_ns[keep[0]], self.frame_ns[keep[-1]]
+        m = (self.imu.t_ns >= a - 1_000_000_000) & (self.imu.t_ns <= b)
+        imu = ImuData(self.imu.t_ns[m], self.imu.w[m], self.imu.a[m])
+        return EurocDataset(self.root, [self.frame_ns[k] for k in keep],
+                            [self.frame_files[k] for k in keep], self.camera, imu, self.noise,
+                            self.gt)
+
+
+def read_frame_list(path: Path) -> tuple[list[int], list[Path]]:
+    """``cam0/data.csv``: ``timestamp [ns], filename`` per line; stamps must increase."""
+    stamps: list[int] = []
+    files: list[Path] = []
+    for n, fields in _lines(path):
+        if len(fields) != 2:
+            raise DataError(path, f"expected 'timestamp,filename', found {len(fields)} fields", n)
+        t = _stamp_ns_int(path, n, fields[0])
+        if stamps and t <= stamps[-1]:
+            raise DataError(path, f"time stamp {t} does not increase", n)
+        stamps.append(t)
+        files.append(path.parent / "data" / fields[1])
+    return stamps, files
+
+
+def read_euroc_dataset(folder: str | Path) -> EurocDataset:
+    """Read a EuRoC/ASL folder (errors name the missing or malformed file)."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise DataError(root, "not a directory")
+    mav = root / "mav0" if (root / "mav0").is_dir() else root
+    cam_dir, imu_dir = mav / "cam0", mav / "imu0"
+    for d in (cam_dir, imu_dir):
+        if not d.is_dir():
+            raise DataError(d, "missing (expected a EuRoC/ASL folder with cam0/ and imu0/)")
+    stamps, files = read_frame_list(cam_dir / "data.csv")
+    camera = read_camera_yaml(cam_dir / "sensor.yaml")
+    if camera.resolution[0] <= 0 or not np.all(camera.intrinsics > 0):
+        raise DataError(cam_dir / "sensor.yaml", "needs 'intrinsics' and 'resolution'")
+    imu = read_euroc_imu(imu_dir / "data.csv")
+    noise = read_imu_yaml(imu_dir / "sensor.yaml")
+    gt: Trajectory | None = None
+    if (mav / "state_groundtruth_estimate0" / "data.csv").is_file():
+        gt = read_euroc_groundtruth(mav / "state_groundtruth_estimate0" / "data.csv")
+    elif (mav / "groundtruth.tum").is_file():
+        gt = read_tum(mav / "groundtruth.tum")
+    return EurocDataset(root, stamps, files, camera, imu, noise, gt)

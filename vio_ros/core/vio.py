@@ -1,0 +1,127 @@
+"""
+Monocular VO + ESKF in one object, and the gyro rotation prior the VO uses.
+
+:class:`VisualInertialOdometry` is the offline form (``vio_run``): one thread, IMU samples and
+frames fed in stamp order. The node uses the same parts split over its threads: a
+:class:`GyroIntegrator` in the IMU callback, a :class:`VisualOdometry` in the VO thread, and the
+:class:`FusionPipeline` in the executor thread.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.eskf import ImuSample
+from vio_ros.core.geometry import Array, quat_to_rot, so3_exp
+from vio_ros.core.io.formats import CameraConfig
+from vio_ros.core.options import ImuNoise, PipelineOptions
+from vio_ros.core.pipeline import FusionPipeline
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult
+
+
+class GyroIntegrator:
+    """
+    Integrated gyro rotation over a sliding horizon.
+
+    ``rotation(t0, t1)`` is ``R_{I(t0) I(t1)}``: the IMU orientation at t1 expressed in the IMU
+    frame at t0 (gyro bias not removed; over one frame interval it is negligible).
+    """
+
+    def __init__(self, horizon_s: float = 3.0) -> None:
+        self._horizon_ns = int(horizon_s * 1e9)
+        self._hist: deque[tuple[int, Array]] = deque()  # (t_ns, R_{I0 I(t)})
+        self._last: tuple[int, Array] | None = None
+
+    def add(self, t_ns: int, w: Array) -> None:
+        """Add one gyro sample (3,) [rad/s] of the IMU frame, stamps increasing."""
+        if self._last is None:
+            R = np.eye(3)
+        else:
+            t_prev, w_prev = self._last
+            dt = (t_ns - t_prev) * 1e-9
+            R = self._hist[-1][1] @ so3_exp(0.5 * (np.asarray(w) + w_prev) * dt)
+        self._last = (t_ns, np.asarray(w, dtype=np.float64))
+        self._hist.append((t_ns, R))
+        while len(self._hist) > 2 and self._hist[1][0] < t_ns - self._horizon_ns:
+            self._hist.popleft()
+
+    def _at(self, t_ns: int) -> Array | None:
+        h = self._hist
+        if not h or t_ns < h[0][0] or t_ns > h[-1][0] + 20_000_000:
+            return None
+        # nearest sample at or before t (the buffer is short; scan from the end)
+        for k in range(len(h) - 1, -1, -1):
+            if h[k][0] <= t_ns:
+                return h[k][1]
+        return None
+
+    def rotation(self, t0_ns: int, t1_ns: int) -> Array | None:
+        """``R_{I(t0) I(t1)}`` (3x3), or None when the samples do not cover the interval."""
+        a, b = self._at(t0_ns), self._at(t1_ns)
+        if a is None or b is None:
+            return None
+        return np.asarray(a.T @ b, dtype=np.float64)
+
+
+def camera_rotation_prior(R_II: Array, R_IC: Array) -> Array:
+    """Camera rotation ``R_{C0 C1}`` from the IMU rotation ``R_{I0 I1}`` and ``R_IC``."""
+    return np.asarray(R_IC.T @ R_II @ R_IC, dtype=np.float64)
+
+
+@dataclass
+class FrameTiming:
+    """Per-frame VO wall time [s] (for the statistics and the benchmark)."""
+
+    vo_s: list[float] = field(default_factory=list)
+
+
+class VisualInertialOdometry:
+    """
+    VO and fusion for offline runs: call :meth:`add_imu` and :meth:`add_image` in stamp order.
+
+    ``camera`` holds ``T_BS`` (camera in the IMU) and the intrinsics; ``use_gyro_prior`` passes
+    the integrated gyro rotation between frames to the VO.
+    """
+
+    def __init__(self, options: PipelineOptions, noise: ImuNoise, camera: CameraConfig,
+                 use_gyro_prior: bool = True) -> None:
+        self.options = options
+        self.camera = camera
+        self.pipeline = FusionPipeline(options, noise, q_IC=camera.q_IC, p_IC=camera.p_IC)
+        self.vo = VisualOdometry(CameraModel.from_config(camera), options.vo)
+        self.gyro = GyroIntegrator()
+        self.use_gyro_prior = use_gyro_prior
+        self._R_IC = quat_to_rot(camera.q_IC)
+        self._last_frame_ns: int | None = None
+        self.results: list[VoResult] = []
+        self.timing = FrameTiming()
+
+    def add_imu(self, sample: ImuSample) -> bool:
+        """Add one IMU sample (False if the pipeline rejected it)."""
+        ok = self.pipeline.add_imu(sample)
+        if ok:
+            self.gyro.add(sample.t_ns, sample.w)
+        return ok
+
+    def add_image(self, image: NDArray[np.uint8], t_ns: int) -> VoResult:
+        """Run the VO on one grey frame; a tracked pose goes to the filter (at its stamp)."""
+        prior = None
+        if self.use_gyro_prior and self._last_frame_ns is not None:
+            R_II = self.gyro.rotation(self._last_frame_ns, t_ns)
+            if R_II is not None:
+                prior = camera_rotation_prior(R_II, self._R_IC)
+        start = time.perf_counter()
+        result = self.vo.process(image, t_ns, prior)
+        self.timing.vo_s.append(time.perf_counter() - start)
+        self._last_frame_ns = t_ns
+        self.results.append(result)
+        meas = result.measurement()
+        if meas is not None:
+            self.pipeline.add_vo(meas)
+        return result

@@ -1,0 +1,1 @@
+"""Monocular ORB visual odometry (no ROS, no threads)."""

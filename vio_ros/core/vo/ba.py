@@ -1,0 +1,278 @@
+"""
+Local bundle adjustment: keyframe poses and map points.
+
+Residuals are ideal-pixel reprojection errors (2 per observation) with a Huber loss. Poses are
+``T_CV`` (world-to-camera: ``p_C = R_CV p_V + t_CV``) parametrised by a left rotation increment
+``R_CV = Exp(dtheta) R_CV0`` and the translation; the Jacobian is analytic and sparse.
+
+Two solvers minimise the same cost:
+
+- :func:`solve`: Levenberg-Marquardt on the normal equations with the points eliminated by the
+  Schur complement (3x3 point blocks inverted in one vectorised step, a dense reduced camera
+  system). This is what the VO runs: ~3 ms per iteration for 6 keyframes and 500 points.
+- :func:`solve_scipy`: scipy ``least_squares`` (TRF, Huber loss) with the same analytic sparse
+  Jacobian. Kept as the reference the tests compare against. Measured on the rendered drive it
+  takes ~70 ms per local BA with an exact LSMR inner solve; capping LSMR at 10-30 iterations
+  (~22 ms) leaves the steps inexact and the map's scale drifted by up to 50 % over 190 m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+
+from vio_ros.core.geometry import so3_exp
+
+Array = NDArray[Any]  # float arrays and integer index arrays alike
+
+@dataclass
+class BaProblem:
+    """
+    One local BA problem.
+
+    ``R_CV`` (K, 3, 3), ``t_CV`` (K, 3): keyframe poses; ``fixed`` (K,) bool: held constant.
+    ``points`` (P, 3) in V. ``obs_kf`` (M,), ``obs_pt`` (M,): which keyframe saw which point;
+    ``obs_uv`` (M, 2): where (ideal pixels). ``K``: intrinsics (3x3).
+    """
+
+    R_CV: Array
+    t_CV: Array
+    fixed: Array
+    points: Array
+    obs_kf: Array
+    obs_pt: Array
+    obs_uv: Array
+    K: Array
+
+
+@dataclass
+class BaResult:
+    """Refined poses and points, per-observation reprojection error [px], evaluations used."""
+
+    R_CV: Array
+    t_CV: Array
+    points: Array
+    errors: Array
+    evaluations: int
+
+
+def _skew_batch(v: Array) -> Array:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1),
+                     np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def _tt(a: Array) -> Array:
+    """Batched transpose (M, i, j) -> (M, j, i)."""
+    return np.swapaxes(a, 1, 2)
+
+
+def _mv(a: Array, v: Array) -> Array:
+    """Batched matrix-vector product (M, i, j) x (M, j) -> (M, i)."""
+    return np.asarray((a @ v[:, :, None])[:, :, 0])
+
+
+def reprojection_errors(R_CV: Array, t_CV: Array, points: Array, obs_kf: Array, obs_pt: Array,
+                        obs_uv: Array, K: Array) -> Array:
+    """Reprojection error norm [px] (M,) of every observation."""
+    p_C = np.einsum("mij,mj->mi", R_CV[obs_kf], points[obs_pt]) + t_CV[obs_kf]
+    z = np.where(np.abs(p_C[:, 2]) < 1e-9, 1e-9, p_C[:, 2])
+    uv = np.column_stack([K[0, 0] * p_C[:, 0] / z + K[0, 2], K[1, 1] * p_C[:, 1] / z + K[1, 2]])
+    err = np.linalg.norm(uv - obs_uv, axis=1)
+    return np.where(p_C[:, 2] > 0, err, np.inf)
+
+
+def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array, Array]:
+    """Camera points (M, 3), their rotated world points R X (M, 3), residuals (M, 2) [px]."""
+    RX = _mv(R[pb.obs_kf], X[pb.obs_pt])
+    p_C = RX + t[pb.obs_kf]
+    z = np.maximum(p_C[:, 2], 1e-6)
+    r = np.column_stack([pb.K[0, 0] * p_C[:, 0] / z + pb.K[0, 2] - pb.obs_uv[:, 0],
+                         pb.K[1, 1] * p_C[:, 1] / z + pb.K[1, 2] - pb.obs_uv[:, 1]])
+    return p_C, RX, r
+
+
+def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
+    """d residual / d (dtheta, t) (M, 2, 6) and d residual / d X (M, 2, 3)."""
+    m = len(p_C)
+    z = np.maximum(p_C[:, 2], 1e-6)
+    A = np.zeros((m, 2, 3))
+    A[:, 0, 0] = pb.K[0, 0] / z
+    A[:, 0, 2] = -pb.K[0, 0] * p_C[:, 0] / z**2
+    A[:, 1, 1] = pb.K[1, 1] / z
+    A[:, 1, 2] = -pb.K[1, 1] * p_C[:, 1] / z**2
+    J_pose = np.concatenate([-(A @ _skew_batch(RX)), A], axis=2)
+    J_pt = A @ R[pb.obs_kf]
+    return J_pose, J_pt
+
+
+def _huber_cost(r: Array, k: float) -> float:
+    n = np.linalg.norm(r, axis=1)
+    return float(np.sum(np.where(n <= k, 0.5 * n**2, k * n - 0.5 * k**2)))
+
+
+def _apply(pb: BaProblem, R: Array, t: Array, X: Array, free: Array, dp: Array,
+           dx: Array) -> tuple[Array, Array, Array]:
+    R2, t2 = R.copy(), t.copy()
+    for i, k in enumerate(free):
+        R2[k] = so3_exp(dp[6 * i:6 * i + 3]) @ R[k]
+        t2[k] = t[k] + dp[6 * i + 3:6 * i + 6]
+    return R2, t2, X + dx.reshape(-1, 3)
+
+
+def _summer(index: Array, n: int) -> csr_matrix:
+    """Sparse (n, len(index)) matrix that sums rows into ``index`` (faster than np.add.at)."""
+    m = len(index)
+    return csr_matrix((np.ones(m), (index, np.arange(m))), shape=(n, m))
+
+
+def _sum(summer: csr_matrix, values: Array) -> Array:
+    """Sum ``values`` (M, ...) into the summer's bins -> (n, ...)."""
+    flat = values.reshape(len(values), -1)
+    return np.asarray(summer @ flat).reshape((summer.shape[0],) + values.shape[1:])
+
+
+def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaResult:
+    """Refine the free poses and all points by Schur-complement Levenberg-Marquardt."""
+    pb = problem
+    free = np.nonzero(np.logical_not(pb.fixed))[0]
+    slot = -np.ones(len(pb.fixed), dtype=np.int64)
+    slot[free] = np.arange(len(free))
+    nf, npt = len(free), len(pb.points)
+    obs_slot = slot[pb.obs_kf]
+    on_free = obs_slot >= 0
+    # pairs of observations of the same point by two free keyframes (for the Schur complement)
+    order = np.argsort(pb.obs_pt, kind="stable")
+    pt_sorted = pb.obs_pt[order]
+    starts = np.searchsorted(pt_sorted, np.arange(npt))
+    counts = np.bincount(pb.obs_pt, minlength=npt)
+    width = int(counts.max()) if npt else 0
+    table = -np.ones((npt, width), dtype=np.int64)  # observation indices per point
+    for c in range(width):
+        has = counts > c
+        table[has, c] = order[starts[has] + c]
+    a_idx, b_idx = [], []
+    for c1 in range(width):
+        for c2 in range(width):
+            ok = (table[:, c1] >= 0) & (table[:, c2] >= 0)
+            ma, mb = table[ok, c1], table[ok, c2]
+            keep = on_free[ma] & on_free[mb]
+            a_idx.append(ma[keep])
+            b_idx.append(mb[keep])
+    pa = np.concatenate(a_idx) if a_idx else np.zeros(0, np.int64)
+    pbb = np.concatenate(b_idx) if b_idx else np.zeros(0, np.int64)
+
+    to_pt = _summer(pb.obs_pt, npt)
+    free_obs = np.nonzero(on_free)[0]
+    to_slot = _summer(obs_slot[free_obs], nf)
+    to_pt_free = _summer(pb.obs_pt[free_obs], npt)
+    to_pair = _summer(obs_slot[pa] * nf + obs_slot[pbb], nf * nf)
+    R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
+    p_C, RX, r = _project(R, t, X, pb)
+    cost = _huber_cost(r, huber_px)
+    mu = 1e-3
+    it = 0
+    while it < max_iterations:
+        it += 1
+        J_pose, J_pt = _jacobians(R, RX, p_C, pb)
+        n = np.linalg.norm(r, axis=1)
+        w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
+        Jx_w = J_pt * w[:, None, None]
+        V = _sum(to_pt, _tt(Jx_w) @ J_pt)
+        gx = _sum(to_pt, _mv(_tt(Jx_w), r))
+        V_d = V + mu * np.einsum("nii->ni", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3)
+        V_inv = np.linalg.inv(V_d)
+        if nf:
+            Jp = J_pose[free_obs]
+            Jp_w = Jp * w[free_obs, None, None]
+            U = _sum(to_slot, _tt(Jp_w) @ Jp)
+            gp = _sum(to_slot, _mv(_tt(Jp_w), r[free_obs]))
+            W = np.zeros((len(r), 6, 3))
+            W[free_obs] = _tt(Jp_w) @ J_pt[free_obs]
+            Y = W @ V_inv[pb.obs_pt]  # W V^-1
+            S = -_sum(to_pair, Y[pa] @ _tt(W[pbb])).reshape(nf, nf, 6, 6)
+            for k in range(nf):
+                S[k, k] += U[k] + mu * np.diag(np.diag(U[k])) + 1e-9 * np.eye(6)
+            Yg = _mv(Y[free_obs], gx[pb.obs_pt[free_obs]])
+            b = _sum(to_slot, Yg) - gp
+            S_full = S.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
+            try:
+                dp = np.linalg.solve(S_full, b.ravel())
+            except np.linalg.LinAlgError:
+                break
+            dpk = dp.reshape(nf, 6)
+            Wt_dp = _sum(to_pt_free, _mv(_tt(W[free_obs]), dpk[obs_slot[free_obs]]))
+            dx = _mv(V_inv, -gx - Wt_dp)
+        else:
+            dp = np.zeros(0)
+            dx = _mv(V_inv, -gx)
+        R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
+        p_C2, RX2, r2 = _project(R2, t2, X2, pb)
+        cost2 = _huber_cost(r2, huber_px)
+        if np.isfinite(cost2) and cost2 < cost:
+            done = cost - cost2 < 1e-6 * cost
+            R, t, X, p_C, RX, r, cost = R2, t2, X2, p_C2, RX2, r2, cost2
+            mu = max(mu / 3.0, 1e-7)
+            if done:
+                break
+        else:
+            mu *= 4.0
+            if mu > 1e4:
+                break
+    err = reprojection_errors(R, t, X, pb.obs_kf, pb.obs_pt, pb.obs_uv, pb.K)
+    return BaResult(R, t, X, err, it)
+
+
+def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
+                huber_px: float = 1.5) -> BaResult:
+    """Minimise the same cost with scipy ``least_squares`` (TRF, sparse Jacobian, LSMR)."""
+    pb = problem
+    free = np.nonzero(np.logical_not(pb.fixed))[0]
+    pose_col = -np.ones(len(pb.fixed), dtype=np.int64)
+    pose_col[free] = np.arange(len(free)) * 6
+    n_pose, n_pts, m = 6 * len(free), len(pb.points), len(pb.obs_kf)
+
+    def unpack(x: Array) -> tuple[Array, Array, Array]:
+        R = pb.R_CV.copy()
+        t = pb.t_CV.copy()
+        for i, k in enumerate(free):
+            R[k] = so3_exp(x[6 * i:6 * i + 3]) @ pb.R_CV[k]
+            t[k] = x[6 * i + 3:6 * i + 6]
+        return R, t, x[n_pose:].reshape(n_pts, 3)
+
+    def fun(x: Array) -> Array:
+        R, t, X = unpack(x)
+        return _project(R, t, X, pb)[2].ravel()
+
+    obs_free = pose_col[pb.obs_kf] >= 0
+    rows, cols = [], []
+    for d in range(2):
+        r = np.arange(m) * 2 + d
+        rows += [np.repeat(r[obs_free], 6), np.repeat(r, 3)]
+        cols += [(pose_col[pb.obs_kf][obs_free][:, None] + np.arange(6)).ravel(),
+                 (n_pose + 3 * pb.obs_pt[:, None] + np.arange(3)).ravel()]
+    rr, cc = np.concatenate(rows), np.concatenate(cols)
+
+    def jac(x: Array) -> csr_matrix:
+        R, t, X = unpack(x)
+        p_C, RX, _ = _project(R, t, X, pb)
+        J_pose, J_pt = _jacobians(R, RX, p_C, pb)
+        data = []
+        for d in range(2):
+            data += [J_pose[obs_free, d, :].ravel(), J_pt[:, d, :].ravel()]
+        return csr_matrix((np.concatenate(data), (rr, cc)), shape=(2 * m, n_pose + 3 * n_pts))
+
+    x0 = np.concatenate([np.concatenate([np.zeros(3), pb.t_CV[k]]) for k in free]
+                        + [pb.points.ravel()])
+    sol = least_squares(fun, x0, jac=jac, method="trf", loss="huber", f_scale=huber_px,
+                        max_nfev=max_evaluations, x_scale="jac", tr_solver="lsmr")
+    R, t, X = unpack(sol.x)
+    err = reprojection_errors(R, t, X, pb.obs_kf, pb.obs_pt, pb.obs_uv, pb.K)
+    return BaResult(R, t, X.copy(), err, int(sol.nfev))

@@ -1,0 +1,633 @@
+"""
+Monocular visual odometry: ORB features tracked by KLT against a local map of 3-D points.
+
+Pipeline per frame (all in the caller's thread; no threads inside):
+
+1. KLT tracks the features of the previous frame; the prediction uses the
+   gyro rotation prior when given, else a constant-velocity model.
+2. Initialising: two-view geometry against a reference frame once the rotation-compensated flow is
+   large enough: essential matrix (``cv2.USAC_DEFAULT``), a homography check that waits while a
+   homography explains the matches as well (pure rotation, planar or low parallax), triangulation
+   with cheirality, reprojection and parallax checks. The unit of the map is set here, once: the
+   baseline of the two initial frames is one VO unit.
+3. Tracking: PnP with RANSAC on tracks with map points, then motion-only Levenberg-Marquardt.
+   Outlier tracks are dropped.
+4. Keyframes (few mapped tracks left, flow or frame count): ORB descriptors check the KLT tracks
+   against their map points (drifted tracks dropped); tracks with enough parallax since their first
+   keyframe are triangulated into new points; new ORB features fill the empty image regions; a local
+   bundle adjustment (a bounded number of least-squares evaluations, so tracking never stalls)
+   refines the window; points with large reprojection errors or no observer are culled.
+5. Lost (too few PnP inliers): the map is dropped and initialisation starts again; the next map gets
+   a new ``map_id`` (the fusion re-anchors the vision frame on a change).
+
+Frames: V is the camera frame of the first initialisation frame of the current map; poses are
+``T_VC`` (camera in V) with positions in VO units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.geometry import rot_to_quat, skew
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.measurement import PoseMeasurement
+from vio_ros.core.options import VoOptions
+from vio_ros.core.vo import ba
+from vio_ros.core.vo.camera import CameraModel
+
+Array = NDArray[Any]  # float arrays and integer index arrays alike
+
+class VoState(Enum):
+    """Tracking state reported with every frame."""
+
+    INITIALIZING = "initializing"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+@dataclass
+class VoResult:
+    """
+    The VO's output for one frame.
+
+    ``T_VC`` (4x4) camera pose in V (VO units) when tracking; ``covariance`` (6x6): position
+    [VO units^2] then rotation [rad^2], both in V; ``inliers``: PnP inliers (or initial points);
+    ``tracked``: KLT tracks alive; ``map_id`` changes with every new map.
+    """
+
+    t_ns: int
+    state: VoState
+    map_id: int
+    T_VC: Array | None = None
+    covariance: Array | None = None
+    inliers: int = 0
+    tracked: int = 0
+    map_points: int = 0
+    keyframe: bool = False
+
+    def measurement(self) -> PoseMeasurement | None:
+        """The pose as a filter measurement (None unless tracking)."""
+        if self.state is not VoState.TRACKING or self.T_VC is None:
+            return None
+        return PoseMeasurement(self.t_ns, self.T_VC[:3, 3].copy(), rot_to_quat(self.T_VC[:3, :3]),
+                               R=self.covariance, map_id=self.map_id)
+
+
+@dataclass
+class VoStats:
+    """Counters over the run."""
+
+    frames: int = 0
+    tracked_frames: int = 0
+    keyframes: int = 0
+    reinitializations: int = 0  # maps started after the first
+    lost: int = 0
+    inliers_sum: int = 0
+    ba_runs: int = 0
+
+    @property
+    def mean_inliers(self) -> float:
+        """Mean PnP inliers over the tracked frames."""
+        return self.inliers_sum / self.tracked_frames if self.tracked_frames else 0.0
+
+
+@dataclass
+class _Keyframe:
+    id: int
+    R_CV: Array
+    t_CV: Array
+    obs: dict[int, Array] = field(default_factory=dict)  # map point id -> ideal pixel (2,)
+
+
+@dataclass
+class _Tracks:
+    """Feature tracks of the current frame (row-aligned arrays)."""
+
+    raw: NDArray[np.float32]  # (N, 2) raw pixels
+    uv: Array  # (N, 2) ideal pixels
+    mp: NDArray[np.int64]  # (N,) map point id, -1 if none
+    anchor_kf: NDArray[np.int64]  # (N,) keyframe of the first observation, -1 if none
+    anchor_uv: Array  # (N, 2) ideal pixels there
+    desc: NDArray[np.uint8]  # (N, 32) ORB descriptor at detection
+
+    @classmethod
+    def empty(cls) -> _Tracks:
+        return cls(np.zeros((0, 2), np.float32), np.zeros((0, 2)), np.zeros(0, np.int64),
+                   np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8))
+
+    def __len__(self) -> int:
+        return len(self.mp)
+
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> _Tracks:
+        return _Tracks(self.raw[keep], self.uv[keep], self.mp[keep], self.anchor_kf[keep],
+                       self.anchor_uv[keep], self.desc[keep])
+
+    def extend(self, other: _Tracks) -> _Tracks:
+        return _Tracks(np.vstack([self.raw, other.raw]), np.vstack([self.uv, other.uv]),
+                       np.concatenate([self.mp, other.mp]),
+                       np.concatenate([self.anchor_kf, other.anchor_kf]),
+                       np.vstack([self.anchor_uv, other.anchor_uv]),
+                       np.vstack([self.desc, other.desc]))
+
+
+def _invert(R: Array, t: Array) -> tuple[Array, Array]:
+    return R.T, -R.T @ t
+
+
+class VisualOdometry:
+    """Monocular VO; feed frames in stamp order with :meth:`process`."""
+
+    def __init__(self, camera: CameraModel, options: VoOptions | None = None) -> None:
+        self.camera = camera
+        self.options = options or VoOptions()
+        self.options.validate()
+        o = self.options
+        self._orb = cv2.ORB.create(nfeatures=o.orb_features, fastThreshold=o.orb_fast_threshold)
+        self._klt_win = (o.klt_window_px, o.klt_window_px)
+        self.stats = VoStats()
+        self.map_id = -1
+        self.state = VoState.INITIALIZING
+        self._prev_img: NDArray[np.uint8] | None = None
+        self._prev_t_ns: int | None = None
+        self._tracks = _Tracks.empty()
+        self._points: dict[int, Array] = {}
+        self._point_desc: dict[int, NDArray[np.uint8]] = {}
+        self._kfs: list[_Keyframe] = []
+        self._next_point = 0
+        self._next_kf = 0
+        self._frames_since_kf = 0
+        self._kf_mapped = 0
+        self._kf_uv: dict[int, Array] = {}  # map point -> ideal pixel at the last keyframe
+        self._R_CV: Array = np.eye(3)
+        self._t_CV: Array = np.zeros(3)
+        self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
+        # initialisation
+        self._ref: _Tracks | None = None
+        self._ref_frames = 0
+        self._rot_since_ref = np.eye(3)  # R_{C_cur C_ref} from the gyro prior (if any)
+
+    # ------------------------------------------------------------------ API
+    def reset(self) -> None:
+        """Drop the map; initialisation starts again with the next frame (new map id)."""
+        self._tracks = _Tracks.empty()
+        self._points.clear()
+        self._point_desc.clear()
+        self._kfs.clear()
+        self._kf_uv.clear()
+        self._ref = None
+        self._vel = None
+        self.state = VoState.INITIALIZING
+
+    def process(self, image: NDArray[np.uint8], t_ns: int,
+                R_prev_cur: Array | None = None) -> VoResult:
+        """
+        Process one grey frame (H, W) uint8 stamped ``t_ns`` [ns].
+
+        ``R_prev_cur`` (3x3): optional rotation of this camera frame in the previous one
+        (``R_{C_prev C_cur}``, e.g. integrated gyro) used as a prior.
+        """
+        self._check_image(image, t_ns)
+        self.stats.frames += 1
+        R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
+        if self._prev_img is not None and len(self._tracks):
+            self._track_klt(image, R_cur_prev)
+        self._prev_img = image
+        self._prev_t_ns = t_ns
+        if self.state is VoState.TRACKING:
+            result = self._track_frame(image, t_ns, R_cur_prev)
+        else:
+            result = self._initialize(image, t_ns, R_cur_prev)
+        if result.state is VoState.TRACKING:
+            self.stats.tracked_frames += 1
+            self.stats.inliers_sum += result.inliers
+        return result
+
+    # ------------------------------------------------------------------ checks
+    def _check_image(self, image: NDArray[np.uint8], t_ns: int) -> None:
+        cam = self.camera
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 2:
+            raise DataError("image", "expected a grey (H, W) uint8 array")
+        if image.shape != (cam.height, cam.width):
+            raise DataError("image", f"size {image.shape[1]}x{image.shape[0]} differs from the "
+                                     f"camera's {cam.width}x{cam.height}")
+        if self._prev_t_ns is not None and t_ns <= self._prev_t_ns:
+            raise DataError("image stamp", f"{t_ns} ns does not increase (last {self._prev_t_ns})")
+
+    # ------------------------------------------------------------------ tracking
+    def _predict(self, R_cur_prev: Array | None) -> tuple[Array, Array]:
+        """Predicted T_CV of the new frame: gyro rotation and/or constant velocity."""
+        if self._vel is not None:
+            R_rel, t_rel = self._vel
+        else:
+            R_rel, t_rel = np.eye(3), np.zeros(3)
+        if R_cur_prev is not None:
+            R_rel = R_cur_prev
+        return R_rel @ self._R_CV, R_rel @ self._t_CV + t_rel
+
+    def _track_klt(self, image: NDArray[np.uint8], R_cur_prev: Array | None) -> None:
+        """Move the tracks into the new frame (drop failures and out-of-image points)."""
+        tr = self._tracks
+        cam = self.camera
+        guess = tr.raw.copy()
+        R_rel = R_cur_prev
+        if R_rel is None and self._vel is not None and self.state is VoState.TRACKING:
+            R_rel = self._vel[0]
+        if R_rel is not None:  # infinite homography K R K^-1 (rotation-only prediction)
+            Hm = cam.K @ R_rel @ np.linalg.inv(cam.K)
+            g = cv2.perspectiveTransform(tr.raw.reshape(-1, 1, 2).astype(np.float64), Hm)
+            guess = g.reshape(-1, 2).astype(np.float32)
+        if self.state is VoState.TRACKING and self._vel is not None:
+            mapped = tr.mp >= 0
+            if np.any(mapped):
+                R_p, t_p = self._predict(R_cur_prev)
+                X = np.array([self._points[i] for i in tr.mp[mapped]])
+                p_C = X @ R_p.T + t_p
+                ok = p_C[:, 2] > 0.05
+                proj, _ = cv2.projectPoints(X[ok], cv2.Rodrigues(R_p)[0], t_p, cam.K,
+                                            cam.distortion if cam.distorted else None)
+                idx = np.nonzero(mapped)[0][ok]
+                guess[idx] = proj.reshape(-1, 2).astype(np.float32)
+        o = self.options
+        assert self._prev_img is not None
+        nxt, status, _ = cv2.calcOpticalFlowPyrLK(
+            self._prev_img, image, tr.raw.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
+            winSize=self._klt_win, maxLevel=o.klt_levels,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+        nxt = nxt.reshape(-1, 2)
+        ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
+        ok &= (nxt[:, 0] >= 0) & (nxt[:, 0] < cam.width - 1) & (nxt[:, 1] >= 0) \
+            & (nxt[:, 1] < cam.height - 1)
+        tr.raw = nxt.astype(np.float32)
+        self._tracks = tr.select(ok)
+        self._tracks.uv = cam.undistort(self._tracks.raw)
+
+    def _track_frame(self, image: NDArray[np.uint8], t_ns: int,
+                     R_cur_prev: Array | None) -> VoResult:
+        o = self.options
+        cam = self.camera
+        tr = self._tracks
+        mapped = np.nonzero(tr.mp >= 0)[0]
+        if len(mapped) < o.min_tracked_points:
+            return self._lose(image, t_ns, len(tr))
+        X = np.array([self._points[i] for i in tr.mp[mapped]])
+        uv = tr.uv[mapped]
+        R_p, t_p = self._predict(R_cur_prev)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X, uv, cam.K, None, cv2.Rodrigues(R_p)[0], t_p.reshape(3, 1).copy(),
+            useExtrinsicGuess=True, iterationsCount=100,
+            reprojectionError=o.ransac_threshold_px * 2, confidence=0.999,
+            flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < o.min_tracked_points:
+            return self._lose(image, t_ns, len(tr))
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], cam.K, None, rvec, tvec)
+        R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
+        t = np.asarray(tvec, dtype=np.float64).ravel()
+        err = ba.reprojection_errors(R[None], t[None], X, np.zeros(len(X), np.int64),
+                                     np.arange(len(X)), uv, cam.K)
+        good = err < o.ransac_threshold_px * 2
+        if good.sum() < o.min_tracked_points:
+            return self._lose(image, t_ns, len(tr))
+        keep = np.ones(len(tr), dtype=bool)
+        keep[mapped[~good]] = False
+        self._tracks = tr.select(keep)
+        self._vel = (R @ self._R_CV.T, t - R @ self._R_CV.T @ self._t_CV)
+        self._R_CV, self._t_CV = R, t
+        self._frames_since_kf += 1
+        n_mapped = int(np.count_nonzero(self._tracks.mp >= 0))
+        is_kf = self._need_keyframe(n_mapped)
+        if is_kf:
+            self._make_keyframe(image)
+        cov = self._pose_covariance(X[good], uv[good])
+        R_VC, p_VC = _invert(self._R_CV, self._t_CV)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_VC, p_VC
+        return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
+                        len(self._tracks), len(self._points), is_kf)
+
+    def _need_keyframe(self, n_mapped: int) -> bool:
+        o = self.options
+        if self._frames_since_kf >= o.keyframe_max_frames:
+            return True
+        if n_mapped < o.keyframe_min_tracked_ratio * self._kf_mapped:
+            return True
+        tr = self._tracks
+        ids = tr.mp[tr.mp >= 0]
+        if len(ids):
+            prev = np.array([self._kf_uv.get(int(i), (np.nan, np.nan)) for i in ids])
+            flow = np.linalg.norm(tr.uv[tr.mp >= 0] - prev, axis=1)
+            flow = flow[np.isfinite(flow)]
+            if len(flow) and float(np.median(flow)) > o.keyframe_parallax_px:
+                return True
+        return False
+
+    def _lose(self, image: NDArray[np.uint8], t_ns: int, tracked: int) -> VoResult:
+        self.stats.lost += 1
+        self.reset()
+        self._start_reference(image)
+        return VoResult(t_ns, VoState.LOST, self.map_id, tracked=tracked)
+
+    def _pose_covariance(self, X: Array, uv: Array) -> Array:
+        """6x6 covariance of (p_VC, theta in V) from the reprojection information."""
+        o = self.options
+        K = self.camera.K
+        R, t = self._R_CV, self._t_CV
+        RX = X @ R.T
+        p_C = RX + t
+        z = p_C[:, 2]
+        A = np.zeros((len(X), 2, 3))
+        A[:, 0, 0] = K[0, 0] / z
+        A[:, 0, 2] = -K[0, 0] * p_C[:, 0] / z**2
+        A[:, 1, 1] = K[1, 1] / z
+        A[:, 1, 2] = -K[1, 1] * p_C[:, 1] / z**2
+        J = np.concatenate([-np.einsum("mij,mjk->mik", A, ba._skew_batch(RX)), A], axis=2)
+        J = J.reshape(-1, 6)
+        info = J.T @ J / o.pixel_sigma**2
+        try:
+            cov_CV = np.linalg.inv(info + 1e-9 * np.eye(6)) * o.covariance_inflation
+        except np.linalg.LinAlgError:
+            cov_CV = np.eye(6)
+        R_VC = R.T
+        M = np.zeros((6, 6))  # d(p_VC, theta_V) / d(dtheta, dt) of T_CV
+        M[:3, :3] = -R_VC @ skew(t)
+        M[:3, 3:] = -R_VC
+        M[3:, :3] = -R_VC
+        cov = M @ cov_CV @ M.T
+        return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
+
+    # ------------------------------------------------------------------ features
+    def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> _Tracks:
+        """New ORB features away from ``existing`` raw pixels, strongest per grid cell."""
+        o = self.options
+        if limit <= 0:
+            return _Tracks.empty()
+        mask = np.full(image.shape, 255, dtype=np.uint8)
+        r = int(o.min_feature_distance_px)
+        for x, y in existing.astype(np.int32):
+            cv2.circle(mask, (int(x), int(y)), r, 0, -1)
+        kps, desc = self._orb.detectAndCompute(image, mask)
+        if desc is None or not kps:
+            return _Tracks.empty()
+        pts = np.array([k.pt for k in kps], dtype=np.float32)
+        resp = np.array([k.response for k in kps])
+        cell = max(o.min_feature_distance_px, 1.0)
+        keys = (pts[:, 1] // cell).astype(np.int64) * 100000 + (pts[:, 0] // cell).astype(np.int64)
+        order = np.argsort(-resp)
+        _, first = np.unique(keys[order], return_index=True)
+        chosen = order[first]
+        chosen = chosen[np.argsort(-resp[chosen])][:limit]
+        raw = pts[chosen]
+        n = len(raw)
+        return _Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
+                       -np.ones(n, np.int64), np.zeros((n, 2)),
+                       np.asarray(desc[chosen], dtype=np.uint8))
+
+    def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
+        """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i)
+               for i, (x, y) in enumerate(raw)]
+        out, desc = self._orb.compute(image, kps)
+        if desc is None or not out:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        return np.array([k.class_id for k in out], dtype=np.int64), np.asarray(desc, np.uint8)
+
+    # ------------------------------------------------------------------ initialisation
+    def _start_reference(self, image: NDArray[np.uint8]) -> None:
+        self._tracks = self._detect(image, np.zeros((0, 2)), self.options.max_features)
+        self._ref = self._tracks.select(np.arange(len(self._tracks)))
+        self._tracks.anchor_uv = self._tracks.uv.copy()  # reference pixels ride along
+        self._ref_frames = 0
+        self._rot_since_ref = np.eye(3)
+
+    def _initialize(self, image: NDArray[np.uint8], t_ns: int,
+                    R_cur_prev: Array | None) -> VoResult:
+        o = self.options
+        cam = self.camera
+        self.state = VoState.INITIALIZING
+        if self._ref is None or len(self._tracks) < o.init_min_points:
+            self._start_reference(image)
+            return VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(self._tracks))
+        self._ref_frames += 1
+        if R_cur_prev is not None:
+            self._rot_since_ref = R_cur_prev @ self._rot_since_ref
+        tr = self._tracks
+        uv0, uv1 = tr.anchor_uv, tr.uv
+        # parallax after removing the gyro rotation (identity without a prior)
+        Hr = cam.K @ self._rot_since_ref @ np.linalg.inv(cam.K)
+        uv0_rot = cv2.perspectiveTransform(uv0.reshape(-1, 1, 2), Hr).reshape(-1, 2)
+        flow = float(np.median(np.linalg.norm(uv1 - uv0_rot, axis=1)))
+        waiting = VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(tr))
+        if flow < o.init_min_parallax_px:
+            if self._ref_frames > o.init_max_frames:
+                self._start_reference(image)
+            return waiting
+        thr = o.ransac_threshold_px
+        E, mask_e = cv2.findEssentialMat(uv0, uv1, cam.K, method=cv2.USAC_DEFAULT,
+                                         prob=0.999, threshold=thr)
+        _, mask_h = cv2.findHomography(uv0, uv1, cv2.USAC_DEFAULT, thr)
+        if E is None or E.shape != (3, 3) or mask_e is None:
+            return self._init_failed(image, waiting)
+        n_e = int(mask_e.sum())
+        n_h = int(mask_h.sum()) if mask_h is not None else 0
+        if n_h / max(n_e + n_h, 1) > o.init_max_homography_ratio:
+            return self._init_failed(image, waiting)
+        _, R_cv, t_cv, mask_p = cv2.recoverPose(E, uv0, uv1, cam.K, mask=mask_e.copy())
+        R = np.asarray(R_cv, dtype=np.float64)
+        t = np.asarray(t_cv, dtype=np.float64).ravel()
+        t = t / max(float(np.linalg.norm(t)), 1e-12)  # baseline = 1 VO unit
+        inl = np.nonzero(mask_p.ravel() > 0)[0]
+        X, good, angle = self._triangulate(np.eye(3), np.zeros(3), uv0[inl], R, t, uv1[inl])
+        if good.sum() < o.init_min_points or np.median(angle[good]) < o.init_min_angle_deg:
+            return self._init_failed(image, waiting)
+        # the new map
+        self.map_id += 1
+        if self.map_id > 0:
+            self.stats.reinitializations += 1
+        kf0 = _Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
+        kf1 = _Keyframe(self._new_kf_id(), R, t)
+        self._kfs = [kf0, kf1]
+        mp = -np.ones(len(tr), np.int64)
+        for k, j in enumerate(inl[good]):
+            pid = self._add_point(X[good][k], tr.desc[j])
+            kf0.obs[pid] = uv0[j]
+            kf1.obs[pid] = uv1[j]
+            mp[j] = pid
+        tr.mp = mp
+        tr.anchor_kf = np.where(mp >= 0, kf1.id, kf0.id)
+        tr.anchor_uv = np.where((mp >= 0)[:, None], uv1, uv0)
+        self._R_CV, self._t_CV = R, t
+        self._vel = None
+        self.state = VoState.TRACKING
+        self._ref = None
+        self._after_keyframe(image)
+        R_VC, p_VC = _invert(R, t)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_VC, p_VC
+        cov = self._pose_covariance(X[good], uv1[inl][good])
+        return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
+                        len(self._tracks), len(self._points), True)
+
+    def _init_failed(self, image: NDArray[np.uint8], waiting: VoResult) -> VoResult:
+        if self._ref_frames > self.options.init_max_frames:
+            self._start_reference(image)
+        return waiting
+
+    def _new_kf_id(self) -> int:
+        self._next_kf += 1
+        self.stats.keyframes += 1
+        return self._next_kf - 1
+
+    def _add_point(self, X: Array, desc: NDArray[np.uint8]) -> int:
+        pid = self._next_point
+        self._next_point += 1
+        self._points[pid] = np.asarray(X, dtype=np.float64)
+        self._point_desc[pid] = desc
+        return pid
+
+    def _triangulate(self, R0: Array, t0: Array, uv0: Array, R1: Array, t1: Array,
+                     uv1: Array) -> tuple[Array, NDArray[np.bool_], Array]:
+        """Points in V (N, 3), the checks passed (N,), parallax angle [deg] (N,)."""
+        o = self.options
+        K = self.camera.K
+        P0 = K @ np.hstack([R0, t0.reshape(3, 1)])
+        P1 = K @ np.hstack([R1, t1.reshape(3, 1)])
+        Xh = cv2.triangulatePoints(P0, P1, uv0.T.astype(np.float64), uv1.T.astype(np.float64))
+        w = Xh[3]
+        w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+        X = (Xh[:3] / w).T
+        z0 = X @ R0[2] + t0[2]
+        z1 = X @ R1[2] + t1[2]
+        e0 = ba.reprojection_errors(R0[None], t0[None], X, np.zeros(len(X), np.int64),
+                                    np.arange(len(X)), uv0, K)
+        e1 = ba.reprojection_errors(R1[None], t1[None], X, np.zeros(len(X), np.int64),
+                                    np.arange(len(X)), uv1, K)
+        c0 = -R0.T @ t0
+        c1 = -R1.T @ t1
+        d0 = X - c0
+        d1 = X - c1
+        cosang = np.sum(d0 * d1, axis=1) / np.maximum(
+            np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1), 1e-12)
+        angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+        good = ((z0 > 0) & (z1 > 0) & (e0 < o.max_reprojection_px) & (e1 < o.max_reprojection_px)
+                & (angle >= o.triangulation_min_angle_deg) & np.all(np.isfinite(X), axis=1))
+        return X, good, angle
+
+    # ------------------------------------------------------------------ keyframes
+    def _make_keyframe(self, image: NDArray[np.uint8]) -> None:
+        o = self.options
+        tr = self._tracks
+        # descriptor check of KLT tracks that carry a map point
+        mapped = np.nonzero(tr.mp >= 0)[0]
+        if len(mapped):
+            got, desc = self._descriptors_at(image, tr.raw[mapped])
+            ref = np.array([self._point_desc[int(i)] for i in tr.mp[mapped[got]]])
+            dist = np.unpackbits(np.bitwise_xor(desc, ref), axis=1).sum(axis=1)
+            bad = mapped[got[dist > o.descriptor_max_distance]]
+            keep = np.ones(len(tr), dtype=bool)
+            keep[bad] = False
+            tr = tr.select(keep)
+        kf = _Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy())
+        kfs = {k.id: k for k in self._kfs}
+        for j in np.nonzero(tr.mp >= 0)[0]:
+            kf.obs[int(tr.mp[j])] = tr.uv[j]
+        # triangulate unmapped tracks against their first keyframe
+        cand = np.nonzero((tr.mp < 0) & (tr.anchor_kf >= 0))[0]
+        for a in np.unique(tr.anchor_kf[cand]):
+            anchor = kfs.get(int(a))
+            sel = cand[tr.anchor_kf[cand] == a]
+            if anchor is None:
+                tr.anchor_kf[sel] = kf.id
+                tr.anchor_uv[sel] = tr.uv[sel]
+                continue
+            X, good, _ = self._triangulate(anchor.R_CV, anchor.t_CV, tr.anchor_uv[sel],
+                                           kf.R_CV, kf.t_CV, tr.uv[sel])
+            for k in np.nonzero(good)[0]:
+                j = sel[k]
+                pid = self._add_point(X[k], tr.desc[j])
+                anchor.obs[pid] = tr.anchor_uv[j]
+                kf.obs[pid] = tr.uv[j]
+                tr.mp[j] = pid
+        new_anchor = (tr.mp < 0) & (tr.anchor_kf < 0)
+        tr.anchor_kf[new_anchor] = kf.id
+        tr.anchor_uv[new_anchor] = tr.uv[new_anchor]
+        self._tracks = tr
+        self._kfs.append(kf)
+        if len(self._kfs) > o.ba_window:
+            self._kfs = self._kfs[-o.ba_window:]
+        self._local_ba()
+        self._after_keyframe(image)
+
+    def _after_keyframe(self, image: NDArray[np.uint8]) -> None:
+        """Cull, detect new features, remember the keyframe's pixels."""
+        o = self.options
+        tr = self._tracks
+        live = set(int(i) for i in tr.mp[tr.mp >= 0])
+        for k in self._kfs:
+            live.update(k.obs)
+        for pid in [p for p in self._points if p not in live]:
+            del self._points[pid]
+            del self._point_desc[pid]
+        new = self._detect(image, tr.raw, o.max_features - len(tr))
+        if len(new):
+            kf = self._kfs[-1]
+            new.anchor_kf[:] = kf.id
+            new.anchor_uv = new.uv.copy()
+            tr = tr.extend(new)
+        self._tracks = tr
+        self._frames_since_kf = 0
+        self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
+        self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
+
+    def _local_ba(self) -> None:
+        o = self.options
+        kfs = self._kfs
+        if len(kfs) < 3:
+            return
+        pids = sorted({p for k in kfs for p in k.obs if p in self._points})
+        count = dict.fromkeys(pids, 0)
+        for k in kfs:
+            for p in k.obs:
+                if p in count:
+                    count[p] += 1
+        pids = [p for p in pids if count[p] >= 2]
+        if len(pids) < 10:
+            return
+        index = {p: i for i, p in enumerate(pids)}
+        obs_kf, obs_pt, obs_uv = [], [], []
+        for ki, k in enumerate(kfs):
+            for p, uv in k.obs.items():
+                if p in index:
+                    obs_kf.append(ki)
+                    obs_pt.append(index[p])
+                    obs_uv.append(uv)
+        fixed = np.zeros(len(kfs), dtype=bool)
+        fixed[:min(o.ba_fixed, len(kfs) - 1)] = True
+        problem = ba.BaProblem(
+            np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
+            np.array([self._points[p] for p in pids]), np.array(obs_kf, np.int64),
+            np.array(obs_pt, np.int64), np.array(obs_uv), self.camera.K)
+        res = ba.solve(problem, o.ba_max_iterations)
+        self.stats.ba_runs += 1
+        for ki, k in enumerate(kfs):
+            k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
+        for p, i in index.items():
+            self._points[p] = res.points[i]
+        bad = res.errors > o.max_reprojection_px * 2
+        for m in np.nonzero(bad)[0]:
+            p = pids[int(obs_pt[m])]
+            kfs[int(obs_kf[m])].obs.pop(p, None)
+        bad_pts = {pids[int(obs_pt[m])] for m in np.nonzero(bad)[0]}
+        tr = self._tracks
+        drop = np.isin(tr.mp, np.array(sorted(bad_pts), dtype=np.int64))
+        self._tracks = tr.select(~drop)
+        for p in bad_pts:
+            for k in kfs:
+                k.obs.pop(p, None)
+        self._R_CV, self._t_CV = kfs[-1].R_CV.copy(), kfs[-1].t_CV.copy()

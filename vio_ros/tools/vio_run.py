@@ -1,0 +1,174 @@
+"""
+vio_run: the whole pipeline offline: monocular VO + ESKF on a EuRoC/ASL folder.
+
+Runs the same VisualOdometry and FusionPipeline classes the node uses, deterministically and as
+fast as the CPU allows (IMU samples and frames in stamp order, one thread). Writes what vio_fuse
+writes (trajectory.tum, scale.csv, metrics.json, plots) plus vo.tum (the raw VO camera poses, VO
+units) and the VO statistics in metrics.json (key "vo").
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from vio_ros.core.eskf import ImuSample
+from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, metrics, true_scale
+from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
+from vio_ros.core.io.formats import write_tum
+from vio_ros.core.options import PipelineOptions
+from vio_ros.core.pipeline import Phase
+from vio_ros.core.trajectory import Trajectory
+from vio_ros.core.vio import VisualInertialOdometry
+from vio_ros.core.vo.odometry import VoResult, VoState
+from vio_ros.tools.common import PrintOptions, cli, load_options, write_outputs
+from vio_ros.tools.vio_fuse import summary_line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface."""
+    p = argparse.ArgumentParser(prog="vio_run", description=__doc__)
+    p.add_argument("--dataset", required=True, help="EuRoC/ASL folder (holding mav0/ or cam0/)")
+    p.add_argument("--config", help="YAML with 'filter:', 'init:' and 'vo:' option sections")
+    p.add_argument("--start", type=float, default=0.0, help="skip this many seconds [s]")
+    p.add_argument("--duration", type=float, help="process this many seconds [s]")
+    p.add_argument("--initial-scale", default=None,
+                   help="lambda0 [VO units per metre], or 'auto' (default: the config's)")
+    p.add_argument("--no-gyro-prior", action="store_true",
+                   help="do not give the VO the gyro rotation between frames")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--print-options", action=PrintOptions, help="print the default options")
+    p.add_argument("--out", required=True)
+    return p
+
+
+def vo_trajectory(results: list[VoResult], map_id: int | None = None) -> Trajectory:
+    """Tracked VO camera poses (all maps, or one) as a trajectory in VO units."""
+    sel = [r for r in results if r.state is VoState.TRACKING and r.T_VC is not None
+           and (map_id is None or r.map_id == map_id)]
+    from vio_ros.core.geometry import rot_to_quat
+
+    return Trajectory(np.array([r.t_ns for r in sel], dtype=np.int64),
+                      np.array([r.T_VC[:3, 3] for r in sel]).reshape(-1, 3),  # type: ignore[index]
+                      np.array([rot_to_quat(r.T_VC[:3, :3]) for r in sel]).reshape(-1, 4))  # type: ignore[index]
+
+
+def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
+    """Tracked fraction, re-initialisations, mean inliers, keyframes and timing of the VO."""
+    st = vio.vo.stats
+    res = vio.results
+    first = next((k for k, r in enumerate(res) if r.state is VoState.TRACKING), None)
+    after = res[first:] if first is not None else []
+    ms = np.array(vio.timing.vo_s) * 1e3
+    return {
+        "frames": st.frames,
+        "tracked_frames": st.tracked_frames,
+        "tracked_fraction": st.tracked_frames / st.frames if st.frames else 0.0,
+        "tracked_fraction_after_init": (sum(r.state is VoState.TRACKING for r in after)
+                                        / len(after) if after else 0.0),
+        "first_tracked_s": ((res[first].t_ns - res[0].t_ns) * 1e-9 if first is not None
+                            else None),
+        "reinitializations": st.reinitializations,
+        "lost": st.lost,
+        "maps": len({r.map_id for r in res if r.state is VoState.TRACKING}),
+        "mean_inliers": st.mean_inliers,
+        "keyframes": st.keyframes,
+        "ms_per_frame_median": float(np.median(ms)) if len(ms) else None,
+        "ms_per_frame_p95": float(np.percentile(ms, 95)) if len(ms) else None,
+    }
+
+
+def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
+        progress: bool = True) -> tuple[VisualInertialOdometry, float]:
+    """Feed every IMU sample and frame in stamp order; return the run and its wall time [s]."""
+    vio = VisualInertialOdometry(options, ds.noise, ds.camera, use_gyro_prior)
+    imu_t = ds.imu.t_ns.tolist()
+    j = 0
+    start = time.perf_counter()
+    with tqdm(total=len(ds.frame_ns), desc="vio_run", unit="frame", disable=not progress,
+              mininterval=1.0) as bar:
+        for k, t in enumerate(ds.frame_ns):
+            while j < len(imu_t) and imu_t[j] <= t:
+                vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
+                j += 1
+            vio.add_image(ds.image(k), t)
+            bar.update(1)
+        while j < len(imu_t):
+            vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
+            j += 1
+    return vio, time.perf_counter() - start
+
+
+def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
+             runtime_s: float) -> tuple[dict[str, Any], FusionResult, FusionInputs, float | None]:
+    """metrics.json content (fusion metrics against the longest VO map, plus "vo")."""
+    tracked = [r for r in vio.results if r.state is VoState.TRACKING]
+    longest = max({r.map_id for r in tracked}, key=lambda m: sum(r.map_id == m for r in tracked),
+                  default=None)
+    vo = vo_trajectory(vio.results, longest)
+    gt = ds.gt
+    if gt is not None and (len(vo) < 3 or int(np.sum((vo.t_ns >= gt.t_ns[0])
+                                                     & (vo.t_ns <= gt.t_ns[-1]))) < 3):
+        gt = None
+    inputs = FusionInputs(ds.imu, vo, ds.camera, ds.noise, gt, "imu0", "vo")
+    result = FusionResult(vio.pipeline.records, vio.pipeline, runtime_s, vo)
+    m = metrics(result, inputs)
+    lam = true_scale(vo, gt, ds.camera) if gt is not None else None
+    m["vo"] = vo_statistics(vio)
+    duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
+    m["realtime_factor"] = duration / runtime_s if runtime_s > 0 else None
+    if gt is not None and m.get("path_length_m"):
+        m["ate_se3_pct_of_path"] = 100 * m["ate_se3_m"] / m["path_length_m"]
+        m["vo_ate_sim3_pct_of_path"] = 100 * m["vo_ate_sim3_m"] / m["path_length_m"]
+    return m, result, inputs, lam
+
+
+@cli
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    args = build_parser().parse_args(argv)
+    options = load_options(args.config)
+    if args.initial_scale not in (None, "auto"):
+        try:
+            options.init.initial_scale = float(args.initial_scale)
+        except ValueError:
+            raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") \
+                from None
+        if not options.init.initial_scale > 0:
+            raise DataError("--initial-scale", "must be > 0")
+    elif args.initial_scale == "auto":
+        options.init.initial_scale = 0.0
+    if args.start < 0 or (args.duration is not None and args.duration <= 0):
+        raise DataError("--start/--duration", "start must be >= 0 and duration > 0")
+    ds = read_euroc_dataset(args.dataset).window(args.start, args.duration)
+    vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet)
+    m, result, inputs, lam = evaluate(vio, ds, runtime)
+    out = Path(args.out)
+    write_outputs(out, result, m)
+    write_tum(out / "vo.tum", vo_trajectory(vio.results))
+    if not args.no_plots:
+        fusion_plots(result, inputs, out, lam)
+    v = m["vo"]
+    print(f"vio_run: {v['frames']} frames, VO tracked {100 * v['tracked_fraction']:.1f} % "
+          f"({v['reinitializations']} re-initialisations, {v['mean_inliers']:.0f} inliers), "
+          f"{v['ms_per_frame_median']:.1f} ms/frame median, "
+          f"{m['realtime_factor']:.1f}x real time")
+    print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
+    if vio.pipeline.phase is not Phase.RUNNING:
+        print(f"vio_run: warning: the filter never initialised ({vio.pipeline.phase.value})",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
