@@ -1,10 +1,14 @@
 """
-vio_simulate: render an image sequence along a trajectory and write an EuRoC/ASL folder.
+vio_simulate: render an image sequence along a trajectory and write a EuRoC/ASL folder.
 
 Trajectories: the built-in drive (default), KITTI poses (+ times), TUM or EuRoC ground truth
-(body poses). The IMU is synthesised along it (noise from ``--imu-config``). The world is a street
-(road and facades) built around the path; the camera looks forward from the body (``T_BS``) with
-the Málaga left-camera intrinsics by default (800x600, 20 Hz).
+(body poses). The IMU is synthesised along it (noise from ``--imu-config``), or a real IMU file
+(``--imu``, EuRoC CSV on the trajectory's clock) is copied for the rendered span. The world is a
+street (road and facades) built around the path, or a room (``--world room``, walls/floor/ceiling
+around a flight). The camera is the Málaga left camera looking forward from the body by default
+(800x600, 20 Hz), or any camera yaml (``--camera-config``: ``T_BS``, intrinsics, radial-tangential
+distortion, resolution; e.g. EuRoC's cam0). Textures are photographs when VIO_DATA_DIR holds the
+EuRoC V1_01 frames (``--texture auto``), else procedural.
 """
 
 from __future__ import annotations
@@ -12,12 +16,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from vio_ros.core.geometry import quats_to_rots
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.formats import CameraConfig, read_imu_yaml, read_trajectory
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    ImuData,
+    read_camera_yaml,
+    read_euroc_imu,
+    read_imu_yaml,
+    read_trajectory,
+)
 from vio_ros.core.options import ImuNoise
 from vio_ros.core.sim.euroc_writer import write_euroc_folder
 from vio_ros.core.sim.imu_synth import (
@@ -27,9 +39,20 @@ from vio_ros.core.sim.imu_synth import (
     kitti_to_body,
     synthesize_imu,
 )
-from vio_ros.core.sim.renderer import MALAGA_K, PinholeCamera, render
-from vio_ros.core.sim.world import planes_near, street_world
+from vio_ros.core.sim.renderer import (
+    MALAGA_K,
+    EffectsPipeline,
+    Image,
+    ImageEffects,
+    PinholeCamera,
+    distortion_maps,
+    photo_textures,
+    render,
+)
+from vio_ros.core.sim.world import planes_near, room_world, street_world
+from vio_ros.core.trajectory import Trajectory
 from vio_ros.tools.common import cli
+from vio_ros.tools.datasets import data_dir
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,54 +61,127 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", help="KITTI/TUM/EuRoC trajectory (default: built-in drive)")
     p.add_argument("--format", choices=["kitti", "tum", "euroc"], default="kitti")
     p.add_argument("--times", help="KITTI times file")
+    p.add_argument("--start", type=float, default=0.0, help="skip this much of the trajectory [s]")
     p.add_argument("--duration", type=float, default=60.0,
                    help="seconds (built-in drive, or a cap for a given trajectory)")
     p.add_argument("--rate", type=float, default=20.0, help="camera rate [Hz]")
-    p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate [Hz]")
+    p.add_argument("--imu-rate", type=float, default=200.0, help="synthesised IMU rate [Hz]")
     p.add_argument("--imu-config", help="Kalibr imu.yaml for the IMU noise (default MEMS)")
+    p.add_argument("--imu", help="real IMU (EuRoC CSV, same clock as the trajectory) instead of "
+                                 "a synthesised one")
+    p.add_argument("--camera-config", help="camera yaml (T_BS, intrinsics, distortion, "
+                                           "resolution); default: Málaga left camera, forward")
+    p.add_argument("--world", choices=["street", "room"], default="street")
+    p.add_argument("--texture", choices=["auto", "photo", "procedural"], default="auto",
+                   help="photo: EuRoC V1_01 frames from VIO_DATA_DIR (auto: if present)")
+    p.add_argument("--noise", type=float, default=0.0, help="image noise std [grey levels]")
+    p.add_argument("--blur", type=float, default=0.0, help="Gaussian blur std [px]")
+    p.add_argument("--brightness", type=float, default=0.0,
+                   help="per-frame gain random-walk std (auto-exposure changes) [-]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
     return p
+
+
+def load_photos(mode: str) -> list[Image]:
+    """Texture photographs (EuRoC V1_01 frames) or [] for procedural textures."""
+    if mode == "procedural":
+        return []
+    folder = data_dir() / "euroc_v101" / "cam0" / "data"
+    files = sorted(folder.glob("*.png")) if folder.is_dir() else []
+    if not files:
+        if mode == "photo":
+            raise DataError(folder, "no EuRoC frames for --texture photo (set VIO_DATA_DIR)")
+        return []
+    photos = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files[::47][:2]]
+    return photo_textures([np.asarray(ph, dtype=np.uint8) for ph in photos if ph is not None])
+
+
+def default_camera(rate: float) -> CameraConfig:
+    """The Málaga left camera (800x600) looking forward from the body origin."""
+    return CameraConfig(T_BS=forward_camera_T_BS(), intrinsics=np.array(
+        [MALAGA_K[0, 0], MALAGA_K[1, 1], MALAGA_K[0, 2], MALAGA_K[1, 2]]),
+        resolution=(800, 600), rate_hz=rate)
+
+
+def body_trajectory(args: argparse.Namespace) -> Trajectory:
+    """The body poses T_WI to render along (z up), cut to --start/--duration."""
+    if args.trajectory is None:
+        return builtin_drive(args.duration, 100.0, args.seed)
+    traj = read_trajectory(args.trajectory, args.format, args.times)
+    body = kitti_to_body(traj, np.zeros(3))[0] if args.format == "kitti" else traj
+    t0 = int(body.t_ns[0]) + int(args.start * 1e9)
+    keep = (body.t_ns >= t0) & (body.t_ns <= t0 + int(args.duration * 1e9))
+    if keep.sum() < 4:
+        raise DataError(args.trajectory, "fewer than 4 poses in --start/--duration")
+    return Trajectory(body.t_ns[keep], body.p[keep], body.q[keep])
 
 
 @cli
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     args = build_parser().parse_args(argv)
-    if not (args.rate > 0 and args.imu_rate > 0 and args.duration > 0):
-        raise DataError("--rate/--imu-rate/--duration", "must be > 0")
+    if not (args.rate > 0 and args.imu_rate > 0 and args.duration > 0 and args.start >= 0):
+        raise DataError("--rate/--imu-rate/--duration/--start", "must be > 0 (start >= 0)")
+    if min(args.noise, args.blur, args.brightness) < 0:
+        raise DataError("--noise/--blur/--brightness", "must be >= 0")
     noise = read_imu_yaml(args.imu_config) if args.imu_config else ImuNoise()
-    noise.rate_hz = args.imu_rate
-    if args.trajectory is None:
-        body = builtin_drive(args.duration, 100.0, args.seed)
+    body = body_trajectory(args)
+    imu: ImuData
+    if args.imu:
+        real = read_euroc_imu(args.imu)
+        m = (real.t_ns >= body.t_ns[0]) & (real.t_ns <= body.t_ns[-1])
+        if m.sum() < 10:
+            raise DataError(args.imu, "does not overlap the trajectory in time")
+        imu, truth = ImuData(real.t_ns[m], real.w[m], real.a[m]), body
     else:
-        traj = read_trajectory(args.trajectory, args.format, args.times)
-        body = kitti_to_body(traj, np.zeros(3))[0] if args.format == "kitti" else traj
-        keep = body.t_ns <= body.t_ns[0] + int(args.duration * 1e9)
-        body = type(body)(body.t_ns[keep], body.p[keep], body.q[keep])
-    imu, truth = synthesize_imu(body, noise, SynthOptions(
-        rate_hz=args.imu_rate, seed=args.seed, initial_accel_bias=0.05,
-        initial_gyro_bias=0.002))
-    T_BS = forward_camera_T_BS()
-    cam = PinholeCamera(K=MALAGA_K.copy())
-    config = CameraConfig(T_BS=T_BS, intrinsics=np.array(
-        [MALAGA_K[0, 0], MALAGA_K[1, 1], MALAGA_K[0, 2], MALAGA_K[1, 2]]),
-        resolution=(cam.width, cam.height), rate_hz=args.rate)
-    planes = street_world(truth)
-    frames = np.arange(int(truth.t_ns[0]) + 100_000_000, int(truth.t_ns[-1]) - 100_000_000,
-                       int(1e9 / args.rate))
+        noise.rate_hz = args.imu_rate
+        imu, truth = synthesize_imu(body, noise, SynthOptions(
+            rate_hz=args.imu_rate, seed=args.seed, initial_accel_bias=0.05,
+            initial_gyro_bias=0.002))
+    config = read_camera_yaml(args.camera_config) if args.camera_config \
+        else default_camera(args.rate)
+    config.rate_hz = args.rate
+    fx, fy, cx, cy = config.intrinsics
+    width, height = config.resolution
+    distorted = bool(np.any(config.distortion != 0))
+    margin = 160 if distorted else 0  # render wider, then distort into the real image size
+    K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
+    cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
+                        near_m=0.1 if args.world == "room" else 0.3)
+    maps = None
+    if distorted:
+        K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        mx, my = distortion_maps(K0, config.distortion, width, height)
+        maps = (mx + margin, my + margin)
+    photos = load_photos(args.texture)
+    planes = room_world(truth, photos=photos) if args.world == "room" \
+        else street_world(truth, photos=photos)
+    effects = EffectsPipeline(ImageEffects(args.noise, args.blur, args.brightness, args.seed))
+    T_BS = config.T_BS
+    first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000
+    last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000
+    frames = np.arange(first, last, int(1e9 / args.rate))
+    if len(frames) < 2:
+        raise DataError("--duration", "shorter than two camera frames")
 
     def render_frame(t_ns: int) -> np.ndarray:
         b = truth.interpolate(np.array([t_ns], dtype=np.int64))
         R_WB = quats_to_rots(b.q)[0]
         p_WC = b.p[0] + R_WB @ T_BS[:3, 3]
-        return render(planes_near(planes, p_WC, 80.0), R_WB @ T_BS[:3, :3], p_WC, cam)
+        near = planes if args.world == "room" else planes_near(planes, p_WC, 80.0)
+        img = render(near, R_WB @ T_BS[:3, :3], p_WC, cam)
+        if maps is not None:
+            img = np.asarray(cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR), dtype=np.uint8)
+        return effects(img)
 
-    with tqdm(total=len(frames), desc="vio_simulate", unit="frame") as bar:
+    with tqdm(total=len(frames), desc="vio_simulate", unit="frame", mininterval=1.0) as bar:
         mav = write_euroc_folder(Path(args.out), imu=imu, noise=noise, truth=truth,
                                  camera=config, frames=frames, render_frame=render_frame,
                                  progress=bar.update)
-    print(f"vio_simulate: {len(frames)} frames, {len(imu)} IMU samples -> {mav}")
+    texture = "photo" if photos else "procedural"
+    print(f"vio_simulate: {len(frames)} frames ({texture} texture, {args.world}), "
+          f"{len(imu)} IMU samples ({'real' if args.imu else 'synthesised'}) -> {mav}")
     return 0
 
 

@@ -135,3 +135,64 @@ def tiled_texture(tex: Image, size_m: tuple[float, float], texel_m: float) -> Im
     h = max(1, round(size_m[1] / texel_m))
     reps = (int(np.ceil(h / tex.shape[0])), int(np.ceil(w / tex.shape[1])))
     return np.ascontiguousarray(np.tile(tex, reps)[:h, :w])
+
+
+@dataclass
+class ImageEffects:
+    """Camera imperfections applied to a rendered frame (all off by default)."""
+
+    noise_sigma: float = 0.0  # additive Gaussian noise std [grey levels]
+    blur_px: float = 0.0  # Gaussian blur std (defocus / motion) [px]
+    brightness_sigma: float = 0.0  # per-frame gain random walk std (auto-exposure) [-]
+    seed: int = 0
+
+
+class EffectsPipeline:
+    """Apply :class:`ImageEffects` frame after frame (the brightness gain is a random walk)."""
+
+    def __init__(self, effects: ImageEffects) -> None:
+        self.effects = effects
+        self._rng = np.random.default_rng(effects.seed)
+        self._gain = 1.0
+
+    def __call__(self, image: Image) -> Image:
+        """Return the frame with blur, gain and noise applied."""
+        e = self.effects
+        img = image.astype(np.float32)
+        if e.blur_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), e.blur_px)
+        if e.brightness_sigma > 0:
+            self._gain = float(np.clip(self._gain + self._rng.normal(0, e.brightness_sigma),
+                                       0.6, 1.4))
+            img *= self._gain
+        if e.noise_sigma > 0:
+            img += self._rng.normal(0.0, e.noise_sigma, img.shape).astype(np.float32)
+        return np.asarray(np.clip(img + 0.5, 0, 255), dtype=np.uint8)
+
+
+def distortion_maps(K: Array, distortion: Array, width: int,
+                    height: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """
+    cv2.remap maps that turn an ideal pinhole image into a radial-tangential distorted one.
+
+    For every output (distorted) pixel the maps hold the ideal pixel it sees.
+    """
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(pts, K, np.asarray(distortion, dtype=np.float64), P=K)
+    ideal = ideal.reshape(height, width, 2).astype(np.float32)
+    return np.ascontiguousarray(ideal[:, :, 0]), np.ascontiguousarray(ideal[:, :, 1])
+
+
+def photo_textures(photos: list[Image], size: int = 256) -> list[Image]:
+    """Square texture patches from photographs: crops of each photo's quadrants, also mirrored."""
+    out = []
+    for ph in photos:
+        h, w = ph.shape[:2]
+        c = min(h, w) // 2
+        for y0, x0 in ((0, 0), (0, w - c), (h - c, 0), (h - c, w - c)):
+            crop = cv2.resize(ph[y0:y0 + c, x0:x0 + c], (size, size),
+                              interpolation=cv2.INTER_AREA)
+            out.append(np.asarray(crop, dtype=np.uint8))
+            out.append(np.ascontiguousarray(crop[:, ::-1]))
+    return out

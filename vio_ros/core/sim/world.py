@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vio_ros.core.geometry import Array
+from vio_ros.core.geometry import Array, quats_to_rots
 from vio_ros.core.sim.renderer import Image, Plane, procedural_texture, tiled_texture
 from vio_ros.core.trajectory import Trajectory
 
@@ -44,7 +44,11 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
         d0 = d0 / np.linalg.norm(d0)
         d1 = p[-1] - p[moved[-1] - 1] if moved[-1] > 0 else d0
         d1 = d1 / max(float(np.linalg.norm(d1)), 1e-9)
-        p = np.vstack([p[0] - o.lead_m * d0, p, p[-1] + o.tail_m * d1])
+    else:  # a standstill: the street runs along the body's initial heading (x axis)
+        d0 = quats_to_rots(path.q[:1])[0][:, 0] * np.array([1.0, 1.0, 0.0])
+        d0 = d0 / max(float(np.linalg.norm(d0)), 1e-9)
+        d1 = d0
+    p = np.vstack([p[0] - o.lead_m * d0, p, p[-1] + o.tail_m * d1])
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     planes: list[Plane] = []
     textures = list(photos) or [procedural_texture(i, (256, 256)) for i in range(8)]
@@ -75,6 +79,41 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
                                               o.texel_m), tile_m=4.0))
             k += 1
         k += 1
+    return planes
+
+
+@dataclass
+class RoomOptions:
+    """A box room around a path (walls, floor, ceiling), W z up."""
+
+    margin_m: float = 2.5  # walls this far outside the path's horizontal extent [m]
+    floor_below_m: float = 1.0  # floor this far below the path's lowest point [m]
+    ceiling_above_m: float = 1.5  # ceiling this far above its highest point [m]
+    texel_m: float = 0.01  # texture density [m per texel]
+    tile_m: float = 0.5  # tile edge (the camera flies close to the walls) [m]
+
+
+def room_world(path: Trajectory, options: RoomOptions | None = None,
+               photos: Sequence[Image] = ()) -> list[Plane]:
+    """Walls, floor and ceiling of a box around the positions of ``path`` (z up)."""
+    o = options or RoomOptions()
+    lo = path.p.min(axis=0) - np.array([o.margin_m, o.margin_m, o.floor_below_m])
+    hi = path.p.max(axis=0) + np.array([o.margin_m, o.margin_m, o.ceiling_above_m])
+    size = hi - lo
+    textures = list(photos) or [procedural_texture(i + 20, (256, 256)) for i in range(6)]
+    ex, ey, ez = np.eye(3)
+    faces = [  # origin, u, v, (size along u, size along v)
+        (lo, ex, ey, (size[0], size[1])),  # floor
+        (np.array([lo[0], lo[1], hi[2]]), ex, ey, (size[0], size[1])),  # ceiling
+        (lo, ex, ez, (size[0], size[2])),  # wall y = lo
+        (np.array([lo[0], hi[1], lo[2]]), ex, ez, (size[0], size[2])),  # wall y = hi
+        (lo, ey, ez, (size[1], size[2])),  # wall x = lo
+        (np.array([hi[0], lo[1], lo[2]]), ey, ez, (size[1], size[2])),  # wall x = hi
+    ]
+    planes = []
+    for k, (origin, u, v, sz) in enumerate(faces):
+        tex = tiled_texture(textures[k % len(textures)], sz, o.texel_m)
+        planes.append(Plane(np.asarray(origin, dtype=np.float64), u, v, sz, tex, tile_m=o.tile_m))
     return planes
 
 

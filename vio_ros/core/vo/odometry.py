@@ -372,8 +372,8 @@ class VisualOdometry:
         r = int(o.min_feature_distance_px)
         for x, y in existing.astype(np.int32):
             cv2.circle(mask, (int(x), int(y)), r, 0, -1)
-        kps, desc = self._orb.detectAndCompute(image, mask)
-        if desc is None or not kps:
+        kps = self._orb.detect(image, mask)
+        if not kps:
             return _Tracks.empty()
         pts = np.array([k.pt for k in kps], dtype=np.float32)
         resp = np.array([k.response for k in kps])
@@ -383,11 +383,12 @@ class VisualOdometry:
         _, first = np.unique(keys[order], return_index=True)
         chosen = order[first]
         chosen = chosen[np.argsort(-resp[chosen])][:limit]
-        raw = pts[chosen]
+        # descriptors recomputed at the base level: the keyframe check compares like with like
+        got, desc0 = self._descriptors_at(image, pts[chosen])
+        raw = pts[chosen][got]
         n = len(raw)
         return _Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
-                       -np.ones(n, np.int64), np.zeros((n, 2)),
-                       np.asarray(desc[chosen], dtype=np.uint8))
+                       -np.ones(n, np.int64), np.zeros((n, 2)), desc0)
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
