@@ -30,3 +30,14 @@ def data_dir() -> Path:
 def sim_drive() -> FusionInputs:
     """Simulate a 40 s drive: noisy IMU with biases, VO at scale 2.5."""
     return simulated_inputs(40.0, 2.5, 3)
+
+
+@pytest.fixture(scope="session")
+def rendered_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 12 s rendered drive (2 s standstill, then motion), EuRoC folder, procedural texture."""
+    from vio_ros.tools import vio_simulate
+
+    out = tmp_path_factory.mktemp("rendered_drive")
+    assert vio_simulate.main(["--duration", "12", "--texture", "procedural", "--noise", "1.0",
+                              "--seed", "4", "--out", str(out)]) == 0
+    return out

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vio_ros.core.evaluation.fusion import FusionInputs
@@ -55,3 +56,25 @@ def test_kitti00_scale(kitti: FusionInputs, case: SweepCase, t5_max: float,
     assert m["t_within_5pct"] is not None and m["t_within_5pct"] < t5_max
     assert m["sigma_coverage"] >= 0.9
     assert m["ate_se3_m"] <= ate_ratio * m["vo_ate_sim3_m"]
+
+
+def test_real_static_euroc_frames_give_no_motion(data_dir: Path, tmp_path: Path) -> None:
+    """The 95 real V1_01 frames (MAV on the floor, rotors on): no VO motion, no fused drift."""
+    import json
+
+    from vio_ros.tools import vio_run
+    from vio_ros.tools.datasets import REPO
+
+    out = tmp_path / "static"
+    assert vio_run.main(["--dataset", str(data_dir / "euroc_v101"), "--config",
+                         str(REPO / "config" / "euroc.yaml"), "--out", str(out), "--quiet",
+                         "--no-plots"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo"]["frames"] == 95
+    if m["vo"]["tracked_frames"]:  # an initialisation must then show (almost) no motion
+        from vio_ros.core.io.formats import read_tum
+
+        vo = read_tum(out / "vo.tum")
+        assert float(np.max(np.linalg.norm(vo.p - vo.p[0], axis=1))) < 0.02
+    assert m["standstill_updates"] >= 40  # the filter held the standstill for 4+ s
+    assert m["standstill_drift_m"] < 0.05

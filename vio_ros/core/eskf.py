@@ -366,19 +366,36 @@ class Eskf:
         H = measurement.jacobian(self.x)[:, self.active]
         r = measurement.residual(self.x, z)  # y = z - h(x)
         R = self.measurement_noise(z)
+        S, nis, ok = self._kalman(H, r, R, self._gate)
+        if S is None:
+            return self._reject(z, "singular")
+        if not ok:
+            self.rejected += 1
+            self.consecutive_rejections += 1
+            self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
+            return UpdateResult(z.t_ns, r, S, nis, False, "gated")
+        self.updates += 1
+        self.consecutive_rejections = 0
+        self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
+        return UpdateResult(z.t_ns, r, S, nis, True)
+
+    def _kalman(self, H: Array, r: Array, R: Array,
+                gate: float) -> tuple[Array | None, float, bool]:
+        """
+        Joseph-form update with residual ``r`` = z - h(x) on the active error states.
+
+        Returns (S, NIS, applied); S is None when it is singular. Nothing changes unless applied.
+        """
         PHt = self.P @ H.T
         S = H @ PHt + R  # S = H P H^T + R
         S = 0.5 * (S + S.T)
         try:
             S_inv = np.linalg.inv(S)
         except np.linalg.LinAlgError:
-            return self._reject(z, "singular")
+            return None, math.nan, False
         nis = float(r @ S_inv @ r)  # NIS = y^T S^-1 y
-        if not np.isfinite(nis) or nis > self._gate:
-            self.rejected += 1
-            self.consecutive_rejections += 1
-            self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
-            return UpdateResult(z.t_ns, r, S, nis, False, "gated")
+        if not np.isfinite(nis) or nis > gate:
+            return S, nis, False
         K = PHt @ S_inv  # K = P H^T S^-1
         dx_a = K @ r
         IKH = np.eye(self.P.shape[0]) - K @ H
@@ -388,10 +405,21 @@ class Eskf:
         dx[self.active] = dx_a
         self.x.inject(dx)  # x <- x ⊞ dx, then dx = 0
         self._refresh_noise()
-        self.updates += 1
-        self.consecutive_rejections = 0
-        self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
-        return UpdateResult(z.t_ns, r, S, nis, True)
+        return S, nis, True
+
+    def update_zero_velocity(self, sigma_mps: float) -> bool:
+        """
+        Zero-velocity update (standstill): v_WI = 0 with std ``sigma_mps`` [m/s] per axis.
+
+        Not gated (the caller decides the vehicle stands still); applied at the current time.
+        """
+        if self.t_ns is None:
+            return False
+        H_full = np.zeros((3, st.N_ERR))
+        H_full[:, st.V] = np.eye(3)
+        _, _, ok = self._kalman(H_full[:, self.active], -self.x.v_WI.copy(),
+                                np.eye(3) * sigma_mps**2, math.inf)
+        return ok
 
     # ------------------------------------------------------------------ vision frame
     def anchor(self, z: PoseMeasurement) -> None:

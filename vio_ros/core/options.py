@@ -104,6 +104,10 @@ class InitOptions:
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
+    standstill_updates: bool = True  # before the VO starts: run the filter from the standstill
+    # with zero-velocity updates while the IMU stays still (a parked truck gets odometry)
+    zupt_sigma: float = 0.02  # zero-velocity update noise [m/s]
+    zupt_interval_s: float = 0.1  # zero-velocity update period [s]
 
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
@@ -112,7 +116,7 @@ class InitOptions:
                      "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",
                      "align_accel_bias_prior", "align_min_sigma_s", "align_position_sigma",
                      "align_max_residual", "align_velocity_sigma",
-                     "align_keyframe_interval_s"):
+                     "align_keyframe_interval_s", "zupt_sigma", "zupt_interval_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "align_max_window_s", self.align_max_window_s >= self.align_min_window_s,
                  "must be >= align_min_window_s")

@@ -119,6 +119,10 @@ class FusionPipeline:
         self._att_prev: ImuSample | None = None
         self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
         self._att_hist: deque[tuple[int, Array]] = deque()  # recent (t_ns, R_WI)
+        self.standstill_records: list[FusionRecord] = []  # zero-velocity phase before the VO
+        self._holding = False
+        self._hold_over = False
+        self._next_zupt_ns = 0
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -140,8 +144,14 @@ class FusionPipeline:
             self._trim_pre_buffer()
             self._check_static()
             self._propagate_attitude(sample)
+            self._standstill(sample)
         self._flush_pending()
         return True
+
+    @property
+    def holding(self) -> bool:
+        """True while the filter runs on zero-velocity updates (standstill, no VO yet)."""
+        return self._holding and self.phase is Phase.WAITING
 
     def add_vo(self, pose: PoseMeasurement) -> None:
         """Add one VO camera pose (applied once the IMU has reached its stamp)."""
@@ -191,6 +201,48 @@ class FusionPipeline:
         self._att_hist.append((sample.t_ns, self._R_att))
         while self._att_hist and sample.t_ns - self._att_hist[0][0] > 2_000_000_000:
             self._att_hist.popleft()
+
+    def _standstill(self, sample: ImuSample) -> None:
+        """
+        Before the first VO pose: hold the filter at the standstill with zero-velocity updates.
+
+        Starts once the standstill is detected; ends for good when the IMU shows motion or the
+        VO starts (the VO-IMU alignment then starts the filter as usual).
+        """
+        init = self.options.init
+        if not self._holding:
+            if (not init.standstill_updates or self._hold_over or self.static is None
+                    or self._R_att is None or self.phase is not Phase.WAITING):
+                return
+            x = NominalState()
+            x.q_WI = rot_to_quat(self._R_att)
+            x.b_g = self.static.gyro_bias.copy()
+            x.q_IC, x.p_IC = self.q_IC.copy(), self.p_IC.copy()
+            if init.initial_scale > 0.0:
+                x.s = math.log(init.initial_scale)
+            f = self.filter
+            f.initialize(sample, x, f.default_sigmas(1.0, init.zupt_sigma))
+            self._holding = True
+            self._next_zupt_ns = sample.t_ns
+            return
+        if self.phase is not Phase.WAITING:
+            self._holding, self._hold_over = False, True
+            return
+        f = self.filter
+        f.propagate(sample)
+        if sample.t_ns < self._next_zupt_ns:
+            return
+        self._next_zupt_ns = sample.t_ns + int(init.zupt_interval_s * 1e9)
+        horizon = sample.t_ns - int(init.static_window_s * 1e9)
+        recent = [s for s in self._imu if s.t_ns >= horizon]
+        if detect_static(recent, init, self.options.filter.gravity) is None:
+            self._holding, self._hold_over = False, True  # moving: wait for the VO
+            return
+        f.update_zero_velocity(init.zupt_sigma)
+        x, sigma = f.x, f.sigma()
+        self.standstill_records.append(FusionRecord(
+            sample.t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(),
+            x.b_g.copy(), sigma, math.nan, math.nan, math.nan, True, False))
 
     def _flush_pending(self) -> None:
         while self._pending and self._last_imu_ns is not None \

@@ -126,7 +126,8 @@ def write_outputs(out: Path, result: FusionResult, metrics: dict[str, Any]) -> N
     from vio_ros.core.evaluation.fusion import records_to_trajectory
 
     out.mkdir(parents=True, exist_ok=True)
-    write_tum(out / "trajectory.tum", records_to_trajectory(result.records))
+    write_tum(out / "trajectory.tum",
+              records_to_trajectory(result.pipeline.standstill_records + result.records))
     with atomic_write(out / "scale.csv") as fh:
         fh.write("t_s,lambda,sigma_lambda,accepted,nis\n")
         for r in result.records:

@@ -164,6 +164,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
     if vio.pipeline.phase is not Phase.RUNNING:
+        held = len(vio.pipeline.standstill_records)
+        if held:
+            print(f"vio_run: the VO never initialised (no motion); the filter held the "
+                  f"standstill with {held} zero-velocity updates, drift "
+                  f"{1000 * m['standstill_drift_m']:.1f} mm")
+            return 0
         print(f"vio_run: warning: the filter never initialised ({vio.pipeline.phase.value})",
               file=sys.stderr)
         return 1

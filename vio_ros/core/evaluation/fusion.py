@@ -132,6 +132,10 @@ def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
                          if pipe.init_ns is not None and pipe.first_vo_ns is not None else None),
         "initial_scale": pipe.alignment.scale if pipe.alignment else None,
         "rejection_reasons": dict(stats.reasons),
+        "standstill_updates": len(pipe.standstill_records),
+        "standstill_drift_m": (float(np.max(np.linalg.norm(
+            np.array([r.p_WI for r in pipe.standstill_records])
+            - pipe.standstill_records[0].p_WI, axis=1))) if pipe.standstill_records else None),
     }
     gt = inputs.gt
     if gt is None:

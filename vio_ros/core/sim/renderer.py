@@ -9,6 +9,7 @@ plane are skipped, so keep tiles small near the camera's path.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -158,7 +159,7 @@ class EffectsPipeline:
     def __call__(self, image: Image) -> Image:
         """Return the frame with blur, gain and noise applied."""
         e = self.effects
-        img = image.astype(np.float32)
+        img: NDArray[Any] = image.astype(np.float32)
         if e.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), e.blur_px)
         if e.brightness_sigma > 0:

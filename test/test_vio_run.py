@@ -1,0 +1,70 @@
+"""vio_run: the whole offline pipeline (VO + ESKF) on rendered and real EuRoC folders."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from vio_ros.core.io.formats import read_tum
+from vio_ros.tools import vio_run
+
+
+def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert vio_run.main(["--dataset", str(rendered_drive), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    v = m["vo"]
+    assert v["tracked_fraction_after_init"] >= 0.98 and v["reinitializations"] == 0
+    assert v["mean_inliers"] > 60 and v["ms_per_frame_median"] > 0
+    assert m["updates"] > 100 and m["rejected_updates"] <= 0.02 * m["updates"]
+    assert m["final_scale_error"] < 0.05
+    assert m["ate_se3_m"] < 0.02 * m["path_length_m"]
+    assert m["vo_ate_sim3_m"] < 0.005 * m["path_length_m"]
+    assert m["standstill_updates"] > 5 and m["standstill_drift_m"] < 0.05
+    vo = read_tum(out / "vo.tum")
+    assert len(vo) == v["tracked_frames"]
+    fused = read_tum(out / "trajectory.tum")
+    assert len(fused) > len(vo) // 2
+    for name in ("scale.csv", "scale.png", "topview.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_run", *args,
+                               "--out", str(tmp_path / "o"), "--quiet", "--no-plots"],
+                              capture_output=True, text=True, timeout=120)
+
+    r = run("--dataset", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "missing" in r.stderr and "Traceback" not in r.stderr
+    r = run("--dataset", str(rendered_drive), "--start", "50")
+    assert r.returncode == 2 and "fewer than 2 frames" in r.stderr
+    broken = tmp_path / "broken"
+    shutil.copytree(rendered_drive, broken)
+    csv = broken / "mav0" / "cam0" / "data.csv"
+    lines = csv.read_text().splitlines()
+    lines[5] = "12x,foo.png"
+    csv.write_text("\n".join(lines) + "\n")
+    r = run("--dataset", str(broken))
+    assert r.returncode == 2 and "data.csv:6" in r.stderr and "Traceback" not in r.stderr
+    lines[5] = lines[6]
+    csv.write_text("\n".join(lines) + "\n")
+    r = run("--dataset", str(broken))
+    assert r.returncode == 2 and "does not increase" in r.stderr
+    png = sorted((broken / "mav0" / "cam0" / "data").glob("*.png"))[3]
+    shutil.copytree(rendered_drive, tmp_path / "b2")
+    png = sorted((tmp_path / "b2" / "mav0" / "cam0" / "data").glob("*.png"))[3]
+    png.write_bytes(b"not a png")
+    r = run("--dataset", str(tmp_path / "b2"))
+    assert r.returncode == 2 and png.name in r.stderr and "Traceback" not in r.stderr
+    # a window of the drive runs and reports its frames
+    r = run("--dataset", str(rendered_drive), "--start", "1", "--duration", "4")
+    assert r.returncode in (0, 1), r.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert 75 <= m["vo"]["frames"] <= 82
+    assert np.isfinite(m["realtime_factor"])

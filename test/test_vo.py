@@ -1,0 +1,207 @@
+"""Monocular VO on rendered sequences, its bundle adjustment, and the gyro prior."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vio_ros.core.evaluation.alignment import ate_rms, umeyama
+from vio_ros.core.geometry import quats_to_rots, so3_exp
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
+from vio_ros.core.options import VoOptions
+from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
+from vio_ros.core.vo import ba
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
+
+
+def run_vo(ds: EurocDataset, frames: list[int] | None = None,
+           blank: set[int] | None = None) -> list[VoResult]:
+    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+    out = []
+    for k in frames if frames is not None else range(len(ds.frame_ns)):
+        img = ds.image(k)
+        if blank and k in blank:
+            img = np.zeros_like(img)
+        out.append(vo.process(img, ds.frame_ns[k]))
+    return out
+
+
+def camera_truth(ds: EurocDataset, t_ns: np.ndarray) -> np.ndarray:
+    assert ds.gt is not None
+    g = ds.gt.interpolate(t_ns)
+    return np.asarray(g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), ds.camera.T_BS[:3, 3]))
+
+
+@pytest.fixture(scope="module")
+def drive(rendered_drive: Path) -> EurocDataset:
+    return read_euroc_dataset(rendered_drive)
+
+
+def test_vo_tracks_a_rendered_drive_with_small_error(drive: EurocDataset) -> None:
+    res = run_vo(drive)
+    first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
+    assert all(r.state is VoState.TRACKING for r in res[first:])
+    # the standstill (2 s) is not motion: initialisation waits for parallax
+    assert (drive.frame_ns[first] - drive.frame_ns[0]) * 1e-9 > 1.5
+    assert {r.map_id for r in res[first:]} == {0}
+    t = np.array([r.t_ns for r in res[first:]])
+    p_vo = np.array([r.T_VC[:3, 3] for r in res[first:]])  # type: ignore[index]
+    p_gt = camera_truth(drive, t)
+    al = umeyama(p_vo, p_gt, with_scale=True)
+    path = float(np.sum(np.linalg.norm(np.diff(p_gt, axis=0), axis=1)))
+    assert path > 30.0
+    assert ate_rms(p_vo, p_gt, al) < 0.005 * path
+    # the scale is consistent: first and second half agree within 3 %
+    h = len(t) // 2
+    s1 = umeyama(p_vo[:h], p_gt[:h], with_scale=True).scale
+    s2 = umeyama(p_vo[h:], p_gt[h:], with_scale=True).scale
+    assert abs(s1 / s2 - 1.0) < 0.03
+    # rotations: VO relative rotations match the truth's
+    g = drive.gt.interpolate(t)  # type: ignore[union-attr]
+    R_WC = quats_to_rots(g.q) @ drive.camera.T_BS[:3, :3]
+    R_VC = np.array([r.T_VC[:3, :3] for r in res[first:]])  # type: ignore[index]
+    d_vo = R_VC[0].T @ R_VC[-1]
+    d_gt = R_WC[0].T @ R_WC[-1]
+    angle = np.degrees(np.arccos(np.clip((np.trace(d_vo.T @ d_gt) - 1) / 2, -1, 1)))
+    assert angle < 1.0
+    # covariances are positive definite, inliers reported
+    cov = res[-1].covariance
+    assert cov is not None and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert np.mean([r.inliers for r in res[first:]]) > 60
+
+
+def test_vo_reinitialises_with_a_new_map_after_an_occlusion(drive: EurocDataset) -> None:
+    n = len(drive.frame_ns)
+    gap = set(range(n // 2, n // 2 + 8))  # 0.4 s of black frames
+    res = run_vo(drive, blank=gap)
+    states = [r.state for r in res]
+    assert VoState.LOST in [states[k] for k in sorted(gap)]
+    assert all(states[k] is not VoState.TRACKING for k in sorted(gap)[1:])
+    after = res[max(gap) + 1:]
+    tracked = [r for r in after if r.state is VoState.TRACKING]
+    assert len(tracked) > 0.6 * len(after)
+    before_ids = {r.map_id for r in res[:min(gap)] if r.state is VoState.TRACKING}
+    assert before_ids == {0} and {r.map_id for r in tracked} == {1}
+
+
+def test_static_camera_never_initialises(drive: EurocDataset) -> None:
+    vo = VisualOdometry(CameraModel.from_config(drive.camera))
+    img = drive.image(len(drive.frame_ns) // 2)
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        noisy = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+        r = vo.process(noisy, 1_000_000_000 + k * 50_000_000)
+        assert r.state is VoState.INITIALIZING and r.T_VC is None
+
+
+def test_pure_rotation_with_the_gyro_prior_does_not_initialise() -> None:
+    from vio_ros.core.sim.renderer import PinholeCamera, render
+    from vio_ros.core.sim.world import room_world
+    from vio_ros.core.trajectory import Trajectory
+
+    path = Trajectory(np.array([0, 10**9], dtype=np.int64), np.zeros((2, 3)),
+                      np.tile([1.0, 0, 0, 0], (2, 1)))
+    planes = room_world(path)
+    cam = PinholeCamera(width=640, height=480, near_m=0.1)
+    cam.K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    model = CameraModel(cam.K, 640, 480)
+    vo = VisualOdometry(model)
+    R_WC0 = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # looking along +x
+    R_prev = R_WC0
+    for k in range(40):  # pan 1 deg per frame about the camera's vertical axis
+        R_WC = R_WC0 @ so3_exp(np.array([0.0, np.radians(1.0) * k, 0.0]))
+        img = render(planes, R_WC, np.zeros(3), cam)
+        r = vo.process(img, k * 50_000_000, R_prev.T @ R_WC)
+        R_prev = R_WC
+        assert r.state is not VoState.TRACKING
+
+
+def test_bad_images_raise_data_errors(drive: EurocDataset) -> None:
+    vo = VisualOdometry(CameraModel.from_config(drive.camera))
+    with pytest.raises(DataError, match="size"):
+        vo.process(np.zeros((10, 10), np.uint8), 1)
+    with pytest.raises(DataError, match="grey"):
+        vo.process(np.zeros((600, 800, 3), np.uint8), 1)
+    vo.process(drive.image(0), 5)
+    with pytest.raises(DataError, match="does not increase"):
+        vo.process(drive.image(1), 5)
+
+
+def test_vo_options_are_validated() -> None:
+    from vio_ros.core.options import OptionsError
+
+    with pytest.raises(OptionsError, match="ba_fixed"):
+        VoOptions(ba_window=2, ba_fixed=2).validate()
+    with pytest.raises(OptionsError, match="max_features"):
+        VoOptions(max_features=0).validate()
+
+
+def _ba_problem(seed: int) -> tuple[ba.BaProblem, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 0, 400], [0, 600.0, 300], [0, 0, 1]])
+    nk, npt = 5, 150
+    X = rng.uniform([-8, -4, 6], [8, 4, 25], (npt, 3))
+    R = np.array([so3_exp(rng.normal(0, 0.02, 3)) for _ in range(nk)])
+    t = np.array([[0.1 * k, 0.0, -0.6 * k] for k in range(nk)])
+    kf, pt, uv = [], [], []
+    for k in range(nk):
+        p = X @ R[k].T + t[k]
+        proj = p[:, :2] / p[:, 2:] * 600 + [400, 300]
+        for j in range(npt):
+            kf.append(k)
+            pt.append(j)
+            uv.append(proj[j] + rng.normal(0, 0.3, 2))
+    fixed = np.array([True, True, False, False, False])
+    R0 = np.array([R[k] if fixed[k] else so3_exp(rng.normal(0, 0.004, 3)) @ R[k]
+                   for k in range(nk)])
+    t0 = t + np.where(fixed[:, None], 0.0, rng.normal(0, 0.05, (nk, 3)))
+    X0 = X + rng.normal(0, 0.3, X.shape)
+    pb = ba.BaProblem(R0, t0, fixed, X0, np.array(kf), np.array(pt), np.array(uv), K)
+    return pb, t, X
+
+
+def test_schur_bundle_adjustment_matches_scipy_least_squares() -> None:
+    pb, t_true, _ = _ba_problem(1)
+    before = np.median(ba.reprojection_errors(pb.R_CV, pb.t_CV, pb.points, pb.obs_kf,
+                                              pb.obs_pt, pb.obs_uv, pb.K))
+    ours = ba.solve(pb, 15)
+    ref = ba.solve_scipy(pb, 200)
+    assert before > 5.0
+    assert np.median(ours.errors) < 0.5 and np.median(ref.errors) < 0.5
+    assert np.median(ours.errors) <= np.median(ref.errors) * 1.02
+    np.testing.assert_allclose(ours.t_CV, ref.t_CV, atol=0.01)
+    np.testing.assert_allclose(ours.t_CV, t_true, atol=0.03)
+    # the fixed keyframes did not move
+    np.testing.assert_array_equal(ours.t_CV[:2], pb.t_CV[:2])
+
+
+def test_camera_model_undistorts_what_opencv_distorts() -> None:
+    import cv2
+
+    K = np.array([[458.0, 0, 367], [0, 457.0, 248], [0, 0, 1]])
+    d = np.array([-0.28, 0.074, 0.0002, 0.00002])
+    cam = CameraModel(K, 752, 480, d)
+    rays = np.array([[0.1, -0.2, 1.0], [-0.3, 0.25, 1.0], [0.0, 0.0, 1.0]])
+    raw, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, d)
+    ideal = cam.undistort(raw.reshape(-1, 2))
+    np.testing.assert_allclose(ideal, cam.project(rays), atol=1e-3)
+    with pytest.raises(DataError, match="resolution"):
+        CameraModel(K, 0, 480)
+
+
+def test_gyro_integrator_gives_the_camera_rotation_between_frames() -> None:
+    g = GyroIntegrator()
+    w = np.array([0.0, 0.0, 0.5])  # rad/s about IMU z
+    for k in range(201):
+        g.add(k * 5_000_000, w)
+    R = g.rotation(100_000_000, 600_000_000)
+    assert R is not None
+    np.testing.assert_allclose(R, so3_exp(w * 0.5), atol=1e-9)
+    assert g.rotation(0, 5_000_000_000) is None  # not covered
+    R_IC = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    R_CC = camera_rotation_prior(R, R_IC)
+    np.testing.assert_allclose(R_CC, so3_exp(R_IC.T @ w * 0.5), atol=1e-9)
