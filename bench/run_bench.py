@@ -1,4 +1,4 @@
-"""make bench: filter speed and the EuRoC V1_02 sweep wall time -> build/bench.json."""
+"""make bench: filter, VO, pipeline and node speed, the EuRoC V1_02 sweep -> build/bench.json."""
 
 from __future__ import annotations
 
@@ -109,6 +109,9 @@ def main() -> int:
         res["sweep_euroc_v102_42_cases_wall_s"] = None
         print(f"bench: no real data in {data_dir()}: sweep not timed", file=sys.stderr)
     res["malaga_to_bag_images_per_s"] = bench_malaga_to_bag()
+    from bench import vo_bench
+
+    res.update(vo_bench.run())
     from bench import node_bench
 
     res.update(node_bench.run())

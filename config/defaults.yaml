@@ -47,3 +47,31 @@ init:
   align_max_residual: 0.05
   align_accel_bias_prior: 0.1
   align_min_displacement_m: 0.2
+  standstill_updates: true
+  zupt_sigma: 0.02
+  zupt_interval_s: 0.1
+vo:
+  max_features: 400
+  orb_features: 1000
+  orb_fast_threshold: 12
+  min_feature_distance_px: 18.0
+  klt_window_px: 21
+  klt_levels: 3
+  init_min_parallax_px: 20.0
+  init_min_points: 80
+  init_min_angle_deg: 1.0
+  init_max_homography_ratio: 0.6
+  init_max_frames: 40
+  ransac_threshold_px: 1.5
+  min_tracked_points: 25
+  keyframe_min_tracked_ratio: 0.7
+  keyframe_parallax_px: 25.0
+  keyframe_max_frames: 15
+  triangulation_min_angle_deg: 1.0
+  max_reprojection_px: 2.0
+  descriptor_max_distance: 70
+  ba_window: 6
+  ba_fixed: 2
+  ba_max_iterations: 5
+  pixel_sigma: 1.0
+  covariance_inflation: 4.0

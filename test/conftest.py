@@ -34,7 +34,7 @@ def sim_drive() -> FusionInputs:
 
 @pytest.fixture(scope="session")
 def rendered_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 12 s rendered drive (2 s standstill, then motion), EuRoC folder, procedural texture."""
+    """Render a 12 s drive (2 s standstill, then motion) to a EuRoC folder (procedural)."""
     from vio_ros.tools import vio_simulate
 
     out = tmp_path_factory.mktemp("rendered_drive")

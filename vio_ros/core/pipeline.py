@@ -150,7 +150,7 @@ class FusionPipeline:
 
     @property
     def holding(self) -> bool:
-        """True while the filter runs on zero-velocity updates (standstill, no VO yet)."""
+        """Tell whether the filter runs on zero-velocity updates (standstill, no VO yet)."""
         return self._holding and self.phase is Phase.WAITING
 
     def add_vo(self, pose: PoseMeasurement) -> None:

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, metrics, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.geometry import rot_to_quat
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.io.formats import write_tum
@@ -55,11 +56,10 @@ def vo_trajectory(results: list[VoResult], map_id: int | None = None) -> Traject
     """Tracked VO camera poses (all maps, or one) as a trajectory in VO units."""
     sel = [r for r in results if r.state is VoState.TRACKING and r.T_VC is not None
            and (map_id is None or r.map_id == map_id)]
-    from vio_ros.core.geometry import rot_to_quat
-
+    T = [r.T_VC for r in sel if r.T_VC is not None]
     return Trajectory(np.array([r.t_ns for r in sel], dtype=np.int64),
-                      np.array([r.T_VC[:3, 3] for r in sel]).reshape(-1, 3),  # type: ignore[index]
-                      np.array([rot_to_quat(r.T_VC[:3, :3]) for r in sel]).reshape(-1, 4))  # type: ignore[index]
+                      np.array([m[:3, 3] for m in T]).reshape(-1, 3),
+                      np.array([rot_to_quat(m[:3, :3]) for m in T]).reshape(-1, 4))
 
 
 def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:

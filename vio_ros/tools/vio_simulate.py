@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_photos(mode: str) -> list[Image]:
-    """Texture photographs (EuRoC V1_01 frames) or [] for procedural textures."""
+    """Load texture photographs (EuRoC V1_01 frames); [] means procedural textures."""
     if mode == "procedural":
         return []
     folder = data_dir() / "euroc_v101" / "cam0" / "data"
@@ -98,14 +98,14 @@ def load_photos(mode: str) -> list[Image]:
 
 
 def default_camera(rate: float) -> CameraConfig:
-    """The Málaga left camera (800x600) looking forward from the body origin."""
+    """Return the Málaga left camera (800x600) looking forward from the body origin."""
     return CameraConfig(T_BS=forward_camera_T_BS(), intrinsics=np.array(
         [MALAGA_K[0, 0], MALAGA_K[1, 1], MALAGA_K[0, 2], MALAGA_K[1, 2]]),
         resolution=(800, 600), rate_hz=rate)
 
 
 def body_trajectory(args: argparse.Namespace) -> Trajectory:
-    """The body poses T_WI to render along (z up), cut to --start/--duration."""
+    """Return the body poses T_WI to render along (z up), cut to --start/--duration."""
     if args.trajectory is None:
         return builtin_drive(args.duration, 100.0, args.seed)
     traj = read_trajectory(args.trajectory, args.format, args.times)

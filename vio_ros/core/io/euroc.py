@@ -43,7 +43,7 @@ class EurocDataset:
     gt: Trajectory | None
 
     def image(self, k: int) -> NDArray[np.uint8]:
-        """Frame k as a grey (H, W) uint8 image (DataError naming the file if unreadable)."""
+        """Read frame k as a grey (H, W) uint8 array; DataError names an unreadable file."""
         path = self.frame_files[k]
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if img is None:
@@ -51,7 +51,7 @@ class EurocDataset:
         return np.asarray(img, dtype=np.uint8)
 
     def window(self, start_s: float, duration_s: float | None) -> EurocDataset:
-        """The frames and IMU samples from ``start_s`` after the first frame, for ``duration_s``."""
+        """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
         t0 = self.frame_ns[0] + int(start_s * 1e9)
         t1 = t0 + int(duration_s * 1e9) if duration_s is not None else None
         keep = [k for k, t in enumerate(self.frame_ns) if t >= t0 and (t1 is None or t <= t1)]

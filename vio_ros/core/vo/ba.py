@@ -30,6 +30,7 @@ from vio_ros.core.geometry import so3_exp
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
+
 @dataclass
 class BaProblem:
     """
@@ -100,7 +101,7 @@ def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array,
 
 
 def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
-    """d residual / d (dtheta, t) (M, 2, 6) and d residual / d X (M, 2, 3)."""
+    """Return the residual Jacobians: pose (dtheta, t) (M, 2, 6) and point X (M, 2, 3)."""
     m = len(p_C)
     z = np.maximum(p_C[:, 2], 1e-6)
     A = np.zeros((m, 2, 3))

@@ -19,6 +19,7 @@ from vio_ros.core.io.formats import CameraConfig
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
+
 @dataclass
 class CameraModel:
     """Intrinsics K (3x3) [px], distortion ``[k1, k2, p1, p2]`` (or empty), image size [px]."""
@@ -48,7 +49,7 @@ class CameraModel:
 
     @property
     def distorted(self) -> bool:
-        """True when any distortion coefficient is non-zero."""
+        """Tell whether any distortion coefficient is non-zero."""
         return bool(self.distortion.size and np.any(self.distortion != 0.0))
 
     def undistort(self, uv: Array) -> Array:

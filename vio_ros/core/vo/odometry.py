@@ -43,6 +43,7 @@ from vio_ros.core.vo.camera import CameraModel
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
+
 class VoState(Enum):
     """Tracking state reported with every frame."""
 
@@ -72,7 +73,7 @@ class VoResult:
     keyframe: bool = False
 
     def measurement(self) -> PoseMeasurement | None:
-        """The pose as a filter measurement (None unless tracking)."""
+        """Return the pose for the filter (None unless tracking)."""
         if self.state is not VoState.TRACKING or self.T_VC is None:
             return None
         return PoseMeasurement(self.t_ns, self.T_VC[:3, 3].copy(), rot_to_quat(self.T_VC[:3, :3]),
@@ -364,7 +365,7 @@ class VisualOdometry:
 
     # ------------------------------------------------------------------ features
     def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> _Tracks:
-        """New ORB features away from ``existing`` raw pixels, strongest per grid cell."""
+        """Detect new ORB features away from ``existing`` raw pixels, strongest per grid cell."""
         o = self.options
         if limit <= 0:
             return _Tracks.empty()
@@ -569,7 +570,7 @@ class VisualOdometry:
         """Cull, detect new features, remember the keyframe's pixels."""
         o = self.options
         tr = self._tracks
-        live = set(int(i) for i in tr.mp[tr.mp >= 0])
+        live = {int(i) for i in tr.mp[tr.mp >= 0]}
         for k in self._kfs:
             live.update(k.obs)
         for pid in [p for p in self._points if p not in live]:

@@ -1,0 +1,64 @@
+"""
+VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IMU).
+
+- ``vo_ms_per_frame_median``: VisualOdometry.process per frame (images preloaded);
+- ``orb_ms_per_frame_median``: cv2.ORB detectAndCompute with the VO's settings on the same
+  frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
+- ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
+  VO, gyro prior, filter), single thread.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vio_ros.core.io.euroc import read_euroc_dataset
+from vio_ros.core.options import PipelineOptions
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.odometry import VisualOdometry
+from vio_ros.tools import vio_run, vio_simulate
+
+
+def run(duration_s: float = 30.0) -> dict[str, float]:
+    """Render the drive, time the VO, ORB and the whole pipeline."""
+    with tempfile.TemporaryDirectory() as d:
+        vio_simulate.main(["--duration", str(duration_s), "--imu-rate", "100", "--noise", "1.0",
+                           "--seed", "7", "--out", d])
+        ds = read_euroc_dataset(Path(d))
+        images = [ds.image(k) for k in range(len(ds.frame_ns))]
+        options = PipelineOptions()
+        vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
+        orb = cv2.ORB.create(nfeatures=options.vo.orb_features,
+                             fastThreshold=options.vo.orb_fast_threshold)
+        vo_ms, orb_ms = [], []
+        for img, t in zip(images, ds.frame_ns):
+            s = time.perf_counter()
+            vo.process(img, t)
+            vo_ms.append((time.perf_counter() - s) * 1e3)
+            s = time.perf_counter()
+            orb.detectAndCompute(img, None)
+            orb_ms.append((time.perf_counter() - s) * 1e3)
+        vio, wall = vio_run.run(ds, PipelineOptions(), progress=False)
+        seq_s = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
+        vo_med, orb_med = statistics.median(vo_ms), statistics.median(orb_ms)
+        return {
+            "vo_ms_per_frame_median": vo_med,
+            "vo_ms_per_frame_mean": float(np.mean(vo_ms)),
+            "vo_ms_per_frame_p95": float(np.percentile(vo_ms, 95)),
+            "orb_ms_per_frame_median": orb_med,
+            "vo_to_orb_ratio": vo_med / orb_med,
+            "vo_tracked_fraction": vio.vo.stats.tracked_frames / max(vio.vo.stats.frames, 1),
+            "pipeline_realtime_factor": seq_s / wall,
+            "pipeline_frames": float(len(images)),
+        }
+
+
+if __name__ == "__main__":
+    for k, v in run().items():
+        print(f"{k:32s} {v:.3f}")
