@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +26,15 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import Imu
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image, Imu
 
+from vio_ros.core.evaluation.alignment import ate_rms, umeyama
 from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.options import OptionsError
+from vio_ros.core.pipeline import Phase
+from vio_ros.core.vo.odometry import VoResult, VoState
 from vio_ros.ros.conversions import ns_to_stamp
 from vio_ros.ros.vio_node import VioNode
 
@@ -50,7 +56,8 @@ class Rig:
                  overrides: list[Parameter] | None = None) -> None:
         T = inputs.camera.T_BS
         params = [Parameter("camera.T_BS", value=[float(v) for v in T.reshape(-1)]),
-                  Parameter("imu.rate_hz", value=200.0), *(overrides or [])]
+                  Parameter("imu.rate_hz", value=200.0), Parameter("vo_source", value="external"),
+                  *(overrides or [])]
         self.node = VioNode(context=ctx, parameter_overrides=params)
         self.helper = Node("vio_test_helper", context=ctx)
         self.ex = SingleThreadedExecutor(context=ctx)
@@ -176,7 +183,10 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
 @pytest.mark.parametrize(("param", "value", "text"), [
     ("filter.vo_sigma_p", -1.0, "parameter filter.vo_sigma_p"),
     ("camera.T_BS", [1.0, 2.0], "parameter camera.T_BS"),
-    ("vo_source", "internal", "parameter vo_source"),
+    ("vo_source", "orb_slam", "parameter vo_source"),
+    ("camera.intrinsics", [1.0, 2.0], "parameter camera.intrinsics"),
+    ("camera.resolution", [0, 600], "parameter camera.resolution"),
+    ("image_queue_size", 0, "parameter image_queue_size"),
     ("imu.gyro_noise_density", 0.0, "parameter imu.gyro_noise_density"),
 ])
 def test_invalid_parameters_fail_at_start_up(context: Context, param: str, value: object,
@@ -223,3 +233,194 @@ def test_use_sim_time_follows_clock(context: Context, sim_drive: FusionInputs) -
         assert rig.diag[-1].header.stamp.sec == 1234
     finally:
         rig.close()
+
+
+class ImageRig:
+    """Node under test with its internal VO + a helper publishing IMU, images and camera_info."""
+
+    def __init__(self, ctx: Context, ds: EurocDataset,
+                 overrides: list[Parameter] | None = None) -> None:
+        cam = ds.camera
+        params = [Parameter("camera.T_BS", value=[float(v) for v in cam.T_BS.reshape(-1)]),
+                  Parameter("camera.intrinsics", value=[float(v) for v in cam.intrinsics]),
+                  Parameter("camera.resolution", value=list(cam.resolution)),
+                  Parameter("imu.rate_hz", value=200.0), *(overrides or [])]
+        self.ds = ds
+        self.node = VioNode(context=ctx, parameter_overrides=params)
+        self.helper = Node("vio_test_image_helper", context=ctx)
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.helper)
+        self.pub_imu = self.helper.create_publisher(Imu, "imu", 50)
+        self.pub_img = self.helper.create_publisher(Image, "image", qos_profile_sensor_data)
+        self.odom: list[Odometry] = []
+        self.helper.create_subscription(Odometry, "odometry", self.odom.append, 100)
+        deadline = time.monotonic() + 5.0
+        while (self.pub_imu.get_subscription_count() == 0
+               or self.pub_img.get_subscription_count() == 0) and time.monotonic() < deadline:
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def wait(self, cond, timeout: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            self.ex.spin_once(timeout_sec=0.005)
+        return bool(cond())
+
+    def send_image(self, t_ns: int, img: np.ndarray, encoding: str = "mono8") -> bool:
+        msg = Image()
+        msg.header.stamp = ns_to_stamp(t_ns)
+        msg.header.frame_id = "camera"
+        msg.height, msg.width = img.shape[:2]
+        msg.encoding = encoding
+        msg.step = img.shape[1] * (img.shape[2] if img.ndim == 3 else 1) * img.itemsize
+        msg.data = img.tobytes()
+        c = self.node.counters
+        n = c.images + c.bad_images
+        self.pub_img.publish(msg)
+        return self.wait(lambda: c.images + c.bad_images > n)
+
+    def play(self, until_s: float | None = None) -> None:
+        ds = self.ds
+        imu = ds.imu
+        j = 0
+        send_imu = Rig.send_imu
+        for k, t in enumerate(ds.frame_ns):
+            if until_s is not None and (t - ds.frame_ns[0]) * 1e-9 > until_s:
+                break
+            while j < len(imu) and imu.t_ns[j] <= t:
+                assert send_imu(self, int(imu.t_ns[j]), imu.w[j], imu.a[j])  # type: ignore[arg-type]
+                j += 1
+            assert self.send_image(t, ds.image(k))
+            worker = self.node.worker
+            assert worker is not None
+            # let the VO thread finish this frame, as a real-time stream would allow
+            assert self.wait(lambda w=worker: w.pending() == 0 and
+                             w.processed + w.errors + w.dropped >= self.node.counters.images)
+            self.wait(lambda: False, 0.0)
+
+    def close(self) -> None:
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.helper.destroy_node()
+
+
+def test_internal_vo_gives_metric_odometry_from_images(context: Context,
+                                                       rendered_drive: Path) -> None:
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds)
+    try:
+        rig.play()
+        assert rig.wait(lambda: rig.node.counters.vo > 100, 5.0)
+        node = rig.node
+        assert node.pipeline.phase is Phase.RUNNING
+        assert node.worker is not None and node.worker.errors == 0
+        # odometry during the standstill (zero-velocity hold) and at IMU rate once running
+        t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom])
+        assert (t[0] - ds.imu.t_ns[0]) * 1e-9 < 1.0
+        init_ns = node.pipeline.init_ns
+        assert init_ns is not None
+        after_init = int(np.sum(ds.imu.t_ns > init_ns))
+        assert np.sum(t > init_ns) >= 0.95 * after_init
+        # metric: the fused positions match the truth without any scale correction
+        p = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
+                      for m in rig.odom])
+        keep = t >= init_ns
+        assert ds.gt is not None
+        g = ds.gt.interpolate(t[keep]).p
+        al = umeyama(p[keep], g, with_scale=False)
+        path = float(np.sum(np.linalg.norm(np.diff(g, axis=0), axis=1)))
+        assert ate_rms(p[keep], g, al) < 0.03 * path, (ate_rms(p[keep], g, al), path)
+        status = node.diagnostic_status()
+        values = {kv.key: kv.value for kv in status.values}
+        assert values["vo_state"] == "tracking" and values["dropped_frames"] == "0"
+        assert int(values["updates"]) > 100
+        assert float(values["image_to_odometry_latency_ms_p95"]) < 50.0
+        assert float(values["sigma_lambda"]) < 0.1 * float(values["lambda"])
+    finally:
+        rig.close()
+
+
+def test_bad_images_are_counted_and_the_node_survives(context: Context,
+                                                      rendered_drive: Path) -> None:
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds)
+    try:
+        rig.play(until_s=1.0)
+        c = rig.node.counters
+        t = ds.frame_ns[40]
+        img = ds.image(40)
+        assert rig.send_image(t, img[:100])  # mis-sized
+        assert rig.send_image(t, np.zeros((600, 800, 2), np.uint8), "yuv422")  # encoding
+        assert rig.send_image(ds.frame_ns[0], img)  # stamp going back
+        msg = Image()
+        msg.header.stamp = ns_to_stamp(t)
+        msg.height, msg.width, msg.encoding, msg.step = 600, 800, "mono8", 800
+        msg.data = bytes(100)  # too little data
+        n = c.bad_images
+        rig.pub_img.publish(msg)
+        assert rig.wait(lambda: c.bad_images > n)
+        assert c.bad_images == 4
+        # every accepted encoding goes through
+        rgb = np.repeat(img[:, :, None], 3, axis=2)
+        assert rig.send_image(t, rgb, "rgb8")
+        assert rig.send_image(t + 1, np.ascontiguousarray(rgb[:, :, ::-1]), "bgr8")
+        assert rig.send_image(t + 2, (img.astype(np.uint16) << 8), "mono16")
+        assert c.bad_images == 4 and c.images >= 23
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert values["bad_images"] == "4" and "image" in values["last_error"]
+    finally:
+        rig.close()
+
+
+def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path) -> None:
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds, [Parameter("camera.intrinsics", value=[500.0, 500.0, 1.0, 1.0]),
+                                 Parameter("camera.resolution", value=[640, 480])])
+    try:
+        pub = rig.helper.create_publisher(CameraInfo, "camera_info", qos_profile_sensor_data)
+        assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
+        info = CameraInfo()
+        info.width, info.height = ds.camera.resolution
+        fx, fy, cx, cy = ds.camera.intrinsics
+        info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+        info.d = [0.0] * 5
+        info.distortion_model = "plumb_bob"
+        pub.publish(info)
+        assert rig.wait(lambda: rig.node.counters.camera_info == 1)
+        assert rig.node.camera.width == 800 and abs(rig.node.camera.K[0, 0] - fx) < 1e-9
+        assert rig.send_image(ds.frame_ns[0], ds.image(0))
+        assert rig.node.counters.images == 1
+    finally:
+        rig.close()
+
+
+def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
+    from vio_ros.core.geometry import so3_exp
+    from vio_ros.core.vo.worker import VoWorker
+
+    class SlowVo:
+        def __init__(self) -> None:
+            self.seen: list[tuple[int, np.ndarray | None]] = []
+
+        def process(self, image: np.ndarray, t_ns: int, R: np.ndarray | None):  # type: ignore[no-untyped-def]
+            time.sleep(0.05)
+            self.seen.append((t_ns, R))
+            return VoResult(t_ns, VoState.INITIALIZING, -1)
+
+    vo = SlowVo()
+    w = VoWorker(vo, queue_size=1)  # type: ignore[arg-type]
+    Rz = so3_exp(np.array([0.0, 0.0, 0.01]))
+    img = np.zeros((4, 4), np.uint8)
+    for k in range(6):
+        w.submit(img, k, Rz)
+    deadline = time.monotonic() + 3.0
+    while (not vo.seen or vo.seen[-1][0] != 5) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert w.stop() and w.dropped >= 4
+    assert vo.seen[-1][0] == 5  # the newest frame was processed
+    last_R = vo.seen[-1][1]
+    assert last_R is not None
+    # its prior spans every frame since the last processed one
+    steps = 5 - (vo.seen[-2][0] if len(vo.seen) > 1 else -1)
+    np.testing.assert_allclose(last_R, so3_exp(np.array([0.0, 0.0, 0.01 * steps])), atol=1e-12)
+    assert [o.result.t_ns for o in w.poll()] == [t for t, _ in vo.seen]

@@ -51,6 +51,10 @@ class GyroIntegrator:
         while len(self._hist) > 2 and self._hist[1][0] < t_ns - self._horizon_ns:
             self._hist.popleft()
 
+    def last_rate(self) -> Array | None:
+        """Return the newest gyro sample (3,) [rad/s], or None before the first."""
+        return None if self._last is None else self._last[1]
+
     def _at(self, t_ns: int) -> Array | None:
         h = self._hist
         if not h or t_ns < h[0][0] or t_ns > h[-1][0] + 20_000_000:

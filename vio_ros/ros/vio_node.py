@@ -1,12 +1,16 @@
 """
-The ROS 2 node: IMU + VO poses in, metric odometry and a scale diagnostic out.
+The ROS 2 node: IMU + camera in, metric odometry and a scale diagnostic out.
 
-This node fuses an external VO (``vo_pose``, geometry_msgs/PoseWithCovarianceStamped, the camera
-pose in the VO's own frame and unit) with the IMU through the core :class:`FusionPipeline`. The
-callbacks only convert messages and hand them on; bad messages are counted, never fatal.
-Topics (all remappable):
+With ``vo_source: internal`` (default) the node runs the in-process monocular VO
+(:class:`VisualOdometry`) on its own thread (:class:`VoWorker`: a bounded queue that drops the
+oldest frame and counts it) and fuses its camera poses with the IMU through the core
+:class:`FusionPipeline`, each at its image stamp (a delayed update). With ``vo_source: external``
+an outside VO's poses come on ``vo_pose`` instead. The callbacks only convert messages and hand
+them on; bad messages are counted, never fatal. Topics (all remappable):
 
-- in: ``imu`` (sensor_msgs/Imu), ``vo_pose`` (geometry_msgs/PoseWithCovarianceStamped)
+- in: ``imu`` (sensor_msgs/Imu), ``image`` (sensor_msgs/Image, mono8/mono16/rgb8/bgr8/rgba8/
+  bgra8), optional ``camera_info`` (sensor_msgs/CameraInfo, else the ``camera.*`` parameters),
+  ``vo_pose`` (geometry_msgs/PoseWithCovarianceStamped, external VO only)
 - out: ``odometry`` (nav_msgs/Odometry), ``/diagnostics`` (diagnostic_msgs/DiagnosticArray),
   ``~/scale`` (geometry_msgs/Vector3Stamped: x = lambda, y = sigma_lambda [VO units / m],
   z = 1 when converged), optional ``~/path`` (nav_msgs/Path)
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -26,14 +31,21 @@ from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Imu
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from vio_ros.core.geometry import quat_normalize, rot_to_quat
+from vio_ros.core.io.errors import DataError
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
+from vio_ros.core.sim.renderer import MALAGA_K
+from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.odometry import VisualOdometry, VoState
+from vio_ros.core.vo.worker import VoWorker, WorkerOutput
 from vio_ros.ros.conversions import (
     MessageError,
+    image_from_msg,
     imu_from_msg,
     ns_to_stamp,
     odometry_msg,
@@ -58,6 +70,9 @@ class NodeCounters:
     bad_vo: int = 0
     imu_gaps: int = 0
     odometry: int = 0
+    images: int = 0
+    bad_images: int = 0
+    camera_info: int = 0
     last_error: str = ""
 
 
@@ -72,20 +87,41 @@ class VioNode(Node):
             default = getattr(ImuNoise(), f.name)
             self.declare_parameter(f"imu.{f.name}", default, ParameterDescriptor(
                 description=desc.get(f.name, ""), dynamic_typing=True))
-        self.declare_parameter("vo_source", "external", ParameterDescriptor(
-            description="'external': VO poses on vo_pose (the in-process VO comes later)"))
+        self.declare_parameter("vo_source", "internal", ParameterDescriptor(
+            description="'internal': the in-process monocular VO on 'image'; 'external': VO "
+                        "camera poses on 'vo_pose'"))
         self.declare_parameter("camera.T_BS", [float(v) for v in np.eye(4).reshape(-1)],
                                ParameterDescriptor(description="camera pose in the body, "
                                                                "4x4 row-major (16 numbers)"))
+        self.declare_parameter("camera.intrinsics", [MALAGA_K[0, 0], MALAGA_K[1, 1],
+                                                     MALAGA_K[0, 2], MALAGA_K[1, 2]],
+                               ParameterDescriptor(description="fx, fy, cx, cy [px] (used "
+                                                               "until a camera_info arrives)"))
+        self.declare_parameter("camera.distortion", [0.0, 0.0, 0.0, 0.0], ParameterDescriptor(
+            description="radial-tangential k1, k2, p1, p2"))
+        self.declare_parameter("camera.resolution", [800, 600], ParameterDescriptor(
+            description="width, height [px]"))
+        self.declare_parameter("use_camera_info", True, ParameterDescriptor(
+            description="take the intrinsics from the first camera_info before the first image"))
+        self.declare_parameter("use_gyro_prior", True, ParameterDescriptor(
+            description="give the VO the integrated gyro rotation between frames"))
+        self.declare_parameter("image_queue_size", 2, ParameterDescriptor(
+            description="frames waiting for the VO thread; the oldest is dropped beyond [-]"))
         self.declare_parameter("frame_id", "odom")
         self.declare_parameter("child_frame_id", "base_link")
         self.declare_parameter("publish_path", False)
         self.declare_parameter("diagnostics_period_s", 1.0)
         options = read_options(self)
         noise = self._read_noise()
-        if self.get_parameter("vo_source").value != "external":
-            raise OptionsError(f"parameter vo_source = {self.get_parameter('vo_source').value!r}:"
-                               " only 'external' is available")
+        self.vo_source = str(self.get_parameter("vo_source").value)
+        if self.vo_source not in ("internal", "external"):
+            raise OptionsError(f"parameter vo_source = {self.vo_source!r}: 'internal' or "
+                               "'external'")
+        self.options = options
+        self.camera = self._read_camera()
+        self.queue_size = int(self.get_parameter("image_queue_size").value)
+        if self.queue_size < 1:
+            raise OptionsError(f"parameter image_queue_size = {self.queue_size}: must be >= 1")
         T = np.asarray(self.get_parameter("camera.T_BS").value, dtype=np.float64)
         if T.shape != (16,) or not np.all(np.isfinite(T)):
             raise OptionsError("parameter camera.T_BS: needs 16 finite numbers (4x4 row-major)")
@@ -111,9 +147,36 @@ class VioNode(Node):
         self.pub_path = (self.create_publisher(Path, "~/path", 1)
                          if self.get_parameter("publish_path").value else None)
         self._path = Path()
+        self.gyro = GyroIntegrator()
+        self._R_IC = R.copy()
+        self.use_gyro_prior = bool(self.get_parameter("use_gyro_prior").value)
+        self.worker: VoWorker | None = None
+        self.vo_state = "waiting for images" if self.vo_source == "internal" else "external"
+        self._last_image_ns: int | None = None
+        self._latency_ms: list[float] = []
+        self._vo_ms: list[float] = []
+        self._wake = self.create_guard_condition(self._on_vo_results)
         self.create_subscription(Imu, "imu", self._on_imu, IMU_QOS)
-        self.create_subscription(PoseWithCovarianceStamped, "vo_pose", self._on_vo, VO_QOS)
+        if self.vo_source == "external":
+            self.create_subscription(PoseWithCovarianceStamped, "vo_pose", self._on_vo, VO_QOS)
+        else:
+            self.create_subscription(Image, "image", self._on_image, qos_profile_sensor_data)
+            self.create_subscription(CameraInfo, "camera_info", self._on_camera_info,
+                                     qos_profile_sensor_data)
         self.create_timer(period, self.publish_diagnostics)
+
+    def _read_camera(self) -> CameraModel:
+        intr = [float(v) for v in self.get_parameter("camera.intrinsics").value]
+        dist = [float(v) for v in self.get_parameter("camera.distortion").value]
+        res = [int(v) for v in self.get_parameter("camera.resolution").value]
+        if len(intr) != 4 or not all(np.isfinite(intr)) or min(intr[0], intr[1]) <= 0:
+            raise OptionsError(f"parameter camera.intrinsics = {intr}: fx, fy > 0, cx, cy")
+        if len(dist) not in (0, 4, 5) or not all(np.isfinite(dist)):
+            raise OptionsError(f"parameter camera.distortion = {dist}: k1, k2, p1, p2 [, k3]")
+        if len(res) != 2 or min(res) <= 0:
+            raise OptionsError(f"parameter camera.resolution = {res}: width, height > 0")
+        K = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
+        return CameraModel(K, res[0], res[1], np.array(dist))
 
     def _read_noise(self) -> ImuNoise:
         noise = ImuNoise()
@@ -141,13 +204,100 @@ class VioNode(Node):
             self._bad("imu", f"imu: header.stamp: {sample.t_ns} ns does not increase")
             return
         self._last_imu_ns = sample.t_ns
+        self.gyro.add(sample.t_ns, sample.w)
         self.counters.imu += 1
         self._imu_rate_window.append(sample.t_ns)
         if len(self._imu_rate_window) > 400:
             del self._imu_rate_window[:200]
-        if self.pipeline.phase is Phase.RUNNING:
+        if self.pipeline.phase is Phase.RUNNING or self.pipeline.holding:
             self._publish_odometry(sample.t_ns, sample.w)
         self._scale_if_updated()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        if self.worker is not None or not self.get_parameter("use_camera_info").value:
+            return
+        K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+        d = np.asarray(msg.d, dtype=np.float64)
+        try:
+            if msg.distortion_model not in ("", "plumb_bob", "rational_polynomial") \
+                    or not np.all(np.isfinite(d)):
+                raise DataError("camera_info: distortion_model",
+                                f"'{msg.distortion_model}' is not radial-tangential")
+            self.camera = CameraModel(K, int(msg.width), int(msg.height), d[:5])
+        except DataError as exc:
+            self._bad("image", f"camera_info: {exc}")
+            return
+        self.counters.camera_info += 1
+
+    def _on_image(self, msg: Image) -> None:
+        try:
+            t_ns, grey = image_from_msg(msg, "image")
+        except MessageError as exc:
+            self._bad("image", str(exc))
+            return
+        cam = self.camera
+        if grey.shape != (cam.height, cam.width):
+            self._bad("image", f"image: height/width: {grey.shape[1]}x{grey.shape[0]} differs "
+                               f"from the camera's {cam.width}x{cam.height}")
+            return
+        if self._last_image_ns is not None and t_ns <= self._last_image_ns:
+            self._bad("image", f"image: header.stamp: {t_ns} ns does not increase")
+            return
+        if self.worker is None:
+            self.worker = VoWorker(VisualOdometry(cam, self.options.vo), self.queue_size,
+                                   self._wake.trigger)
+        prior = None
+        if self.use_gyro_prior and self._last_image_ns is not None:
+            R_II = self.gyro.rotation(self._last_image_ns, t_ns)
+            if R_II is not None:
+                prior = camera_rotation_prior(R_II, self._R_IC)
+        self._last_image_ns = t_ns
+        self.counters.images += 1
+        self.worker.submit(grey, t_ns, prior)
+
+    def _on_vo_results(self) -> None:
+        """Executor thread: fuse the VO results (each at its image stamp), then publish."""
+        if self.worker is None:
+            return
+        for out in self.worker.poll():
+            self._fuse_vo_result(out)
+
+    def _fuse_vo_result(self, out: WorkerOutput) -> None:
+        r = out.result
+        self.vo_state = r.state.value
+        self._vo_ms.append(out.vo_s * 1e3)
+        meas = r.measurement()
+        if meas is None:
+            return
+        self.counters.vo += 1
+        n = self.pipeline.stats.updates + self.pipeline.stats.rejected_updates
+        self.pipeline.add_vo(meas)
+        self._scale_if_updated()
+        done = self.pipeline.stats.updates + self.pipeline.stats.rejected_updates
+        if done > n and self.pipeline.phase is Phase.RUNNING and self._last_imu_ns is not None:
+            x = self.pipeline.filter
+            w = self.gyro_last()
+            self._publish_odometry(x.t_ns or self._last_imu_ns, w)
+            self._latency_ms.append((time.monotonic() - out.received_s) * 1e3)
+            if len(self._latency_ms) > 400:
+                del self._latency_ms[:200]
+        if len(self._vo_ms) > 400:
+            del self._vo_ms[:200]
+
+    def gyro_last(self) -> np.ndarray:
+        """Return the newest gyro sample (rad/s, IMU frame) for the odometry twist."""
+        last = self.gyro.last_rate()
+        return last if last is not None else np.zeros(3)
+
+    def latency_ms(self, q: float = 95.0) -> float:
+        """Return the image arrival -> odometry-with-that-update latency percentile [ms]."""
+        return float(np.percentile(self._latency_ms, q)) if self._latency_ms else float("nan")
+
+    def destroy_node(self) -> None:
+        """Stop and join the VO thread, then destroy the node."""
+        if self.worker is not None:
+            self.worker.stop()
+        super().destroy_node()
 
     def _on_vo(self, msg: PoseWithCovarianceStamped) -> None:
         try:
@@ -168,6 +318,8 @@ class VioNode(Node):
     def _bad(self, kind: str, text: str) -> None:
         if kind == "imu":
             self.counters.bad_imu += 1
+        elif kind == "image":
+            self.counters.bad_images += 1
         else:
             self.counters.bad_vo += 1
         self.counters.last_error = text
@@ -219,9 +371,14 @@ class VioNode(Node):
         status = DiagnosticStatus(name="vio_ros: scale", hardware_id="vio_node")
         if c.imu == 0:
             status.level, status.message = DiagnosticStatus.ERROR, "no IMU data"
+        elif self.vo_source == "internal" and self.vo_state == VoState.LOST.value:
+            status.level, status.message = DiagnosticStatus.WARN, "VO lost; re-initialising"
         elif not running:
             status.level = DiagnosticStatus.WARN
-            status.message = f"initialising ({self.pipeline.phase.value})"
+            status.message = (f"holding the standstill (VO {self.vo_state})"
+                              if self.pipeline.holding
+                              else f"initialising ({self.pipeline.phase.value}, "
+                                   f"VO {self.vo_state})")
         elif not self._converged():
             status.level, status.message = DiagnosticStatus.WARN, "scale not converged"
         else:
@@ -230,7 +387,15 @@ class VioNode(Node):
             "lambda": f"{f.scale:.6f}" if running else "nan",
             "sigma_lambda": f"{f.scale_sigma():.6f}" if running else "nan",
             "converged": str(self._converged()).lower(),
-            "vo_state": self.pipeline.phase.value,
+            "filter_state": "holding" if self.pipeline.holding else self.pipeline.phase.value,
+            "vo_state": self.vo_state,
+            "images": str(c.images),
+            "bad_images": str(c.bad_images),
+            "dropped_frames": str(self.worker.dropped if self.worker is not None else 0),
+            "vo_errors": str(self.worker.errors if self.worker is not None else 0),
+            "vo_ms_median": f"{np.median(self._vo_ms):.2f}" if self._vo_ms else "nan",
+            "image_to_odometry_latency_ms_p50": f"{self.latency_ms(50):.2f}",
+            "image_to_odometry_latency_ms_p95": f"{self.latency_ms(95):.2f}",
             "updates": str(st.updates),
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),

@@ -1,0 +1,127 @@
+"""
+The VO on its own thread, between bounded queues (used by the node; no ROS here).
+
+Frames go in through :meth:`VoWorker.submit`; when the VO falls behind, the oldest waiting frame
+is dropped (and counted), so the VO always works on the newest images and memory stays bounded.
+Results come back through :meth:`VoWorker.poll` in order; ``notify`` (e.g. a ROS guard
+condition's ``trigger``) is called after each result so the consumer can pick it up at once.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.geometry import Array
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult
+
+
+@dataclass
+class Frame:
+    """One frame for the VO: grey image, stamp [ns], rotation prior, wall time it arrived [s]."""
+
+    image: NDArray[np.uint8]
+    t_ns: int
+    R_prev_cur: Array | None
+    received_s: float
+
+
+@dataclass
+class WorkerOutput:
+    """A VO result with the frame's arrival and completion wall times [s] (time.monotonic)."""
+
+    result: VoResult
+    received_s: float
+    done_s: float
+    vo_s: float
+
+
+class VoWorker:
+    """Run :class:`VisualOdometry` on a thread; ``queue_size`` frames wait at most."""
+
+    def __init__(self, vo: VisualOdometry, queue_size: int = 2,
+                 notify: Callable[[], None] | None = None) -> None:
+        if queue_size < 1:
+            raise ValueError("queue_size must be >= 1")
+        self.vo = vo
+        self._in: deque[Frame] = deque()
+        self._size = queue_size
+        self._out: deque[WorkerOutput] = deque()
+        self._cv = threading.Condition()
+        self._stop = False
+        self._notify = notify
+        self.dropped = 0
+        self.processed = 0
+        self.errors = 0
+        self.last_error = ""
+        self._thread = threading.Thread(target=self._run, name="vio_ros_vo", daemon=True)
+        self._thread.start()
+
+    def submit(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None) -> bool:
+        """Queue a frame; returns False when an older waiting frame had to be dropped."""
+        frame = Frame(image, t_ns, R_prev_cur, time.monotonic())
+        with self._cv:
+            dropped = False
+            while len(self._in) >= self._size:
+                old = self._in.popleft()
+                # the dropped frame's rotation is not lost: fold it into the next prior
+                nxt = frame if not self._in else self._in[0]
+                if old.R_prev_cur is not None and nxt.R_prev_cur is not None:
+                    nxt.R_prev_cur = old.R_prev_cur @ nxt.R_prev_cur
+                else:
+                    nxt.R_prev_cur = None
+                self.dropped += 1
+                dropped = True
+            self._in.append(frame)
+            self._cv.notify()
+        return not dropped
+
+    def poll(self) -> list[WorkerOutput]:
+        """Take every finished result (oldest first)."""
+        out = []
+        with self._cv:
+            while self._out:
+                out.append(self._out.popleft())
+        return out
+
+    def pending(self) -> int:
+        """Frames waiting for the VO."""
+        with self._cv:
+            return len(self._in)
+
+    def stop(self, timeout_s: float = 5.0) -> bool:
+        """Stop the thread after the frame in progress; True if it ended in time."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._in and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                frame = self._in.popleft()
+            start = time.monotonic()
+            try:
+                result = self.vo.process(frame.image, frame.t_ns, frame.R_prev_cur)
+            except DataError as exc:
+                self.errors += 1
+                self.last_error = str(exc)
+                continue
+            done = time.monotonic()
+            with self._cv:
+                self._out.append(WorkerOutput(result, frame.received_s, done, done - start))
+                self.processed += 1
+            if self._notify is not None:
+                self._notify()
