@@ -35,7 +35,8 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
         options = PipelineOptions()
         vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
         orb = cv2.ORB.create(nfeatures=options.vo.orb_features,
-                             fastThreshold=options.vo.orb_fast_threshold)
+                             fastThreshold=options.vo.orb_fast_threshold,
+                             nlevels=options.vo.orb_levels)
         vo_ms, orb_ms = [], []
         for img, t in zip(images, ds.frame_ns):
             s = time.perf_counter()

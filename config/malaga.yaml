@@ -1,8 +1,25 @@
-# vio_ros options for the Málaga urban dataset (car, Bumblebee left camera 800x600 at 20 Hz,
-# Xsens MTi IMU at 100 Hz): the settings a Málaga run relies on (today equal to the defaults).
-filter:
-  imu_noise_inflation: 3.0
-init:
-  static_window_s: 0.5
-vo:
-  max_features: 400
+# vio_node parameters for the Málaga urban dataset as malaga_to_bag writes it: Bumblebee left
+# camera 800x600 at 20 Hz (rectified: no distortion), Xsens MTi IMU at 100 Hz on /imu/data.
+# `ros2 run vio_ros vio_node --ros-args --params-file config/malaga.yaml -r image:=/camera/image_raw
+#  -r imu:=/imu/data -r camera_info:=/camera/camera_info`; `vio_run --config` reads it too.
+vio_node:
+  ros__parameters:
+    vo_source: internal
+    camera:
+      # the camera looks forward from the IMU (optical z = body x), as the converter's frames
+      T_BS: [0.0, 0.0, 1.0, 0.0,
+             -1.0, 0.0, 0.0, 0.0,
+             0.0, -1.0, 0.0, 0.0,
+             0.0, 0.0, 0.0, 1.0]
+      intrinsics: [621.18428, 621.18428, 404.0076, 309.05989]
+      distortion: [0.0, 0.0, 0.0, 0.0]
+      resolution: [800, 600]
+    imu:
+      # Xsens MTi-class figures (config/xsens_mti.yaml)
+      accel_noise_density: 1.0e-3
+      gyro_noise_density: 1.75e-4
+      accel_random_walk: 2.0e-4
+      gyro_random_walk: 2.0e-5
+      rate_hz: 100.0
+    init:
+      static_window_s: 0.5

@@ -130,9 +130,10 @@ class VoOptions:
     """Monocular ORB visual odometry (vio_ros.core.vo); pixel thresholds at full resolution."""
 
     max_features: int = 400  # tracked features kept per frame [-]
-    orb_features: int = 1000  # cv2.ORB nfeatures when detecting at a keyframe [-]
-    orb_fast_threshold: int = 12  # cv2.ORB fastThreshold [grey levels]
-    min_feature_distance_px: float = 18.0  # new features this far from tracked ones [px]
+    orb_features: int = 2000  # cv2.ORB nfeatures when detecting at a keyframe [-]
+    orb_fast_threshold: int = 7  # cv2.ORB fastThreshold [grey levels]
+    orb_levels: int = 3  # cv2.ORB nlevels (KLT tracks at full resolution; few levels suffice)
+    min_feature_distance_px: float = 12.0  # new features this far from tracked ones [px]
     klt_window_px: int = 21  # KLT window edge [px]
     klt_levels: int = 3  # KLT pyramid levels above the base [-]
     init_min_parallax_px: float = 20.0  # median feature flow before a two-view init [px]

@@ -82,6 +82,28 @@ class PrintOptions(argparse.Action):
         parser.exit(0)
 
 
+NODE_ONLY = ("camera", "imu", "vo_source", "frame_id", "child_frame_id", "publish_path",
+             "diagnostics_period_s", "use_camera_info", "use_gyro_prior", "image_queue_size",
+             "use_sim_time")
+
+
+def core_sections(data: dict[str, Any]) -> dict[str, Any]:
+    """
+    Take the option sections out of a ``--config`` mapping.
+
+    A ROS 2 parameter file (``vio_node: ros__parameters: ...``, as config/euroc.yaml) works
+    too: its node-only parameters (camera, imu, topics) are left to the node.
+    """
+    if len(data) == 1:
+        inner = next(iter(data.values()))
+        if isinstance(inner, dict) and "ros__parameters" in inner:
+            data = inner["ros__parameters"] or {}
+            if not isinstance(data, dict):
+                return {}
+            return {k: v for k, v in data.items() if k not in NODE_ONLY}
+    return data
+
+
 def load_options(path: str | None) -> PipelineOptions:
     """Build PipelineOptions from the defaults overridden by a YAML file."""
     options = PipelineOptions()
@@ -97,6 +119,7 @@ def load_options(path: str | None) -> PipelineOptions:
         raise DataError(path, f"invalid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise DataError(path, "expected a mapping with 'filter', 'init' and/or 'vo' sections")
+    data = core_sections(data)
     apply_overrides(options, data, path)
     options.validate()
     return options

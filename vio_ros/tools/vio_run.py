@@ -89,18 +89,22 @@ def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
 
 def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
         progress: bool = True) -> tuple[VisualInertialOdometry, float]:
-    """Feed every IMU sample and frame in stamp order; return the run and its wall time [s]."""
+    """
+    Feed every IMU sample and frame in stamp order; return the run and its wall time [s].
+
+    One thread processes (deterministic); a reader thread decodes the next frames meanwhile.
+    """
     vio = VisualInertialOdometry(options, ds.noise, ds.camera, use_gyro_prior)
     imu_t = ds.imu.t_ns.tolist()
     j = 0
     start = time.perf_counter()
     with tqdm(total=len(ds.frame_ns), desc="vio_run", unit="frame", disable=not progress,
               mininterval=1.0) as bar:
-        for k, t in enumerate(ds.frame_ns):
+        for t, image in zip(ds.frame_ns, ds.images()):
             while j < len(imu_t) and imu_t[j] <= t:
                 vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
                 j += 1
-            vio.add_image(ds.image(k), t)
+            vio.add_image(image, t)
             bar.update(1)
         while j < len(imu_t):
             vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))

@@ -7,6 +7,9 @@ A folder may be the dataset root (holding ``mav0``) or ``mav0`` itself. The grou
 
 from __future__ import annotations
 
+import queue
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +52,47 @@ class EurocDataset:
         if img is None:
             raise DataError(path, "missing or not a readable image")
         return np.asarray(img, dtype=np.uint8)
+
+    def images(self, prefetch: int = 4) -> Iterator[NDArray[np.uint8]]:
+        """
+        Yield every frame in order, decoded ``prefetch`` frames ahead on a reader thread.
+
+        PNG decoding (cv2 releases the GIL) then overlaps the processing of earlier frames. A
+        reader error is raised here, at the frame it concerns.
+        """
+        q: queue.Queue[NDArray[np.uint8] | DataError | None] = queue.Queue(maxsize=prefetch)
+        stop = threading.Event()
+
+        def read() -> None:
+            for k in range(len(self.frame_files)):
+                if stop.is_set():
+                    return
+                try:
+                    item: NDArray[np.uint8] | DataError | None = self.image(k)
+                except DataError as exc:
+                    item = exc
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if isinstance(item, DataError):
+                    return
+            q.put(None)
+
+        reader = threading.Thread(target=read, name="vio_ros_image_reader", daemon=True)
+        reader.start()
+        try:
+            while True:
+                item = q.get()
+                if item is None:
+                    return
+                if isinstance(item, DataError):
+                    raise item
+                yield item
+        finally:
+            stop.set()
 
     def window(self, start_s: float, duration_s: float | None) -> EurocDataset:
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""

@@ -186,9 +186,11 @@ def distortion_maps(K: Array, distortion: Array, width: int,
 
 
 def photo_textures(photos: list[Image], size: int = 256) -> list[Image]:
-    """Square texture patches from photographs: crops of each photo's quadrants, also mirrored."""
+    """Square texture patches from photographs: contrast-equalised quadrant crops, also mirrored."""
     out = []
+    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))  # local contrast, as outdoors
     for ph in photos:
+        ph = np.asarray(clahe.apply(ph), dtype=np.uint8)
         h, w = ph.shape[:2]
         c = min(h, w) // 2
         for y0, x0 in ((0, 0), (0, w - c), (h - c, 0), (h - c, w - c)):

@@ -7,9 +7,11 @@ The world is a list of :class:`Plane` with tiled textures: procedural, or photog
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
+import cv2
 import numpy as np
 
 from vio_ros.core.geometry import Array, quats_to_rots
@@ -52,7 +54,10 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     planes: list[Plane] = []
     textures = list(photos) or [procedural_texture(i, (256, 256)) for i in range(8)]
-    k = 0
+    # One texture per surface kind, anchored in the world: the road by its (x, y), each facade
+    # side by its arc length along the path and height. Where pieces overlap (they do, by
+    # overlap_m, to close bends) they show the same texels, so nothing pops between frames.
+    road_tex, left_tex, right_tex = (textures[i % len(textures)] for i in (0, 3, 5))
     for s0 in np.arange(0.0, dist[-1], o.segment_m):
         s1 = min(s0 + o.segment_m, dist[-1])
         if s1 - s0 < 0.5:
@@ -69,17 +74,47 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
         length = float(np.linalg.norm(b - a)) + 2 * o.overlap_m  # no cracks at bends
         base = a - fwd * o.overlap_m + up * o.road_height_m
         road_size = (length, 2 * o.half_width_m)
-        planes.append(Plane(base - left * o.half_width_m, fwd, left, road_size,
-                            tiled_texture(textures[k % len(textures)], road_size, o.texel_m),
+        road_origin = base - left * o.half_width_m
+        planes.append(Plane(road_origin, fwd, left, road_size,
+                            _anchored(road_tex, road_size, o.texel_m,
+                                      partial(_ground_xy, road_origin, fwd, left)),
                             tile_m=o.road_tile_m))
         wall = (length, o.facade_height_m)
-        for side in (1.0, -1.0):
+        for side, tex in ((1.0, left_tex), (-1.0, right_tex)):
             planes.append(Plane(base + side * left * o.half_width_m, fwd, up, wall,
-                                tiled_texture(textures[(k + 3) % len(textures)], wall,
-                                              o.texel_m), tile_m=4.0))
-            k += 1
-        k += 1
+                                _anchored(tex, wall, o.texel_m,
+                                          partial(_along_path, float(s0 - o.overlap_m))),
+                                tile_m=4.0))
     return planes
+
+
+def _ground_xy(origin: Array, u: Array, v: Array, a: Array, b: Array) -> tuple[Array, Array]:
+    """World (x, y) [m] of plane coordinates (a, b) of a ground plane."""
+    return origin[0] + a * u[0] + b * v[0], origin[1] + a * u[1] + b * v[1]
+
+
+def _along_path(s_start: float, a: Array, b: Array) -> tuple[Array, Array]:
+    """(Arc length along the path, height) [m] of facade plane coordinates (a, b)."""
+    return s_start + a, b
+
+
+def _anchored(tex: Image, size_m: tuple[float, float], texel_m: float,
+              coords: Callable[[Array, Array], tuple[Array, Array]]) -> Image:
+    """
+    Texture a plane of ``size_m`` from ``tex`` repeated over surface coordinates [m].
+
+    ``coords(a, b)`` maps plane coordinates (a along u, b along v) [m] to the surface
+    coordinates that pick the texel (so adjacent planes sharing a surface match).
+    """
+    w = max(1, round(size_m[0] / texel_m))
+    h = max(1, round(size_m[1] / texel_m))
+    ga, gb = np.meshgrid((np.arange(w) + 0.5) * texel_m, (np.arange(h) + 0.5) * texel_m)
+    x, y = coords(ga, gb)
+    th, tw = tex.shape[:2]
+    mx = np.mod(np.asarray(x) / texel_m, tw).astype(np.float32)
+    my = np.mod(np.asarray(y) / texel_m, th).astype(np.float32)
+    return np.asarray(cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP),
+                      dtype=np.uint8)
 
 
 @dataclass

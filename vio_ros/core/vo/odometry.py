@@ -149,7 +149,8 @@ class VisualOdometry:
         self.options = options or VoOptions()
         self.options.validate()
         o = self.options
-        self._orb = cv2.ORB.create(nfeatures=o.orb_features, fastThreshold=o.orb_fast_threshold)
+        self._orb = cv2.ORB.create(nfeatures=o.orb_features, fastThreshold=o.orb_fast_threshold,
+                                   nlevels=o.orb_levels)
         self._klt_win = (o.klt_window_px, o.klt_window_px)
         self.stats = VoStats()
         self.map_id = -1
