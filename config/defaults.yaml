@@ -27,6 +27,7 @@ filter:
   nis_gate_probability: 0.999
   max_consecutive_rejections: 5
   reanchor_sigma_s: 0.5
+  reanchor_metric_sigma_s: 0.1
   buffer_duration_s: 5.0
 init:
   initial_scale: 0.0
@@ -52,9 +53,10 @@ init:
   zupt_interval_s: 0.1
 vo:
   max_features: 400
-  orb_features: 1000
-  orb_fast_threshold: 12
-  min_feature_distance_px: 18.0
+  orb_features: 2000
+  orb_fast_threshold: 7
+  orb_levels: 3
+  min_feature_distance_px: 12.0
   klt_window_px: 21
   klt_levels: 3
   init_min_parallax_px: 20.0

@@ -68,3 +68,35 @@ def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> 
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert 75 <= m["vo"]["frames"] <= 82
     assert np.isfinite(m["realtime_factor"])
+
+
+def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
+                                                           tmp_path: Path) -> None:
+    """Black frames make the VO lose track; its new map's unit is measured by the filter."""
+    import cv2
+
+    from vio_ros.core.evaluation.alignment import umeyama
+    from vio_ros.core.geometry import quats_to_rots
+    from vio_ros.core.io.euroc import read_euroc_dataset
+
+    gap = tmp_path / "gap"
+    shutil.copytree(rendered_drive, gap)
+    files = sorted((gap / "mav0" / "cam0" / "data").glob("*.png"))
+    cut = int(len(files) * 0.72)
+    for f in files[cut:cut + 8]:
+        cv2.imwrite(str(f), np.zeros((600, 800), np.uint8))
+    out = tmp_path / "run"
+    assert vio_run.main(["--dataset", str(gap), "--out", str(out), "--quiet", "--no-plots"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo"]["reinitializations"] == 1 and m["reanchors"] >= 1
+    assert m["rejected_updates"] <= 0.05 * m["updates"]
+    assert m["ate_se3_m"] < 0.03 * m["path_length_m"]
+    # lambda follows the new map: compare with the second map's own Sim(3) scale
+    ds = read_euroc_dataset(gap)
+    vo = read_tum(out / "vo.tum")
+    after = vo.t_ns > ds.frame_ns[cut + 8]
+    assert ds.gt is not None
+    g = ds.gt.interpolate(vo.t_ns[after])
+    p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), ds.camera.T_BS[:3, 3])
+    lam2 = 1.0 / umeyama(vo.p[after], p_c, with_scale=True).scale
+    assert abs(m["final_scale"] / lam2 - 1.0) < 0.1

@@ -440,7 +440,8 @@ class Eskf:
         x.p_pivot = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
         x.p_VW = z.p_VC.copy()
 
-    def reanchor(self, z: PoseMeasurement, new_map: bool = True) -> None:
+    def reanchor(self, z: PoseMeasurement, new_map: bool = True,
+                 sigma_s: float | None = None) -> None:
         """
         Re-anchor the vision frame at ``z``.
 
@@ -448,6 +449,8 @@ class Eskf:
         position, reset the V-frame covariance and inflate the scale's variance.
         ``new_map=False`` (persistent rejections: the VO jumped within its map): re-anchor the
         position only, so a VO glitch cannot rotate the rest of the trajectory.
+        ``sigma_s``: std of s for the new map when its lambda was measured (else
+        ``reanchor_sigma_s``).
         """
         o = self.options
         self.anchor_vision_frame(z, rotation=new_map)
@@ -457,7 +460,12 @@ class Eskf:
                     self.P[i, :] = 0.0
                     self.P[:, i] = 0.0
                     self.P[i, i] = o.sigma_vision_rollpitch0**2
-            self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
+            if sigma_s is None:
+                self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
+            else:  # lambda of the new map was measured: its error is independent of the rest
+                self.P[st.S, :] = 0.0
+                self.P[:, st.S] = 0.0
+                self.P[st.S, st.S] = sigma_s**2
         self.consecutive_rejections = 0
         if self.t_ns is not None and self._last is not None:
             self._snapshots = deque([(self.t_ns, self.x.copy(), self.P.copy(), self._last)])

@@ -45,6 +45,8 @@ class PoseMeasurement:
     q_VC: Array
     R: Array | None = None
     map_id: int = 0
+    unit_ns: tuple[int, int] | None = None  # stamps of the two frames one VO unit apart (the
+    # VO's initial baseline): on a new map the filter measures that distance to set lambda
 
 
 def predict(x: NominalState) -> tuple[Array, Array]:

@@ -65,13 +65,16 @@ class FilterOptions:
     nis_gate_probability: float = 0.999  # chi-square gate on the update NIS (0 disables) [-]
     max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
     reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit) [-]
+    reanchor_metric_sigma_s: float = 0.1  # ... when the new unit was measured from the
+    # filter's own trajectory (the VO reports its initial frames) [-]
     buffer_duration_s: float = 5.0  # how far back a delayed VO pose may be applied [s]
 
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
         for name in ("gravity", "imu_noise_inflation", "vo_sigma_p", "vo_sigma_theta",
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
-                     "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s"):
+                     "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
+                     "reanchor_metric_sigma_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         for name in ("scale_random_walk", "vision_rollpitch_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")

@@ -119,6 +119,7 @@ class FusionPipeline:
         self._att_prev: ImuSample | None = None
         self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
         self._att_hist: deque[tuple[int, Array]] = deque()  # recent (t_ns, R_WI)
+        self._cam_hist: deque[tuple[int, Array]] = deque()  # (t_ns, p_WC) while running
         self.standstill_records: list[FusionRecord] = []  # zero-velocity phase before the VO
         self._holding = False
         self._hold_over = False
@@ -139,6 +140,7 @@ class FusionPipeline:
         self.stats.imu_samples += 1
         if self.phase is Phase.RUNNING:
             self.filter.propagate(sample)
+            self._remember_camera(sample.t_ns)
         else:
             self._imu.append(sample)
             self._trim_pre_buffer()
@@ -243,6 +245,41 @@ class FusionPipeline:
         self.standstill_records.append(FusionRecord(
             sample.t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(),
             x.b_g.copy(), sigma, math.nan, math.nan, math.nan, True, False))
+
+    def _remember_camera(self, t_ns: int) -> None:
+        """Keep the camera position p_WC [m] at IMU rate for the last buffer_duration_s + 5 s."""
+        x = self.filter.x
+        self._cam_hist.append((t_ns, x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC))
+        horizon = t_ns - int((self.options.filter.buffer_duration_s + 5.0) * 1e9)
+        while self._cam_hist and self._cam_hist[0][0] < horizon:
+            self._cam_hist.popleft()
+
+    def _camera_at(self, t_ns: int) -> Array | None:
+        h = self._cam_hist
+        if not h or t_ns < h[0][0] or t_ns > h[-1][0]:
+            return None
+        k = next(i for i in range(len(h) - 1, -1, -1) if h[i][0] <= t_ns)
+        if k + 1 >= len(h) or h[k][0] == t_ns:
+            return h[k][1]
+        (t0, p0), (t1, p1) = h[k], h[k + 1]
+        return p0 + (p1 - p0) * ((t_ns - t0) / (t1 - t0))
+
+    def new_map_scale(self, pose: PoseMeasurement) -> float | None:
+        """
+        Lambda of a new VO map from the metric length of its unit baseline, if measurable.
+
+        The VO sets one unit = the distance its camera moved between the two initial frames
+        (``pose.unit_ns``); the filter knows that distance in metres from its own trajectory.
+        """
+        if pose.unit_ns is None:
+            return None
+        a, b = (self._camera_at(t) for t in pose.unit_ns)
+        if a is None or b is None:
+            return None
+        d = float(np.linalg.norm(b - a))
+        if d < self.options.init.align_min_displacement_m:
+            return None
+        return 1.0 / d
 
     def _flush_pending(self) -> None:
         while self._pending and self._last_imu_ns is not None \
@@ -394,7 +431,11 @@ class FusionPipeline:
         f = self.filter
         if self._map_id is not None and pose.map_id != self._map_id:
             self._map_id = pose.map_id
-            f.reanchor(pose)
+            lam = self.new_map_scale(pose)
+            if lam is not None:  # the new unit, measured; else lambda keeps its value, opened
+                f.x.s = math.log(lam)
+            f.reanchor(pose, sigma_s=self.options.filter.reanchor_metric_sigma_s
+                       if lam is not None else None)
             self.stats.reanchors += 1
             self._record(pose.t_ns, math.nan, True, replayed)
             return

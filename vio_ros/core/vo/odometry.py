@@ -71,13 +71,14 @@ class VoResult:
     tracked: int = 0
     map_points: int = 0
     keyframe: bool = False
+    unit_ns: tuple[int, int] | None = None  # the map's two initial frames (1 VO unit apart)
 
     def measurement(self) -> PoseMeasurement | None:
         """Return the pose for the filter (None unless tracking)."""
         if self.state is not VoState.TRACKING or self.T_VC is None:
             return None
         return PoseMeasurement(self.t_ns, self.T_VC[:3, 3].copy(), rot_to_quat(self.T_VC[:3, :3]),
-                               R=self.covariance, map_id=self.map_id)
+                               R=self.covariance, map_id=self.map_id, unit_ns=self.unit_ns)
 
 
 @dataclass
@@ -173,6 +174,8 @@ class VisualOdometry:
         self._ref: _Tracks | None = None
         self._ref_frames = 0
         self._rot_since_ref = np.eye(3)  # R_{C_cur C_ref} from the gyro prior (if any)
+        self._ref_t_ns = 0
+        self._unit_ns: tuple[int, int] | None = None
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
@@ -312,7 +315,7 @@ class VisualOdometry:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC
         return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
-                        len(self._tracks), len(self._points), is_kf)
+                        len(self._tracks), len(self._points), is_kf, self._unit_ns)
 
     def _need_keyframe(self, n_mapped: int) -> bool:
         o = self.options
@@ -333,7 +336,7 @@ class VisualOdometry:
     def _lose(self, image: NDArray[np.uint8], t_ns: int, tracked: int) -> VoResult:
         self.stats.lost += 1
         self.reset()
-        self._start_reference(image)
+        self._start_reference(image, t_ns)
         return VoResult(t_ns, VoState.LOST, self.map_id, tracked=tracked)
 
     def _pose_covariance(self, X: Array, uv: Array) -> Array:
@@ -402,12 +405,13 @@ class VisualOdometry:
         return np.array([k.class_id for k in out], dtype=np.int64), np.asarray(desc, np.uint8)
 
     # ------------------------------------------------------------------ initialisation
-    def _start_reference(self, image: NDArray[np.uint8]) -> None:
+    def _start_reference(self, image: NDArray[np.uint8], t_ns: int) -> None:
         self._tracks = self._detect(image, np.zeros((0, 2)), self.options.max_features)
         self._ref = self._tracks.select(np.arange(len(self._tracks)))
         self._tracks.anchor_uv = self._tracks.uv.copy()  # reference pixels ride along
         self._ref_frames = 0
         self._rot_since_ref = np.eye(3)
+        self._ref_t_ns = t_ns
 
     def _initialize(self, image: NDArray[np.uint8], t_ns: int,
                     R_cur_prev: Array | None) -> VoResult:
@@ -415,7 +419,7 @@ class VisualOdometry:
         cam = self.camera
         self.state = VoState.INITIALIZING
         if self._ref is None or len(self._tracks) < o.init_min_points:
-            self._start_reference(image)
+            self._start_reference(image, t_ns)
             return VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(self._tracks))
         self._ref_frames += 1
         if R_cur_prev is not None:
@@ -429,7 +433,7 @@ class VisualOdometry:
         waiting = VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(tr))
         if flow < o.init_min_parallax_px:
             if self._ref_frames > o.init_max_frames:
-                self._start_reference(image)
+                self._start_reference(image, t_ns)
             return waiting
         thr = o.ransac_threshold_px
         E, mask_e = cv2.findEssentialMat(uv0, uv1, cam.K, method=cv2.USAC_DEFAULT,
@@ -474,12 +478,14 @@ class VisualOdometry:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC
         cov = self._pose_covariance(X[good], uv1[inl][good])
+        self._unit_ns = (self._ref_t_ns, t_ns)
         return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
-                        len(self._tracks), len(self._points), True)
+                        len(self._tracks), len(self._points), True, self._unit_ns)
 
     def _init_failed(self, image: NDArray[np.uint8], waiting: VoResult) -> VoResult:
+        t_ns = waiting.t_ns
         if self._ref_frames > self.options.init_max_frames:
-            self._start_reference(image)
+            self._start_reference(image, t_ns)
         return waiting
 
     def _new_kf_id(self) -> int:
