@@ -288,7 +288,8 @@ class ImageRig:
             if until_s is not None and (t - ds.frame_ns[0]) * 1e-9 > until_s:
                 break
             while j < len(imu) and imu.t_ns[j] <= t:
-                assert send_imu(self, int(imu.t_ns[j]), imu.w[j], imu.a[j])  # type: ignore[arg-type]
+                ok = send_imu(self, int(imu.t_ns[j]), imu.w[j], imu.a[j])  # type: ignore[arg-type]
+                assert ok
                 j += 1
             assert self.send_image(t, ds.image(k))
             worker = self.node.worker
@@ -402,7 +403,8 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
         def __init__(self) -> None:
             self.seen: list[tuple[int, np.ndarray | None]] = []
 
-        def process(self, image: np.ndarray, t_ns: int, R: np.ndarray | None):  # type: ignore[no-untyped-def]
+        def process(self, image: np.ndarray, t_ns: int,
+                    R: np.ndarray | None) -> VoResult:
             time.sleep(0.05)
             self.seen.append((t_ns, R))
             return VoResult(t_ns, VoState.INITIALIZING, -1)
