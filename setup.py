@@ -14,6 +14,8 @@ console_scripts = {
     "malaga_to_bag": "vio_ros.tools.malaga_to_bag:main",
     "vio_replay": "vio_ros.ros.replay:main",
     "vio_simulate": "vio_ros.tools.vio_simulate:main",
+    "vio_run": "vio_ros.tools.vio_run:main",
+    "vio_bag_demo": "vio_ros.tools.bag_demo:main",
 }
 
 setup(

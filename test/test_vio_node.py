@@ -403,11 +403,14 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
         def __init__(self) -> None:
             self.seen: list[tuple[int, np.ndarray | None]] = []
 
-        def process(self, image: np.ndarray, t_ns: int,
-                    R: np.ndarray | None) -> VoResult:
+        def process(self, image: np.ndarray, t_ns: int, R: np.ndarray | None,
+                    defer_mapping: bool = False) -> VoResult:
             time.sleep(0.05)
             self.seen.append((t_ns, R))
             return VoResult(t_ns, VoState.INITIALIZING, -1)
+
+        def flush(self) -> None:
+            pass
 
     vo = SlowVo()
     w = VoWorker(vo, queue_size=1)  # type: ignore[arg-type]

@@ -19,14 +19,16 @@ from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
 
 
 def run_vo(ds: EurocDataset, frames: list[int] | None = None,
-           blank: set[int] | None = None) -> list[VoResult]:
+           blank: set[int] | None = None, defer: bool = False) -> list[VoResult]:
     vo = VisualOdometry(CameraModel.from_config(ds.camera))
     out = []
     for k in frames if frames is not None else range(len(ds.frame_ns)):
         img = ds.image(k)
         if blank and k in blank:
             img = np.zeros_like(img)
-        out.append(vo.process(img, ds.frame_ns[k]))
+        out.append(vo.process(img, ds.frame_ns[k], defer_mapping=defer))
+        if defer and k % 2:
+            vo.flush()  # as the node's VO thread does; else the next frame runs it
     return out
 
 
@@ -41,8 +43,9 @@ def drive(rendered_drive: Path) -> EurocDataset:
     return read_euroc_dataset(rendered_drive)
 
 
-def test_vo_tracks_a_rendered_drive_with_small_error(drive: EurocDataset) -> None:
-    res = run_vo(drive)
+@pytest.mark.parametrize("defer", [False, True])
+def test_vo_tracks_a_rendered_drive_with_small_error(drive: EurocDataset, defer: bool) -> None:
+    res = run_vo(drive, defer=defer)
     first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
     assert all(r.state is VoState.TRACKING for r in res[first:])
     # the standstill (2 s) is not motion: initialisation waits for parallax

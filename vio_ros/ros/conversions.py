@@ -116,6 +116,19 @@ def pose_from_msg(msg: PoseWithCovarianceStamped, topic: str = "vo_pose",
     return PoseMeasurement(stamp_to_ns(msg.header.stamp), pos, quat_normalize(q), R, map_id)
 
 
+def vo_pose_msg(z: PoseMeasurement, frame_id: str) -> PoseWithCovarianceStamped:
+    """PoseMeasurement (camera pose T_VC, VO units) -> geometry_msgs/PoseWithCovarianceStamped."""
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp = ns_to_stamp(z.t_ns)
+    msg.header.frame_id = frame_id
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    p.x, p.y, p.z = (float(v) for v in z.p_VC)
+    o.w, o.x, o.y, o.z = (float(v) for v in z.q_VC)
+    if z.R is not None:
+        msg.pose.covariance = np.asarray(z.R, dtype=np.float64).reshape(-1).tolist()
+    return msg
+
+
 def odometry_msg(t_ns: int, p_WI: Array, q_WI: Array, v_WI: Array, w_I: Array,
                  P_pvth: Array, w_var: float, frame_id: str = "odom",
                  child_frame_id: str = "base_link") -> Odometry:

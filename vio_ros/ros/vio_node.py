@@ -13,7 +13,9 @@ them on; bad messages are counted, never fatal. Topics (all remappable):
   ``vo_pose`` (geometry_msgs/PoseWithCovarianceStamped, external VO only)
 - out: ``odometry`` (nav_msgs/Odometry), ``/diagnostics`` (diagnostic_msgs/DiagnosticArray),
   ``~/scale`` (geometry_msgs/Vector3Stamped: x = lambda, y = sigma_lambda [VO units / m],
-  z = 1 when converged), optional ``~/path`` (nav_msgs/Path)
+  z = 1 when converged), ``~/vo_pose`` (geometry_msgs/PoseWithCovarianceStamped: the internal
+  VO's camera pose in its own frame and unit, frame_id ``vo_map_<id>``), optional ``~/path``
+  (nav_msgs/Path)
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -50,6 +53,7 @@ from vio_ros.ros.conversions import (
     ns_to_stamp,
     odometry_msg,
     pose_from_msg,
+    vo_pose_msg,
 )
 from vio_ros.ros.parameters import declare_options, option_descriptions, read_options
 
@@ -144,6 +148,7 @@ class VioNode(Node):
         self.pub_odom = self.create_publisher(Odometry, "odometry", 50)
         self.pub_scale = self.create_publisher(Vector3Stamped, "~/scale", 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_vo = self.create_publisher(PoseWithCovarianceStamped, "~/vo_pose", 20)
         self.pub_path = (self.create_publisher(Path, "~/path", 1)
                          if self.get_parameter("publish_path").value else None)
         self._path = Path()
@@ -154,6 +159,8 @@ class VioNode(Node):
         self.vo_state = "waiting for images" if self.vo_source == "internal" else "external"
         self._last_image_ns: int | None = None
         self._latency_ms: list[float] = []
+        # (image stamp [ns], time.monotonic() when odometry with its update went out)
+        self.fused_images: deque[tuple[int, float]] = deque(maxlen=2000)
         self._vo_ms: list[float] = []
         self._wake = self.create_guard_condition(self._on_vo_results)
         self.create_subscription(Imu, "imu", self._on_imu, IMU_QOS)
@@ -269,6 +276,7 @@ class VioNode(Node):
         meas = r.measurement()
         if meas is None:
             return
+        self.pub_vo.publish(vo_pose_msg(meas, f"vo_map_{meas.map_id}"))
         self.counters.vo += 1
         n = self.pipeline.stats.updates + self.pipeline.stats.rejected_updates
         self.pipeline.add_vo(meas)
@@ -278,7 +286,9 @@ class VioNode(Node):
             x = self.pipeline.filter
             w = self.gyro_last()
             self._publish_odometry(x.t_ns or self._last_imu_ns, w)
-            self._latency_ms.append((time.monotonic() - out.received_s) * 1e3)
+            now = time.monotonic()
+            self._latency_ms.append((now - out.received_s) * 1e3)
+            self.fused_images.append((r.t_ns, now))
             if len(self._latency_ms) > 400:
                 del self._latency_ms[:200]
         if len(self._vo_ms) > 400:

@@ -14,6 +14,7 @@ EuRoC V1_01 frames (``--texture auto``), else procedural.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -117,6 +118,44 @@ def body_trajectory(args: argparse.Namespace) -> Trajectory:
     return Trajectory(body.t_ns[keep], body.p[keep], body.q[keep])
 
 
+def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: list[Image],
+                   effects: ImageEffects | None = None) -> Callable[[int], Image]:
+    """
+    Return ``render(t_ns) -> image`` for the camera ``config`` moving with the body ``truth``.
+
+    The world (street or room) is built around the path; a distorted camera is rendered wider
+    as a pinhole and then distorted into its real image size.
+    """
+    fx, fy, cx, cy = config.intrinsics
+    width, height = config.resolution
+    distorted = bool(np.any(config.distortion != 0))
+    margin = 160 if distorted else 0  # render wider, then distort into the real image size
+    K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
+    cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
+                        near_m=0.1 if world == "room" else 0.3)
+    maps = None
+    if distorted:
+        K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        mx, my = distortion_maps(K0, config.distortion, width, height)
+        maps = (mx + margin, my + margin)
+    planes = room_world(truth, photos=photos) if world == "room" \
+        else street_world(truth, photos=photos)
+    post = EffectsPipeline(effects or ImageEffects())
+    T_BS = config.T_BS
+
+    def render_frame(t_ns: int) -> Image:
+        b = truth.interpolate(np.array([t_ns], dtype=np.int64))
+        R_WB = quats_to_rots(b.q)[0]
+        p_WC = b.p[0] + R_WB @ T_BS[:3, 3]
+        near = planes if world == "room" else planes_near(planes, p_WC, 80.0)
+        img = render(near, R_WB @ T_BS[:3, :3], p_WC, cam)
+        if maps is not None:
+            img = np.asarray(cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR), dtype=np.uint8)
+        return post(img)
+
+    return render_frame
+
+
 @cli
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
@@ -142,38 +181,14 @@ def main(argv: list[str] | None = None) -> int:
     config = read_camera_yaml(args.camera_config) if args.camera_config \
         else default_camera(args.rate)
     config.rate_hz = args.rate
-    fx, fy, cx, cy = config.intrinsics
-    width, height = config.resolution
-    distorted = bool(np.any(config.distortion != 0))
-    margin = 160 if distorted else 0  # render wider, then distort into the real image size
-    K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
-    cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
-                        near_m=0.1 if args.world == "room" else 0.3)
-    maps = None
-    if distorted:
-        K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        mx, my = distortion_maps(K0, config.distortion, width, height)
-        maps = (mx + margin, my + margin)
     photos = load_photos(args.texture)
-    planes = room_world(truth, photos=photos) if args.world == "room" \
-        else street_world(truth, photos=photos)
-    effects = EffectsPipeline(ImageEffects(args.noise, args.blur, args.brightness, args.seed))
-    T_BS = config.T_BS
+    render_frame = frame_renderer(truth, config, args.world, photos,
+                                  ImageEffects(args.noise, args.blur, args.brightness, args.seed))
     first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000
     last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000
     frames = np.arange(first, last, int(1e9 / args.rate))
     if len(frames) < 2:
         raise DataError("--duration", "shorter than two camera frames")
-
-    def render_frame(t_ns: int) -> np.ndarray:
-        b = truth.interpolate(np.array([t_ns], dtype=np.int64))
-        R_WB = quats_to_rots(b.q)[0]
-        p_WC = b.p[0] + R_WB @ T_BS[:3, 3]
-        near = planes if args.world == "room" else planes_near(planes, p_WC, 80.0)
-        img = render(near, R_WB @ T_BS[:3, :3], p_WC, cam)
-        if maps is not None:
-            img = np.asarray(cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR), dtype=np.uint8)
-        return effects(img)
 
     with tqdm(total=len(frames), desc="vio_simulate", unit="frame", mininterval=1.0) as bar:
         mav = write_euroc_folder(Path(args.out), imu=imu, noise=noise, truth=truth,

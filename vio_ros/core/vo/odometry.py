@@ -176,10 +176,13 @@ class VisualOdometry:
         self._rot_since_ref = np.eye(3)  # R_{C_cur C_ref} from the gyro prior (if any)
         self._ref_t_ns = 0
         self._unit_ns: tuple[int, int] | None = None
+        self._defer = False
+        self._deferred: NDArray[np.uint8] | None = None
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
         """Drop the map; initialisation starts again with the next frame (new map id)."""
+        self._deferred = None
         self._tracks = _Tracks.empty()
         self._points.clear()
         self._point_desc.clear()
@@ -189,15 +192,20 @@ class VisualOdometry:
         self._vel = None
         self.state = VoState.INITIALIZING
 
-    def process(self, image: NDArray[np.uint8], t_ns: int,
-                R_prev_cur: Array | None = None) -> VoResult:
+    def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
+                defer_mapping: bool = False) -> VoResult:
         """
         Process one grey frame (H, W) uint8 stamped ``t_ns`` [ns].
 
         ``R_prev_cur`` (3x3): optional rotation of this camera frame in the previous one
-        (``R_{C_prev C_cur}``, e.g. integrated gyro) used as a prior.
+        (``R_{C_prev C_cur}``, e.g. integrated gyro) used as a prior. ``defer_mapping``: return
+        the tracked pose before a keyframe's mapping work (descriptor check, triangulation,
+        feature detection, local BA); that work then runs in :meth:`flush`, or at the latest
+        before the next frame. The pose then comes out without waiting for the BA.
         """
         self._check_image(image, t_ns)
+        self.flush()
+        self._defer = defer_mapping
         self.stats.frames += 1
         R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
         if self._prev_img is not None and len(self._tracks):
@@ -212,6 +220,12 @@ class VisualOdometry:
             self.stats.tracked_frames += 1
             self.stats.inliers_sum += result.inliers
         return result
+
+    def flush(self) -> None:
+        """Run the keyframe work a deferred frame left (no-op if none)."""
+        if self._deferred is not None:
+            image, self._deferred = self._deferred, None
+            self._make_keyframe(image)
 
     # ------------------------------------------------------------------ checks
     def _check_image(self, image: NDArray[np.uint8], t_ns: int) -> None:
@@ -308,9 +322,12 @@ class VisualOdometry:
         self._frames_since_kf += 1
         n_mapped = int(np.count_nonzero(self._tracks.mp >= 0))
         is_kf = self._need_keyframe(n_mapped)
-        if is_kf:
-            self._make_keyframe(image)
         cov = self._pose_covariance(X[good], uv[good])
+        if is_kf:
+            if self._defer:
+                self._deferred = image  # mapping after the pose is out (see flush)
+            else:
+                self._make_keyframe(image)
         R_VC, p_VC = _invert(self._R_CV, self._t_CV)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC

@@ -4,7 +4,9 @@ The VO on its own thread, between bounded queues (used by the node; no ROS here)
 Frames go in through :meth:`VoWorker.submit`; when the VO falls behind, the oldest waiting frame
 is dropped (and counted), so the VO always works on the newest images and memory stays bounded.
 Results come back through :meth:`VoWorker.poll` in order; ``notify`` (e.g. a ROS guard
-condition's ``trigger``) is called after each result so the consumer can pick it up at once.
+condition's ``trigger``) is called after each result so the consumer can pick it up at once. A
+keyframe's mapping work (triangulation, detection, local BA) runs after its pose went out, so
+the pose's latency is the tracking time only.
 """
 
 from __future__ import annotations
@@ -114,7 +116,8 @@ class VoWorker:
                 frame = self._in.popleft()
             start = time.monotonic()
             try:
-                result = self.vo.process(frame.image, frame.t_ns, frame.R_prev_cur)
+                result = self.vo.process(frame.image, frame.t_ns, frame.R_prev_cur,
+                                         defer_mapping=True)
             except DataError as exc:
                 self.errors += 1
                 self.last_error = str(exc)
@@ -125,3 +128,4 @@ class VoWorker:
                 self.processed += 1
             if self._notify is not None:
                 self._notify()
+            self.vo.flush()  # the keyframe's mapping, after the pose went out
