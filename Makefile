@@ -26,8 +26,12 @@ $(STAMP): $(VENV)/.deps $(SOURCES)
 
 install: $(STAMP)
 
+# the main job on data the project generates itself: render a drive, run the VO + filter offline,
+# then the ROS path (Málaga-layout extract -> malaga_to_bag -> vio_replay -> vio_node)
 demo: $(STAMP)
-	$(VENV)/bin/vio_demo --out build/demo
+	$(VENV)/bin/vio_simulate --duration 40 --out build/demo/sim
+	$(VENV)/bin/vio_run --dataset build/demo/sim --out build/demo/run
+	$(VENV)/bin/vio_bag_demo --duration 40 --out build/demo/ros
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check vio_ros test bench

@@ -100,3 +100,34 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), ds.camera.T_BS[:3, 3])
     lam2 = 1.0 / umeyama(vo.p[after], p_c, with_scale=True).scale
     assert abs(m["final_scale"] / lam2 - 1.0) < 0.1
+
+
+def test_vio_run_reads_a_rosbag2_from_malaga_to_bag(tmp_path: Path) -> None:
+    """Rendered drive -> Málaga extract -> malaga_to_bag -> vio_run (camera from the config)."""
+    from vio_ros.core.io.formats import read_imu_yaml
+    from vio_ros.core.sim.imu_synth import SynthOptions, builtin_drive, synthesize_imu
+    from vio_ros.core.sim.malaga_writer import write_malaga_extract
+    from vio_ros.tools import malaga_to_bag
+    from vio_ros.tools.datasets import REPO, XSENS_YAML
+    from vio_ros.tools.vio_simulate import default_camera, frame_renderer
+
+    body = builtin_drive(16.0, 100.0, 0)
+    imu, truth = synthesize_imu(body, read_imu_yaml(XSENS_YAML), SynthOptions(rate_hz=100.0))
+    render = frame_renderer(truth, default_camera(20.0), "street", [])
+    root = write_malaga_extract(tmp_path, "malaga-test-extract", truth, imu, stereo=False,
+                                image_fn=render)
+    bag = tmp_path / "bag"
+    assert malaga_to_bag.main([str(root), "-o", str(bag)]) == 0
+    out = tmp_path / "run"
+    assert vio_run.main(["--dataset", str(bag), "--config", str(REPO / "config" / "malaga.yaml"),
+                         "--out", str(out), "--quiet", "--no-plots"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo"]["frames"] > 200 and m["vo"]["tracked_fraction_after_init"] > 0.95
+    assert m["updates"] > 80 and m["final_scale"] is not None
+    assert m["true_scale"] is not None  # the bag's /ground_truth/odometry was used
+    assert m["ate_se3_m"] < 0.05 * m["path_length_m"]
+    r = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_run", "--dataset", str(bag),
+                        "--image-topic", "/nope", "--config", str(REPO / "config" / "malaga.yaml"),
+                        "--out", str(tmp_path / "o2"), "--quiet"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "/nope" in r.stderr and "Traceback" not in r.stderr

@@ -18,11 +18,8 @@ from sensor_msgs.msg import Image, Imu
 
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.geometry import Array, quat_normalize, quat_to_rot
+from vio_ros.core.io.images import ImageError, decode_grey
 from vio_ros.core.measurement import PoseMeasurement
-
-_BYTES = {"mono8": (1, 1), "mono16": (1, 2), "rgb8": (3, 1), "bgr8": (3, 1),
-          "rgba8": (4, 1), "bgra8": (4, 1)}  # encoding -> (channels, bytes per channel)
-ENCODINGS = tuple(_BYTES)
 
 
 class MessageError(ValueError):
@@ -61,34 +58,12 @@ def imu_from_msg(msg: Imu, topic: str = "imu") -> ImuSample:
 
 def image_from_msg(msg: Image, topic: str = "image") -> tuple[int, NDArray[np.uint8]]:
     """sensor_msgs/Image -> (stamp [ns], grey image (H, W) uint8); numpy only, no cv_bridge."""
-    enc = msg.encoding.lower()
-    if enc not in _BYTES:
-        raise MessageError(topic, "encoding", f"'{msg.encoding}' is not one of "
-                                              f"{', '.join(ENCODINGS)}")
-    h, w = int(msg.height), int(msg.width)
-    if h <= 0 or w <= 0:
-        raise MessageError(topic, "height/width", f"{w}x{h} is empty")
-    channels, nbytes = _BYTES[enc]
-    row = w * channels * nbytes
-    step = int(msg.step)
-    if step < row:
-        raise MessageError(topic, "step", f"{step} < width x pixel size = {row}")
-    data = np.frombuffer(msg.data, dtype=np.uint8)
-    if data.size < step * h:
-        raise MessageError(topic, "data", f"{data.size} bytes for {h} rows of {step}")
-    rows = data[:step * h].reshape(h, step)[:, :row]
-    if enc == "mono8":
-        return stamp_to_ns(msg.header.stamp), np.ascontiguousarray(rows)
-    if enc == "mono16":
-        big = bool(msg.is_bigendian)
-        v = rows.reshape(h, w, 2).astype(np.uint16)
-        v16 = (v[..., 0] << 8 | v[..., 1]) if big else (v[..., 1] << 8 | v[..., 0])
-        return stamp_to_ns(msg.header.stamp), (v16 >> 8).astype(np.uint8)
-    px = rows.reshape(h, w, channels).astype(np.float32)
-    r, g, b = (px[..., 0], px[..., 1], px[..., 2]) if enc.startswith("rgb") else \
-        (px[..., 2], px[..., 1], px[..., 0])
-    grey = 0.299 * r + 0.587 * g + 0.114 * b  # ITU-R BT.601 luma
-    return stamp_to_ns(msg.header.stamp), np.clip(grey + 0.5, 0, 255).astype(np.uint8)
+    try:
+        grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
+                           bool(msg.is_bigendian))
+    except ImageError as exc:
+        raise MessageError(topic, exc.field, exc.problem) from None
+    return stamp_to_ns(msg.header.stamp), grey
 
 
 def pose_from_msg(msg: PoseWithCovarianceStamped, topic: str = "vo_pose",

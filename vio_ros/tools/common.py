@@ -87,6 +87,42 @@ NODE_ONLY = ("camera", "imu", "vo_source", "frame_id", "child_frame_id", "publis
              "use_sim_time")
 
 
+def node_parameters(path: str) -> dict[str, Any]:
+    """The ``ros__parameters`` mapping of a ROS 2 parameter file ({} for a plain --config)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except yaml.YAMLError as exc:
+        raise DataError(path, f"invalid YAML: {exc}") from None
+    if isinstance(data, dict) and len(data) == 1:
+        inner = next(iter(data.values()))
+        if isinstance(inner, dict) and isinstance(inner.get("ros__parameters"), dict):
+            return dict(inner["ros__parameters"])
+    return {}
+
+
+def camera_from_parameters(cam: dict[str, Any], where: str) -> CameraConfig:
+    """CameraConfig from a parameter file's ``camera`` section (T_BS, intrinsics, ...)."""
+    cfg = CameraConfig()
+    try:
+        if "T_BS" in cam:
+            cfg.T_BS = np.asarray(cam["T_BS"], dtype=np.float64).reshape(4, 4)
+        if "intrinsics" in cam:
+            cfg.intrinsics = np.asarray(cam["intrinsics"], dtype=np.float64).reshape(4)
+        if "distortion" in cam:
+            cfg.distortion = np.asarray(cam["distortion"], dtype=np.float64).ravel()
+        if "resolution" in cam:
+            w, h = (int(v) for v in cam["resolution"])
+            cfg.resolution = (w, h)
+    except (TypeError, ValueError):
+        raise DataError(where, "camera: T_BS needs 16 numbers, intrinsics 4, resolution 2") \
+            from None
+    return cfg
+
+
 def core_sections(data: dict[str, Any]) -> dict[str, Any]:
     """
     Take the option sections out of a ``--config`` mapping.

@@ -22,22 +22,40 @@ from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, metrics, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.geometry import rot_to_quat
+from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
-from vio_ros.core.io.formats import write_tum
-from vio_ros.core.options import PipelineOptions
+from vio_ros.core.io.formats import read_camera_yaml, read_imu_yaml, write_tum
+from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vio import VisualInertialOdometry
 from vio_ros.core.vo.odometry import VoResult, VoState
-from vio_ros.tools.common import PrintOptions, cli, load_options, write_outputs
+from vio_ros.tools.common import (
+    PrintOptions,
+    camera_from_parameters,
+    cli,
+    load_options,
+    node_parameters,
+    write_outputs,
+)
 from vio_ros.tools.vio_fuse import summary_line
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_run", description=__doc__)
-    p.add_argument("--dataset", required=True, help="EuRoC/ASL folder (holding mav0/ or cam0/)")
+    p.add_argument("--dataset", required=True,
+                   help="EuRoC/ASL folder (holding mav0/ or cam0/), or a rosbag2 directory")
+    p.add_argument("--camera-config", help="bag input: camera yaml with T_BS (camera in the "
+                                           "IMU); default: the --config file's camera.*")
+    p.add_argument("--imu-config", help="bag input: Kalibr imu.yaml (default: the --config "
+                                        "file's imu.*, else the defaults)")
+    p.add_argument("--imu-topic", default="/imu/data")
+    p.add_argument("--image-topic", default="/camera/image_raw")
+    p.add_argument("--camera-info-topic", default="/camera/camera_info")
+    p.add_argument("--gt-topic", default="/ground_truth/odometry",
+                   help="bag input: nav_msgs/Odometry ground truth (if present)")
     p.add_argument("--config", help="YAML with 'filter:', 'init:' and 'vo:' option sections")
     p.add_argument("--start", type=float, default=0.0, help="skip this many seconds [s]")
     p.add_argument("--duration", type=float, help="process this many seconds [s]")
@@ -136,6 +154,24 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
     return m, result, inputs, lam
 
 
+def open_dataset(args: argparse.Namespace) -> EurocDataset:
+    """A EuRoC folder, or a rosbag2 directory with the sensors from the configs."""
+    root = Path(args.dataset)
+    if not (root / "metadata.yaml").is_file():
+        return read_euroc_dataset(root)
+    params = node_parameters(args.config) if args.config else {}
+    if args.camera_config:
+        camera = read_camera_yaml(args.camera_config)
+    else:
+        camera = camera_from_parameters(params.get("camera", {}), args.config or "--config")
+    noise = read_imu_yaml(args.imu_config) if args.imu_config else ImuNoise()
+    if not args.imu_config and isinstance(params.get("imu"), dict):
+        apply_overrides(noise, params["imu"], f"{args.config}: imu")
+        noise.validate()
+    topics = BagTopics(args.imu_topic, args.image_topic, args.camera_info_topic, args.gt_topic)
+    return read_bag_dataset(root, camera, noise, topics)
+
+
 @cli
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
@@ -153,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         options.init.initial_scale = 0.0
     if args.start < 0 or (args.duration is not None and args.duration <= 0):
         raise DataError("--start/--duration", "start must be >= 0 and duration > 0")
-    ds = read_euroc_dataset(args.dataset).window(args.start, args.duration)
+    ds = open_dataset(args).window(args.start, args.duration)
     vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
     out = Path(args.out)
@@ -170,10 +206,15 @@ def main(argv: list[str] | None = None) -> int:
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)
         if held:
-            print(f"vio_run: the VO never initialised (no motion); the filter held the "
-                  f"standstill with {held} zero-velocity updates, drift "
-                  f"{1000 * m['standstill_drift_m']:.1f} mm")
-            return 0
+            if m["vo"]["tracked_frames"] == 0:
+                print(f"vio_run: the VO never initialised (no motion); the filter held the "
+                      f"standstill with {held} zero-velocity updates, drift "
+                      f"{1000 * m['standstill_drift_m']:.1f} mm")
+                return 0
+            print(f"vio_run: warning: the VO tracked but its motion never allowed the VO-IMU "
+                  f"alignment; only the standstill ({held} zero-velocity updates) has an "
+                  "estimate", file=sys.stderr)
+            return 1
         print(f"vio_run: warning: the filter never initialised ({vio.pipeline.phase.value})",
               file=sys.stderr)
         return 1

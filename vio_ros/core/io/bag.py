@@ -1,0 +1,180 @@
+"""
+rosbag2 input for the offline runner (the ``rosbags`` library: no ROS needed).
+
+A bag from ``malaga_to_bag`` (or any bag with sensor_msgs/Imu and sensor_msgs/Image or
+CompressedImage) becomes the same dataset object as a EuRoC folder: IMU samples, frame stamps and
+a frame iterator, the camera (intrinsics from the first camera_info, else the given config) and
+an optional ground truth from a nav_msgs/Odometry topic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.euroc import EurocDataset
+from vio_ros.core.io.formats import CameraConfig, ImuData
+from vio_ros.core.io.images import ImageError, decode_grey
+from vio_ros.core.options import ImuNoise
+from vio_ros.core.trajectory import Trajectory
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+
+
+@dataclass
+class BagTopics:
+    """Which topics hold what (defaults: the names malaga_to_bag writes)."""
+
+    imu: str = "/imu/data"
+    image: str = "/camera/image_raw"
+    camera_info: str = "/camera/camera_info"
+    ground_truth: str = "/ground_truth/odometry"
+
+
+def _stamp(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+@dataclass
+class BagDataset(EurocDataset):
+    """A EurocDataset whose frames are read from a bag (sequentially)."""
+
+    topics: BagTopics = field(default_factory=BagTopics)
+
+    def image(self, k: int) -> NDArray[np.uint8]:
+        """Read frame k (a scan through the bag: use :meth:`images` to go through them all)."""
+        for i, img in enumerate(self.images()):
+            if i == k:
+                return img
+        raise DataError(self.root, f"no frame {k}")
+
+    def images(self, prefetch: int = 0) -> Iterator[NDArray[np.uint8]]:
+        """Yield the frames in stamp order as grey (H, W) uint8 arrays."""
+        from rosbags.rosbag2 import Reader
+        from rosbags.typesys import Stores, get_typestore
+
+        ts = get_typestore(Stores.ROS2_JAZZY)
+        wanted = set(self.frame_ns)
+        with Reader(self.root) as reader:
+            conns = [c for c in reader.connections if c.topic == self.topics.image]
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = ts.deserialize_cdr(raw, conn.msgtype)
+                t = _stamp(msg)
+                if t not in wanted:
+                    continue
+                yield _grey(msg, conn.msgtype, self.root, self.topics.image, t)
+
+    def window(self, start_s: float, duration_s: float | None) -> BagDataset:
+        """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
+        cut = EurocDataset.window(self, start_s, duration_s)
+        return BagDataset(self.root, cut.frame_ns, cut.frame_files, self.camera, cut.imu,
+                          self.noise, self.gt, self.topics)
+
+
+def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int) -> NDArray[np.uint8]:
+    where = f"{root}: {topic} at {t} ns"
+    if msgtype.endswith("CompressedImage"):
+        img = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise DataError(where, "data: not a decodable compressed image")
+        return np.asarray(img, dtype=np.uint8)
+    try:
+        return decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
+                           bool(msg.is_bigendian))
+    except ImageError as exc:
+        raise DataError(where, str(exc)) from None
+
+
+def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
+                     topics: BagTopics | None = None) -> BagDataset:
+    """
+    Index a rosbag2 directory: IMU (all of it), frame stamps, camera_info, ground truth.
+
+    ``camera`` gives ``T_BS`` (and the intrinsics when the bag has no camera_info).
+    """
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    root = Path(path)
+    if not (root / "metadata.yaml").is_file():
+        raise DataError(root, "not a rosbag2 directory (no metadata.yaml)")
+    tp = topics or BagTopics()
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    imu_t: list[int] = []
+    imu_w: list[list[float]] = []
+    imu_a: list[list[float]] = []
+    frames: list[int] = []
+    gt_t: list[int] = []
+    gt_p: list[list[float]] = []
+    gt_q: list[list[float]] = []
+    info: Any = None
+    try:
+        reader_cm = Reader(root)
+    except Exception as exc:  # rosbags raises its own types for broken bags
+        raise DataError(root, f"cannot open the bag: {exc}") from None
+    with reader_cm as reader:
+        by_topic = {c.topic: c for c in reader.connections}
+        for name, want in ((tp.imu, ("sensor_msgs/msg/Imu",)), (tp.image, IMAGE_TYPES)):
+            if name not in by_topic:
+                raise DataError(root, f"topic {name} not in the bag (has: "
+                                      f"{', '.join(sorted(by_topic))})")
+            if by_topic[name].msgtype not in want:
+                raise DataError(root, f"topic {name} is {by_topic[name].msgtype}, expected "
+                                      f"{' or '.join(want)}")
+        conns = [c for c in reader.connections
+                 if c.topic in (tp.imu, tp.camera_info, tp.ground_truth)]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg: Any = ts.deserialize_cdr(raw, conn.msgtype)
+            t = _stamp(msg)
+            if conn.topic == tp.imu:
+                w, a = msg.angular_velocity, msg.linear_acceleration
+                vals = [w.x, w.y, w.z, a.x, a.y, a.z]
+                if not np.all(np.isfinite(vals)) or (imu_t and t <= imu_t[-1]):
+                    continue  # the pipeline would reject it too; the count is in the stats
+                imu_t.append(t)
+                imu_w.append(vals[:3])
+                imu_a.append(vals[3:])
+            elif conn.topic == tp.camera_info and info is None:
+                info = msg
+            elif conn.topic == tp.ground_truth and conn.msgtype == "nav_msgs/msg/Odometry":
+                p, o = msg.pose.pose.position, msg.pose.pose.orientation
+                if gt_t and t <= gt_t[-1]:
+                    continue
+                gt_t.append(t)
+                gt_p.append([p.x, p.y, p.z])
+                gt_q.append([o.w, o.x, o.y, o.z])
+        # frame stamps from the headers (a header-only pass would need the whole message)
+        img_conns = [by_topic[tp.image]]
+        for conn, _, raw in reader.messages(connections=img_conns):
+            t = _stamp(ts.deserialize_cdr(raw, conn.msgtype))
+            if not frames or t > frames[-1]:
+                frames.append(t)
+    if len(imu_t) < 10 or len(frames) < 2:
+        raise DataError(root, f"too little data: {len(imu_t)} IMU samples on {tp.imu}, "
+                              f"{len(frames)} frames on {tp.image}")
+    cam = CameraConfig(T_BS=camera.T_BS.copy(), intrinsics=camera.intrinsics.copy(),
+                       distortion=camera.distortion.copy(), resolution=camera.resolution,
+                       rate_hz=camera.rate_hz)
+    if info is not None:
+        K = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
+        cam.intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        cam.distortion = np.asarray(info.d, dtype=np.float64)[:5]
+        cam.resolution = (int(info.width), int(info.height))
+    if cam.resolution[0] <= 0 or not np.all(cam.intrinsics > 0):
+        raise DataError(root, f"no {tp.camera_info} in the bag: give the intrinsics "
+                              "(--camera-config or the parameter file's camera.*)")
+    gt = None
+    if len(gt_t) >= 2:
+        q = np.array(gt_q)
+        q[np.linalg.norm(q, axis=1) < 0.5] = [1.0, 0.0, 0.0, 0.0]
+        gt = Trajectory(np.array(gt_t, dtype=np.int64), np.array(gt_p),
+                        q / np.linalg.norm(q, axis=1, keepdims=True))
+    imu = ImuData(np.array(imu_t, dtype=np.int64), np.array(imu_w), np.array(imu_a))
+    return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, tp)
