@@ -92,7 +92,7 @@ def pose_from_msg(msg: PoseWithCovarianceStamped, topic: str = "vo_pose",
 
 
 def vo_pose_msg(z: PoseMeasurement, frame_id: str) -> PoseWithCovarianceStamped:
-    """PoseMeasurement (camera pose T_VC, VO units) -> geometry_msgs/PoseWithCovarianceStamped."""
+    """Convert a camera pose T_VC (VO units) to geometry_msgs/PoseWithCovarianceStamped."""
     msg = PoseWithCovarianceStamped()
     msg.header.stamp = ns_to_stamp(z.t_ns)
     msg.header.frame_id = frame_id

@@ -88,7 +88,7 @@ NODE_ONLY = ("camera", "imu", "vo_source", "frame_id", "child_frame_id", "publis
 
 
 def node_parameters(path: str) -> dict[str, Any]:
-    """The ``ros__parameters`` mapping of a ROS 2 parameter file ({} for a plain --config)."""
+    """Read the ``ros__parameters`` of a ROS 2 parameter file ({} for a plain --config)."""
     import yaml
 
     try:
@@ -105,7 +105,7 @@ def node_parameters(path: str) -> dict[str, Any]:
 
 
 def camera_from_parameters(cam: dict[str, Any], where: str) -> CameraConfig:
-    """CameraConfig from a parameter file's ``camera`` section (T_BS, intrinsics, ...)."""
+    """Build the camera from a parameter file's ``camera`` section (T_BS, intrinsics, ...)."""
     cfg = CameraConfig()
     try:
         if "T_BS" in cam:

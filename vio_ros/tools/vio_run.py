@@ -155,7 +155,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
 
 
 def open_dataset(args: argparse.Namespace) -> EurocDataset:
-    """A EuRoC folder, or a rosbag2 directory with the sensors from the configs."""
+    """Open a EuRoC folder, or a rosbag2 directory with the sensors from the configs."""
     root = Path(args.dataset)
     if not (root / "metadata.yaml").is_file():
         return read_euroc_dataset(root)

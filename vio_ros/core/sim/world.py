@@ -13,6 +13,7 @@ from functools import partial
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from vio_ros.core.geometry import Array, quats_to_rots
 from vio_ros.core.sim.renderer import Image, Plane, procedural_texture, tiled_texture
@@ -58,6 +59,10 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
     # side by its arc length along the path and height. Where pieces overlap (they do, by
     # overlap_m, to close bends) they show the same texels, so nothing pops between frames.
     road_tex, left_tex, right_tex = (textures[i % len(textures)] for i in (0, 3, 5))
+    # the route's own corridor (a loop or a revisit crosses earlier streets): facades there go
+    step = max(1, len(p) // max(1, int(dist[-1] / 1.0)))  # ~1 m spacing
+    tree = cKDTree(p[::step, :2])
+    dist_sub = dist[::step]
     for s0 in np.arange(0.0, dist[-1], o.segment_m):
         s1 = min(s0 + o.segment_m, dist[-1])
         if s1 - s0 < 0.5:
@@ -81,11 +86,27 @@ def street_world(path: Trajectory, options: StreetOptions | None = None,
                             tile_m=o.road_tile_m))
         wall = (length, o.facade_height_m)
         for side, tex in ((1.0, left_tex), (-1.0, right_tex)):
-            planes.append(Plane(base + side * left * o.half_width_m, fwd, up, wall,
+            origin = base + side * left * o.half_width_m
+            if _blocks_the_path(origin, fwd, length, s0, tree, dist_sub, o):
+                continue  # an intersection: another part of the route drives through here
+            planes.append(Plane(origin, fwd, up, wall,
                                 _anchored(tex, wall, o.texel_m,
                                           partial(_along_path, float(s0 - o.overlap_m))),
                                 tile_m=4.0))
     return planes
+
+
+def _blocks_the_path(origin: Array, fwd: Array, length: float, s0: float, tree: cKDTree,
+                     dist: Array, o: StreetOptions) -> bool:
+    """Tell whether a facade piece stands in the corridor of another part of the route."""
+    a = np.arange(0.0, length + 1e-9, 1.0)
+    pts = origin[None, :2] + a[:, None] * fwd[None, :2]
+    clear = o.half_width_m - 1.0
+    for hits in tree.query_ball_point(pts, clear):
+        for i in hits:
+            if abs(dist[i] - s0) > o.segment_m + 2.0 * o.half_width_m:
+                return True
+    return False
 
 
 def _ground_xy(origin: Array, u: Array, v: Array, a: Array, b: Array) -> tuple[Array, Array]:
