@@ -80,6 +80,25 @@ def vo_trajectory(results: list[VoResult], map_id: int | None = None) -> Traject
                       np.array([rot_to_quat(m[:3, :3]) for m in T]).reshape(-1, 4))
 
 
+def vo_ate_per_map(results: list[VoResult], ds: EurocDataset) -> float | None:
+    """RMS VO position error over all maps, each aligned to the truth by its own Sim(3) [m]."""
+    from vio_ros.core.evaluation.alignment import umeyama
+    from vio_ros.core.evaluation.fusion import common_camera_positions
+
+    if ds.gt is None:
+        return None
+    sq: list[float] = []
+    for map_id in sorted({r.map_id for r in results if r.state is VoState.TRACKING}):
+        traj = vo_trajectory(results, map_id)
+        inside = (traj.t_ns >= ds.gt.t_ns[0]) & (traj.t_ns <= ds.gt.t_ns[-1])
+        if inside.sum() < 10:
+            continue
+        vo_c, gt_c = common_camera_positions(traj, ds.gt, ds.camera)
+        al = umeyama(vo_c, gt_c, with_scale=True)
+        sq.extend(np.sum((al.apply(vo_c) - gt_c) ** 2, axis=1).tolist())
+    return float(np.sqrt(np.mean(sq))) if sq else None
+
+
 def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
     """Tracked fraction, re-initialisations, mean inliers, keyframes and timing of the VO."""
     st = vio.vo.stats
@@ -132,25 +151,33 @@ def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
 
 def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
              runtime_s: float) -> tuple[dict[str, Any], FusionResult, FusionInputs, float | None]:
-    """metrics.json content (fusion metrics against the longest VO map, plus "vo")."""
+    """
+    metrics.json content: the fusion metrics plus "vo".
+
+    The scale metrics are those of the VO's last map (lambda is per map; after a
+    re-initialisation the first maps' lambda no longer applies), its true lambda from its own
+    poses; the trajectory metrics cover the whole run.
+    """
     tracked = [r for r in vio.results if r.state is VoState.TRACKING]
-    longest = max({r.map_id for r in tracked}, key=lambda m: sum(r.map_id == m for r in tracked),
-                  default=None)
-    vo = vo_trajectory(vio.results, longest)
+    last = tracked[-1].map_id if tracked else None
+    vo = vo_trajectory(vio.results, last)
     gt = ds.gt
     if gt is not None and (len(vo) < 3 or int(np.sum((vo.t_ns >= gt.t_ns[0])
                                                      & (vo.t_ns <= gt.t_ns[-1]))) < 3):
         gt = None
     inputs = FusionInputs(ds.imu, vo, ds.camera, ds.noise, gt, "imu0", "vo")
     result = FusionResult(vio.pipeline.records, vio.pipeline, runtime_s, vo)
-    m = metrics(result, inputs)
+    m = metrics(result, inputs, int(vo.t_ns[0]) if last is not None and last > 0 and len(vo)
+                else None)
+    m["scale_map_id"] = last
     lam = true_scale(vo, gt, ds.camera) if gt is not None else None
     m["vo"] = vo_statistics(vio)
     duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
     m["realtime_factor"] = duration / runtime_s if runtime_s > 0 else None
     if gt is not None and m.get("path_length_m"):
         m["ate_se3_pct_of_path"] = 100 * m["ate_se3_m"] / m["path_length_m"]
-        m["vo_ate_sim3_pct_of_path"] = 100 * m["vo_ate_sim3_m"] / m["path_length_m"]
+        m["vo_ate_sim3_all_maps_m"] = vo_ate_per_map(vio.results, ds)
+        m["vo_ate_sim3_pct_of_path"] = 100 * m["vo_ate_sim3_all_maps_m"] / m["path_length_m"]
     return m, result, inputs, lam
 
 

@@ -115,10 +115,17 @@ def _t_within(t: Array, err: Array, band: float) -> float | None:
     return float(t[last + 1])
 
 
-def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
-    """Compute the metrics.json dictionary (truth keys only when inputs.gt is set)."""
+def metrics(result: FusionResult, inputs: FusionInputs,
+            scale_from_ns: int | None = None) -> dict[str, Any]:
+    """
+    Compute the metrics.json dictionary (truth keys only when inputs.gt is set).
+
+    ``scale_from_ns``: the scale metrics use the records from this stamp on (the VO map whose
+    poses ``inputs.vo`` holds, when the VO re-initialised); the trajectory metrics use all.
+    """
     pipe = result.pipeline
-    recs = [r for r in result.records if not r.replayed]
+    recs = [r for r in result.records if not r.replayed
+            and (scale_from_ns is None or r.t_ns >= scale_from_ns)]
     stats = pipe.stats
     out: dict[str, Any] = {
         "updates": stats.updates,
@@ -146,7 +153,8 @@ def metrics(result: FusionResult, inputs: FusionInputs) -> dict[str, Any]:
                                   "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")))
         return out
     lam = true_scale(result.vo, gt, inputs.camera)
-    t = np.array([(r.t_ns - pipe.first_vo_ns) * 1e-9 for r in recs])
+    t0 = pipe.first_vo_ns if scale_from_ns is None else max(pipe.first_vo_ns, scale_from_ns)
+    t = np.array([(r.t_ns - t0) * 1e-9 for r in recs])
     s = np.array([r.scale for r in recs])
     sig = np.array([r.scale_sigma for r in recs])
     err = np.abs(s - lam) / lam
