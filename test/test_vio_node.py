@@ -187,6 +187,7 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
     ("camera.intrinsics", [1.0, 2.0], "parameter camera.intrinsics"),
     ("camera.resolution", [0, 600], "parameter camera.resolution"),
     ("image_queue_size", 0, "parameter image_queue_size"),
+    ("odometry_rate_hz", -5.0, "parameter odometry_rate_hz"),
     ("imu.gyro_noise_density", 0.0, "parameter imu.gyro_noise_density"),
 ])
 def test_invalid_parameters_fail_at_start_up(context: Context, param: str, value: object,
@@ -429,3 +430,29 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
     steps = 5 - (vo.seen[-2][0] if len(vo.seen) > 1 else -1)
     np.testing.assert_allclose(last_R, so3_exp(np.array([0.0, 0.0, 0.01 * steps])), atol=1e-12)
     assert [o.result.t_ns for o in w.poll()] == [t for t, _ in vo.seen]
+
+
+def test_parameters_carry_descriptions_and_ranges(context: Context) -> None:
+    node = VioNode(context=context)
+    try:
+        d = node.describe_parameter("filter.gravity")
+        assert "gravitational" in d.description and d.additional_constraints == "> 0"
+        assert node.describe_parameter("init.initial_scale").additional_constraints == ">= 0"
+        assert "bounded above" in node.describe_parameter(
+            "filter.nis_gate_probability").additional_constraints
+        assert node.describe_parameter("vo.max_features").description
+    finally:
+        node.destroy_node()
+
+
+def test_odometry_rate_can_be_limited(context: Context, sim_drive: FusionInputs) -> None:
+    rig = Rig(context, sim_drive, [Parameter("odometry_rate_hz", value=50.0)])
+    try:
+        rig.play(sim_drive, until_s=15.0)
+        assert rig.node.pipeline.phase is Phase.RUNNING
+        stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                           for m in rig.odom])
+        steps = np.diff(stamps)
+        assert len(stamps) > 100 and np.median(steps) == 20_000_000
+    finally:
+        rig.close()

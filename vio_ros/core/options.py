@@ -76,7 +76,8 @@ class FilterOptions:
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
                      "reanchor_metric_sigma_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
-        for name in ("scale_random_walk", "vision_rollpitch_random_walk"):
+        for name in ("scale_random_walk", "vision_rollpitch_random_walk",
+                     "vision_yaw_random_walk", "vision_position_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,
                  "must be in [0, 1)")

@@ -37,6 +37,33 @@ def _sections(options: PipelineOptions) -> list[tuple[str, Any]]:
     return [(f.name, getattr(options, f.name)) for f in dataclasses.fields(options)]
 
 
+def option_range(section: str, name: str) -> str:
+    """
+    The valid range of one numeric option, found by asking its validation (e.g. "> 0").
+
+    The dataclasses' ``validate`` is the one place the ranges are written; this probes it with
+    values below, at and above zero and a very large one, so the parameter descriptors cannot
+    disagree with what start-up accepts.
+    """
+    def ok(value: float) -> bool:
+        opts = PipelineOptions()
+        obj = getattr(opts, section)
+        current = getattr(obj, name)
+        setattr(obj, name, type(current)(value))
+        try:
+            obj.validate()
+        except OptionsError as exc:
+            return f".{name} " not in str(exc) and not str(exc).split(":")[0].endswith(name)
+        return True
+
+    value = getattr(getattr(PipelineOptions(), section), name)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return ""
+    lower = "any" if ok(-1) else (">= 0" if ok(0) else "> 0")
+    upper = "" if ok(1e9 if isinstance(value, float) else 10**9) else ", bounded above"
+    return "" if lower == "any" and not upper else f"{lower}{upper}"
+
+
 def declare_options(node: Node, options: PipelineOptions | None = None) -> None:
     """Declare ``<section>.<field>`` parameters with the defaults of ``options``."""
     options = options or PipelineOptions()
@@ -46,7 +73,8 @@ def declare_options(node: Node, options: PipelineOptions | None = None) -> None:
             value = getattr(obj, f.name)
             # floats accept integer overrides (``initial_scale:=2``); read_options type-checks
             node.declare_parameter(f"{section}.{f.name}", value, ParameterDescriptor(
-                description=desc.get(f.name, ""), dynamic_typing=isinstance(value, float)))
+                description=desc.get(f.name, ""), dynamic_typing=isinstance(value, float),
+                additional_constraints=option_range(section, f.name)))
 
 
 def read_options(node: Node) -> PipelineOptions:

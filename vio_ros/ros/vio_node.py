@@ -114,6 +114,9 @@ class VioNode(Node):
         self.declare_parameter("frame_id", "odom")
         self.declare_parameter("child_frame_id", "base_link")
         self.declare_parameter("publish_path", False)
+        self.declare_parameter("odometry_rate_hz", 0.0, ParameterDescriptor(
+            description="odometry publication rate [Hz]; 0 = every IMU sample",
+            additional_constraints=">= 0"))
         self.declare_parameter("diagnostics_period_s", 1.0)
         options = read_options(self)
         noise = self._read_noise()
@@ -133,6 +136,11 @@ class VioNode(Node):
         R = T[:3, :3]
         if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-3 or np.linalg.det(R) < 0.0:
             raise OptionsError("parameter camera.T_BS: the rotation block is not a rotation")
+        odom_rate = float(self.get_parameter("odometry_rate_hz").value)
+        if not odom_rate >= 0.0:
+            raise OptionsError(f"parameter odometry_rate_hz = {odom_rate}: must be >= 0")
+        self._odom_period_ns = int(1e9 / odom_rate) if odom_rate > 0 else 0
+        self._last_odom_ns: int | None = None
         period = float(self.get_parameter("diagnostics_period_s").value)
         if not period > 0.0:
             raise OptionsError(f"parameter diagnostics_period_s = {period}: must be > 0")
@@ -216,8 +224,11 @@ class VioNode(Node):
         self._imu_rate_window.append(sample.t_ns)
         if len(self._imu_rate_window) > 400:
             del self._imu_rate_window[:200]
-        if self.pipeline.phase is Phase.RUNNING or self.pipeline.holding:
+        due = (self._last_odom_ns is None or self._odom_period_ns == 0
+               or sample.t_ns - self._last_odom_ns >= self._odom_period_ns)
+        if due and (self.pipeline.phase is Phase.RUNNING or self.pipeline.holding):
             self._publish_odometry(sample.t_ns, sample.w)
+            self._last_odom_ns = sample.t_ns
         self._scale_if_updated()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
