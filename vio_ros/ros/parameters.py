@@ -39,7 +39,7 @@ def _sections(options: PipelineOptions) -> list[tuple[str, Any]]:
 
 def option_range(section: str, name: str) -> str:
     """
-    The valid range of one numeric option, found by asking its validation (e.g. "> 0").
+    Find the valid range of one numeric option by asking its validation (e.g. "> 0").
 
     The dataclasses' ``validate`` is the one place the ranges are written; this probes it with
     values below, at and above zero and a very large one, so the parameter descriptors cannot
