@@ -392,8 +392,11 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
         assert rig.node.camera.width == 800 and abs(rig.node.camera.K[0, 0] - fx) < 1e-9
         assert rig.send_image(ds.frame_ns[0], ds.image(0))
         assert rig.node.counters.images == 1
+        worker = rig.node.worker
+        assert worker is not None
     finally:
         rig.close()
+    assert not worker._thread.is_alive()  # destroy_node stopped and joined the VO thread
 
 
 def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
