@@ -70,6 +70,7 @@ vo:
   keyframe_parallax_px: 25.0
   keyframe_max_frames: 15
   triangulation_min_angle_deg: 1.0
+  multi_view_points: false
   max_reprojection_px: 2.0
   descriptor_max_distance: 70
   ba_window: 6

@@ -208,3 +208,20 @@ def test_gyro_integrator_gives_the_camera_rotation_between_frames() -> None:
     R_IC = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
     R_CC = camera_rotation_prior(R, R_IC)
     np.testing.assert_allclose(R_CC, so3_exp(R_IC.T @ w * 0.5), atol=1e-9)
+
+
+def test_multi_view_points_get_every_keyframe_view(drive: EurocDataset) -> None:
+    """With multi_view_points, new points carry the views their track had before parallax."""
+    from collections import Counter
+
+    def views(opts: VoOptions) -> tuple[float, list[VoResult]]:
+        vo = VisualOdometry(CameraModel.from_config(drive.camera), opts)
+        res = [vo.process(drive.image(k), t) for k, t in enumerate(drive.frame_ns)]
+        seen = Counter(p for kf in vo._kfs for p in kf.obs)
+        return float(np.mean([n for n in seen.values()])), res
+
+    two_view, _ = views(VoOptions())
+    multi, res = views(VoOptions(multi_view_points=True, triangulation_min_angle_deg=1.5))
+    first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
+    assert all(r.state is VoState.TRACKING for r in res[first:])
+    assert multi > two_view  # more views per point in the BA window

@@ -151,7 +151,12 @@ class VoOptions:
     # fraction of those at the last keyframe [-]
     keyframe_parallax_px: float = 25.0  # ... or the median flow since it exceeds this [px]
     keyframe_max_frames: int = 15  # ... or after this many frames [-]
-    triangulation_min_angle_deg: float = 1.0  # new map points need this parallax [deg]
+    triangulation_min_angle_deg: float = 1.0  # new map points need this parallax; larger
+    # values cut the long-drive scale drift (the noise that passes a low test biases depths
+    # low) but start the map with fewer points (config/malaga.yaml: 1.5) [deg]
+    multi_view_points: bool = False  # give a new point every keyframe view of its track (more
+    # BA constraints: much less scale drift on long drives; the first seconds' scale is
+    # noisier, so the default keeps two-view points)
     max_reprojection_px: float = 2.0  # map points above this after BA are culled [px]
     descriptor_max_distance: int = 70  # KLT tracks whose ORB descriptor moved farther than
     # this Hamming distance from the map point's are dropped at keyframes [bits]
@@ -166,7 +171,8 @@ class VoOptions:
         """Raise OptionsError naming the first invalid field."""
         for f in fields(self):
             value = getattr(self, f.name)
-            _require(self, f.name, value > 0, "must be > 0")
+            if not isinstance(value, bool):
+                _require(self, f.name, value > 0, "must be > 0")
         _require(self, "ba_fixed", self.ba_fixed < self.ba_window, "must be < ba_window")
         _require(self, "keyframe_min_tracked_ratio", self.keyframe_min_tracked_ratio < 1.0,
                  "must be < 1")

@@ -117,25 +117,27 @@ class _Tracks:
     anchor_kf: NDArray[np.int64]  # (N,) keyframe of the first observation, -1 if none
     anchor_uv: Array  # (N, 2) ideal pixels there
     desc: NDArray[np.uint8]  # (N, 32) ORB descriptor at detection
+    tid: NDArray[np.int64]  # (N,) track id (unique over the VO's life)
 
     @classmethod
     def empty(cls) -> _Tracks:
         return cls(np.zeros((0, 2), np.float32), np.zeros((0, 2)), np.zeros(0, np.int64),
-                   np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8))
+                   np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8),
+                   np.zeros(0, np.int64))
 
     def __len__(self) -> int:
         return len(self.mp)
 
     def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> _Tracks:
         return _Tracks(self.raw[keep], self.uv[keep], self.mp[keep], self.anchor_kf[keep],
-                       self.anchor_uv[keep], self.desc[keep])
+                       self.anchor_uv[keep], self.desc[keep], self.tid[keep])
 
     def extend(self, other: _Tracks) -> _Tracks:
         return _Tracks(np.vstack([self.raw, other.raw]), np.vstack([self.uv, other.uv]),
                        np.concatenate([self.mp, other.mp]),
                        np.concatenate([self.anchor_kf, other.anchor_kf]),
                        np.vstack([self.anchor_uv, other.anchor_uv]),
-                       np.vstack([self.desc, other.desc]))
+                       np.vstack([self.desc, other.desc]), np.concatenate([self.tid, other.tid]))
 
 
 def _invert(R: Array, t: Array) -> tuple[Array, Array]:
@@ -178,11 +180,16 @@ class VisualOdometry:
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
+        self._next_track = 0
+        # keyframe observations of tracks not yet triangulated: track id -> [(kf id, uv)]; they
+        # join the point once it exists, so the local BA sees every view, not just two
+        self._pending_obs: dict[int, list[tuple[int, Array]]] = {}
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
         """Drop the map; initialisation starts again with the next frame (new map id)."""
         self._deferred = None
+        self._pending_obs.clear()
         self._tracks = _Tracks.empty()
         self._points.clear()
         self._point_desc.clear()
@@ -409,8 +416,10 @@ class VisualOdometry:
         got, desc0 = self._descriptors_at(image, pts[chosen])
         raw = pts[chosen][got]
         n = len(raw)
+        tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
+        self._next_track += n
         return _Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
-                       -np.ones(n, np.int64), np.zeros((n, 2)), desc0)
+                       -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
@@ -580,6 +589,16 @@ class VisualOdometry:
                 anchor.obs[pid] = tr.anchor_uv[j]
                 kf.obs[pid] = tr.uv[j]
                 tr.mp[j] = pid
+                for kid, uv in self._pending_obs.pop(int(tr.tid[j]), []):
+                    if kid in kfs:
+                        kfs[kid].obs[pid] = uv
+        if o.multi_view_points:  # this keyframe's view of the tracks still waiting for parallax
+            alive = {int(i) for i in tr.tid}
+            self._pending_obs = {i: v for i, v in self._pending_obs.items() if i in alive}
+            waiting = (tr.mp < 0) & (tr.anchor_kf >= 0) & (tr.anchor_kf != kf.id)
+            for j in np.nonzero(waiting)[0]:
+                self._pending_obs.setdefault(int(tr.tid[j]), []).append(
+                    (kf.id, tr.uv[j].copy()))
         new_anchor = (tr.mp < 0) & (tr.anchor_kf < 0)
         tr.anchor_kf[new_anchor] = kf.id
         tr.anchor_uv[new_anchor] = tr.uv[new_anchor]
