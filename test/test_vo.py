@@ -218,7 +218,7 @@ def test_multi_view_points_get_every_keyframe_view(drive: EurocDataset) -> None:
         vo = VisualOdometry(CameraModel.from_config(drive.camera), opts)
         res = [vo.process(drive.image(k), t) for k, t in enumerate(drive.frame_ns)]
         seen = Counter(p for kf in vo._kfs for p in kf.obs)
-        return float(np.mean([n for n in seen.values()])), res
+        return float(np.mean(list(seen.values()))), res
 
     two_view, _ = views(VoOptions())
     multi, res = views(VoOptions(multi_view_points=True, triangulation_min_angle_deg=1.5))
