@@ -1,0 +1,26 @@
+"""vio_bag_demo end to end: Málaga-layout extract -> malaga_to_bag -> vio_replay -> vio_node."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               ROS_LOG_DIR=str(tmp_path / "ros_log"))
+    r = subprocess.run([sys.executable, "-m", "vio_ros.tools.bag_demo", "--duration", "14",
+                        "--out", str(tmp_path / "demo")], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "true lambda" in r.stdout and "ATE" in r.stdout
+    m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    assert m["odometry_messages"] > 500 and m["vo_poses"] > 100
+    assert m["diagnostics"]["dropped_frames"] == "0"
+    assert m["ate_se3_m"] < 0.1 * m["path_length_m"]
+    for name in ("scale.png", "topview.png"):
+        assert (tmp_path / "demo" / name).stat().st_size > 0
+    assert (tmp_path / "demo" / "demo_bag" / "metadata.yaml").is_file()
