@@ -115,3 +115,18 @@ def test_odometry_covariances_follow_rep103() -> None:
     np.testing.assert_allclose([tw.x, tw.y, tw.z], quat_to_rot(q).T @ v_W)
     tc = np.array(msg.twist.covariance).reshape(6, 6)
     assert np.all(np.linalg.eigvalsh(tc) > 0)
+
+
+def test_vo_pose_message_round_trip() -> None:
+    from vio_ros.core.measurement import PoseMeasurement
+    R = np.diag([1e-4, 2e-4, 3e-4, 1e-5, 2e-5, 3e-5])
+    z = PoseMeasurement(1_700_000_000_123_456_789, np.array([1.0, -2.0, 0.5]),
+                        np.array([0.9238795, 0.0, 0.3826834, 0.0]), R, map_id=3)
+    msg = cv.vo_pose_msg(z, "vo_map_3")
+    assert msg.header.frame_id == "vo_map_3"
+    back = cv.pose_from_msg(msg, "vo_pose", map_id=3)
+    assert back.t_ns == z.t_ns and back.map_id == 3
+    np.testing.assert_allclose(back.p_VC, z.p_VC)
+    np.testing.assert_allclose(back.q_VC, z.q_VC, atol=1e-7)
+    assert back.R is not None
+    np.testing.assert_allclose(back.R, R)

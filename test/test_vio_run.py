@@ -126,6 +126,16 @@ def test_vio_run_reads_a_rosbag2_from_malaga_to_bag(tmp_path: Path) -> None:
     assert m["updates"] > 80 and m["final_scale"] is not None
     assert m["true_scale"] is not None  # the bag's /ground_truth/odometry was used
     assert m["ate_se3_m"] < 0.05 * m["path_length_m"]
+    # the JPEG passthrough bag gives the same run through CompressedImage
+    cbag = tmp_path / "cbag"
+    assert malaga_to_bag.main([str(root), "-o", str(cbag), "--compressed"]) == 0
+    out2 = tmp_path / "run_compressed"
+    assert vio_run.main(["--dataset", str(cbag), "--image-topic", "/camera/image_raw/compressed",
+                         "--config", str(REPO / "config" / "malaga.yaml"), "--out", str(out2),
+                         "--quiet", "--no-plots"]) == 0
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["vo"]["frames"] == m["vo"]["frames"]
+    assert abs(m2["vo"]["tracked_fraction"] - m["vo"]["tracked_fraction"]) < 0.05
     r = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_run", "--dataset", str(bag),
                         "--image-topic", "/nope", "--config", str(REPO / "config" / "malaga.yaml"),
                         "--out", str(tmp_path / "o2"), "--quiet"], capture_output=True,
