@@ -100,18 +100,27 @@ def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array,
     return p_C, RX, r
 
 
-def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
-    """Return the residual Jacobians: pose (dtheta, t) (M, 2, 6) and point X (M, 2, 3)."""
+def pose_jacobian(K: Array, RX: Array, p_C: Array) -> tuple[Array, Array]:
+    """
+    Pixel Jacobians of points seen by a pose T_CV.
+
+    ``RX`` (M, 3) = R_CV X, ``p_C`` (M, 3) = RX + t_CV. Returns d uv / d (dtheta, t) (M, 2, 6)
+    for the left rotation increment, and d uv / d p_C (M, 2, 3).
+    """
     m = len(p_C)
     z = np.maximum(p_C[:, 2], 1e-6)
     A = np.zeros((m, 2, 3))
-    A[:, 0, 0] = pb.K[0, 0] / z
-    A[:, 0, 2] = -pb.K[0, 0] * p_C[:, 0] / z**2
-    A[:, 1, 1] = pb.K[1, 1] / z
-    A[:, 1, 2] = -pb.K[1, 1] * p_C[:, 1] / z**2
-    J_pose = np.concatenate([-(A @ _skew_batch(RX)), A], axis=2)
-    J_pt = A @ R[pb.obs_kf]
-    return J_pose, J_pt
+    A[:, 0, 0] = K[0, 0] / z
+    A[:, 0, 2] = -K[0, 0] * p_C[:, 0] / z**2
+    A[:, 1, 1] = K[1, 1] / z
+    A[:, 1, 2] = -K[1, 1] * p_C[:, 1] / z**2
+    return np.concatenate([-(A @ _skew_batch(RX)), A], axis=2), A
+
+
+def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
+    """Return the residual Jacobians: pose (dtheta, t) (M, 2, 6) and point X (M, 2, 3)."""
+    J_pose, A = pose_jacobian(pb.K, RX, p_C)
+    return J_pose, A @ R[pb.obs_kf]
 
 
 def _huber_cost(r: Array, k: float) -> float:

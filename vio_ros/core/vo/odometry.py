@@ -366,18 +366,9 @@ class VisualOdometry:
     def _pose_covariance(self, X: Array, uv: Array) -> Array:
         """6x6 covariance of (p_VC, theta in V) from the reprojection information."""
         o = self.options
-        K = self.camera.K
         R, t = self._R_CV, self._t_CV
         RX = X @ R.T
-        p_C = RX + t
-        z = p_C[:, 2]
-        A = np.zeros((len(X), 2, 3))
-        A[:, 0, 0] = K[0, 0] / z
-        A[:, 0, 2] = -K[0, 0] * p_C[:, 0] / z**2
-        A[:, 1, 1] = K[1, 1] / z
-        A[:, 1, 2] = -K[1, 1] * p_C[:, 1] / z**2
-        J = np.concatenate([-np.einsum("mij,mjk->mik", A, ba._skew_batch(RX)), A], axis=2)
-        J = J.reshape(-1, 6)
+        J = ba.pose_jacobian(self.camera.K, RX, RX + t)[0].reshape(-1, 6)
         info = J.T @ J / o.pixel_sigma**2
         try:
             cov_CV = np.linalg.inv(info + 1e-9 * np.eye(6)) * o.covariance_inflation
