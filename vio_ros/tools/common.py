@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -82,26 +83,31 @@ class PrintOptions(argparse.Action):
         parser.exit(0)
 
 
-NODE_ONLY = ("camera", "imu", "vo_source", "frame_id", "child_frame_id", "publish_path",
-             "diagnostics_period_s", "use_camera_info", "use_gyro_prior", "image_queue_size",
-             "use_sim_time")
-
-
-def node_parameters(path: str) -> dict[str, Any]:
-    """Read the ``ros__parameters`` of a ROS 2 parameter file ({} for a plain --config)."""
+def _read_yaml(path: str) -> Any:
+    """Parse a YAML file (DataError naming it when missing or malformed)."""
     import yaml
 
     try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+        return yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
     except yaml.YAMLError as exc:
         raise DataError(path, f"invalid YAML: {exc}") from None
+
+
+def _ros_parameters(data: Any) -> dict[str, Any] | None:
+    """Return the ``ros__parameters`` of a parsed ROS 2 parameter file; None if it is not one."""
     if isinstance(data, dict) and len(data) == 1:
         inner = next(iter(data.values()))
-        if isinstance(inner, dict) and isinstance(inner.get("ros__parameters"), dict):
-            return dict(inner["ros__parameters"])
-    return {}
+        if isinstance(inner, dict) and "ros__parameters" in inner:
+            params = inner["ros__parameters"]
+            return dict(params) if isinstance(params, dict) else {}
+    return None
+
+
+def node_parameters(path: str) -> dict[str, Any]:
+    """Read the ``ros__parameters`` of a ROS 2 parameter file ({} for a plain --config)."""
+    return _ros_parameters(_read_yaml(path)) or {}
 
 
 def camera_from_parameters(cam: dict[str, Any], where: str) -> CameraConfig:
@@ -128,16 +134,14 @@ def core_sections(data: dict[str, Any]) -> dict[str, Any]:
     Take the option sections out of a ``--config`` mapping.
 
     A ROS 2 parameter file (``vio_node: ros__parameters: ...``, as config/euroc.yaml) works
-    too: its node-only parameters (camera, imu, topics) are left to the node.
+    too: only its option sections are taken, its node-only parameters (camera, imu, topics) are
+    left to the node.
     """
-    if len(data) == 1:
-        inner = next(iter(data.values()))
-        if isinstance(inner, dict) and "ros__parameters" in inner:
-            data = inner["ros__parameters"] or {}
-            if not isinstance(data, dict):
-                return {}
-            return {k: v for k, v in data.items() if k not in NODE_ONLY}
-    return data
+    params = _ros_parameters(data)
+    if params is None:
+        return data
+    sections = {f.name for f in dataclasses.fields(PipelineOptions)}
+    return {k: v for k, v in params.items() if k in sections}
 
 
 def load_options(path: str | None) -> PipelineOptions:
@@ -145,14 +149,7 @@ def load_options(path: str | None) -> PipelineOptions:
     options = PipelineOptions()
     if path is None:
         return options
-    import yaml
-
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except yaml.YAMLError as exc:
-        raise DataError(path, f"invalid YAML: {exc}") from None
+    data = _read_yaml(path)
     if not isinstance(data, dict):
         raise DataError(path, "expected a mapping with 'filter', 'init' and/or 'vo' sections")
     data = core_sections(data)
