@@ -52,6 +52,8 @@ def context() -> Iterator[Context]:
 class Rig:
     """Node under test + a helper node publishing IMU/VO and recording the outputs."""
 
+    WAIT_S = 2.0  # default deadline of wait() [s]
+
     def __init__(self, ctx: Context, inputs: FusionInputs,
                  overrides: list[Parameter] | None = None) -> None:
         T = inputs.camera.T_BS
@@ -76,8 +78,8 @@ class Rig:
                or self.pub_vo.get_subscription_count() == 0) and time.monotonic() < deadline:
             self.ex.spin_once(timeout_sec=0.01)
 
-    def wait(self, cond, timeout: float = 2.0) -> bool:  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + timeout
+    def wait(self, cond, timeout: float | None = None) -> bool:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + (self.WAIT_S if timeout is None else timeout)
         while not cond() and time.monotonic() < deadline:
             self.ex.spin_once(timeout_sec=0.005)
         return bool(cond())
@@ -236,8 +238,10 @@ def test_use_sim_time_follows_clock(context: Context, sim_drive: FusionInputs) -
         rig.close()
 
 
-class ImageRig:
+class ImageRig(Rig):
     """Node under test with its internal VO + a helper publishing IMU, images and camera_info."""
+
+    WAIT_S = 3.0
 
     def __init__(self, ctx: Context, ds: EurocDataset,
                  overrides: list[Parameter] | None = None) -> None:
@@ -261,12 +265,6 @@ class ImageRig:
                or self.pub_img.get_subscription_count() == 0) and time.monotonic() < deadline:
             self.ex.spin_once(timeout_sec=0.01)
 
-    def wait(self, cond, timeout: float = 3.0) -> bool:  # type: ignore[no-untyped-def]
-        deadline = time.monotonic() + timeout
-        while not cond() and time.monotonic() < deadline:
-            self.ex.spin_once(timeout_sec=0.005)
-        return bool(cond())
-
     def send_image(self, t_ns: int, img: np.ndarray, encoding: str = "mono8") -> bool:
         msg = Image()
         msg.header.stamp = ns_to_stamp(t_ns)
@@ -280,17 +278,15 @@ class ImageRig:
         self.pub_img.publish(msg)
         return self.wait(lambda: c.images + c.bad_images > n)
 
-    def play(self, until_s: float | None = None) -> None:
+    def play_images(self, until_s: float | None = None) -> None:
         ds = self.ds
         imu = ds.imu
         j = 0
-        send_imu = Rig.send_imu
         for k, t in enumerate(ds.frame_ns):
             if until_s is not None and (t - ds.frame_ns[0]) * 1e-9 > until_s:
                 break
             while j < len(imu) and imu.t_ns[j] <= t:
-                ok = send_imu(self, int(imu.t_ns[j]), imu.w[j], imu.a[j])  # type: ignore[arg-type]
-                assert ok
+                assert self.send_imu(int(imu.t_ns[j]), imu.w[j], imu.a[j])
                 j += 1
             assert self.send_image(t, ds.image(k))
             worker = self.node.worker
@@ -300,18 +296,13 @@ class ImageRig:
                              w.processed + w.errors + w.dropped >= self.node.counters.images)
             self.wait(lambda: False, 0.0)
 
-    def close(self) -> None:
-        self.ex.shutdown()
-        self.node.destroy_node()
-        self.helper.destroy_node()
-
 
 def test_internal_vo_gives_metric_odometry_from_images(context: Context,
                                                        rendered_drive: Path) -> None:
     ds = read_euroc_dataset(rendered_drive)
     rig = ImageRig(context, ds)
     try:
-        rig.play()
+        rig.play_images()
         assert rig.wait(lambda: rig.node.counters.vo > 100, 5.0)
         node = rig.node
         assert node.pipeline.phase is Phase.RUNNING
@@ -347,7 +338,7 @@ def test_bad_images_are_counted_and_the_node_survives(context: Context,
     ds = read_euroc_dataset(rendered_drive)
     rig = ImageRig(context, ds)
     try:
-        rig.play(until_s=1.0)
+        rig.play_images(until_s=1.0)
         c = rig.node.counters
         t = ds.frame_ns[40]
         img = ds.image(40)
