@@ -12,7 +12,7 @@ filter:
   estimate_cam_rotation: false
   estimate_cam_position: false
   sigma_p0: 0.01
-  sigma_v0: 0.3
+  sigma_v0: 1.0
   sigma_rollpitch0: 0.02
   sigma_yaw0: 0.01
   sigma_ba0: 0.1
@@ -34,6 +34,7 @@ init:
   static_window_s: 0.5
   static_gyro_std: 0.02
   static_accel_std: 0.2
+  static_max_vo_rate: 0.005
   align_min_window_s: 2.0
   align_min_window_fixed_s: 4.0
   align_max_window_s: 15.0

@@ -173,6 +173,27 @@ def test_delayed_update_equals_in_order_update() -> None:
     np.testing.assert_allclose(f_a.P, f_b.P, atol=1e-12)
 
 
+def test_a_delayed_update_keeps_changes_made_after_initialize() -> None:
+    """
+    Anchoring and initial correlations set after initialize survive a rewind to a snapshot.
+
+    (The first snapshot used to be taken inside initialize: a delayed pose then rewound to a
+    state without the anchor and the lambda-v correlation.)
+    """
+    f, samples = _filter_with_motion()
+    k = list(f.active).index(st.S)
+    f.P[3, k] = f.P[k, 3] = -0.5 * np.sqrt(f.P[3, 3] * f.P[k, k])
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    f.anchor(PoseMeasurement(samples[0].t_ns, np.array([5.0, -2.0, 1.0]), q))
+    for s in samples[1:20]:
+        f.propagate(s)
+    p_pred, q_pred = measurement.predict(f.x)
+    early = samples[10].t_ns  # older than the newest IMU sample: applied by rewinding
+    r = f.update_pose(PoseMeasurement(early, p_pred, q_pred))
+    assert r.accepted and np.linalg.norm(r.r[:3]) < 0.5, r.r  # the anchor at (5, -2, 1) held
+    assert f.P[3, k] < 0.0  # the correlation was not reset
+
+
 def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
     f, samples = _filter_with_motion()
     for s in samples[1:]:

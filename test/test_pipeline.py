@@ -125,3 +125,29 @@ def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
     assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
     assert p.stats.rejected_updates <= 2
     assert np.all(p.filter.sigma()[22:28] > 0.0)
+
+
+def _cruise(rate_vo: float) -> FusionPipeline:
+    """2 s of IMU at a constant 0.02 rad/s yaw rate (it looks still) and VO rotating at rate_vo."""
+    from vio_ros.core.geometry import quat_exp
+    from vio_ros.core.options import ImuNoise
+
+    p = FusionPipeline(PipelineOptions(), ImuNoise(), q_IC=np.array([1.0, 0, 0, 0]),
+                       p_IC=np.zeros(3))
+    w, a = np.array([0.0, 0.0, 0.02]), np.array([0.0, 0.0, 9.81])
+    for k in range(401):
+        t = k * 5_000_000
+        if k % 20 == 0:
+            p.add_vo(PoseMeasurement(t, np.array([0.1 * k, 0.0, 0.0]),
+                                     quat_exp(np.array([0.0, 0.0, rate_vo * t * 1e-9]))))
+        p.add_imu(ImuSample(t, w, a))
+    return p
+
+
+def test_a_standstill_the_vo_sees_turning_is_dropped() -> None:
+    """Constant velocity looks still to an IMU: the VO's rotation tells a cruising car apart."""
+    turning = _cruise(0.02)
+    assert turning.static is None and turning.stats.reasons.get("standstill_rotating") == 1
+    still = _cruise(0.0)  # the VO agrees with a standstill (its rate is the gyro's bias)
+    assert still.static is not None and "standstill_rotating" not in still.stats.reasons
+    np.testing.assert_allclose(still.static.gyro_bias, [0.0, 0.0, 0.02], atol=1e-9)

@@ -172,11 +172,20 @@ class Eskf:
         self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
         self.t_ns = sample.t_ns
         self._last = sample
-        self._imu_buffer.clear()
-        self._snapshots.clear()
-        self._snapshots.append((sample.t_ns, self.x.copy(), self.P.copy(), sample))
-        self._since_snapshot = 0
+        self.restart_history()
         self._refresh_noise()
+
+    def restart_history(self) -> None:
+        """
+        Make the current state and covariance the only snapshot for delayed updates.
+
+        Call it after changing x or P outside propagate/update (initial correlations, anchoring):
+        a delayed update rewinds to a snapshot, and an older one would undo the change.
+        """
+        assert self.t_ns is not None and self._last is not None
+        self._imu_buffer.clear()
+        self._snapshots = deque([(self.t_ns, self.x.copy(), self.P.copy(), self._last)])
+        self._since_snapshot = 0
 
     def _refresh_noise(self) -> None:
         """
@@ -439,6 +448,8 @@ class Eskf:
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
         x.p_pivot = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
         x.p_VW = z.p_VC.copy()
+        if self.t_ns is not None and self._last is not None:
+            self.restart_history()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
                  sigma_s: float | None = None) -> None:
@@ -468,9 +479,7 @@ class Eskf:
                 self.P[st.S, st.S] = sigma_s**2
         self.consecutive_rejections = 0
         if self.t_ns is not None and self._last is not None:
-            self._snapshots = deque([(self.t_ns, self.x.copy(), self.P.copy(), self._last)])
-            self._imu_buffer.clear()
-            self._since_snapshot = 0
+            self.restart_history()
 
     # ------------------------------------------------------------------ read-out
     def sigma(self) -> Array:

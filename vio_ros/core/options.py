@@ -50,7 +50,8 @@ class FilterOptions:
     estimate_cam_rotation: bool = False  # estimate q_IC (camera-IMU rotation)
     estimate_cam_position: bool = False  # estimate p_IC (camera-IMU lever arm)
     sigma_p0: float = 0.01  # initial position std [m]
-    sigma_v0: float = 0.3  # initial velocity std when not aligned [m/s]
+    sigma_v0: float = 1.0  # initial velocity std [m/s] (with a configured lambda0 the VO's
+    # velocity fit over its first second, which carries the VO's start-up transient)
     sigma_rollpitch0: float = 0.02  # initial roll/pitch std [rad]
     sigma_yaw0: float = 0.01  # initial yaw std [rad]
     sigma_ba0: float = 0.1  # initial accelerometer-bias std [m/s^2]
@@ -93,6 +94,8 @@ class InitOptions:
     static_window_s: float = 0.5  # IMU window tested for standstill at the start [s]
     static_gyro_std: float = 0.02  # max gyro std for standstill [rad/s]
     static_accel_std: float = 0.2  # max accelerometer std (norm and per axis) at rest [m/s^2]
+    static_max_vo_rate: float = 0.005  # a standstill is dropped when VO poses inside its
+    # window rotate faster than this: constant velocity looks still to an IMU [rad/s]
     align_min_window_s: float = 2.0  # shortest VO window for the automatic lambda0 [s]
     align_min_window_fixed_s: float = 4.0  # shortest window with a configured lambda0 [s]
     align_max_window_s: float = 15.0  # alignment accepted at this window length at the latest [s]
@@ -116,7 +119,7 @@ class InitOptions:
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
         _require(self, "initial_scale", self.initial_scale >= 0.0, "must be >= 0 (0 = auto)")
-        for name in ("static_window_s", "static_gyro_std", "static_accel_std",
+        for name in ("static_window_s", "static_gyro_std", "static_accel_std", "static_max_vo_rate",
                      "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",
                      "align_accel_bias_prior", "align_min_sigma_s", "align_position_sigma",
                      "align_max_residual", "align_velocity_sigma",

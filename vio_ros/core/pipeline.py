@@ -23,6 +23,7 @@ from vio_ros.core.geometry import (
     rot_between,
     rot_to_quat,
     so3_exp,
+    so3_log,
 )
 from vio_ros.core.initialization import (
     AlignmentResult,
@@ -115,6 +116,8 @@ class FusionPipeline:
         self._map_id: int | None = None
         self._map_start_ns = 0
         self._static_checked = False
+        self._static_vo: list[PoseMeasurement] = []  # VO poses inside the standstill window
+        self._static_vo_checked = False
         self._R_att: Array | None = None  # R_WI gyro-propagated from the standstill
         self._att_prev: ImuSample | None = None
         self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
@@ -291,6 +294,7 @@ class FusionPipeline:
         if self.phase is Phase.RUNNING:
             self._update(pose, replayed=False)
             return
+        self._check_static_against_vo(pose)
         if not self._imu or pose.t_ns < self._imu[0].t_ns:
             self._count("before_imu")
             return
@@ -322,6 +326,52 @@ class FusionPipeline:
         R_VI = quat_to_rot(self._window[0].q_VC) @ quat_to_rot(self.q_IC).T
         g_W = np.array([0.0, 0.0, -self.options.filter.gravity])
         return R_VI @ R_WI.T @ g_W
+
+    def _check_static_against_vo(self, pose: PoseMeasurement) -> None:
+        """
+        Drop a standstill during which the VO saw the camera rotate.
+
+        An IMU cannot tell standstill from constant velocity: a vehicle cruising at a constant
+        turn rate looks still, and the "gyro bias" would be its turn rate. The VO's rotation over
+        the standstill window (no scale needed) tells them apart.
+        """
+        if self._static_vo_checked:
+            return
+        st_ = self.static
+        if st_ is None or pose.t_ns < st_.t_ns:
+            if self._static_checked and st_ is None:
+                self._static_vo_checked = True  # no standstill to check
+                return
+            window = int(self.options.init.static_window_s * 1e9)
+            self._static_vo = [p for p in self._static_vo if pose.t_ns - p.t_ns <= window]
+            self._static_vo.append(pose)  # before the standstill test has its window
+            return
+        self._static_vo_checked = True
+        t1 = st_.t_ns
+        t0 = t1 - int(self.options.init.static_window_s * 1e9)
+        seen = [p for p in self._static_vo if t0 <= p.t_ns <= t1] + [pose]
+        self._static_vo = []
+        if len(seen) < 4 or seen[-1].t_ns - seen[0].t_ns < (t1 - t0) // 2:
+            return
+        # rate = slope of the rotation vectors (in I) against time; significant if it exceeds
+        # both the threshold and 5 sigma of its own fit (the VO's orientation noise; the norm of
+        # three axes, and a noise estimated from few poses)
+        R0, R_IC = quat_to_rot(seen[0].q_VC), quat_to_rot(self.q_IC)
+        t = np.array([(p.t_ns - seen[0].t_ns) * NS for p in seen])
+        phi = np.array([R_IC @ so3_log(R0.T @ quat_to_rot(p.q_VC)) for p in seen])
+        A = np.column_stack([t, np.ones_like(t)])
+        coef, *_ = np.linalg.lstsq(A, phi, rcond=None)
+        rate_I = coef[0]
+        dof = max(len(t) - 2, 1)
+        noise = float(np.sqrt(np.sum((phi - A @ coef) ** 2) / (3 * dof)))
+        rate_sigma = noise / float(np.sqrt(np.sum((t - t.mean()) ** 2)))
+        if float(np.linalg.norm(rate_I)) > max(self.options.init.static_max_vo_rate,
+                                               5.0 * rate_sigma):
+            self._count("standstill_rotating")  # moving: no standstill gravity or gyro bias
+            self.static = None
+            self._R_att = None
+            self._att_hist.clear()
+            self._att_at.clear()
 
     def _try_initialize(self) -> None:
         init = self.options.init
@@ -404,13 +454,15 @@ class FusionPipeline:
         else:
             start = samples.pop(0)
         f.initialize(start, x, f.default_sigmas(sigma_s))
-        # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
-        # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
-        v0 = x.v_WI
-        f.P[3:6, 3:6] += np.outer(v0, v0) * sigma_s**2
-        f.P[3:6, 15] = -v0 * sigma_s**2
-        f.P[15, 3:6] = -v0 * sigma_s**2
-        f.anchor(first)
+        if init.initial_scale > 0.0:
+            # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
+            # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
+            # (The automatic alignment solved v0 against the IMU instead: no such coupling.)
+            v0 = x.v_WI
+            f.P[3:6, 3:6] += np.outer(v0, v0) * sigma_s**2
+            f.P[3:6, 15] = -v0 * sigma_s**2
+            f.P[15, 3:6] = -v0 * sigma_s**2
+        f.anchor(first)  # also makes this state the first snapshot for delayed updates
         self.phase = Phase.RUNNING
         self.init_ns = self._window[-1].t_ns
         window = self._window[1:]
