@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion
@@ -151,3 +152,20 @@ def test_a_standstill_the_vo_sees_turning_is_dropped() -> None:
     still = _cruise(0.0)  # the VO agrees with a standstill (its rate is the gyro's bias)
     assert still.static is not None and "standstill_rotating" not in still.stats.reasons
     np.testing.assert_allclose(still.static.gyro_bias, [0.0, 0.0, 0.02], atol=1e-9)
+
+
+def test_scale_diagnostics_read_the_vo_unit_three_ways(sim_drive: FusionInputs) -> None:
+    from vio_ros.core.evaluation.fusion import scale_diagnostics
+
+    r = run_fusion(sim_drive, PipelineOptions())
+    p = r.pipeline
+    assert p.init_ns is not None and sim_drive.gt is not None
+    d = scale_diagnostics(r.records, sim_drive.vo, sim_drive.gt, sim_drive.camera, p.init_ns)
+    assert d["vo_mean_unit"] == pytest.approx(2.5, rel=0.01)  # the simulated VO's unit
+    assert d["final_scale_error_vs_mean_unit"] < 0.02
+    assert d["max_scale_error_after_s"] < 0.05
+    assert d["local_scale_error_median"] < 0.03
+    assert d["local_scale_error_median"] <= d["local_scale_error_max"] < 0.2
+    late = scale_diagnostics(r.records, sim_drive.vo, sim_drive.gt, sim_drive.camera,
+                             p.init_ns, after_s=1e6)
+    assert late["max_scale_error_after_s"] is None  # no record that late

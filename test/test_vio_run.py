@@ -26,6 +26,8 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
     assert m["ate_se3_m"] < 0.02 * m["path_length_m"]
     assert m["vo_ate_sim3_m"] < 0.005 * m["path_length_m"]
     assert m["standstill_updates"] > 5 and m["standstill_drift_m"] < 0.05
+    assert m["vo_mean_unit"] > 0 and m["final_scale_error_vs_mean_unit"] < 0.05
+    assert m["local_scale_error_median"] is not None and m["local_scale_error_median"] < 0.05
     vo = read_tum(out / "vo.tum")
     assert len(vo) == v["tracked_frames"]
     fused = read_tum(out / "trajectory.tum")

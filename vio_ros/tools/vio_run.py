@@ -19,7 +19,13 @@ import numpy as np
 from tqdm import tqdm
 
 from vio_ros.core.eskf import ImuSample
-from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, metrics, true_scale
+from vio_ros.core.evaluation.fusion import (
+    FusionInputs,
+    FusionResult,
+    metrics,
+    scale_diagnostics,
+    true_scale,
+)
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.geometry import rot_to_quat
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
@@ -178,6 +184,9 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         m["ate_se3_pct_of_path"] = 100 * m["ate_se3_m"] / m["path_length_m"]
         m["vo_ate_sim3_all_maps_m"] = vo_ate_per_map(vio.results, ds)
         m["vo_ate_sim3_pct_of_path"] = 100 * m["vo_ate_sim3_all_maps_m"] / m["path_length_m"]
+        pipe = vio.pipeline
+        start = max(pipe.init_ns or 0, int(vo.t_ns[0]))
+        m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
     return m, result, inputs, lam
 
 

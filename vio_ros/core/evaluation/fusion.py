@@ -199,3 +199,57 @@ def yaw_series(records: list[FusionRecord]) -> Array:
         R = quat_to_rot(r.q_WI)
         out.append(math.atan2(R[1, 0], R[0, 0]))
     return np.array(out)
+
+
+def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajectory,
+                      camera: CameraConfig, start_ns: int, after_s: float = 20.0,
+                      window_s: float = 10.0) -> dict[str, Any]:
+    """
+    Lambda against three readings of the VO's true unit, for a VO whose scale drifts.
+
+    ``vo``: the poses of one VO map (VO units); ``gt``: the body truth; ``records``: the filter's
+    (replayed ones skipped), from ``start_ns`` (the filter start, or the map's first pose).
+
+    - ``max_scale_error_after_s``: max |lambda / true - 1| from ``after_s`` after ``start_ns``,
+      true = the whole-run Sim(3) scale (the issue's "within X % after 20 s").
+    - ``vo_mean_unit`` (VO path length / true path length, steps 10 poses apart) and
+      ``final_scale_error_vs_mean_unit``: a drifting VO's whole-run Sim(3) scale also absorbs its
+      heading drift; the path-length ratio is its mean unit.
+    - ``local_scale_error_median`` / ``_max``: lambda against the Sim(3) scale of the VO over
+      ``±window_s`` around each record (every ``window_s``; at most a quarter of the VO's span),
+      the scale it has there.
+    """
+    from vio_ros.core.evaluation.alignment import umeyama
+
+    recs = [r for r in records if not r.replayed and r.t_ns >= start_ns]
+    vo_c, gt_c = common_camera_positions(vo, gt, camera)
+    mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
+    t_vo = vo.t_ns[mask]
+    out: dict[str, Any] = dict.fromkeys(("max_scale_error_after_s", "vo_mean_unit",
+                                         "final_scale_error_vs_mean_unit",
+                                         "local_scale_error_median", "local_scale_error_max"))
+    out["after_s"] = after_s
+    if not recs or len(vo_c) < 12:
+        return out
+    lam = umeyama(gt_c, vo_c, with_scale=True).scale
+    late = [abs(r.scale / lam - 1.0) for r in recs if (r.t_ns - start_ns) * 1e-9 >= after_s]
+    out["max_scale_error_after_s"] = float(max(late)) if late else None
+    k = 10
+    unit = float(np.sum(np.linalg.norm(vo_c[k:] - vo_c[:-k], axis=1))
+                 / max(float(np.sum(np.linalg.norm(gt_c[k:] - gt_c[:-k], axis=1))), 1e-12))
+    out["vo_mean_unit"] = unit
+    out["final_scale_error_vs_mean_unit"] = abs(recs[-1].scale / unit - 1.0)
+    t_rec = np.array([r.t_ns for r in recs])
+    errs = []
+    w = int(min(window_s, (t_vo[-1] - t_vo[0]) * 1e-9 / 4.0) * 1e9)  # short runs: 4 windows
+    for tc in range(int(t_vo[0]) + w, int(t_vo[-1]) - w + 1, w):
+        sel = np.abs(t_vo - tc) <= w
+        i = int(np.searchsorted(t_rec, tc))
+        if sel.sum() < 10 or i >= len(recs):
+            continue
+        local = umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale
+        errs.append(abs(recs[i].scale / local - 1.0))
+    if errs:
+        out["local_scale_error_median"] = float(np.median(errs))
+        out["local_scale_error_max"] = float(np.max(errs))
+    return out
