@@ -102,6 +102,15 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), ds.camera.T_BS[:3, 3])
     lam2 = 1.0 / umeyama(vo.p[after], p_c, with_scale=True).scale
     assert abs(m["final_scale"] / lam2 - 1.0) < 0.1
+    # the per-map evaluation sees both maps, each against its own unit
+    vio, _ = vio_run.run(ds, vio_run.PipelineOptions(), progress=False)
+    assert vio.pipeline.init_ns is not None
+    both = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=0.0)
+    too_late = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=1e3)
+    assert both["max_scale_error_after_s_all_maps"] is not None
+    assert both["max_scale_error_after_s_all_maps"] < 0.5 and too_late == {
+        "max_scale_error_after_s_all_maps": None, "median_scale_error_after_s_all_maps": None}
+    assert m["max_scale_error_after_s_all_maps"] is None  # the drive is shorter than 20 s
 
 
 def test_vio_run_reads_a_rosbag2_from_malaga_to_bag(tmp_path: Path) -> None:

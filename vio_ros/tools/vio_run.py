@@ -10,6 +10,7 @@ units) and the VO statistics in metrics.json (key "vo").
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -105,6 +106,34 @@ def vo_ate_per_map(results: list[VoResult], ds: EurocDataset) -> float | None:
     return float(np.sqrt(np.mean(sq))) if sq else None
 
 
+def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns: int,
+                         after_s: float = 20.0) -> dict[str, float | None]:
+    """
+    Lambda's error from ``after_s`` after ``start_ns`` over every VO map, each record against
+    the whole-run Sim(3) scale of the map its pose came from (a new map has a new unit).
+    """
+    from vio_ros.core.evaluation.fusion import true_scale
+
+    out: dict[str, float | None] = {"max_scale_error_after_s_all_maps": None,
+                                    "median_scale_error_after_s_all_maps": None}
+    if ds.gt is None:
+        return out
+    map_of = {r.t_ns: r.map_id for r in vio.results if r.state is VoState.TRACKING}
+    lam: dict[int, float] = {}
+    for m in sorted(set(map_of.values())):
+        traj = vo_trajectory(vio.results, m)
+        inside = (traj.t_ns >= ds.gt.t_ns[0]) & (traj.t_ns <= ds.gt.t_ns[-1])
+        if inside.sum() >= 10:
+            lam[m] = true_scale(traj, ds.gt, ds.camera)
+    errs = [abs(r.scale / lam[map_of[r.t_ns]] - 1.0) for r in vio.pipeline.records
+            if not r.replayed and (r.t_ns - start_ns) * 1e-9 >= after_s
+            and map_of.get(r.t_ns) in lam and math.isfinite(r.scale)]
+    if errs:
+        out["max_scale_error_after_s_all_maps"] = float(np.max(errs))
+        out["median_scale_error_after_s_all_maps"] = float(np.median(errs))
+    return out
+
+
 def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
     """Tracked fraction, re-initialisations, mean inliers, keyframes and timing of the VO."""
     st = vio.vo.stats
@@ -187,6 +216,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         pipe = vio.pipeline
         start = max(pipe.init_ns or 0, int(vo.t_ns[0]))
         m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
+        m.update(scale_error_all_maps(vio, ds, pipe.init_ns or start))
     return m, result, inputs, lam
 
 
