@@ -109,8 +109,10 @@ def vo_ate_per_map(results: list[VoResult], ds: EurocDataset) -> float | None:
 def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns: int,
                          after_s: float = 20.0) -> dict[str, float | None]:
     """
-    Lambda's error from ``after_s`` after ``start_ns`` over every VO map, each record against
-    the whole-run Sim(3) scale of the map its pose came from (a new map has a new unit).
+    Return lambda's error from ``after_s`` after ``start_ns`` over every VO map.
+
+    Each record is compared with the whole-run Sim(3) scale of the map its pose came from (a
+    new map has a new unit).
     """
     from vio_ros.core.evaluation.fusion import true_scale
 
