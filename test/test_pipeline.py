@@ -17,6 +17,18 @@ def make(inputs: FusionInputs, options: PipelineOptions | None = None) -> Fusion
                           p_IC=inputs.camera.p_IC)
 
 
+def test_bad_vo_quaternions_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
+    p = make(sim_drive)
+    for s in list(sim_drive.imu.samples())[:400]:
+        p.add_imu(s)
+    t = int(sim_drive.imu.t_ns[10])
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.zeros(4)))
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([2.0, 0.0, 0.0, 0.0])))
+    assert p.stats.reasons["bad_quaternion"] == 2 and p.stats.vo_poses == 0
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([1.0001, 0.0, 0.0, 0.0])))
+    assert p.stats.vo_poses == 1  # rounding is normalised, not rejected
+
+
 def test_bad_imu_samples_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
     p = make(sim_drive)
     s = list(sim_drive.imu.samples())

@@ -9,6 +9,7 @@ vision frame, runs the ESKF and re-anchors when the VO starts a new map or keeps
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -163,6 +164,12 @@ class FusionPipeline:
         if not (np.all(np.isfinite(pose.p_VC)) and np.all(np.isfinite(pose.q_VC))):
             self._count("non_finite")
             return
+        n = float(np.linalg.norm(pose.q_VC))
+        if not 0.9 < n < 1.1:  # not a rotation: a broken source, not rounding
+            self._count("bad_quaternion")
+            return
+        if n != 1.0:
+            pose = dataclasses.replace(pose, q_VC=np.asarray(pose.q_VC) / n)
         self.stats.vo_poses += 1
         self._pending.append(pose)
         self._pending.sort(key=lambda p: p.t_ns)
