@@ -442,14 +442,17 @@ class Eskf:
         Set q_VW (if ``rotation``) and p_VW so that the current state predicts ``z``'s position
         (and orientation) exactly; keeps lambda.
         """
+        self._set_anchor(z, rotation)
+        if self.t_ns is not None and self._last is not None:
+            self.restart_history()
+
+    def _set_anchor(self, z: PoseMeasurement, rotation: bool) -> None:
         x = self.x
         if rotation:
             q_WC = quat_multiply(x.q_WI, x.q_IC)
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
         x.p_pivot = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
         x.p_VW = z.p_VC.copy()
-        if self.t_ns is not None and self._last is not None:
-            self.restart_history()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
                  sigma_s: float | None = None) -> None:
@@ -464,7 +467,7 @@ class Eskf:
         ``reanchor_sigma_s``).
         """
         o = self.options
-        self.anchor_vision_frame(z, rotation=new_map)
+        self._set_anchor(z, rotation=new_map)  # the history restarts below, once
         if new_map:
             for i, dim in enumerate(self.active):
                 if st.TH_VW.start <= dim < st.P_IC.start:

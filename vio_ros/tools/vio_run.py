@@ -87,19 +87,28 @@ def vo_trajectory(results: list[VoResult], map_id: int | None = None) -> Traject
                       np.array([rot_to_quat(m[:3, :3]) for m in T]).reshape(-1, 4))
 
 
+def vo_maps_in_truth(results: list[VoResult], ds: EurocDataset) -> list[tuple[int, Trajectory]]:
+    """(map id, its VO poses) for every VO map with at least 10 poses inside the truth."""
+    if ds.gt is None:
+        return []
+    out = []
+    for map_id in sorted({r.map_id for r in results if r.state is VoState.TRACKING}):
+        traj = vo_trajectory(results, map_id)
+        if int(np.sum((traj.t_ns >= ds.gt.t_ns[0]) & (traj.t_ns <= ds.gt.t_ns[-1]))) >= 10:
+            out.append((map_id, traj))
+    return out
+
+
 def vo_ate_per_map(results: list[VoResult], ds: EurocDataset) -> float | None:
     """RMS VO position error over all maps, each aligned to the truth by its own Sim(3) [m]."""
     from vio_ros.core.evaluation.alignment import umeyama
     from vio_ros.core.evaluation.fusion import common_camera_positions
 
-    if ds.gt is None:
+    maps = vo_maps_in_truth(results, ds)
+    if ds.gt is None or not maps:
         return None
     sq: list[float] = []
-    for map_id in sorted({r.map_id for r in results if r.state is VoState.TRACKING}):
-        traj = vo_trajectory(results, map_id)
-        inside = (traj.t_ns >= ds.gt.t_ns[0]) & (traj.t_ns <= ds.gt.t_ns[-1])
-        if inside.sum() < 10:
-            continue
+    for _, traj in maps:
         vo_c, gt_c = common_camera_positions(traj, ds.gt, ds.camera)
         al = umeyama(vo_c, gt_c, with_scale=True)
         sq.extend(np.sum((al.apply(vo_c) - gt_c) ** 2, axis=1).tolist())
@@ -114,19 +123,12 @@ def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns
     Each record is compared with the whole-run Sim(3) scale of the map its pose came from (a
     new map has a new unit).
     """
-    from vio_ros.core.evaluation.fusion import true_scale
-
     out: dict[str, float | None] = {"max_scale_error_after_s_all_maps": None,
                                     "median_scale_error_after_s_all_maps": None}
     if ds.gt is None:
         return out
     map_of = {r.t_ns: r.map_id for r in vio.results if r.state is VoState.TRACKING}
-    lam: dict[int, float] = {}
-    for m in sorted(set(map_of.values())):
-        traj = vo_trajectory(vio.results, m)
-        inside = (traj.t_ns >= ds.gt.t_ns[0]) & (traj.t_ns <= ds.gt.t_ns[-1])
-        if inside.sum() >= 10:
-            lam[m] = true_scale(traj, ds.gt, ds.camera)
+    lam = {m: true_scale(traj, ds.gt, ds.camera) for m, traj in vo_maps_in_truth(vio.results, ds)}
     errs = [abs(r.scale / lam[map_of[r.t_ns]] - 1.0) for r in vio.pipeline.records
             if not r.replayed and (r.t_ns - start_ns) * 1e-9 >= after_s
             and map_of.get(r.t_ns) in lam and math.isfinite(r.scale)]
