@@ -49,6 +49,8 @@ init:
   align_max_residual: 0.05
   align_accel_bias_prior: 0.1
   align_min_displacement_m: 0.2
+  scale_check_s: 20.0
+  scale_check_sigmas: 0.5
   standstill_updates: true
   zupt_sigma: 0.02
   zupt_interval_s: 0.1

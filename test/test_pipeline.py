@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vio_ros.core.eskf import ImuSample
-from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion
+from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, run_fusion
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import OptionsError, PipelineOptions
 from vio_ros.core.pipeline import FusionPipeline, Phase
@@ -181,3 +181,45 @@ def test_scale_diagnostics_read_the_vo_unit_three_ways(sim_drive: FusionInputs) 
     late = scale_diagnostics(r.records, sim_drive.vo, sim_drive.gt, sim_drive.camera,
                              p.init_ns, after_s=1e6)
     assert late["max_scale_error_after_s"] is None  # no record that late
+
+
+def _with_lambda0(inputs: FusionInputs, lam0: float,
+                  check_s: float | None = None) -> FusionResult:
+    o = PipelineOptions()
+    o.init.initial_scale = lam0
+    if check_s is not None:
+        o.init.scale_check_s = check_s
+    return run_fusion(inputs, o)
+
+
+def test_a_wrong_lambda0_is_rechecked_and_the_filter_restarted(sim_drive: FusionInputs) -> None:
+    """lambda0 at half the truth: the batch re-check restarts the filter from the alignment."""
+    from vio_ros.core.evaluation.fusion import metrics
+
+    r = _with_lambda0(sim_drive, 0.5 * 2.5)
+    p, c = r.pipeline, r.pipeline.scale_check
+    assert c is not None and c.restarted and p.stats.reasons["scale_restart"] == 1
+    assert c.alignment_scale == pytest.approx(2.5, rel=3 * c.alignment_sigma / c.alignment_scale)
+    t = np.array([x.t_ns for x in r.records])
+    assert np.all(np.diff(t) > 0)  # the replay does not emit what was already output
+    assert p.stats.updates <= p.stats.vo_poses  # replayed updates are not counted twice
+    assert r.records[-1].scale == pytest.approx(2.5, rel=0.01)
+    # the world frame stays: the first record after the restart continues the trajectory
+    k = int(np.searchsorted(t, c.t_ns, side="right"))
+    P = np.array([x.p_WI for x in r.records])
+    steps = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    # one VO period's driving (+ the correction), not a new origin tens of metres away
+    assert abs(steps[k - 1] - 0.5 * (steps[k - 2] + steps[k])) < 0.3
+    m = metrics(r, sim_drive)
+    assert m["scale_check"]["restarted"] is True and m["scale_check"]["t_s"] > 0.0
+
+
+def test_a_right_lambda0_passes_the_recheck_and_the_check_can_be_off(
+        sim_drive: FusionInputs) -> None:
+    r = _with_lambda0(sim_drive, 2.5)
+    c = r.pipeline.scale_check
+    assert c is not None and not c.restarted and "scale_restart" not in r.pipeline.stats.reasons
+    off = _with_lambda0(sim_drive, 0.5 * 2.5, check_s=0.0)
+    assert off.pipeline.scale_check is None
+    auto = run_fusion(sim_drive, PipelineOptions())
+    assert auto.pipeline.scale_check is None  # the automatic lambda0 needs no re-check

@@ -35,10 +35,9 @@ def test_euroc_v102_scale(data_dir: Path, case: SweepCase) -> None:
     assert m["rejected_updates"] <= 5
 
 
-# (case, t_within_5pct bound [s], ATE bound as a multiple of the VO oracle's): the offset cases
-# miss the issue's 10 s / 1.5x on this car drive (see the issue note); the bounds pin what the
-# filter achieves today so that a regression fails.
-KITTI_CASES = [(SweepCase(2.0, 0.8), 30.0, 1.8), (SweepCase(1.0, None), 10.0, 1.5)]
+# A car at nearly constant speed carries little scale information: from a wrong lambda0 the
+# filter alone needs 20+ s here; the batch re-check (InitOptions.scale_check_s) restarts it.
+KITTI_CASES = [SweepCase(2.0, 0.8), SweepCase(0.5, 1.3), SweepCase(1.0, None)]
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +45,15 @@ def kitti(data_dir: Path) -> FusionInputs:
     return kitti00(data_dir)
 
 
-@pytest.mark.parametrize(("case", "t5_max", "ate_ratio"), KITTI_CASES,
-                         ids=lambda c: f"x{c.vo_scale}-{c.offset}" if isinstance(c, SweepCase)
-                         else str(c))
-def test_kitti00_scale(kitti: FusionInputs, case: SweepCase, t5_max: float,
-                       ate_ratio: float) -> None:
+@pytest.mark.parametrize("case", KITTI_CASES, ids=lambda c: f"x{c.vo_scale}-{c.offset}")
+def test_kitti00_scale(kitti: FusionInputs, case: SweepCase) -> None:
     m = run_case(case, kitti, PipelineOptions()).metrics
     assert m["final_scale_error"] < 0.02
-    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < t5_max
-    assert m["sigma_coverage"] >= 0.9
-    assert m["ate_se3_m"] <= ate_ratio * m["vo_ate_sim3_m"]
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 10.0
+    assert m["sigma_coverage"] >= 0.95
+    assert m["ate_se3_m"] <= 1.5 * m["vo_ate_sim3_m"]
+    if case.offset is not None:  # 20-30 % off: the re-check saw it and restarted the filter
+        assert m["scale_check"] is not None and m["scale_check"]["restarted"]
 
 
 def test_real_static_euroc_frames_give_no_motion(data_dir: Path, tmp_path: Path) -> None:

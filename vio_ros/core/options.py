@@ -111,6 +111,11 @@ class InitOptions:
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
+    scale_check_s: float = 20.0  # configured lambda0: for this long after the filter start the
+    # free-lambda alignment over the data since then re-checks it, once, when it is confident
+    # (as for the automatic lambda0); 0 = never [s]
+    scale_check_sigmas: float = 0.5  # ... and the filter is started again from the alignment
+    # when the running lambda is outside this many of the alignment's std [-]
     standstill_updates: bool = True  # before the VO starts: run the filter from the standstill
     # with zero-velocity updates while the IMU stays still (a parked truck gets odometry)
     zupt_sigma: float = 0.02  # zero-velocity update noise [m/s]
@@ -130,6 +135,8 @@ class InitOptions:
         _require(self, "align_min_window_fixed_s", self.align_min_window_fixed_s > 0.0,
                  "must be > 0")
         _require(self, "vo_settle_s", self.vo_settle_s >= 0.0, "must be >= 0")
+        _require(self, "scale_check_s", self.scale_check_s >= 0.0, "must be >= 0 (0 = never)")
+        _require(self, "scale_check_sigmas", self.scale_check_sigmas > 0.0, "must be > 0")
 
 
 @dataclass

@@ -78,6 +78,24 @@ class PipelineStats:
     reasons: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass
+class ScaleCheck:
+    """
+    The batch re-check of a configured lambda0 (see ``InitOptions.scale_check_s``).
+
+    At ``t_ns`` the free-lambda VO-IMU alignment over the data since the filter start gave
+    ``alignment_scale`` +- ``alignment_sigma``; the running filter had ``filter_scale`` +-
+    ``filter_sigma``. ``restarted``: the filter was re-solved from the alignment.
+    """
+
+    t_ns: int
+    filter_scale: float
+    filter_sigma: float
+    alignment_scale: float
+    alignment_sigma: float
+    restarted: bool
+
+
 def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:
     """Velocity (3,) [VO units/s] in V at the first pose: quadratic fit over ``span_s``."""
     t0 = poses[0].t_ns
@@ -128,6 +146,13 @@ class FusionPipeline:
         self._holding = False
         self._hold_over = False
         self._next_zupt_ns = 0
+        # configured lambda0: the data since the filter start, for the batch re-check
+        self._check_imu: list[ImuSample] | None = None
+        self._check_vo: list[PoseMeasurement] = []
+        self._check_g_V: Array | None = None
+        self._check_last_ns = 0
+        self.scale_check: ScaleCheck | None = None  # the configured lambda0's re-check
+        self._replaying_after: int | None = None  # a restart replays: no records up to here
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -145,6 +170,8 @@ class FusionPipeline:
         if self.phase is Phase.RUNNING:
             self.filter.propagate(sample)
             self._remember_camera(sample.t_ns)
+            if self._check_imu is not None:
+                self._check_imu.append(sample)
         else:
             self._imu.append(sample)
             self._trim_pre_buffer()
@@ -392,21 +419,15 @@ class FusionPipeline:
                 and span_s < init.align_max_window_s:
             return
         self._last_attempt_ns = last.t_ns
-        b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
-        result = align(list(self._imu), self._window, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
-                       gravity=self.options.filter.gravity,
-                       accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
-                       g_V_fixed=self._gravity_in_vision(),
-                       position_sigma_floor=init.align_position_sigma,
-                       velocity_sigma=init.align_velocity_sigma,
-                       keyframe_interval_s=init.align_keyframe_interval_s)
+        g_V = self._gravity_in_vision()  # from the standstill, if any
+        result = self._align(list(self._imu), self._window, fixed, g_V)
         if result is None:
             if span_s >= init.align_max_window_s:  # give up on this window, slide it
                 self._window = self._window[len(self._window) // 2:]
             return
         disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
         fits = result.residual_rms_m < init.align_max_residual
-        good = (fixed is not None or (result.rel_sigma < init.align_target_rel_sigma and fits)) \
+        good = (fixed is not None or self._confident(result, self._window)) \
             and disp_m >= init.align_min_displacement_m
         if not good and span_s < init.align_max_window_s:
             return
@@ -420,28 +441,135 @@ class FusionPipeline:
             # correlation the filter is initialised with) and a zero bias.
             result.v0_V = vo_velocity(self._window) / fixed
             result.b_a = np.zeros(3)
-            if self.static is None:
+            if g_V is None:
                 # no standstill: gravity from the alignment with lambda free, which does not
-                # tilt g to explain the lambda0 error
-                free = align(list(self._imu), self._window, q_IC=self.q_IC, p_IC=self.p_IC,
-                             b_g=b_g, gravity=self.options.filter.gravity,
-                             accel_bias_prior=init.align_accel_bias_prior,
-                             position_sigma_floor=init.align_position_sigma,
-                             velocity_sigma=init.align_velocity_sigma,
-                             keyframe_interval_s=init.align_keyframe_interval_s)
+                # tilt g to explain the lambda0 error, and without the VO's start-up transient
+                # (g_V is constant in V, so a later stretch of the window gives it as well)
+                settled = first.t_ns + int(init.vo_settle_s * 1e9)
+                poses = [p for p in self._window if p.t_ns >= settled]
+                free = self._align(list(self._imu), poses if len(poses) >= 3 else self._window,
+                                   None, None)
                 if free is not None:
                     result.g_V = free.g_V
         self.alignment = result
-        self._start_filter(result)
+        if fixed is not None and init.scale_check_s > 0.0:  # keep the data for the re-check
+            self._check_imu = [s for s in self._imu if s.t_ns >= first.t_ns]
+            earlier = [s for s in self._imu if s.t_ns < first.t_ns]
+            self._check_imu[:0] = earlier[-1:]
+            self._check_vo = list(self._window)
+            self._check_g_V = g_V
+        self._start_filter(result, metric_v0=fixed is not None)
 
-    def _start_filter(self, a: AlignmentResult) -> None:
+    def _align(self, imu: list[ImuSample], poses: list[PoseMeasurement], fixed: float | None,
+               g_V: Array | None) -> AlignmentResult | None:
+        """Run the VO-IMU alignment with the configured noise model (lambda free if not fixed)."""
+        init = self.options.init
+        b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
+        return align(imu, poses, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
+                     gravity=self.options.filter.gravity,
+                     accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
+                     g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
+                     velocity_sigma=init.align_velocity_sigma,
+                     keyframe_interval_s=init.align_keyframe_interval_s)
+
+    def _confident(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> bool:
+        """Tell whether a free-lambda alignment can start the filter: precise, fitting, moving."""
+        init = self.options.init
+        disp_m = float(np.linalg.norm(poses[-1].p_VC - poses[0].p_VC)) / a.scale
+        return a.rel_sigma < init.align_target_rel_sigma \
+            and a.residual_rms_m < init.align_max_residual \
+            and disp_m >= init.align_min_displacement_m
+
+    def _check_scale(self, pose: PoseMeasurement) -> None:
+        """
+        Re-check a configured lambda0 with the free-lambda alignment over the data since the start.
+
+        A filter started from a wrong lambda0 converges slowly where the motion carries little
+        scale information (a car at constant speed): its linearised lambda-v coupling bends away
+        from the true v = v_VO / lambda. Once the batch alignment over the same data is confident,
+        and the running lambda lies outside ``scale_check_sigmas`` of it, the filter is started
+        again from the alignment (as the automatic mode does) and the data are replayed.
+        """
+        init = self.options.init
+        assert self._check_imu is not None
+        if pose.map_id != self._check_vo[0].map_id:
+            self._stop_check()
+            return
+        if pose.t_ns > self._check_vo[-1].t_ns:  # (the window's last poses come again)
+            self._check_vo.append(pose)
+        start = self._check_vo[0].t_ns
+        if (pose.t_ns - start) * NS > init.scale_check_s:
+            self._stop_check()
+            return
+        # as for the automatic lambda0: without the VO's start-up transient
+        settled = start + int(init.vo_settle_s * 1e9)
+        poses = [p for p in self._check_vo if p.t_ns >= settled]
+        if not poses or (pose.t_ns - poses[0].t_ns) * NS < init.align_min_window_s \
+                or pose.t_ns - self._check_last_ns < 250_000_000:
+            return
+        self._check_last_ns = pose.t_ns
+        a = self._align(self._check_imu, poses, None, self._check_g_V)  # g_V: V is fixed
+        if a is None or not self._confident(a, poses):
+            return
+        f = self.filter
+        s_f, sigma_f = f.x.s, float(f.sigma()[15])
+        restart = abs(s_f - math.log(a.scale)) > init.scale_check_sigmas * a.rel_sigma
+        self.scale_check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale,
+                                      a.scale_sigma, restart)
+        if restart:
+            self._restart(a, poses)
+        self._stop_check()  # once: a restarted filter differs from the batch by its own model
+
+    def _stop_check(self) -> None:
+        self._check_imu = None
+        self._check_vo = []
+
+    def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
+        """
+        Start the filter again from ``a`` at ``poses[0]`` and replay ``poses``.
+
+        The world frame stays: the new filter starts at the old one's position and heading at
+        that pose, so only what the old filter got wrong since then moves.
+        """
+        assert self._check_imu is not None
+        self._count("scale_restart")
+        at = next((r for r in self.records if r.t_ns == poses[0].t_ns), None)
+        kept = dataclasses.replace(self.stats, reasons=dict(self.stats.reasons))
+        self.filter = Eskf(self.options.filter, self.noise)
+        self._cam_hist.clear()
+        self._window = list(poses)
+        self._imu = deque(self._check_imu)
+        init_ns = self.init_ns
+        self._replaying_after = self.records[-1].t_ns if self.records else None
+        if at is None:
+            self._start_filter(a, metric_v0=False)
+        else:
+            R = quat_to_rot(at.q_WI)
+            self._start_filter(a, metric_v0=False, p_WI0=at.p_WI,
+                               yaw0=math.atan2(R[1, 0], R[0, 0]))
+        self._replaying_after = None
+        self.init_ns = init_ns
+        self.stats = kept
+
+    def _start_filter(self, a: AlignmentResult, *, metric_v0: bool,
+                      p_WI0: Array | None = None, yaw0: float = 0.0) -> None:
+        """
+        Start the filter at the first window pose from ``a`` and replay the window.
+
+        ``metric_v0``: v0 is the VO's velocity divided by a configured lambda0 (so correlated
+        with lambda) and lambda's std is ``sigma_s0``; else ``a`` solved v0 and lambda's std
+        follows from the alignment's. The body starts at ``p_WI0`` [m] (default the origin) with
+        heading ``yaw0`` [rad].
+        """
         first = self._window[0]
         R_VI0 = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
-        R_WV = world_from_vision(a.g_V, R_VI0)
+        c, s_ = math.cos(yaw0), math.sin(yaw0)
+        R_yaw = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        R_WV = R_yaw @ world_from_vision(a.g_V, R_VI0)
         f = self.filter
         x = NominalState()
         x.q_WI = rot_to_quat(R_WV @ R_VI0)
-        x.p_WI = np.zeros(3)
+        x.p_WI = np.zeros(3) if p_WI0 is None else np.array(p_WI0, dtype=np.float64)
         x.v_WI = R_WV @ a.v0_V
         x.b_a = a.b_a.copy()
         x.b_g = self.static.gyro_bias.copy() if self.static is not None else np.zeros(3)
@@ -450,7 +578,7 @@ class FusionPipeline:
         x.q_IC = self.q_IC.copy()
         x.p_IC = self.p_IC.copy()
         init = self.options.init
-        if init.initial_scale > 0.0:
+        if metric_v0:
             sigma_s = self.options.filter.sigma_s0
         else:
             sigma_s = max(init.align_sigma_inflation * a.rel_sigma, init.align_min_sigma_s)
@@ -461,7 +589,7 @@ class FusionPipeline:
         else:
             start = samples.pop(0)
         f.initialize(start, x, f.default_sigmas(sigma_s))
-        if init.initial_scale > 0.0:
+        if metric_v0:
             # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
             # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
             # (The automatic alignment solved v0 against the IMU instead: no such coupling.)
@@ -487,6 +615,11 @@ class FusionPipeline:
             self._pending.append(pose)
 
     def _update(self, pose: PoseMeasurement, *, replayed: bool) -> None:
+        self._apply(pose, replayed=replayed)
+        if self._check_imu is not None and not replayed:
+            self._check_scale(pose)
+
+    def _apply(self, pose: PoseMeasurement, *, replayed: bool) -> None:
         f = self.filter
         if self._map_id is not None and pose.map_id != self._map_id:
             self._map_id = pose.map_id
@@ -512,6 +645,8 @@ class FusionPipeline:
 
     def _record(self, t_ns: int, nis: float, accepted: bool, replayed: bool) -> None:
         """Record the state at the pose's stamp (not the newer, re-propagated one)."""
+        if self._replaying_after is not None and t_ns <= self._replaying_after:
+            return  # already output by the filter before the restart
         f = self.filter
         at = f.state_at_update
         if at is not None and at[0] == t_ns:

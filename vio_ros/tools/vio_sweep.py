@@ -25,7 +25,8 @@ from vio_ros.tools.common import add_input_args, cli, jsonable, load_inputs, loa
 COLUMNS = ["vo_scale", "offset", "true_scale", "initial_scale", "final_scale",
            "final_scale_error", "scale_rms_error_abs", "t_within_5pct", "t_within_2pct",
            "sigma_coverage", "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m", "updates",
-           "rejected_updates", "reanchors", "nis_mean", "init_delay_s", "runtime_s"]
+           "rejected_updates", "reanchors", "nis_mean", "init_delay_s", "scale_restarted",
+           "runtime_s"]
 
 
 def _floats(text: str, name: str) -> list[float]:

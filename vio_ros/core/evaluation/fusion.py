@@ -139,6 +139,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
                          if pipe.init_ns is not None and pipe.first_vo_ns is not None else None),
         "initial_scale": pipe.alignment.scale if pipe.alignment else None,
         "rejection_reasons": dict(stats.reasons),
+        "scale_check": _scale_check(pipe),
+        "scale_restarted": pipe.scale_check.restarted if pipe.scale_check else None,
         "standstill_updates": len(pipe.standstill_records),
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
@@ -183,6 +185,17 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "path_length_m": float(np.sum(np.linalg.norm(np.diff(g_body.p, axis=0), axis=1))),
     })
     return out
+
+
+def _scale_check(pipe: FusionPipeline) -> dict[str, Any] | None:
+    """Describe the configured lambda0's re-check (stamps: seconds after the first VO pose)."""
+    c = pipe.scale_check
+    if c is None:
+        return None
+    return {"t_s": (c.t_ns - (pipe.first_vo_ns or c.t_ns)) * 1e-9,
+            "filter_scale": c.filter_scale, "filter_sigma": c.filter_sigma,
+            "alignment_scale": c.alignment_scale, "alignment_sigma": c.alignment_sigma,
+            "restarted": c.restarted}
 
 
 def records_to_trajectory(records: list[FusionRecord]) -> Trajectory:

@@ -120,6 +120,7 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "median_t_within_5pct": _finite_or_none(float(np.median(t5_num))) if t5_num else None,
         "max_t_within_5pct": _finite_or_none(float(np.max(t5_num))) if t5_num else None,
         "cases_never_within_5pct": sum(v is None for v in t5),
+        "cases_restarted": sum(bool(r.metrics.get("scale_restarted")) for r in results),
         "min_sigma_coverage": (min(0.0 if c is None else c for c in cov) if cov else None),
         "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
         "max_ate_se3_m": max(vals("ate_se3_m")) if vals("ate_se3_m") else None,
