@@ -79,5 +79,10 @@ vo:
   ba_window: 6
   ba_fixed: 2
   ba_max_iterations: 5
+  reuse_map_points: false
+  reuse_max_points: 5000
+  reuse_radius_px: 15.0
+  reuse_min_keyframes: 0
+  reuse_max_distance: 50
   pixel_sigma: 1.0
   covariance_inflation: 4.0

@@ -225,3 +225,40 @@ def test_multi_view_points_get_every_keyframe_view(drive: EurocDataset) -> None:
     first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
     assert all(r.state is VoState.TRACKING for r in res[first:])
     assert multi > two_view  # more views per point in the BA window
+
+
+def test_ba_holds_fixed_points_and_still_refines_the_poses() -> None:
+    pb, t_true, X_true = _ba_problem(2)
+    held = np.zeros(len(pb.points), dtype=bool)
+    held[::3] = True
+    pb.points[held] = X_true[held]
+    pb.fixed_points = held
+    res = ba.solve(pb, 15)
+    np.testing.assert_array_equal(res.points[held], X_true[held])
+    assert not np.allclose(res.points[~held], pb.points[~held])
+    np.testing.assert_allclose(res.t_CV, t_true, atol=0.03)
+    assert np.median(res.errors) < 0.5
+
+
+def test_map_points_found_again_close_a_retraced_loop(drive: EurocDataset) -> None:
+    """Drive the rendered road forward and back: reused points bring the VO back to its start."""
+    n = len(drive.frame_ns)
+    order = list(range(n)) + list(range(n - 1, -1, -1))
+
+    def loop(reuse: bool) -> tuple[float, float, int]:
+        vo = VisualOdometry(CameraModel.from_config(drive.camera),
+                            VoOptions(reuse_map_points=reuse))
+        res = [vo.process(drive.image(k), 1000 + i * 50_000_000) for i, k in enumerate(order)]
+        tracked = [i for i, r in enumerate(res) if r.state is VoState.TRACKING]
+        assert {res[i].map_id for i in tracked} == {0}  # one map, no re-initialisation
+        first = tracked[0]
+        back = next(i for i in tracked if i > n and order[i] == order[first])
+        p = {i: np.asarray(res[i].T_VC)[:3, 3] for i in tracked}
+        span = max(float(np.linalg.norm(p[i] - p[first])) for i in tracked)
+        return float(np.linalg.norm(p[back] - p[first])), span, vo.stats.revived_points
+
+    err_off, span, revived_off = loop(False)
+    err_on, _, revived_on = loop(True)
+    assert revived_off == 0 and revived_on > 100
+    assert span > 20.0  # tens of VO units driven away and back
+    assert err_on < 0.05 and err_on < 0.2 * err_off  # measured 0.011 vs 0.79

@@ -174,6 +174,12 @@ class VoOptions:
     ba_fixed: int = 2  # oldest keyframes of the window held fixed (gauge and scale) [-]
     ba_max_iterations: int = 5  # Levenberg-Marquardt iterations per local BA (bounded, so
     # tracking never stalls) [-]
+    reuse_map_points: bool = False  # keep points that left the BA window and find them again
+    # at keyframes (projection + ORB descriptor): revisited places hold the map's unit [-]
+    reuse_max_points: int = 5000  # retired points kept for that, oldest dropped first [-]
+    reuse_radius_px: float = 15.0  # search radius around a retired point's projection [px]
+    reuse_min_keyframes: int = 0  # ... retired at least this many keyframes ago [-]
+    reuse_max_distance: int = 50  # ORB Hamming distance accepted for a revived point [bits]
     pixel_sigma: float = 1.0  # reprojection noise for the pose covariance [px]
     covariance_inflation: float = 4.0  # multiplies the PnP covariance (ignores map error) [-]
 
@@ -181,7 +187,9 @@ class VoOptions:
         """Raise OptionsError naming the first invalid field."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if not isinstance(value, bool):
+            if f.name == "reuse_min_keyframes":
+                _require(self, f.name, value >= 0, "must be >= 0")
+            elif not isinstance(value, bool):
                 _require(self, f.name, value > 0, "must be > 0")
         _require(self, "ba_fixed", self.ba_fixed < self.ba_window, "must be < ba_window")
         _require(self, "keyframe_min_tracked_ratio", self.keyframe_min_tracked_ratio < 1.0,

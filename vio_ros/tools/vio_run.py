@@ -158,6 +158,7 @@ def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
         "maps": len({r.map_id for r in res if r.state is VoState.TRACKING}),
         "mean_inliers": st.mean_inliers,
         "keyframes": st.keyframes,
+        "revived_points": st.revived_points,
         "ms_per_frame_median": float(np.median(ms)) if len(ms) else None,
         "ms_per_frame_p95": float(np.percentile(ms, 95)) if len(ms) else None,
     }

@@ -38,7 +38,8 @@ class BaProblem:
 
     ``R_CV`` (K, 3, 3), ``t_CV`` (K, 3): keyframe poses; ``fixed`` (K,) bool: held constant.
     ``points`` (P, 3) in V. ``obs_kf`` (M,), ``obs_pt`` (M,): which keyframe saw which point;
-    ``obs_uv`` (M, 2): where (ideal pixels). ``K``: intrinsics (3x3).
+    ``obs_uv`` (M, 2): where (ideal pixels). ``K``: intrinsics (3x3). ``fixed_points`` (P,) bool
+    or None: points held constant (:func:`solve` only; they still constrain the poses).
     """
 
     R_CV: Array
@@ -49,6 +50,7 @@ class BaProblem:
     obs_pt: Array
     obs_uv: Array
     K: Array
+    fixed_points: Array | None = None
 
 
 @dataclass
@@ -197,6 +199,8 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
         Jx_w = J_pt * w[:, None, None]
         V = _sum(to_pt, _tt(Jx_w) @ J_pt)
         gx = _sum(to_pt, _mv(_tt(Jx_w), r))
+        if pb.fixed_points is not None:  # an overwhelming prior: no step, no coupling (V^-1 ~ 0)
+            V[pb.fixed_points] += 1e12 * np.eye(3)
         V_d = V + mu * np.einsum("nii->ni", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3)
         V_inv = np.linalg.inv(V_d)
         if nf:
@@ -223,6 +227,8 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
         else:
             dp = np.zeros(0)
             dx = _mv(V_inv, -gx)
+        if pb.fixed_points is not None:
+            dx[pb.fixed_points] = 0.0
         R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
         p_C2, RX2, r2 = _project(R2, t2, X2, pb)
         cost2 = _huber_cost(r2, huber_px)

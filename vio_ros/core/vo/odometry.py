@@ -92,6 +92,7 @@ class VoStats:
     lost: int = 0
     inliers_sum: int = 0
     ba_runs: int = 0
+    revived_points: int = 0  # retired map points found again at keyframes
 
     @property
     def mean_inliers(self) -> float:
@@ -184,6 +185,10 @@ class VisualOdometry:
         # keyframe observations of tracks not yet triangulated: track id -> [(kf id, uv)]; they
         # join the point once it exists, so the local BA sees every view, not just two
         self._pending_obs: dict[int, list[tuple[int, Array]]] = {}
+        # points that left the BA window (position in V, descriptor), oldest first, and the
+        # revived ones, which the BA then holds fixed: the map's unit as it was when they were made
+        self._retired: dict[int, tuple[Array, NDArray[np.uint8], int]] = {}  # + keyframe id
+        self._anchored: set[int] = set()
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
@@ -193,6 +198,8 @@ class VisualOdometry:
         self._tracks = _Tracks.empty()
         self._points.clear()
         self._point_desc.clear()
+        self._retired.clear()
+        self._anchored.clear()
         self._kfs.clear()
         self._kf_uv.clear()
         self._ref = None
@@ -388,11 +395,7 @@ class VisualOdometry:
         o = self.options
         if limit <= 0:
             return _Tracks.empty()
-        mask = np.full(image.shape, 255, dtype=np.uint8)
-        r = int(o.min_feature_distance_px)
-        for x, y in existing.astype(np.int32):
-            cv2.circle(mask, (int(x), int(y)), r, 0, -1)
-        kps = self._orb.detect(image, mask)
+        kps = self._orb.detect(image, self._free_mask(image, existing))
         if not kps:
             return _Tracks.empty()
         pts = np.array([k.pt for k in kps], dtype=np.float32)
@@ -411,6 +414,14 @@ class VisualOdometry:
         self._next_track += n
         return _Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
                        -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
+
+    def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
+        """Detection mask: 0 within ``min_feature_distance_px`` of the ``existing`` raw pixels."""
+        mask = np.full(image.shape, 255, dtype=np.uint8)
+        r = int(self.options.min_feature_distance_px)
+        for x, y in existing.astype(np.int32):
+            cv2.circle(mask, (int(x), int(y)), r, 0, -1)
+        return mask
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
@@ -608,8 +619,16 @@ class VisualOdometry:
         for k in self._kfs:
             live.update(k.obs)
         for pid in [p for p in self._points if p not in live]:
+            if o.reuse_map_points:
+                self._retired[pid] = (self._points[pid], self._point_desc[pid],
+                                      self._kfs[-1].id)
+            self._anchored.discard(pid)
             del self._points[pid]
             del self._point_desc[pid]
+        while len(self._retired) > o.reuse_max_points:
+            del self._retired[next(iter(self._retired))]
+        if self._retired:
+            tr = self._tracks = tr.extend(self._revive(image, tr.raw))
         new = self._detect(image, tr.raw, o.max_features - len(tr))
         if len(new):
             kf = self._kfs[-1]
@@ -620,6 +639,79 @@ class VisualOdometry:
         self._frames_since_kf = 0
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
         self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
+
+    def _revive(self, image: NDArray[np.uint8], existing: Array) -> _Tracks:
+        """
+        Find retired map points again in the new keyframe: new tracks on them (maybe empty).
+
+        Each retired point in front of the keyframe is projected with its pose; ORB features
+        detected away from the ``existing`` tracks (raw pixels) within ``reuse_radius_px`` are
+        compared by descriptor (best under ``reuse_max_distance`` bits and clearly better than the
+        second best); a feature goes to one point at most.
+        """
+        from scipy.spatial import cKDTree
+
+        o = self.options
+        kf = self._kfs[-1]
+        # only points retired a while ago: a place seen again, not one just left behind (those
+        # are mostly far points whose depth the BA window had not settled yet)
+        pids = np.array([i for i, v in self._retired.items()
+                         if kf.id - v[2] >= o.reuse_min_keyframes], dtype=np.int64)
+        if len(pids) == 0:
+            return _Tracks.empty()
+        X = np.array([self._retired[int(i)][0] for i in pids])
+        p_C = X @ kf.R_CV.T + kf.t_CV
+        front = p_C[:, 2] > 1e-6
+        uv = np.full((len(pids), 2), -1e9)
+        uv[front] = self.camera.project(p_C[front])
+        cam = self.camera
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) \
+            & (uv[:, 1] < cam.height)
+        if not np.any(inside):
+            return _Tracks.empty()
+        pids, uv = pids[inside], uv[inside]
+        kps = self._orb.detect(image, self._free_mask(image, existing))
+        if not kps:
+            return _Tracks.empty()
+        got, desc = self._descriptors_at(image, np.array([k.pt for k in kps], np.float32))
+        if len(got) == 0:
+            return _Tracks.empty()
+        raw = np.array([kps[int(i)].pt for i in got], dtype=np.float32)
+        kp_uv = cam.undistort(raw)
+        near = cKDTree(kp_uv).query_ball_point(uv, r=o.reuse_radius_px)
+        found: list[tuple[int, int, int]] = []  # (distance, candidate, feature)
+        for c, js in enumerate(near):
+            if not js:
+                continue
+            ref = self._retired[int(pids[c])][1]
+            d = np.unpackbits(np.bitwise_xor(desc[js], ref), axis=1).sum(axis=1)
+            order = np.argsort(d)
+            best = int(d[order[0]])
+            if best > o.reuse_max_distance or (len(d) > 1 and best > 0.8 * d[order[1]]):
+                continue
+            found.append((best, c, int(js[order[0]])))
+        used: set[int] = set()
+        rows, mps = [], []
+        for _, c, j in sorted(found):
+            if j in used:
+                continue
+            used.add(j)
+            pid = int(pids[c])
+            Xp, d_ref, _ = self._retired.pop(pid)
+            self._points[pid], self._point_desc[pid] = Xp, d_ref
+            self._anchored.add(pid)
+            kf.obs[pid] = kp_uv[j]
+            rows.append(j)
+            mps.append(pid)
+        n = len(rows)
+        if n == 0:
+            return _Tracks.empty()
+        self.stats.revived_points += n
+        sel = np.array(rows, dtype=np.int64)
+        tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
+        self._next_track += n
+        return _Tracks(raw[sel], kp_uv[sel], np.array(mps, dtype=np.int64),
+                       np.full(n, kf.id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
 
     def _local_ba(self) -> None:
         o = self.options
@@ -632,7 +724,9 @@ class VisualOdometry:
             for p in k.obs:
                 if p in count:
                     count[p] += 1
-        pids = [p for p in pids if count[p] >= 2]
+        # a point needs two views to be refined; an anchored (revived, held) one constrains the
+        # poses from one
+        pids = [p for p in pids if count[p] >= 2 or p in self._anchored]
         if len(pids) < 10:
             return
         index = {p: i for i, p in enumerate(pids)}
@@ -648,7 +742,8 @@ class VisualOdometry:
         problem = ba.BaProblem(
             np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
             np.array([self._points[p] for p in pids]), np.array(obs_kf, np.int64),
-            np.array(obs_pt, np.int64), np.array(obs_uv), self.camera.K)
+            np.array(obs_pt, np.int64), np.array(obs_uv), self.camera.K,
+            np.array([p in self._anchored for p in pids], dtype=bool))
         res = ba.solve(problem, o.ba_max_iterations)
         self.stats.ba_runs += 1
         for ki, k in enumerate(kfs):
