@@ -13,7 +13,7 @@ export MPLBACKEND := Agg
 VIO_DATA_DIR ?= ../shared/data
 export VIO_DATA_DIR
 
-.PHONY: install demo test lint bench sweeps clean
+.PHONY: install demo test lint bench sweeps renders clean
 
 $(VENV)/.deps: requirements/ros.txt requirements/base.txt requirements/dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,10 @@ bench: $(STAMP)
 # the full 42-case sweeps of the foundation issue (real data in $(VIO_DATA_DIR))
 sweeps: $(STAMP)
 	$(PY) -m bench.run_sweeps --out build/sweeps
+
+# the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run (~16 min)
+renders: $(STAMP)
+	$(PY) -m bench.run_renders --out build/renders
 
 clean:
 	rm -rf build $(VENV) *.egg-info
