@@ -416,7 +416,7 @@ class VisualOdometry:
                        -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
-        """Detection mask: 0 within ``min_feature_distance_px`` of the ``existing`` raw pixels."""
+        """Return the detection mask: 0 within min_feature_distance_px of ``existing`` pixels."""
         mask = np.full(image.shape, 255, dtype=np.uint8)
         r = int(self.options.min_feature_distance_px)
         for x, y in existing.astype(np.int32):
