@@ -4,12 +4,14 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``vo_ms_per_frame_median``: VisualOdometry.process per frame (images preloaded);
 - ``orb_ms_per_frame_median``: cv2.ORB detectAndCompute with the VO's settings on the same
   frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
+- ``vo_reuse_ms_per_frame_median`` / ``_p95``: the VO with ``reuse_map_points`` (config/euroc.yaml);
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import tempfile
 import time
@@ -45,6 +47,13 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
             s = time.perf_counter()
             orb.detectAndCompute(img, None)
             orb_ms.append((time.perf_counter() - s) * 1e3)
+        reuse = VisualOdometry(CameraModel.from_config(ds.camera),
+                               dataclasses.replace(options.vo, reuse_map_points=True))
+        reuse_ms = []
+        for img, t in zip(images, ds.frame_ns):
+            s = time.perf_counter()
+            reuse.process(img, t)
+            reuse_ms.append((time.perf_counter() - s) * 1e3)
         vio, wall = vio_run.run(ds, PipelineOptions(), progress=False)
         seq_s = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
         vo_med, orb_med = statistics.median(vo_ms), statistics.median(orb_ms)
@@ -53,6 +62,8 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
             "vo_ms_per_frame_mean": float(np.mean(vo_ms)),
             "vo_ms_per_frame_p95": float(np.percentile(vo_ms, 95)),
             "orb_ms_per_frame_median": orb_med,
+            "vo_reuse_ms_per_frame_median": statistics.median(reuse_ms),
+            "vo_reuse_ms_per_frame_p95": float(np.percentile(reuse_ms, 95)),
             "vo_to_orb_ratio": vo_med / orb_med,
             "vo_tracked_fraction": vio.vo.stats.tracked_frames / max(vio.vo.stats.frames, 1),
             "pipeline_realtime_factor": seq_s / wall,
