@@ -81,8 +81,9 @@ vo:
   ba_max_iterations: 5
   reuse_map_points: false
   reuse_max_points: 5000
-  reuse_radius_px: 15.0
+  reuse_radius_px: 3.0
   reuse_min_keyframes: 0
+  reuse_min_views: 3
   reuse_max_distance: 50
   pixel_sigma: 1.0
   covariance_inflation: 4.0

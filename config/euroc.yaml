@@ -30,5 +30,5 @@ vio_node:
       # a room at 1-4 m: near walls leave the view fast, so keyframe more often
       keyframe_parallax_px: 20.0
       # a room is seen again and again: points found again hold the map's unit (rendered V1_01:
-      # lambda within 2.8 % from 20 s on instead of 4.8 %; the VO's own ATE 0.064 -> 0.100 m)
+      # lambda within 2.7 % from 20 s on instead of 4.8 %, final 2.0 % instead of 3.5 %)
       reuse_map_points: true

@@ -177,8 +177,10 @@ class VoOptions:
     reuse_map_points: bool = False  # keep points that left the BA window and find them again
     # at keyframes (projection + ORB descriptor): revisited places hold the map's unit [-]
     reuse_max_points: int = 5000  # retired points kept for that, oldest dropped first [-]
-    reuse_radius_px: float = 15.0  # search radius around a retired point's projection [px]
+    reuse_radius_px: float = 3.0  # search radius around a retired point's projection: a point
+    # that moved more than this against the current pose is a drifted map, not one to hold [px]
     reuse_min_keyframes: int = 0  # ... retired at least this many keyframes ago [-]
+    reuse_min_views: int = 3  # ... seen by at least this many keyframes of one BA window [-]
     reuse_max_distance: int = 50  # ORB Hamming distance accepted for a revived point [bits]
     pixel_sigma: float = 1.0  # reprojection noise for the pose covariance [px]
     covariance_inflation: float = 4.0  # multiplies the PnP covariance (ignores map error) [-]

@@ -188,6 +188,7 @@ class VisualOdometry:
         # points that left the BA window (position in V, descriptor), oldest first, and the
         # revived ones, which the BA then holds fixed: the map's unit as it was when they were made
         self._retired: dict[int, tuple[Array, NDArray[np.uint8], int]] = {}  # + keyframe id
+        self._views: dict[int, int] = {}  # most keyframes of one BA window that saw a point
         self._anchored: set[int] = set()
 
     # ------------------------------------------------------------------ API
@@ -200,6 +201,7 @@ class VisualOdometry:
         self._point_desc.clear()
         self._retired.clear()
         self._anchored.clear()
+        self._views.clear()
         self._kfs.clear()
         self._kf_uv.clear()
         self._ref = None
@@ -619,9 +621,10 @@ class VisualOdometry:
         for k in self._kfs:
             live.update(k.obs)
         for pid in [p for p in self._points if p not in live]:
-            if o.reuse_map_points:
+            if o.reuse_map_points and self._views.get(pid, 0) >= o.reuse_min_views:
                 self._retired[pid] = (self._points[pid], self._point_desc[pid],
                                       self._kfs[-1].id)
+            self._views.pop(pid, None)
             self._anchored.discard(pid)
             del self._points[pid]
             del self._point_desc[pid]
@@ -727,6 +730,8 @@ class VisualOdometry:
         # a point needs two views to be refined; an anchored (revived, held) one constrains the
         # poses from one
         pids = [p for p in pids if count[p] >= 2 or p in self._anchored]
+        for p in pids:
+            self._views[p] = max(self._views.get(p, 0), count[p])
         if len(pids) < 10:
             return
         index = {p: i for i, p in enumerate(pids)}
@@ -759,6 +764,7 @@ class VisualOdometry:
         drop = np.isin(tr.mp, np.array(sorted(bad_pts), dtype=np.int64))
         self._tracks = tr.select(~drop)
         for p in bad_pts:
+            self._views.pop(p, None)  # not to be found again either
             for k in kfs:
                 k.obs.pop(p, None)
         self._R_CV, self._t_CV = kfs[-1].R_CV.copy(), kfs[-1].t_CV.copy()
