@@ -223,3 +223,33 @@ def test_a_right_lambda0_passes_the_recheck_and_the_check_can_be_off(
     assert off.pipeline.scale_check is None
     auto = run_fusion(sim_drive, PipelineOptions())
     assert auto.pipeline.scale_check is None  # the automatic lambda0 needs no re-check
+
+
+def test_records_can_be_bounded_for_a_long_running_node(sim_drive: FusionInputs) -> None:
+    full = run_fusion(sim_drive, PipelineOptions())
+    p = run_fusion(sim_drive, PipelineOptions(), keep_records=50).pipeline
+    assert 50 <= len(p.records) <= 100 and len(full.records) > 300
+    assert p.records[-1].t_ns == full.records[-1].t_ns
+    assert p.records[-1].scale == pytest.approx(full.records[-1].scale, rel=1e-9)
+    with pytest.raises(ValueError, match="keep_records"):
+        FusionPipeline(PipelineOptions(), sim_drive.noise, q_IC=sim_drive.camera.q_IC,
+                       p_IC=sim_drive.camera.p_IC, keep_records=0)
+
+
+def test_an_alignment_that_never_succeeds_keeps_memory_bounded() -> None:
+    """A VO that reports no motion for a minute: the pipeline waits, its buffers do not grow."""
+    from vio_ros.core.options import ImuNoise
+
+    p = FusionPipeline(PipelineOptions(), ImuNoise(), q_IC=np.array([1.0, 0, 0, 0]),
+                       p_IC=np.zeros(3))
+    rng = np.random.default_rng(0)
+    for k in range(200 * 60):  # 60 s at 200 Hz, a vibrating vehicle that goes nowhere
+        t = k * 5_000_000
+        if k % 20 == 0:
+            p.add_vo(PoseMeasurement(t, rng.normal(0.0, 1e-3, 3), np.array([1.0, 0, 0, 0])))
+        p.add_imu(ImuSample(t, rng.normal(0.0, 0.05, 3),
+                            np.array([0.0, 0.0, 9.81]) + rng.normal(0.0, 0.5, 3)))
+    assert p.phase is Phase.ALIGNING
+    horizon_s = p.options.init.align_max_window_s + p.options.filter.buffer_duration_s + 2.0
+    assert len(p._imu) < 200 * horizon_s
+    assert len(p._att_at) <= len(p._window) + 1

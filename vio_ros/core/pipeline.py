@@ -113,8 +113,15 @@ class FusionPipeline:
     """IMU + VO pose fusion with metric scale. ``q_IC``/``p_IC``: camera in the IMU frame."""
 
     def __init__(self, options: PipelineOptions, noise: ImuNoise, *, q_IC: Array,
-                 p_IC: Array) -> None:
+                 p_IC: Array, keep_records: int | None = None) -> None:
+        """
+        ``keep_records``: keep only about the newest this many records (and standstill
+        records), for a process that runs for hours; None keeps all (offline evaluation).
+        """
         options.validate()
+        if keep_records is not None and keep_records < 1:
+            raise ValueError("keep_records must be >= 1 or None")
+        self.keep_records = keep_records
         self.options = options
         self.noise = noise
         self.q_IC = np.asarray(q_IC, dtype=np.float64)
@@ -282,6 +289,7 @@ class FusionPipeline:
         self.standstill_records.append(FusionRecord(
             sample.t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(),
             x.b_g.copy(), sigma, math.nan, math.nan, math.nan, True, False))
+        self._bound(self.standstill_records)
 
     def _remember_camera(self, t_ns: int) -> None:
         """Keep the camera position p_WC [m] at IMU rate for the last buffer_duration_s + 5 s."""
@@ -329,6 +337,8 @@ class FusionPipeline:
             self._update(pose, replayed=False)
             return
         self._check_static_against_vo(pose)
+        if self.phase is Phase.ALIGNING:
+            self._trim_aligning(pose)
         if not self._imu or pose.t_ns < self._imu[0].t_ns:
             self._count("before_imu")
             return
@@ -351,6 +361,21 @@ class FusionPipeline:
             earlier = [R for t, R in self._att_hist if t <= pose.t_ns]
             self._att_at[pose.t_ns] = (earlier[-1] if earlier else self._R_att).copy()
         self._try_initialize()
+
+    def _trim_aligning(self, pose: PoseMeasurement) -> None:
+        """
+        Bound the memory while no alignment succeeds (the window slides; this may last).
+
+        Keeps the IMU samples from ``buffer_duration_s`` + 1 s before the window's first pose
+        (or this pose), so that late VO poses still find theirs, and the attitudes of the
+        window's poses.
+        """
+        oldest = self._window[0].t_ns if self._window else pose.t_ns
+        horizon = oldest - int((self.options.filter.buffer_duration_s + 1.0) * 1e9)
+        while len(self._imu) > 2 and self._imu[1].t_ns < horizon:
+            self._imu.popleft()
+        for t in [t for t in self._att_at if t < oldest]:
+            del self._att_at[t]
 
     def _gravity_in_vision(self) -> Array | None:
         """Gravity in V at the first window pose from the standstill attitude, if any."""
@@ -656,3 +681,10 @@ class FusionPipeline:
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
             sigma, x.scale, x.scale * float(sigma[15]), nis, accepted, replayed))
+        self._bound(self.records)
+
+    def _bound(self, records: list[FusionRecord]) -> None:
+        """Drop the oldest records beyond ``keep_records`` (in halves: amortised O(1))."""
+        k = self.keep_records
+        if k is not None and len(records) > 2 * k:
+            del records[:-k]

@@ -64,13 +64,17 @@ def scaled(vo: Trajectory, factor: float) -> Trajectory:
     return Trajectory(vo.t_ns.copy(), vo.p * factor, vo.q.copy())
 
 
-def run_fusion(inputs: FusionInputs, options: PipelineOptions,
-               vo_scale: float = 1.0) -> FusionResult:
-    """Fuse every IMU sample and VO pose in stamp order through :class:`FusionPipeline`."""
+def run_fusion(inputs: FusionInputs, options: PipelineOptions, vo_scale: float = 1.0,
+               keep_records: int | None = None) -> FusionResult:
+    """
+    Fuse every IMU sample and VO pose in stamp order through :class:`FusionPipeline`.
+
+    ``keep_records``: as the pipeline's (None: all records, which the metrics need).
+    """
     check_overlap(inputs)
     vo = scaled(inputs.vo, vo_scale) if vo_scale != 1.0 else inputs.vo
     pipe = FusionPipeline(options, inputs.noise, q_IC=inputs.camera.q_IC,
-                          p_IC=inputs.camera.p_IC)
+                          p_IC=inputs.camera.p_IC, keep_records=keep_records)
     start = time.perf_counter()
     vo_t = vo.t_ns.tolist()
     j = 0
