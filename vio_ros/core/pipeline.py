@@ -115,6 +115,8 @@ class FusionPipeline:
     def __init__(self, options: PipelineOptions, noise: ImuNoise, *, q_IC: Array,
                  p_IC: Array, keep_records: int | None = None) -> None:
         """
+        Set up the pipeline (no filter yet: it starts with the VO).
+
         ``keep_records``: keep only about the newest this many records (and standstill
         records), for a process that runs for hours; None keeps all (offline evaluation).
         """
