@@ -423,6 +423,7 @@ class VioNode(Node):
             "updates": str(st.updates),
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),
+            "scale_restarts": str(st.reasons.get("scale_restart", 0)),  # lambda0 re-check
             "imu_messages": str(c.imu),
             "bad_imu_messages": str(c.bad_imu),
             "bad_vo_messages": str(c.bad_vo),
