@@ -251,12 +251,12 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
                            float(np.sqrt(np.mean(pos_res**2))), n)
 
 
-def world_from_vision(g_V: Array, R_VI0: Array) -> Array:
-    """R_WV (3x3): maps gravity g_V to -z of W, yaw chosen so the body x axis at t0 has yaw 0."""
+def world_from_vision(g_V: Array, R_VI0: Array, yaw0: float = 0.0) -> Array:
+    """R_WV (3x3): maps gravity g_V to -z of W, yaw chosen so the body x axis at t0 has ``yaw0``."""
     R_tilt = rot_between(g_V, np.array([0.0, 0.0, -1.0]))  # takes V to a gravity-aligned frame
     x_body = R_tilt @ R_VI0[:, 0]
     yaw = float(np.arctan2(x_body[1], x_body[0])) if np.hypot(x_body[0], x_body[1]) > 1e-6 \
         else 0.0
-    c, s = np.cos(-yaw), np.sin(-yaw)
+    c, s = np.cos(yaw0 - yaw), np.sin(yaw0 - yaw)
     Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return Rz @ R_tilt

@@ -454,8 +454,8 @@ class FusionPipeline:
             return
         disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
         fits = result.residual_rms_m < init.align_max_residual
-        good = (fixed is not None or self._confident(result, self._window)) \
-            and disp_m >= init.align_min_displacement_m
+        good = self._confident(result, self._window) if fixed is None \
+            else disp_m >= init.align_min_displacement_m
         if not good and span_s < init.align_max_window_s:
             return
         if not good and (disp_m < init.align_min_displacement_m or not fits):
@@ -472,8 +472,7 @@ class FusionPipeline:
                 # no standstill: gravity from the alignment with lambda free, which does not
                 # tilt g to explain the lambda0 error, and without the VO's start-up transient
                 # (g_V is constant in V, so a later stretch of the window gives it as well)
-                settled = first.t_ns + int(init.vo_settle_s * 1e9)
-                poses = [p for p in self._window if p.t_ns >= settled]
+                poses = self._settled(self._window)
                 free = self._align(list(self._imu), poses if len(poses) >= 3 else self._window,
                                    None, None)
                 if free is not None:
@@ -498,6 +497,11 @@ class FusionPipeline:
                      g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
                      velocity_sigma=init.align_velocity_sigma,
                      keyframe_interval_s=init.align_keyframe_interval_s)
+
+    def _settled(self, poses: list[PoseMeasurement]) -> list[PoseMeasurement]:
+        """Return the poses from ``vo_settle_s`` after the first on (no VO start-up transient)."""
+        settled = poses[0].t_ns + int(self.options.init.vo_settle_s * 1e9)
+        return [p for p in poses if p.t_ns >= settled]
 
     def _confident(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> bool:
         """Tell whether a free-lambda alignment can start the filter: precise, fitting, moving."""
@@ -528,9 +532,7 @@ class FusionPipeline:
         if (pose.t_ns - start) * NS > init.scale_check_s:
             self._stop_check()
             return
-        # as for the automatic lambda0: without the VO's start-up transient
-        settled = start + int(init.vo_settle_s * 1e9)
-        poses = [p for p in self._check_vo if p.t_ns >= settled]
+        poses = self._settled(self._check_vo)  # as for the automatic lambda0
         if not poses or (pose.t_ns - poses[0].t_ns) * NS < init.align_min_window_s \
                 or pose.t_ns - self._check_last_ns < 250_000_000:
             return
@@ -590,9 +592,7 @@ class FusionPipeline:
         """
         first = self._window[0]
         R_VI0 = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
-        c, s_ = math.cos(yaw0), math.sin(yaw0)
-        R_yaw = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-        R_WV = R_yaw @ world_from_vision(a.g_V, R_VI0)
+        R_WV = world_from_vision(a.g_V, R_VI0, yaw0)
         f = self.filter
         x = NominalState()
         x.q_WI = rot_to_quat(R_WV @ R_VI0)

@@ -33,6 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from vio_ros.core.geometry import rot_to_quat, skew
 from vio_ros.core.io.errors import DataError
@@ -652,12 +653,9 @@ class VisualOdometry:
         compared by descriptor (best under ``reuse_max_distance`` bits and clearly better than the
         second best); a feature goes to one point at most.
         """
-        from scipy.spatial import cKDTree
-
         o = self.options
-        kf = self._kfs[-1]
-        # only points retired a while ago: a place seen again, not one just left behind (those
-        # are mostly far points whose depth the BA window had not settled yet)
+        kf, cam = self._kfs[-1], self.camera
+        # optionally only points retired a while ago (``reuse_min_keyframes``)
         pids = np.array([i for i, v in self._retired.items()
                          if kf.id - v[2] >= o.reuse_min_keyframes], dtype=np.int64)
         if len(pids) == 0:
@@ -666,8 +664,7 @@ class VisualOdometry:
         p_C = X @ kf.R_CV.T + kf.t_CV
         front = p_C[:, 2] > 1e-6
         uv = np.full((len(pids), 2), -1e9)
-        uv[front] = self.camera.project(p_C[front])
-        cam = self.camera
+        uv[front] = cam.project(p_C[front])
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) \
             & (uv[:, 1] < cam.height)
         if not np.any(inside):
@@ -676,10 +673,11 @@ class VisualOdometry:
         kps = self._orb.detect(image, self._free_mask(image, existing))
         if not kps:
             return _Tracks.empty()
-        got, desc = self._descriptors_at(image, np.array([k.pt for k in kps], np.float32))
+        pts = np.array([k.pt for k in kps], np.float32)
+        got, desc = self._descriptors_at(image, pts)
         if len(got) == 0:
             return _Tracks.empty()
-        raw = np.array([kps[int(i)].pt for i in got], dtype=np.float32)
+        raw = pts[got]
         kp_uv = cam.undistort(raw)
         near = cKDTree(kp_uv).query_ball_point(uv, r=o.reuse_radius_px)
         found: list[tuple[int, int, int]] = []  # (distance, candidate, feature)
