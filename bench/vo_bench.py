@@ -5,6 +5,8 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``orb_ms_per_frame_median``: cv2.ORB detectAndCompute with the VO's settings on the same
   frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
 - ``vo_reuse_ms_per_frame_median`` / ``_p95``: the VO with ``reuse_map_points`` (config/euroc.yaml);
+- ``vo_ground_ms_per_frame_median`` / ``_p95``: the VO with ``ground_scale`` and the other
+  config/malaga.yaml VO settings (a road plane fit and a map rescale at every keyframe);
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
 """
@@ -47,28 +49,35 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
             s = time.perf_counter()
             orb.detectAndCompute(img, None)
             orb_ms.append((time.perf_counter() - s) * 1e3)
-        reuse = VisualOdometry(CameraModel.from_config(ds.camera),
-                               dataclasses.replace(options.vo, reuse_map_points=True))
-        reuse_ms = []
-        for img, t in zip(images, ds.frame_ns):
-            s = time.perf_counter()
-            reuse.process(img, t)
-            reuse_ms.append((time.perf_counter() - s) * 1e3)
+        variants = {
+            "reuse": dataclasses.replace(options.vo, reuse_map_points=True),
+            "ground": dataclasses.replace(options.vo, ground_scale=True, multi_view_points=True,
+                                          triangulation_min_angle_deg=1.5)}
+        timed: dict[str, list[float]] = {}
+        for name, vo_options in variants.items():
+            other = VisualOdometry(CameraModel.from_config(ds.camera), vo_options)
+            ms = timed[name] = []
+            for img, t in zip(images, ds.frame_ns):
+                s = time.perf_counter()
+                other.process(img, t)
+                ms.append((time.perf_counter() - s) * 1e3)
         vio, wall = vio_run.run(ds, PipelineOptions(), progress=False)
         seq_s = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
         vo_med, orb_med = statistics.median(vo_ms), statistics.median(orb_ms)
-        return {
+        out = {
             "vo_ms_per_frame_median": vo_med,
             "vo_ms_per_frame_mean": float(np.mean(vo_ms)),
             "vo_ms_per_frame_p95": float(np.percentile(vo_ms, 95)),
             "orb_ms_per_frame_median": orb_med,
-            "vo_reuse_ms_per_frame_median": statistics.median(reuse_ms),
-            "vo_reuse_ms_per_frame_p95": float(np.percentile(reuse_ms, 95)),
             "vo_to_orb_ratio": vo_med / orb_med,
             "vo_tracked_fraction": vio.vo.stats.tracked_frames / max(vio.vo.stats.frames, 1),
             "pipeline_realtime_factor": seq_s / wall,
             "pipeline_frames": float(len(images)),
         }
+        for name, ms in timed.items():
+            out[f"vo_{name}_ms_per_frame_median"] = statistics.median(ms)
+            out[f"vo_{name}_ms_per_frame_p95"] = float(np.percentile(ms, 95))
+        return out
 
 
 if __name__ == "__main__":

@@ -85,5 +85,15 @@ vo:
   reuse_min_keyframes: 0
   reuse_min_views: 3
   reuse_max_distance: 50
+  ground_scale: false
+  ground_camera_pitch_deg: 0.0
+  ground_max_tilt_deg: 10.0
+  ground_inlier_ratio: 0.03
+  ground_min_points: 15
+  ground_reference_keyframes: 5
+  ground_gain: 0.05
+  ground_max_step: 0.02
+  ground_max_deviation: 0.15
+  ground_max_depth_ratio: 15.0
   pixel_sigma: 1.0
   covariance_inflation: 4.0

@@ -141,6 +141,11 @@ def test_vo_options_are_validated() -> None:
         VoOptions(ba_window=2, ba_fixed=2).validate()
     with pytest.raises(OptionsError, match="max_features"):
         VoOptions(max_features=0).validate()
+    VoOptions(ground_camera_pitch_deg=0.0).validate()  # 0 is a pitch, not a missing value
+    with pytest.raises(OptionsError, match="ground_camera_pitch_deg"):
+        VoOptions(ground_camera_pitch_deg=85.0).validate()
+    with pytest.raises(OptionsError, match="ground_max_step"):
+        VoOptions(ground_max_step=0.6).validate()
 
 
 def _ba_problem(seed: int) -> tuple[ba.BaProblem, np.ndarray, np.ndarray]:
@@ -262,3 +267,84 @@ def test_map_points_found_again_close_a_retraced_loop(drive: EurocDataset) -> No
     assert revived_off == 0 and revived_on > 100
     assert span > 20.0  # tens of VO units driven away and back
     assert err_on < 0.1 and err_on < 0.15 * err_off  # measured 0.045 vs 0.79
+
+
+def _street_points(rng: np.random.Generator, height: float, n_road: int = 60) -> np.ndarray:
+    """
+    Points in a forward camera's frame (y down), in a VO unit where the camera is ``height``
+    above the road: a road 1.6 m below (up to 20 m ahead, 30 m beyond), two facades 8 m aside.
+    """
+    near, far = n_road * 2 // 3, n_road - n_road * 2 // 3
+    road = np.column_stack([rng.uniform(-6, 6, n_road), np.full(n_road, 1.6),
+                            np.concatenate([rng.uniform(3, 20, near), rng.uniform(30, 60, far)])])
+    road[:, 1] += rng.normal(0, 0.006, n_road)  # triangulation noise
+    road[near:, 1] += rng.normal(0, 0.3, far)  # far: much noisier
+    walls = np.vstack([np.column_stack([np.full(80, side), rng.uniform(-8, 1.6, 80),
+                                        rng.uniform(3, 40, 80)]) for side in (-8.0, 8.0)])
+    return np.vstack([road, walls]) * (height / 1.6)
+
+
+def test_ground_plane_fit_finds_the_road_not_the_facades() -> None:
+    from vio_ros.core.vo.ground import fit_ground_plane
+
+    rng = np.random.default_rng(3)
+    down = np.array([0.0, 1.0, 0.0])
+    for h in (0.3, 1.6, 5.0):  # any VO unit
+        pts = _street_points(rng, h)
+        pl = fit_ground_plane(pts, down, 10.0, 0.03, 15, seed=1)
+        assert pl is not None and abs(pl.height / h - 1) < 0.01
+        assert 38 <= pl.inliers <= 45 and float(pl.normal_C @ down) > 0.999  # the near road
+    # facades alone (no road): no plane; a road tilted beyond the limit: none either
+    assert fit_ground_plane(_street_points(rng, 1.6, n_road=0), down, 10.0, 0.03, 15) is None
+    tilt = so3_exp(np.array([np.radians(20.0), 0.0, 0.0]))
+    assert fit_ground_plane(_street_points(rng, 1.6)[:60] @ tilt.T, down, 10.0, 0.03, 15) is None
+
+
+def test_ground_scale_holds_the_reference_height() -> None:
+    from vio_ros.core.vo.ground import GroundPlane, GroundScale
+
+    g = GroundScale(reference_keyframes=3, gain=0.5, max_step=0.02)
+    n = np.array([0.0, 1.0, 0.0])
+    assert [g.factor(GroundPlane(n, h, 50, 0.0)) for h in (1.0, 1.2, 1.1)] == [1.0] * 3
+    assert g.reference == pytest.approx(1.1)
+    assert g.factor(None) == 1.0
+    assert g.factor(GroundPlane(n, 1.1 / 1.0004, 50, 0.0)) == pytest.approx(1.0002, rel=1e-6)
+    assert g.factor(GroundPlane(n, 2.0, 50, 0.0)) == 1.0 and g.ignored == 1  # not the road
+    # the median of the last fits kept (1.0996 and 1.0) asks for 2.4 %: clipped to 2 %
+    assert g.factor(GroundPlane(n, 1.0, 50, 0.0)) == pytest.approx(1.02)
+
+
+def test_ground_scale_undoes_a_jump_of_the_maps_unit(drive: EurocDataset) -> None:
+    """Scale the VO's map by 1.1 mid-drive: with ground_scale the unit returns, without not."""
+    def units(on: bool) -> tuple[float, float, int]:
+        # a fast gain, so the 12 s drive shows the return (config/malaga.yaml: 0.05)
+        options = VoOptions(ground_scale=on, ground_gain=0.2)
+        vo = VisualOdometry(CameraModel.from_config(drive.camera), options)
+        res: list[VoResult] = []
+        jumped = -1
+        for k in range(len(drive.frame_ns)):
+            res.append(vo.process(drive.image(k), drive.frame_ns[k]))
+            if jumped < 0 and res[-1].keyframe and vo.stats.keyframes >= 14:
+                jumped = k  # the whole map grows by 10 % about the camera: the unit jumps
+                c = -vo._R_CV.T @ vo._t_CV
+                vo._points = {i: c + 1.1 * (X - c) for i, X in vo._points.items()}
+                for kf in vo._kfs:
+                    kf.t_CV = -kf.R_CV @ (c + 1.1 * (-kf.R_CV.T @ kf.t_CV - c))
+                vo._t_CV = -vo._R_CV @ c
+                vo._vel = None
+        assert jumped > 0 and all(r.state is VoState.TRACKING for r in res[jumped:])
+        t = np.array([r.t_ns for r in res])
+        p = np.array([r.T_VC[:3, 3] if r.T_VC is not None else np.full(3, np.nan) for r in res])
+        g = camera_truth(drive, t)
+
+        def unit(sel: slice) -> float:
+            return float(np.sum(np.linalg.norm(np.diff(p[sel], axis=0), axis=1))
+                         / np.sum(np.linalg.norm(np.diff(g[sel], axis=0), axis=1)))
+
+        return unit(slice(jumped - 40, jumped)), unit(slice(-40, None)), vo.stats.ground_fits
+
+    before_off, after_off, fits_off = units(False)
+    before_on, after_on, fits_on = units(True)
+    assert fits_off == 0 and fits_on > 10
+    assert after_off / before_off > 1.06  # the jump stays (measured 1.081; 0.996 with it)
+    assert abs(after_on / before_on - 1.0) < 0.03  # ground_scale took it back

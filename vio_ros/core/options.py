@@ -182,6 +182,23 @@ class VoOptions:
     reuse_min_keyframes: int = 0  # ... retired at least this many keyframes ago [-]
     reuse_min_views: int = 3  # ... seen by at least this many keyframes of one BA window [-]
     reuse_max_distance: int = 50  # ORB Hamming distance accepted for a revived point [bits]
+    ground_scale: bool = False  # hold the map's unit with the road (a camera rigidly mounted on
+    # a ground vehicle): at each keyframe a plane is fit to the map points below the camera and
+    # the local map is rescaled about the camera towards the height it had over the first
+    # keyframes (config/malaga.yaml: on) [-]
+    ground_camera_pitch_deg: float = 0.0  # the camera looks this far down from the road's plane
+    # (0: optical axis parallel to the road, the road's normal along the camera's +y) [deg]
+    ground_max_tilt_deg: float = 10.0  # a fitted road normal must be this close to it [deg]
+    ground_inlier_ratio: float = 0.03  # road inliers within this fraction of the height [-]
+    ground_min_points: int = 15  # road inliers a keyframe's fit needs [-]
+    ground_reference_keyframes: int = 5  # fits whose median height is the reference [-]
+    ground_gain: float = 0.05  # fraction of the height's log error corrected per keyframe: a
+    # fit's height is noisy (~6 %), the drift it corrects slow (rendered KITTI 00: 0.2 held the
+    # unit within +-3 % per 5 s, 0.05 within +-2.5 % per 20 s and a better lambda) [-]
+    ground_max_step: float = 0.02  # largest rescaling of one keyframe [-]
+    ground_max_deviation: float = 0.15  # fits farther than this from the reference height are
+    # something else (a crossing road at another level, a ramp) and ignored [-]
+    ground_max_depth_ratio: float = 15.0  # road points used up to this many heights ahead [-]
     pixel_sigma: float = 1.0  # reprojection noise for the pose covariance [px]
     covariance_inflation: float = 4.0  # multiplies the PnP covariance (ignores map error) [-]
 
@@ -191,6 +208,8 @@ class VoOptions:
             value = getattr(self, f.name)
             if f.name == "reuse_min_keyframes":
                 _require(self, f.name, value >= 0, "must be >= 0")
+            elif f.name == "ground_camera_pitch_deg":
+                _require(self, f.name, abs(value) < 80.0, "must be within (-80, 80)")
             elif not isinstance(value, bool):
                 _require(self, f.name, value > 0, "must be > 0")
         _require(self, "ba_fixed", self.ba_fixed < self.ba_window, "must be < ba_window")
@@ -198,6 +217,9 @@ class VoOptions:
                  "must be < 1")
         _require(self, "init_max_homography_ratio", self.init_max_homography_ratio <= 1.0,
                  "must be <= 1")
+        _require(self, "ground_max_step", self.ground_max_step < 0.5, "must be < 0.5")
+        _require(self, "ground_inlier_ratio", self.ground_inlier_ratio < 1.0, "must be < 1")
+        _require(self, "ground_max_tilt_deg", self.ground_max_tilt_deg < 90.0, "must be < 90")
 
 
 @dataclass

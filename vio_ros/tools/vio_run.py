@@ -159,6 +159,8 @@ def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
         "mean_inliers": st.mean_inliers,
         "keyframes": st.keyframes,
         "revived_points": st.revived_points,
+        "ground_fits": st.ground_fits,
+        "ground_log_correction": st.ground_log_correction,
         "ms_per_frame_median": float(np.median(ms)) if len(ms) else None,
         "ms_per_frame_p95": float(np.percentile(ms, 95)) if len(ms) else None,
     }

@@ -39,7 +39,7 @@ from vio_ros.core.geometry import rot_to_quat, skew
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import VoOptions
-from vio_ros.core.vo import ba
+from vio_ros.core.vo import ba, ground
 from vio_ros.core.vo.camera import CameraModel
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
@@ -94,6 +94,8 @@ class VoStats:
     inliers_sum: int = 0
     ba_runs: int = 0
     revived_points: int = 0  # retired map points found again at keyframes
+    ground_fits: int = 0  # keyframes whose road plane was found (ground_scale)
+    ground_log_correction: float = 0.0  # sum of log(rescaling) applied by ground_scale [-]
 
     @property
     def mean_inliers(self) -> float:
@@ -191,6 +193,9 @@ class VisualOdometry:
         self._retired: dict[int, tuple[Array, NDArray[np.uint8], int]] = {}  # + keyframe id
         self._views: dict[int, int] = {}  # most keyframes of one BA window that saw a point
         self._anchored: set[int] = set()
+        p = np.radians(o.ground_camera_pitch_deg)
+        self._down_C = np.array([0.0, np.cos(p), np.sin(p)])  # the road's normal, camera frame
+        self._ground = self._new_ground()
 
     # ------------------------------------------------------------------ API
     def reset(self) -> None:
@@ -207,7 +212,15 @@ class VisualOdometry:
         self._kf_uv.clear()
         self._ref = None
         self._vel = None
+        self._ground = self._new_ground()  # a new map has a new unit
         self.state = VoState.INITIALIZING
+
+    def _new_ground(self) -> ground.GroundScale | None:
+        o = self.options
+        if not o.ground_scale:
+            return None
+        return ground.GroundScale(o.ground_reference_keyframes, o.ground_gain, o.ground_max_step,
+                                  o.ground_max_deviation)
 
     def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
                 defer_mapping: bool = False) -> VoResult:
@@ -612,6 +625,7 @@ class VisualOdometry:
         if len(self._kfs) > o.ba_window:
             self._kfs = self._kfs[-o.ba_window:]
         self._local_ba()
+        self._hold_unit_with_ground()
         self._after_keyframe(image)
 
     def _after_keyframe(self, image: NDArray[np.uint8]) -> None:
@@ -766,3 +780,40 @@ class VisualOdometry:
             for k in kfs:
                 k.obs.pop(p, None)
         self._R_CV, self._t_CV = kfs[-1].R_CV.copy(), kfs[-1].t_CV.copy()
+
+    def _hold_unit_with_ground(self) -> None:
+        """
+        Rescale the local map towards the unit the road's height gave it (``ground_scale``).
+
+        The road plane is fit to the live map points in front of the new keyframe (its camera
+        frame: the window's road, not only what this keyframe sees); the factor
+        from :class:`ground.GroundScale` scales every live point and keyframe centre about this
+        keyframe's centre. A similarity leaves every reprojection unchanged, the current pose
+        stays where it is, and the motion from here on comes out in the held unit.
+        """
+        g = self._ground
+        if g is None or len(self._kfs) < 3:
+            return
+        o = self.options
+        kf = self._kfs[-1]
+        if len(self._points) < o.ground_min_points:
+            return
+        p_C = np.array(list(self._points.values())) @ kf.R_CV.T + kf.t_CV
+        plane = ground.fit_ground_plane(p_C[p_C[:, 2] > 0], self._down_C, o.ground_max_tilt_deg,
+                                        o.ground_inlier_ratio, o.ground_min_points,
+                                        o.ground_max_depth_ratio, seed=kf.id)
+        if plane is not None:
+            self.stats.ground_fits += 1
+        f = g.factor(plane)
+        if f == 1.0:
+            return
+        self.stats.ground_log_correction += float(np.log(f))
+        c = -kf.R_CV.T @ kf.t_CV
+        for pid, Xp in self._points.items():
+            self._points[pid] = c + f * (Xp - c)
+        for k in self._kfs:
+            ck = -k.R_CV.T @ k.t_CV
+            k.t_CV = -k.R_CV @ (c + f * (ck - c))
+        self._R_CV, self._t_CV = kf.R_CV.copy(), kf.t_CV.copy()
+        if self._vel is not None:
+            self._vel = (self._vel[0], f * self._vel[1])
