@@ -271,8 +271,10 @@ def test_map_points_found_again_close_a_retraced_loop(drive: EurocDataset) -> No
 
 def _street_points(rng: np.random.Generator, height: float, n_road: int = 60) -> np.ndarray:
     """
-    Points in a forward camera's frame (y down), in a VO unit where the camera is ``height``
-    above the road: a road 1.6 m below (up to 20 m ahead, 30 m beyond), two facades 8 m aside.
+    Return points of a street in a forward camera's frame (y down), (N, 3).
+
+    The VO unit puts the camera ``height`` above the road: a road 1.6 m below (near: 3-20 m
+    ahead; far and noisy: 30-60 m), two facades 8 m aside.
     """
     near, far = n_road * 2 // 3, n_road - n_road * 2 // 3
     road = np.column_stack([rng.uniform(-6, 6, n_road), np.full(n_road, 1.6),
