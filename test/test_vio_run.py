@@ -137,6 +137,8 @@ def test_vio_run_reads_a_rosbag2_from_malaga_to_bag(tmp_path: Path) -> None:
     assert m["updates"] > 80 and m["final_scale"] is not None
     assert m["true_scale"] is not None  # the bag's /ground_truth/odometry was used
     assert m["ate_se3_m"] < 0.05 * m["path_length_m"]
+    # config/malaga.yaml's VO holds its unit with the road: the plane is found at most keyframes
+    assert m["vo"]["ground_fits"] > 0.5 * m["vo"]["keyframes"]
     # the JPEG passthrough bag gives the same run through CompressedImage
     cbag = tmp_path / "cbag"
     assert malaga_to_bag.main([str(root), "-o", str(cbag), "--compressed"]) == 0
