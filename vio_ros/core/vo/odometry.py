@@ -789,7 +789,8 @@ class VisualOdometry:
         frame: the window's road, not only what this keyframe sees); the factor
         from :class:`ground.GroundScale` scales every live point and keyframe centre about this
         keyframe's centre. A similarity leaves every reprojection unchanged, the current pose
-        stays where it is, and the motion from here on comes out in the held unit.
+        stays where it is, and the motion from here on comes out in the held unit. Retired points
+        (``reuse_map_points``) keep their positions: the unit they were made in is the held one.
         """
         g = self._ground
         if g is None or len(self._kfs) < 3:
@@ -808,12 +809,12 @@ class VisualOdometry:
         if f == 1.0:
             return
         self.stats.ground_log_correction += float(np.log(f))
-        c = -kf.R_CV.T @ kf.t_CV
-        for pid, Xp in self._points.items():
-            self._points[pid] = c + f * (Xp - c)
+        p_VC = -kf.R_CV.T @ kf.t_CV  # the pivot: this keyframe's centre in V [VO units]
+        for pid, X_V in self._points.items():
+            self._points[pid] = p_VC + f * (X_V - p_VC)
         for k in self._kfs:
-            ck = -k.R_CV.T @ k.t_CV
-            k.t_CV = -k.R_CV @ (c + f * (ck - c))
+            p_VK = -k.R_CV.T @ k.t_CV
+            k.t_CV = -k.R_CV @ (p_VC + f * (p_VK - p_VC))
         self._R_CV, self._t_CV = kf.R_CV.copy(), kf.t_CV.copy()
         if self._vel is not None:
             self._vel = (self._vel[0], f * self._vel[1])
