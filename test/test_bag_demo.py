@@ -23,6 +23,8 @@ def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
     # queue drops the oldest by design), never a systematic share
     d = m["diagnostics"]
     assert int(d["dropped_frames"]) <= 0.02 * int(d["images"]), d
+    # config/malaga.yaml: the node's VO holds its unit with the road at most keyframes
+    assert int(d["vo_ground_fits"]) > 0.5 * int(d["vo_keyframes"]) > 0, d
     assert m["ate_se3_m"] < 0.1 * m["path_length_m"]
     for name in ("scale.png", "topview.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0

@@ -193,7 +193,7 @@ class VoOptions:
     ground_min_points: int = 15  # road inliers a keyframe's fit needs [-]
     ground_reference_keyframes: int = 5  # fits whose median height is the reference [-]
     ground_gain: float = 0.05  # fraction of the height's log error corrected per keyframe: a
-    # fit's height is noisy (~6 %), the drift it corrects slow (rendered KITTI 00: 0.2 held the
+    # fit's height is noisy (5-10 %), the drift it corrects slow (rendered KITTI 00: 0.2 held the
     # unit within +-3 % per 5 s, 0.05 within +-2.5 % per 20 s and a better lambda) [-]
     ground_max_step: float = 0.02  # largest rescaling of one keyframe [-]
     ground_max_deviation: float = 0.15  # fits farther than this from the reference height are

@@ -407,6 +407,7 @@ class VioNode(Node):
             status.level, status.message = DiagnosticStatus.WARN, "scale not converged"
         else:
             status.level, status.message = DiagnosticStatus.OK, "scale converged"
+        vo_stats = self.worker.vo.stats if self.worker is not None else None
         values = {
             "lambda": f"{f.scale:.6f}" if running else "nan",
             "sigma_lambda": f"{f.scale_sigma():.6f}" if running else "nan",
@@ -418,6 +419,9 @@ class VioNode(Node):
             "dropped_frames": str(self.worker.dropped if self.worker is not None else 0),
             "vo_errors": str(self.worker.errors if self.worker is not None else 0),
             "vo_ms_median": f"{np.median(self._vo_ms):.2f}" if self._vo_ms else "nan",
+            # the VO thread's counters (plain ints, read without a lock)
+            "vo_keyframes": str(vo_stats.keyframes if vo_stats else 0),
+            "vo_ground_fits": str(vo_stats.ground_fits if vo_stats else 0),  # vo.ground_scale
             "image_to_odometry_latency_ms_p50": f"{self.latency_ms(50):.2f}",
             "image_to_odometry_latency_ms_p95": f"{self.latency_ms(95):.2f}",
             "updates": str(st.updates),
