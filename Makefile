@@ -47,7 +47,7 @@ bench: $(STAMP)
 sweeps: $(STAMP)
 	$(PY) -m bench.run_sweeps --out build/sweeps
 
-# the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run (~16 min)
+# the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run (~16-20 min)
 renders: $(STAMP)
 	$(PY) -m bench.run_renders --out build/renders
 

@@ -10,7 +10,7 @@ make renders: the VO issue's acceptance runs on rendered sequences along real tr
   starts (``max_scale_error_after_s``), fused ATE < 0.15 m.
 
 Renders into ``--out`` (``--keep`` reuses a finished render), writes ``summary.json`` there and
-prints a PASS/FAIL table. Needs the shared data in ``VIO_DATA_DIR``. About 16 min on 2 cores.
+prints a PASS/FAIL table. Needs the shared data in ``VIO_DATA_DIR``. About 16-20 min on 2 cores.
 """
 
 from __future__ import annotations
