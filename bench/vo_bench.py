@@ -5,8 +5,8 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``orb_ms_per_frame_median``: cv2.ORB detectAndCompute with the VO's settings on the same
   frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
 - ``vo_reuse_ms_per_frame_median`` / ``_p95``: the VO with ``reuse_map_points`` (config/euroc.yaml);
-- ``vo_ground_ms_per_frame_median`` / ``_p95``: the VO with ``ground_scale`` and the other
-  config/malaga.yaml VO settings (a road plane fit and a map rescale at every keyframe);
+- ``vo_ground_ms_per_frame_median`` / ``_p95``: the VO with config/malaga.yaml's VO section
+  (``ground_scale``: a road plane fit and a map rescale at every keyframe);
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
 """
@@ -27,6 +27,8 @@ from vio_ros.core.options import PipelineOptions
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry
 from vio_ros.tools import vio_run, vio_simulate
+from vio_ros.tools.common import load_options
+from vio_ros.tools.datasets import REPO
 
 
 def run(duration_s: float = 30.0) -> dict[str, float]:
@@ -51,8 +53,7 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
             orb_ms.append((time.perf_counter() - s) * 1e3)
         variants = {
             "reuse": dataclasses.replace(options.vo, reuse_map_points=True),
-            "ground": dataclasses.replace(options.vo, ground_scale=True, multi_view_points=True,
-                                          triangulation_min_angle_deg=1.5)}
+            "ground": load_options(str(REPO / "config" / "malaga.yaml")).vo}
         timed: dict[str, list[float]] = {}
         for name, vo_options in variants.items():
             other = VisualOdometry(CameraModel.from_config(ds.camera), vo_options)

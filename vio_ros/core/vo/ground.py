@@ -67,9 +67,7 @@ def fit_ground_plane(p_C: Array, down_C: Array, max_tilt_deg: float, inlier_rati
         norm = float(np.linalg.norm(n))
         if norm < 1e-12:
             continue
-        n = n / norm
-        if n @ down < 0:
-            n = -n
+        n = _towards(n / norm, down)
         h = float(n @ a)
         if n @ down < cos_tilt or h <= 0:
             continue
@@ -80,14 +78,17 @@ def fit_ground_plane(p_C: Array, down_C: Array, max_tilt_deg: float, inlier_rati
         return None
     q = pts[best]
     centre = q.mean(axis=0)
-    n = np.linalg.svd(q - centre)[2][2]
-    if n @ down < 0:
-        n = -n
+    n = _towards(np.linalg.svd(q - centre)[2][2], down)
     h = float(n @ centre)
     if n @ down < cos_tilt or h <= 0:
         return None
     d = q @ n - h
     return GroundPlane(n, h, len(q), float(np.sqrt(np.mean(d**2))))
+
+
+def _towards(n: Array, down: Array) -> Array:
+    """Return the unit normal ``n`` (3,) flipped, if needed, to point towards the road."""
+    return -n if n @ down < 0 else n
 
 
 class GroundScale:
@@ -112,8 +113,6 @@ class GroundScale:
         self.ignored = 0  # fits too far off the reference
         self._first: list[float] = []
         self.reference: float | None = None
-        self.corrections = 0  # keyframes whose map was rescaled
-        self.log_sum = 0.0  # sum of log(factor) applied [-]
 
     def factor(self, plane: GroundPlane | None) -> float:
         """Return the scale factor to apply to the map after this keyframe (1 when none)."""
@@ -129,7 +128,4 @@ class GroundScale:
             return 1.0
         self._recent = [*self._recent[-2:], plane.height]
         f = (self.reference / float(np.median(self._recent))) ** self.gain
-        f = float(np.clip(f, 1.0 - self.max_step, 1.0 + self.max_step))
-        self.corrections += 1
-        self.log_sum += math.log(f)
-        return f
+        return float(np.clip(f, 1.0 - self.max_step, 1.0 + self.max_step))
