@@ -2,8 +2,8 @@
 VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IMU).
 
 - ``vo_ms_per_frame_median``: VisualOdometry.process per frame (images preloaded);
-- ``orb_ms_per_frame_median``: cv2.ORB detectAndCompute with the VO's settings on the same
-  frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
+- ``orb_ms_per_frame_median``: cv2.ORB(1000) detectAndCompute (OpenCV's other defaults) on the
+  same frames, in the same run; ``vo_to_orb_ratio`` = the two medians' ratio;
 - ``vo_reuse_ms_per_frame_median`` / ``_p95``: the VO with ``reuse_map_points`` (config/euroc.yaml);
 - ``vo_ground_ms_per_frame_median`` / ``_p95``: the VO with config/malaga.yaml's VO section
   (``ground_scale``: a road plane fit and a map rescale at every keyframe);
@@ -40,9 +40,7 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
         images = [ds.image(k) for k in range(len(ds.frame_ns))]
         options = PipelineOptions()
         vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
-        orb = cv2.ORB.create(nfeatures=options.vo.orb_features,
-                             fastThreshold=options.vo.orb_fast_threshold,
-                             nlevels=options.vo.orb_levels)
+        orb = cv2.ORB.create(nfeatures=1000)
         vo_ms, orb_ms = [], []
         for img, t in zip(images, ds.frame_ns):
             s = time.perf_counter()

@@ -56,12 +56,12 @@ init:
   zupt_interval_s: 0.1
 vo:
   max_features: 400
-  orb_features: 2000
-  orb_fast_threshold: 7
-  orb_levels: 3
+  fast_threshold: 7
   min_feature_distance_px: 12.0
+  detect_grid_px: 48.0
   klt_window_px: 21
   klt_levels: 3
+  klt_max_fb_error_px: 1.0
   init_min_parallax_px: 20.0
   init_min_points: 80
   init_min_angle_deg: 1.0

@@ -144,12 +144,16 @@ class VoOptions:
     """Monocular ORB visual odometry (vio_ros.core.vo); pixel thresholds at full resolution."""
 
     max_features: int = 400  # tracked features kept per frame [-]
-    orb_features: int = 2000  # cv2.ORB nfeatures when detecting at a keyframe [-]
-    orb_fast_threshold: int = 7  # cv2.ORB fastThreshold [grey levels]
-    orb_levels: int = 3  # cv2.ORB nlevels (KLT tracks at full resolution; few levels suffice)
-    min_feature_distance_px: float = 12.0  # new features this far from tracked ones [px]
+    fast_threshold: int = 7  # FAST corner threshold; low, so the weak but stable corners of a
+    # road or a facade are found beside the strong ones of tree crowns [grey levels]
+    min_feature_distance_px: float = 12.0  # new features this far from tracked ones and from
+    # each other [px]
+    detect_grid_px: float = 48.0  # new corners are taken in rounds over cells of this size
+    # (the best of every cell first): features spread over the whole image [px]
     klt_window_px: int = 21  # KLT window edge [px]
     klt_levels: int = 3  # KLT pyramid levels above the base [-]
+    klt_max_fb_error_px: float = 1.0  # a track must return this close to its start when
+    # tracked back (forward-backward check; 0 turns it off) [px]
     init_min_parallax_px: float = 20.0  # median feature flow before a two-view init [px]
     init_min_points: int = 80  # triangulated points needed to initialise [-]
     init_min_angle_deg: float = 1.0  # median triangulation angle needed to initialise [deg]
@@ -206,7 +210,7 @@ class VoOptions:
         """Raise OptionsError naming the first invalid field."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "reuse_min_keyframes":
+            if f.name in ("reuse_min_keyframes", "klt_max_fb_error_px"):
                 _require(self, f.name, value >= 0, "must be >= 0")
             elif f.name == "ground_camera_pitch_deg":
                 _require(self, f.name, abs(value) < 80.0, "must be within (-80, 80)")

@@ -191,8 +191,13 @@ def write_outputs(out: Path, result: FusionResult, metrics: dict[str, Any]) -> N
                 continue
             fh.write(f"{r.t_ns // 1_000_000_000}.{r.t_ns % 1_000_000_000:09d},{r.scale:.9g},"
                      f"{r.scale_sigma:.9g},{int(r.accepted)},{r.nis:.6g}\n")
-    with atomic_write(out / "metrics.json") as fh:
-        json.dump(jsonable(metrics), fh, indent=2)
+    write_json(out / "metrics.json", metrics)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` as indented JSON, atomically (NaN becomes null)."""
+    with atomic_write(path) as fh:
+        json.dump(jsonable(data), fh, indent=2)
         fh.write("\n")
 
 

@@ -28,22 +28,26 @@ from vio_ros.core.evaluation.fusion import (
     true_scale,
 )
 from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
 from vio_ros.core.geometry import rot_to_quat
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.io.formats import read_camera_yaml, read_imu_yaml, write_tum
+from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
 from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vio import VisualInertialOdometry
-from vio_ros.core.vo.odometry import VoResult, VoState
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
 from vio_ros.tools.common import (
     PrintOptions,
     camera_from_parameters,
     cli,
     load_options,
     node_parameters,
+    write_json,
     write_outputs,
 )
 from vio_ros.tools.vio_fuse import summary_line
@@ -53,9 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_run", description=__doc__)
     p.add_argument("--dataset", required=True,
-                   help="EuRoC/ASL folder (holding mav0/ or cam0/), or a rosbag2 directory")
-    p.add_argument("--camera-config", help="bag input: camera yaml with T_BS (camera in the "
-                                           "IMU); default: the --config file's camera.*")
+                   help="EuRoC/ASL folder (holding mav0/ or cam0/), a KITTI odometry folder "
+                        "(image_0/, calib.txt, times.txt; no IMU: the VO runs alone), or a "
+                        "rosbag2 directory")
+    p.add_argument("--camera-config", help="camera yaml (T_BS: camera in the IMU, intrinsics, "
+                                           "distortion) replacing the dataset's; for a bag, "
+                                           "default: the --config file's camera.*")
     p.add_argument("--imu-config", help="bag input: Kalibr imu.yaml (default: the --config "
                                         "file's imu.*, else the defaults)")
     p.add_argument("--imu-topic", default="/imu/data")
@@ -101,18 +108,11 @@ def vo_maps_in_truth(results: list[VoResult], ds: EurocDataset) -> list[tuple[in
 
 def vo_ate_per_map(results: list[VoResult], ds: EurocDataset) -> float | None:
     """RMS VO position error over all maps, each aligned to the truth by its own Sim(3) [m]."""
-    from vio_ros.core.evaluation.alignment import umeyama
-    from vio_ros.core.evaluation.fusion import common_camera_positions
-
-    maps = vo_maps_in_truth(results, ds)
-    if ds.gt is None or not maps:
+    if ds.gt is None:
         return None
-    sq: list[float] = []
-    for _, traj in maps:
-        vo_c, gt_c = common_camera_positions(traj, ds.gt, ds.camera)
-        al = umeyama(vo_c, gt_c, with_scale=True)
-        sq.extend(np.sum((al.apply(vo_c) - gt_c) ** 2, axis=1).tolist())
-    return float(np.sqrt(np.mean(sq))) if sq else None
+    maps = [traj for _, traj in vo_maps_in_truth(results, ds)]
+    ate: float | None = sim3_ate(maps, ds.gt, ds.camera)["vo_ate_sim3_m"]
+    return ate
 
 
 def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns: int,
@@ -138,13 +138,14 @@ def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns
     return out
 
 
-def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
+def vo_statistics(vo: VisualOdometry, results: list[VoResult],
+                  frame_s: list[float]) -> dict[str, Any]:
     """Tracked fraction, re-initialisations, mean inliers, keyframes and timing of the VO."""
-    st = vio.vo.stats
-    res = vio.results
+    st = vo.stats
+    res = results
     first = next((k for k, r in enumerate(res) if r.state is VoState.TRACKING), None)
     after = res[first:] if first is not None else []
-    ms = np.array(vio.timing.vo_s) * 1e3
+    ms = np.array(frame_s) * 1e3
     return {
         "frames": st.frames,
         "tracked_frames": st.tracked_frames,
@@ -161,9 +162,68 @@ def vo_statistics(vio: VisualInertialOdometry) -> dict[str, Any]:
         "revived_points": st.revived_points,
         "ground_fits": st.ground_fits,
         "ground_log_correction": st.ground_log_correction,
+        "ms_per_frame_mean": float(np.mean(ms)) if len(ms) else None,
         "ms_per_frame_median": float(np.median(ms)) if len(ms) else None,
         "ms_per_frame_p95": float(np.percentile(ms, 95)) if len(ms) else None,
     }
+
+
+def run_vo_only(ds: EurocDataset, options: PipelineOptions,
+                progress: bool = True) -> tuple[VisualOdometry, list[VoResult], list[float]]:
+    """Run the VO alone over every frame (a folder without IMU): VO, results, seconds per frame."""
+    vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
+    results: list[VoResult] = []
+    frame_s: list[float] = []
+    with tqdm(total=len(ds.frame_ns), desc="vio_run (VO only)", unit="frame",
+              disable=not progress, mininterval=1.0) as bar:
+        for t, image in zip(ds.frame_ns, ds.images()):
+            start = time.perf_counter()
+            results.append(vo.process(image, t))
+            frame_s.append(time.perf_counter() - start)
+            bar.update(1)
+    return vo, results, frame_s
+
+
+def vo_only_metrics(vo: VisualOdometry, results: list[VoResult], frame_s: list[float],
+                    ds: EurocDataset) -> dict[str, Any]:
+    """metrics.json of a VO-only run: "vo" statistics, Sim(3) ATE and the unit vs the speed."""
+    maps = [vo_trajectory(results, m) for m in
+            sorted({r.map_id for r in results if r.state is VoState.TRACKING})]
+    m: dict[str, Any] = {"mode": "vo_only", "vo": vo_statistics(vo, results, frame_s)}
+    duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
+    total = sum(frame_s)
+    m["realtime_factor"] = duration / total if total > 0 else None
+    if ds.gt is not None:
+        m.update(sim3_ate(maps, ds.gt, ds.camera))
+    if ds.speed is not None:
+        m["vo"]["unit_vs_speed"] = unit_stability(maps, ds.speed)
+        t0, t1 = ds.frame_ns[0], ds.frame_ns[-1]
+        m["speed_path_length_m"] = ds.speed.distance(t0, t1)
+    return m
+
+
+def main_vo_only(ds: EurocDataset, options: PipelineOptions, out: Path, progress: bool) -> int:
+    """vio_run on a folder without IMU: vo.tum and metrics.json; exit 0."""
+    vo, results, frame_s = run_vo_only(ds, options, progress)
+    m = vo_only_metrics(vo, results, frame_s, ds)
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "vo.tum", vo_trajectory(results))
+    write_json(out / "metrics.json", m)
+    v = m["vo"]
+    line = (f"vio_run: VO only (no IMU in {ds.root}): {v['frames']} frames, tracked "
+            f"{100 * v['tracked_fraction']:.1f} % in {v['maps']} map(s), "
+            f"{v['ms_per_frame_mean']:.1f} ms/frame mean, {m['realtime_factor']:.1f}x real time")
+    if m.get("vo_ate_sim3_m") is not None:
+        line += (f"; Sim(3) ATE {m['vo_ate_sim3_m']:.3f} m = "
+                 f"{m['vo_ate_sim3_pct_of_path']:.2f} % of {m['vo_path_length_m']:.1f} m")
+    u = v.get("unit_vs_speed")
+    if u and u["unit_max_deviation"] is not None:
+        line += (f"; unit vs speed within {100 * u['unit_max_deviation']:.1f} % of its mean "
+                 f"({u['unit_windows']} windows of {u['unit_window_s']:g} s)")
+    print(line + f" -> {out}")
+    if v["tracked_frames"] == 0:
+        print("vio_run: warning: the VO never initialised", file=sys.stderr)
+    return 0
 
 
 def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
@@ -213,7 +273,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
                 else None)
     m["scale_map_id"] = last
     lam = true_scale(vo, gt, ds.camera) if gt is not None else None
-    m["vo"] = vo_statistics(vio)
+    m["vo"] = vo_statistics(vio.vo, vio.results, vio.timing.vo_s)
     duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
     m["realtime_factor"] = duration / runtime_s if runtime_s > 0 else None
     if gt is not None and m.get("path_length_m"):
@@ -230,8 +290,16 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
 def open_dataset(args: argparse.Namespace) -> EurocDataset:
     """Open a EuRoC folder, or a rosbag2 directory with the sensors from the configs."""
     root = Path(args.dataset)
+    if is_kitti_folder(root):
+        ds = read_kitti_dataset(root)
+        if args.camera_config:
+            ds.camera = read_camera_yaml(args.camera_config)
+        return ds
     if not (root / "metadata.yaml").is_file():
-        return read_euroc_dataset(root)
+        ds = read_euroc_dataset(root)
+        if args.camera_config:
+            ds.camera = read_camera_yaml(args.camera_config)
+        return ds
     params = node_parameters(args.config) if args.config else {}
     if args.camera_config:
         camera = read_camera_yaml(args.camera_config)
@@ -263,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.start < 0 or (args.duration is not None and args.duration <= 0):
         raise DataError("--start/--duration", "start must be >= 0 and duration > 0")
     ds = open_dataset(args).window(args.start, args.duration)
+    if not ds.has_imu:
+        return main_vo_only(ds, options, Path(args.out), not args.quiet)
     vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
     out = Path(args.out)

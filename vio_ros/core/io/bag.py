@@ -75,7 +75,7 @@ class BagDataset(EurocDataset):
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
         cut = EurocDataset.window(self, start_s, duration_s)
         return BagDataset(self.root, cut.frame_ns, cut.frame_files, self.camera, cut.imu,
-                          self.noise, self.gt, self.topics)
+                          self.noise, self.gt, topics=self.topics)
 
 
 def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int) -> NDArray[np.uint8]:
@@ -177,4 +177,4 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
         gt = Trajectory(np.array(gt_t, dtype=np.int64), np.array(gt_p),
                         q / np.linalg.norm(q, axis=1, keepdims=True))
     imu = ImuData(np.array(imu_t, dtype=np.int64), np.array(imu_w), np.array(imu_a))
-    return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, tp)
+    return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, topics=tp)

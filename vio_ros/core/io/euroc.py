@@ -34,8 +34,30 @@ from vio_ros.core.trajectory import Trajectory
 
 
 @dataclass
+class SpeedReference:
+    """A vehicle's speed channel: ``t_ns`` (N,) int64 stamps, ``speed`` (N,) [m/s]."""
+
+    t_ns: NDArray[np.int64]
+    speed: NDArray[np.float64]
+
+    def distance(self, t0_ns: int, t1_ns: int) -> float:
+        """Distance [m] driven from t0 to t1: the trapezoid integral of the (interpolated) speed."""
+        if t1_ns <= t0_ns:
+            return 0.0
+        inner = (self.t_ns > t0_ns) & (self.t_ns < t1_ns)
+        t = np.concatenate([[t0_ns], self.t_ns[inner], [t1_ns]]).astype(np.float64)
+        v = np.interp(t, self.t_ns.astype(np.float64), self.speed)
+        return float(np.trapezoid(v, t * 1e-9))
+
+
+@dataclass
 class EurocDataset:
-    """Camera frames (stamps [ns] and files), IMU, sensors and the optional body truth."""
+    """
+    Camera frames (stamps [ns] and files), IMU, sensors and the optional body truth.
+
+    The IMU may be empty (a camera-only folder such as KITTI's odometry layout); ``speed`` is an
+    optional speed channel (EISATS) as a metric reference.
+    """
 
     root: Path
     frame_ns: list[int]
@@ -44,6 +66,12 @@ class EurocDataset:
     imu: ImuData
     noise: ImuNoise
     gt: Trajectory | None
+    speed: SpeedReference | None = None
+
+    @property
+    def has_imu(self) -> bool:
+        """Tell whether the folder holds IMU samples (else the VO runs alone)."""
+        return len(self.imu) > 0
 
     def image(self, k: int) -> NDArray[np.uint8]:
         """Read frame k as a grey (H, W) uint8 array; DataError names an unreadable file."""
@@ -107,7 +135,7 @@ class EurocDataset:
         imu = ImuData(self.imu.t_ns[m], self.imu.w[m], self.imu.a[m])
         return EurocDataset(self.root, [self.frame_ns[k] for k in keep],
                             [self.frame_files[k] for k in keep], self.camera, imu, self.noise,
-                            self.gt)
+                            self.gt, self.speed)
 
 
 def read_frame_list(path: Path) -> tuple[list[int], list[Path]]:

@@ -39,7 +39,7 @@ from vio_ros.core.geometry import rot_to_quat, skew
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import VoOptions
-from vio_ros.core.vo import ba, ground
+from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
@@ -156,8 +156,9 @@ class VisualOdometry:
         self.options = options or VoOptions()
         self.options.validate()
         o = self.options
-        self._orb = cv2.ORB.create(nfeatures=o.orb_features, fastThreshold=o.orb_fast_threshold,
-                                   nlevels=o.orb_levels)
+        self._orb = cv2.ORB.create(nlevels=1)  # descriptors only, at the base level
+        self._corners = features.CornerDetector(o.fast_threshold, o.min_feature_distance_px,
+                                                o.detect_grid_px)
         self._klt_win = (o.klt_window_px, o.klt_window_px)
         self.stats = VoStats()
         self.map_id = -1
@@ -311,6 +312,17 @@ class VisualOdometry:
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         nxt = nxt.reshape(-1, 2)
         ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
+        if o.klt_max_fb_error_px > 0 and np.any(ok):
+            # forward-backward check: a track that does not come back to where it started slid
+            # along an edge, onto a leaf or a moving object (it would poison the map)
+            back, st_b, _ = cv2.calcOpticalFlowPyrLK(
+                image, self._prev_img, nxt[ok].reshape(-1, 1, 2).astype(np.float32),
+                tr.raw[ok].reshape(-1, 1, 2).copy(), winSize=self._klt_win,
+                maxLevel=o.klt_levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+            fb = np.linalg.norm(back.reshape(-1, 2) - tr.raw[ok], axis=1)
+            idx = np.nonzero(ok)[0]
+            ok[idx] = st_b.ravel().astype(bool) & (fb < o.klt_max_fb_error_px)
         ok &= (nxt[:, 0] >= 0) & (nxt[:, 0] < cam.width - 1) & (nxt[:, 1] >= 0) \
             & (nxt[:, 1] < cam.height - 1)
         tr.raw = nxt.astype(np.float32)
@@ -407,24 +419,14 @@ class VisualOdometry:
 
     # ------------------------------------------------------------------ features
     def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> _Tracks:
-        """Detect new ORB features away from ``existing`` raw pixels, strongest per grid cell."""
-        o = self.options
+        """Detect new corners away from ``existing`` raw pixels, spread over the image."""
         if limit <= 0:
             return _Tracks.empty()
-        kps = self._orb.detect(image, self._free_mask(image, existing))
-        if not kps:
+        pts, _ = self._corners.detect(image, self._free_mask(image, existing), limit)
+        if not len(pts):
             return _Tracks.empty()
-        pts = np.array([k.pt for k in kps], dtype=np.float32)
-        resp = np.array([k.response for k in kps])
-        cell = max(o.min_feature_distance_px, 1.0)
-        keys = (pts[:, 1] // cell).astype(np.int64) * 100000 + (pts[:, 0] // cell).astype(np.int64)
-        order = np.argsort(-resp)
-        _, first = np.unique(keys[order], return_index=True)
-        chosen = order[first]
-        chosen = chosen[np.argsort(-resp[chosen])][:limit]
-        # descriptors recomputed at the base level: the keyframe check compares like with like
-        got, desc0 = self._descriptors_at(image, pts[chosen])
-        raw = pts[chosen][got]
+        got, desc0 = self._descriptors_at(image, pts)
+        raw = pts[got]
         n = len(raw)
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
@@ -432,21 +434,13 @@ class VisualOdometry:
                        -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
-        """Return the detection mask: 0 within min_feature_distance_px of ``existing`` pixels."""
-        mask = np.full(image.shape, 255, dtype=np.uint8)
-        r = int(self.options.min_feature_distance_px)
-        for x, y in existing.astype(np.int32):
-            cv2.circle(mask, (int(x), int(y)), r, 0, -1)
-        return mask
+        """Return the detection mask: the valid region, 0 near ``existing`` pixels."""
+        return features.free_mask(features.valid_region_mask(image), existing,
+                                  self.options.min_feature_distance_px)
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
-        kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i)
-               for i, (x, y) in enumerate(raw)]
-        out, desc = self._orb.compute(image, kps)
-        if desc is None or not out:
-            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-        return np.array([k.class_id for k in out], dtype=np.int64), np.asarray(desc, np.uint8)
+        return features.descriptors_at(self._orb, image, raw)
 
     # ------------------------------------------------------------------ initialisation
     def _start_reference(self, image: NDArray[np.uint8], t_ns: int) -> None:
@@ -480,20 +474,15 @@ class VisualOdometry:
                 self._start_reference(image, t_ns)
             return waiting
         thr = o.ransac_threshold_px
-        E, mask_e = cv2.findEssentialMat(uv0, uv1, cam.K, method=cv2.USAC_DEFAULT,
-                                         prob=0.999, threshold=thr)
-        _, mask_h = cv2.findHomography(uv0, uv1, cv2.USAC_DEFAULT, thr)
-        if E is None or E.shape != (3, 3) or mask_e is None:
+        ess = two_view.find_essential(uv0, uv1, cam.K, thr)
+        if ess is None:
             return self._init_failed(image, waiting)
-        n_e = int(mask_e.sum())
-        n_h = int(mask_h.sum()) if mask_h is not None else 0
+        hom = two_view.find_homography(uv0, uv1, thr)
+        n_e, n_h = ess.count, hom.count if hom is not None else 0
         if n_h / max(n_e + n_h, 1) > o.init_max_homography_ratio:
             return self._init_failed(image, waiting)
-        _, R_cv, t_cv, mask_p = cv2.recoverPose(E, uv0, uv1, cam.K, mask=mask_e.copy())
-        R = np.asarray(R_cv, dtype=np.float64)
-        t = np.asarray(t_cv, dtype=np.float64).ravel()
-        t = t / max(float(np.linalg.norm(t)), 1e-12)  # baseline = 1 VO unit
-        inl = np.nonzero(mask_p.ravel() > 0)[0]
+        R, t, front = two_view.recover_pose(ess.M, uv0, uv1, cam.K, ess.inliers)
+        inl = np.nonzero(front)[0]
         X, good, angle = self._triangulate(np.eye(3), np.zeros(3), uv0[inl], R, t, uv1[inl])
         if good.sum() < o.init_min_points or np.median(angle[good]) < o.init_min_angle_deg:
             return self._init_failed(image, waiting)
@@ -684,10 +673,9 @@ class VisualOdometry:
         if not np.any(inside):
             return _Tracks.empty()
         pids, uv = pids[inside], uv[inside]
-        kps = self._orb.detect(image, self._free_mask(image, existing))
-        if not kps:
+        pts, _ = self._corners.detect(image, self._free_mask(image, existing), o.max_features)
+        if not len(pts):
             return _Tracks.empty()
-        pts = np.array([k.pt for k in kps], np.float32)
         got, desc = self._descriptors_at(image, pts)
         if len(got) == 0:
             return _Tracks.empty()

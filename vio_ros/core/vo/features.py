@@ -1,0 +1,123 @@
+"""
+Corner detection for the VO: FAST corners spread over the whole image, ORB descriptors at pixels.
+
+Real images are not evenly textured: on a street the strongest corners sit on tree crowns against
+the sky and on the car ahead (EISATS: 300 of 340 ORB features there; both are poor to track),
+while the road, the kerbs and the facades have weaker but stable corners. So corners are taken
+in rounds over a coarse grid: the strongest of every cell first, then the second of every cell,
+and so on. Rectified images (KITTI, EISATS) have a black border whose edge is a row of static
+"corners"; :func:`valid_region_mask` removes it.
+
+Pixels are raw image pixels (N, 2) float32 ``(x, y)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[Any]
+
+# ORB's descriptor pattern reaches this far from its centre; corners closer to an invalid pixel
+# would describe the border [px]
+_PATCH_RADIUS = 16
+
+
+def valid_region_mask(image: NDArray[np.uint8], margin: int = _PATCH_RADIUS) -> NDArray[np.uint8]:
+    """
+    255 where a corner may be detected, 0 within ``margin`` px of the image edge or of a black
+    (value 0) border that touches the edge (the rectification border), as (H, W) uint8.
+
+    The border is found row by row and column by column: the run of zero pixels from each edge.
+    """
+    h, w = image.shape
+    mask = np.zeros((h, w), np.uint8)
+    mask[margin:h - margin, margin:w - margin] = 255
+    nz = image > 0
+    if nz.all() or not nz.any():
+        return mask
+    # per row: first and last non-zero column; per column: first and last non-zero row
+    cols = np.arange(w)
+    rows = np.arange(h)
+    any_r = nz.any(axis=1)
+    left = np.where(any_r, np.argmax(nz, axis=1), w)
+    right = np.where(any_r, w - 1 - np.argmax(nz[:, ::-1], axis=1), -1)
+    any_c = nz.any(axis=0)
+    top = np.where(any_c, np.argmax(nz, axis=0), h)
+    bottom = np.where(any_c, h - 1 - np.argmax(nz[::-1, :], axis=0), -1)
+    inside = ((cols[None, :] >= left[:, None] + margin) & (cols[None, :] <= right[:, None] - margin)
+              & (rows[:, None] >= top[None, :] + margin)
+              & (rows[:, None] <= bottom[None, :] - margin))
+    mask[~inside] = 0
+    # a border that is not straight: keep ``margin`` px from its boundary along both axes
+    return np.asarray(cv2.erode(mask, np.ones((3, 3), np.uint8), iterations=1), dtype=np.uint8)
+
+
+def free_mask(base: NDArray[np.uint8], existing: Array, radius: float) -> NDArray[np.uint8]:
+    """``base`` with discs of ``radius`` px cleared around the ``existing`` (N, 2) pixels."""
+    mask = base.copy()
+    r = int(radius)
+    for x, y in np.asarray(existing).astype(np.int32):
+        cv2.circle(mask, (int(x), int(y)), r, 0, -1)
+    return mask
+
+
+class CornerDetector:
+    """FAST corners, non-maximum suppressed on a fine grid and spread over a coarse one."""
+
+    def __init__(self, threshold: int, min_distance_px: float, grid_px: float) -> None:
+        """
+        ``threshold``: FAST threshold [grey levels]; ``min_distance_px``: at most one corner per
+        cell of this size; ``grid_px``: the coarse cell size for the rounds [px].
+        """
+        self._fast = cv2.FastFeatureDetector.create(threshold=threshold, nonmaxSuppression=True)
+        self._cell = max(float(min_distance_px), 1.0)
+        self._grid = max(float(grid_px), self._cell)
+
+    def detect(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
+               limit: int) -> tuple[NDArray[np.float32], Array]:
+        """
+        Up to ``limit`` corners (N, 2) float32 and their FAST responses (N,), best rounds first.
+        """
+        if limit <= 0:
+            return np.zeros((0, 2), np.float32), np.zeros(0)
+        kps = self._fast.detect(image, mask)
+        if not kps:
+            return np.zeros((0, 2), np.float32), np.zeros(0)
+        pts = np.array([k.pt for k in kps], dtype=np.float32)
+        resp = np.array([k.response for k in kps], dtype=np.float64)
+        # the strongest corner per fine cell
+        fine = (pts[:, 1] // self._cell).astype(np.int64) * 100000 \
+            + (pts[:, 0] // self._cell).astype(np.int64)
+        order = np.argsort(-resp, kind="stable")
+        _, first = np.unique(fine[order], return_index=True)
+        keep = order[first]
+        pts, resp = pts[keep], resp[keep]
+        # rounds over the coarse grid: rank within the cell, then response
+        coarse = (pts[:, 1] // self._grid).astype(np.int64) * 100000 \
+            + (pts[:, 0] // self._grid).astype(np.int64)
+        order = np.lexsort((-resp, coarse))  # by cell, strongest first within it
+        cells = coarse[order]
+        start = np.r_[0, np.nonzero(np.diff(cells))[0] + 1]
+        rank = np.arange(len(order)) - np.repeat(start, np.diff(np.r_[start, len(order)]))
+        chosen = order[np.lexsort((-resp[order], rank))][:limit]
+        return pts[chosen], resp[chosen]
+
+
+def descriptors_at(orb: Any, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
+    """
+    ORB descriptors at raw pixels (N, 2): (indices that got one, (n, 32) uint8 descriptors).
+
+    Computed at the base level with a fixed patch size, so a keyframe's check compares like
+    with like; pixels too near the edge get none.
+    """
+    kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i) for i, (x, y) in enumerate(raw)]
+    if not kps:
+        return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+    out, desc = orb.compute(image, kps)
+    if desc is None or not out:
+        return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+    return np.array([k.class_id for k in out], dtype=np.int64), np.asarray(desc, np.uint8)

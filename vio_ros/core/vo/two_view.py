@@ -1,0 +1,147 @@
+"""
+Two-view geometry for the VO's initialisation, with no single robust estimator to depend on.
+
+OpenCV 5.1's USAC estimators return no model at all on real forward-motion tracks when given
+pixels and K (KITTI 06, frame 0 -> 2: 345 KLT tracks, 30 px median flow; ``cv2.RANSAC`` finds
+238 inliers), while the same USAC on normalised coordinates finds 241. So every estimate here is
+tried with several estimators, each candidate is re-scored with one error (the Sampson distance
+in pixels of a mean focal length), and the best is kept. An estimator that fails, raises or
+returns a model of the wrong shape is just one candidate fewer.
+
+Coordinates: ``uv0``/``uv1`` are ideal (undistorted) pixels (N, 2); ``K`` (3x3) the intrinsics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[Any]
+
+# (name, cv2 method) tried in this order; the best by re-scored inliers wins
+_ESTIMATORS: tuple[tuple[str, int], ...] = (
+    ("usac_normalized", cv2.USAC_MAGSAC),
+    ("ransac", cv2.RANSAC),
+    ("lmeds", cv2.LMEDS),
+)
+
+
+@dataclass
+class TwoViewModel:
+    """A robust two-view estimate: the model (3x3), its inliers (N,) bool, the estimator."""
+
+    M: Array
+    inliers: NDArray[np.bool_]
+    method: str
+
+    @property
+    def count(self) -> int:
+        """Number of inliers."""
+        return int(self.inliers.sum())
+
+
+def normalize(uv: Array, K: Array) -> Array:
+    """Ideal pixels (N, 2) -> normalised image coordinates (N, 2) (z = 1)."""
+    return (np.asarray(uv, dtype=np.float64) - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
+
+
+def sampson_px(E: Array, n0: Array, n1: Array, f: float) -> Array:
+    """Sampson distance (N,) [px] of normalised pairs to the epipolar geometry of E (x1' E x0)."""
+    x0 = np.hstack([n0, np.ones((len(n0), 1))])
+    x1 = np.hstack([n1, np.ones((len(n1), 1))])
+    Ex0 = x0 @ E.T
+    Etx1 = x1 @ E
+    num = np.sum(x1 * Ex0, axis=1) ** 2
+    den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+    return np.asarray(f * np.sqrt(num / np.maximum(den, 1e-30)), dtype=np.float64)
+
+
+def homography_error_px(H: Array, uv0: Array, uv1: Array) -> Array:
+    """Symmetric transfer error (N,) [px] of the pairs under the homography H (uv1 ~ H uv0)."""
+    def transfer(M: Array, a: Array) -> Array:
+        p = np.hstack([a, np.ones((len(a), 1))]) @ M.T
+        w = np.where(np.abs(p[:, 2:3]) < 1e-12, 1e-12, p[:, 2:3])
+        return np.asarray(p[:, :2] / w, dtype=np.float64)
+
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.full(len(uv0), np.inf)
+    e = np.linalg.norm(transfer(H, uv0) - uv1, axis=1) + np.linalg.norm(transfer(Hi, uv1) - uv0,
+                                                                          axis=1)
+    return np.asarray(0.5 * e, dtype=np.float64)
+
+
+def _models(M: Any) -> list[Array]:
+    """Split OpenCV's answer (None, 3x3, or several 3x3 stacked) into 3x3 finite models."""
+    if M is None:
+        return []
+    M = np.asarray(M, dtype=np.float64)
+    if M.ndim != 2 or M.shape[1] != 3 or M.shape[0] % 3 or M.shape[0] == 0:
+        return []
+    return [m for m in np.split(M, M.shape[0] // 3) if np.all(np.isfinite(m))]
+
+
+def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
+                   prob: float = 0.999) -> TwoViewModel | None:
+    """
+    The essential matrix (x1' E x0 = 0 in normalised coordinates) with the most inliers.
+
+    Every estimator of ``_ESTIMATORS`` runs on normalised coordinates; each model is re-scored
+    by its Sampson distance under ``threshold_px`` (pixels of the mean focal length). None if
+    no estimator gave a model with 5 or more inliers.
+    """
+    if len(uv0) < 8:
+        return None
+    f = 0.5 * float(K[0, 0] + K[1, 1])
+    n0, n1 = normalize(uv0, K), normalize(uv1, K)
+    best: TwoViewModel | None = None
+    for name, method in _ESTIMATORS:
+        try:
+            E, _ = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=prob,
+                                        threshold=threshold_px / f)
+        except cv2.error:
+            continue
+        for m in _models(E):
+            inl = sampson_px(m, n0, n1, f) < threshold_px
+            if inl.sum() >= 5 and (best is None or inl.sum() > best.count):
+                best = TwoViewModel(m, inl, name)
+    return best
+
+
+def find_homography(uv0: Array, uv1: Array, threshold_px: float) -> TwoViewModel | None:
+    """The pixel homography (uv1 ~ H uv0) with the most inliers over several estimators."""
+    if len(uv0) < 4:
+        return None
+    best: TwoViewModel | None = None
+    for name, method in (("usac", cv2.USAC_MAGSAC), ("ransac", cv2.RANSAC),
+                         ("lmeds", cv2.LMEDS)):
+        try:
+            H, _ = cv2.findHomography(uv0, uv1, method, threshold_px)
+        except cv2.error:
+            continue
+        for m in _models(H):
+            inl = homography_error_px(m, uv0, uv1) < threshold_px
+            if best is None or inl.sum() > best.count:
+                best = TwoViewModel(m, inl, name)
+    return best
+
+
+def recover_pose(E: Array, uv0: Array, uv1: Array, K: Array,
+                 inliers: NDArray[np.bool_]) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """
+    The decomposition of E with the most points in front of both cameras.
+
+    Returns ``R_10`` (3x3), unit ``t_10`` (3,) (x1 = R x0 + t) and the inliers that pass the
+    cheirality test (N,) bool.
+    """
+    n0, n1 = normalize(uv0, K), normalize(uv1, K)
+    mask = inliers.astype(np.uint8).reshape(-1, 1) * 255
+    _, R, t, m = cv2.recoverPose(E, n0, n1, np.eye(3), mask=mask)
+    t = np.asarray(t, dtype=np.float64).ravel()
+    t = t / max(float(np.linalg.norm(t)), 1e-12)
+    return np.asarray(R, dtype=np.float64), t, m.ravel() > 0
