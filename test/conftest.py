@@ -26,6 +26,17 @@ def data_dir() -> Path:
     return d
 
 
+def real_folder(data_dir: Path, name: str, marker: str) -> Path:
+    """``data_dir / name`` with ``marker`` in it; missing fails under CI=true, else skips."""
+    folder = data_dir / name
+    if not (folder / marker).exists():
+        msg = f"{folder / marker} not found (set VIO_DATA_DIR)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return folder
+
+
 @pytest.fixture(scope="session")
 def sim_drive() -> FusionInputs:
     """Simulate a 40 s drive: noisy IMU with biases, VO at scale 2.5."""

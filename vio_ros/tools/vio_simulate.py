@@ -50,7 +50,7 @@ from vio_ros.core.sim.renderer import (
     photo_textures,
     render,
 )
-from vio_ros.core.sim.world import planes_near, room_world, street_world
+from vio_ros.core.sim.world import StreetOptions, planes_near, room_world, street_world
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.tools.common import cli
 from vio_ros.tools.datasets import data_dir
@@ -65,6 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, default=0.0, help="skip this much of the trajectory [s]")
     p.add_argument("--duration", type=float, default=60.0,
                    help="seconds (built-in drive, or a cap for a given trajectory)")
+    p.add_argument("--speed", type=float, default=7.0,
+                   help="built-in drive: mean speed [m/s] (it varies by about +-70 %%)")
+    p.add_argument("--standstill", type=float, default=2.0,
+                   help="built-in drive: seconds at rest before it drives [s]")
+    p.add_argument("--street-width", type=float, default=16.0,
+                   help="street world: facade to facade [m]")
+    p.add_argument("--camera", choices=["malaga", "vga"], default="malaga",
+                   help="camera without --camera-config: the Málaga left camera (800x600, "
+                        "f 621 px) or a 640x480 camera with f 500 px, looking forward")
     p.add_argument("--rate", type=float, default=20.0, help="camera rate [Hz]")
     p.add_argument("--imu-rate", type=float, default=200.0, help="synthesised IMU rate [Hz]")
     p.add_argument("--imu-config", help="Kalibr imu.yaml for the IMU noise (default MEMS)")
@@ -98,8 +107,15 @@ def load_photos(mode: str) -> list[Image]:
     return photo_textures([np.asarray(ph, dtype=np.uint8) for ph in photos if ph is not None])
 
 
-def default_camera(rate: float) -> CameraConfig:
-    """Return the Málaga left camera (800x600) looking forward from the body origin."""
+def default_camera(rate: float, kind: str = "malaga") -> CameraConfig:
+    """
+    A forward camera at the body origin: the Málaga left camera (800x600) or ``"vga"``.
+
+    ``"vga"``: 640x480, f = 500 px, principal point at the centre.
+    """
+    if kind == "vga":
+        return CameraConfig(T_BS=forward_camera_T_BS(), intrinsics=np.array(
+            [500.0, 500.0, 319.5, 239.5]), resolution=(640, 480), rate_hz=rate)
     return CameraConfig(T_BS=forward_camera_T_BS(), intrinsics=np.array(
         [MALAGA_K[0, 0], MALAGA_K[1, 1], MALAGA_K[0, 2], MALAGA_K[1, 2]]),
         resolution=(800, 600), rate_hz=rate)
@@ -108,7 +124,7 @@ def default_camera(rate: float) -> CameraConfig:
 def body_trajectory(args: argparse.Namespace) -> Trajectory:
     """Return the body poses T_WI to render along (z up), cut to --start/--duration."""
     if args.trajectory is None:
-        return builtin_drive(args.duration, 100.0, args.seed)
+        return builtin_drive(args.duration, 100.0, args.seed, args.standstill, args.speed)
     traj = read_trajectory(args.trajectory, args.format, args.times)
     body = kitti_to_body(traj, np.zeros(3))[0] if args.format == "kitti" else traj
     t0 = int(body.t_ns[0]) + int(args.start * 1e9)
@@ -119,7 +135,8 @@ def body_trajectory(args: argparse.Namespace) -> Trajectory:
 
 
 def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: list[Image],
-                   effects: ImageEffects | None = None) -> Callable[[int], Image]:
+                   effects: ImageEffects | None = None,
+                   street: StreetOptions | None = None) -> Callable[[int], Image]:
     """
     Return ``render(t_ns) -> image`` for the camera ``config`` moving with the body ``truth``.
 
@@ -139,7 +156,7 @@ def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: 
         mx, my = distortion_maps(K0, config.distortion, width, height)
         maps = (mx + margin, my + margin)
     planes = room_world(truth, photos=photos) if world == "room" \
-        else street_world(truth, photos=photos)
+        else street_world(truth, street, photos=photos)
     post = EffectsPipeline(effects or ImageEffects())
     T_BS = config.T_BS
 
@@ -162,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not (args.rate > 0 and args.imu_rate > 0 and args.duration > 0 and args.start >= 0):
         raise DataError("--rate/--imu-rate/--duration/--start", "must be > 0 (start >= 0)")
+    if not (args.speed > 0 and args.standstill >= 0 and args.street_width > 2.0):
+        raise DataError("--speed/--standstill/--street-width",
+                        "speed must be > 0, standstill >= 0, street width > 2 m")
     if min(args.noise, args.blur, args.brightness) < 0:
         raise DataError("--noise/--blur/--brightness", "must be >= 0")
     noise = read_imu_yaml(args.imu_config) if args.imu_config else ImuNoise()
@@ -179,11 +199,12 @@ def main(argv: list[str] | None = None) -> int:
             rate_hz=args.imu_rate, seed=args.seed, initial_accel_bias=0.05,
             initial_gyro_bias=0.002))
     config = read_camera_yaml(args.camera_config) if args.camera_config \
-        else default_camera(args.rate)
+        else default_camera(args.rate, args.camera)
     config.rate_hz = args.rate
     photos = load_photos(args.texture)
     render_frame = frame_renderer(truth, config, args.world, photos,
-                                  ImageEffects(args.noise, args.blur, args.brightness, args.seed))
+                                  ImageEffects(args.noise, args.blur, args.brightness, args.seed),
+                                  StreetOptions(half_width_m=0.5 * args.street_width))
     first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000
     last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000
     frames = np.arange(first, last, int(1e9 / args.rate))

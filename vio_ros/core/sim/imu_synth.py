@@ -110,12 +110,13 @@ def kitti_to_body(cam: Trajectory, p_BC: Array) -> tuple[Trajectory, Array]:
 
 
 def builtin_drive(duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 0,
-                  standstill_s: float = 2.0) -> Trajectory:
+                  standstill_s: float = 2.0, mean_speed_mps: float = 7.0) -> Trajectory:
     """
     Simulate a car-like drive (body poses T_WI).
 
-    A standstill, then speed changes and turns with small pitch/roll from the road, sampled at
-    ``rate_hz``.
+    A standstill of ``standstill_s`` [s], then speed changes around ``mean_speed_mps`` [m/s]
+    (+-43 % and +-29 % sines) and turns with small pitch/roll from the road, sampled at
+    ``rate_hz`` [Hz].
     """
     rng = np.random.default_rng(seed)
     ph = rng.uniform(0.0, 2.0 * np.pi, 6)
@@ -123,7 +124,8 @@ def builtin_drive(duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 
     ts = np.arange(int(duration_s * rate_hz) + 1) * dt
     u = np.clip((ts - standstill_s) / 3.0, 0.0, 1.0)
     ramp = u * u * (3.0 - 2.0 * u)  # smooth start after the standstill
-    speed = ramp * (7.0 + 3.0 * np.sin(0.21 * ts + ph[0]) + 2.0 * np.sin(0.57 * ts + ph[1]))
+    speed = ramp * mean_speed_mps / 7.0 * (7.0 + 3.0 * np.sin(0.21 * ts + ph[0])
+                                           + 2.0 * np.sin(0.57 * ts + ph[1]))
     yaw_rate = ramp * (0.12 * np.sin(0.11 * ts + ph[2]) + 0.10 * np.sin(0.31 * ts + ph[3]))
     yaw = np.cumsum(yaw_rate) * dt
     pitch = ramp * 0.02 * np.sin(0.4 * ts + ph[4])

@@ -1,0 +1,166 @@
+"""
+The worlds matrix (part of ``make renders``): the VO and the filter on streets it was not tuned on.
+
+Each case renders the built-in drive (a standstill, then speed changes and turns) through a street
+and runs ``vio_run`` on it with the shipped options: ``config/malaga.yaml`` for the Málaga camera
+(800x600, f 621 px), the defaults for the 640x480 f 500 px camera. The cases vary, each over its
+whole range and in combinations no parameter was tuned on:
+
+- street width (facade to facade) 10-30 m;
+- mean speed 5-15 m/s (the drive varies about +-70 % around it);
+- camera rate 10 and 20 Hz (10 Hz at 12-15 m/s: 1.2-2.5 m between frames);
+- procedural textures and photographs (EuRoC frames from VIO_DATA_DIR);
+- the two cameras;
+- exposure changes (a per-frame gain random walk) or none.
+
+One row per case: the VO's start after the motion starts, its tracked fraction after that,
+re-initialisations, Sim(3) ATE and the final lambda error. Targets (issue 11): start <= 2 s after
+the motion, tracked >= 95 % from there on, final lambda error <= 3 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from vio_ros.core.io.formats import atomic_write
+from vio_ros.tools import vio_run, vio_simulate
+from vio_ros.tools.common import jsonable
+from vio_ros.tools.datasets import REPO
+
+STANDSTILL_S = 3.0  # every drive rests this long first [s]
+
+
+@dataclass(frozen=True)
+class World:
+    """One case of the matrix."""
+
+    name: str
+    camera: str  # "malaga" | "vga"
+    rate_hz: float
+    speed_mps: float  # mean speed
+    width_m: float  # facade to facade
+    texture: str  # "procedural" | "photo"
+    exposure: float  # per-frame gain random-walk std (0: constant exposure)
+    seed: int
+    duration_s: float = 33.0
+
+
+CASES: tuple[World, ...] = (
+    World("vga_10hz_12mps_w10_proc", "vga", 10.0, 12.0, 10.0, "procedural", 0.0, 11),
+    World("vga_20hz_8mps_w14_proc_exp", "vga", 20.0, 8.0, 14.0, "procedural", 0.02, 12),
+    World("vga_20hz_5mps_w30_photo", "vga", 20.0, 5.0, 30.0, "photo", 0.0, 13),
+    World("vga_10hz_15mps_w20_photo_exp", "vga", 10.0, 15.0, 20.0, "photo", 0.02, 14),
+    World("malaga_20hz_15mps_w20_photo", "malaga", 20.0, 15.0, 20.0, "photo", 0.0, 15),
+    World("malaga_10hz_10mps_w30_proc_exp", "malaga", 10.0, 10.0, 30.0, "procedural", 0.02, 16),
+    World("malaga_20hz_5mps_w10_proc", "malaga", 20.0, 5.0, 10.0, "procedural", 0.0, 17),
+    World("malaga_10hz_12mps_w14_photo_exp", "malaga", 10.0, 12.0, 14.0, "photo", 0.02, 18),
+)
+
+TARGETS = {"start_after_motion_s": 2.0, "tracked_after_start": 0.95, "final_scale_error": 0.03}
+
+
+def config_for(world: World) -> str | None:
+    """The shipped options for the case's camera (None: the defaults)."""
+    return str(REPO / "config" / "malaga.yaml") if world.camera == "malaga" else None
+
+
+def run_case(world: World, out: Path, keep: bool = False) -> dict[str, Any]:
+    """Render one world (unless ``keep`` finds it), run vio_run, return its row."""
+    data = out / world.name
+    if not (keep and (data / "mav0" / "cam0" / "data.csv").exists()):
+        args = ["--duration", str(world.duration_s), "--standstill", str(STANDSTILL_S),
+                "--speed", str(world.speed_mps), "--street-width", str(world.width_m),
+                "--camera", world.camera, "--rate", str(world.rate_hz), "--imu-rate", "200",
+                "--texture", world.texture, "--brightness", str(world.exposure),
+                "--noise", "1.0", "--seed", str(world.seed), "--out", str(data)]
+        if vio_simulate.main(args) != 0:
+            raise SystemExit(f"run_worlds: vio_simulate failed for {world.name}")
+    run_out = out / f"{world.name}_run"
+    argv = ["--dataset", str(data), "--out", str(run_out), "--quiet", "--no-plots"]
+    cfg = config_for(world)
+    if cfg:
+        argv += ["--config", cfg]
+    code = vio_run.main(argv)
+    m = json.loads((run_out / "metrics.json").read_text()) if (run_out / "metrics.json").is_file() \
+        else {}
+    vo = m.get("vo", {})
+    first = vo.get("first_tracked_s")
+    # the first frame is 0.1 s after the first IMU sample; the drive starts STANDSTILL_S after it
+    start = None if first is None else first + 0.1 - STANDSTILL_S
+    row = {"case": asdict(world), "config": cfg or "defaults", "exit_code": code,
+           "start_after_motion_s": start,
+           "tracked_after_start": vo.get("tracked_fraction_after_init"),
+           "reinitializations": vo.get("reinitializations"), "maps": vo.get("maps"),
+           "vo_ate_sim3_m": m.get("vo_ate_sim3_all_maps_m"),
+           "vo_ate_sim3_pct_of_path": m.get("vo_ate_sim3_pct_of_path"),
+           "final_scale_error": m.get("final_scale_error"),
+           "t_within_5pct_s": m.get("t_within_5pct"), "ate_se3_m": m.get("ate_se3_m"),
+           "path_length_m": m.get("path_length_m"), "realtime_factor": m.get("realtime_factor"),
+           "vo_ms_per_frame_mean": vo.get("ms_per_frame_mean")}
+    row["checks"] = {
+        "start<=2s": start is not None and start <= TARGETS["start_after_motion_s"],
+        "tracked>=95%": (row["tracked_after_start"] or 0.0) >= TARGETS["tracked_after_start"],
+        "final_lambda<=3%": (row["final_scale_error"] is not None
+                             and row["final_scale_error"] <= TARGETS["final_scale_error"]),
+    }
+    return row
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """One line per case (the issue's table)."""
+    head = (f"{'case':34s} {'start s':>7s} {'tracked':>7s} {'reinit':>6s} {'VO ATE m':>8s} "
+            f"{'ATE %':>6s} {'lambda err':>10s} {'t5 s':>6s}  result")
+    lines = [head]
+    for r in rows:
+        ok = all(r["checks"].values())
+        lines.append(
+            f"{r['case']['name']:34s} {_fmt(r['start_after_motion_s'], '7.2f')} "
+            f"{_fmt(r['tracked_after_start'], '7.1%')} {_fmt(r['reinitializations'], '6d')} "
+            f"{_fmt(r['vo_ate_sim3_m'], '8.3f')} {_fmt(r['vo_ate_sim3_pct_of_path'], '6.2f')} "
+            f"{_fmt(r['final_scale_error'], '10.2%')} {_fmt(r['t_within_5pct_s'], '6.1f')}  "
+            + ("PASS" if ok else "FAIL " + ",".join(c for c, v in r["checks"].items() if not v)))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Render and run every case (two at a time), write worlds.json, print the table."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="build/renders/worlds")
+    ap.add_argument("--keep", action="store_true", help="reuse renders already in --out")
+    ap.add_argument("--only", nargs="*", help="case names (default: all)")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = [w for w in CASES if not args.only or w.name in args.only]
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        rows = list(pool.map(run_case, cases, [out] * len(cases), [args.keep] * len(cases)))
+    summary = {"cases": rows, "targets": TARGETS,
+               "passed": sum(all(r["checks"].values()) for r in rows), "total": len(rows),
+               "worst": {k: max((r[k] for r in rows if r[k] is not None), default=None)
+                         for k in ("start_after_motion_s", "final_scale_error",
+                                   "vo_ate_sim3_pct_of_path")}
+               | {"tracked_after_start": min((r["tracked_after_start"] for r in rows
+                                              if r["tracked_after_start"] is not None),
+                                             default=None)}}
+    with atomic_write(out / "worlds.json") as fh:
+        json.dump(jsonable(summary), fh, indent=2)
+    print(table(rows))
+    print(f"worlds: {summary['passed']}/{summary['total']} cases pass; worst: "
+          + json.dumps(jsonable(summary["worst"])))
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

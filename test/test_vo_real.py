@@ -1,0 +1,124 @@
+"""
+The VO on real camera images (KITTI 06 and EISATS, in VIO_DATA_DIR) and the KITTI-layout reader.
+
+The real folders fail (not skip) under CI=true when missing. Thresholds are the issue's
+acceptance figures: they were measured on these folders, the VO's options were not tuned on
+them beyond the defaults the renders use.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import real_folder
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import read_tum
+from vio_ros.core.io.kitti import read_kitti_calib, read_kitti_dataset, read_times
+from vio_ros.tools import vio_run
+
+
+def _vo_run(folder: Path, out: Path) -> dict:
+    assert vio_run.main(["--dataset", str(folder), "--out", str(out), "--quiet"]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_kitti06_real_frames_track_in_one_map_within_half_a_percent(data_dir: Path,
+                                                                   tmp_path: Path) -> None:
+    folder = real_folder(data_dir, "kitti06_snippet", "times.txt")
+    m = _vo_run(folder, tmp_path)
+    assert m["mode"] == "vo_only"
+    assert m["vo"]["tracked_fraction"] >= 0.95
+    assert m["vo"]["maps"] == 1
+    assert m["vo"]["first_tracked_s"] <= 0.5  # two frames at 10 Hz, 1.2 m apart
+    assert 50.0 < m["vo_path_length_m"] < 65.0
+    assert m["vo_ate_sim3_pct_of_path"] <= 0.5
+    # vo.tum carries the times.txt stamps of the tracked frames
+    vo = read_tum(tmp_path / "vo.tum")
+    stamps = set(read_times(folder / "times.txt"))
+    assert set(vo.t_ns.tolist()) <= stamps
+    assert len(vo) == m["vo"]["tracked_frames"]
+
+
+def test_eisats_real_drive_tracks_in_one_map_and_holds_its_unit(data_dir: Path,
+                                                              tmp_path: Path) -> None:
+    folder = real_folder(data_dir, "eisats_bridge", "speed_yawrate.csv")
+    m = _vo_run(folder, tmp_path)
+    assert m["vo"]["tracked_fraction"] >= 0.95
+    assert m["vo"]["maps"] == 1
+    u = m["vo"]["unit_vs_speed"]
+    assert u["unit_windows"] >= 5
+    assert u["unit_max_deviation"] <= 0.05
+    assert 160.0 < m["speed_path_length_m"] < 175.0  # the README's 169.2 m
+
+
+def test_euroc_real_standstill_frames_do_not_invent_motion(data_dir: Path) -> None:
+    """95 real frames of a MAV on the floor: the VO must not initialise a map from noise."""
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.vo.camera import CameraModel
+    from vio_ros.core.vo.odometry import VisualOdometry, VoState
+
+    ds = read_euroc_dataset(real_folder(data_dir, "euroc_v101", "cam0/data.csv"))
+    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+    poses = [r.T_VC for r in (vo.process(img, t) for img, t in zip(ds.images(), ds.frame_ns))
+             if r.state is VoState.TRACKING and r.T_VC is not None]
+    if poses:  # a map, if any, must stay where it started (within 5 % of one VO unit)
+        assert max(float(np.linalg.norm(T[:3, 3] - poses[0][:3, 3])) for T in poses) < 0.05
+
+
+# ---------------------------------------------------------------------- the reader
+def _kitti_folder(root: Path, calib: str, n: int = 3, times: str | None = None) -> Path:
+    (root / "image_0").mkdir(parents=True)
+    for k in range(n):
+        cv2.imwrite(str(root / "image_0" / f"{k:06d}.png"), np.full((40, 60), 100, np.uint8))
+    (root / "calib.txt").write_text(calib)
+    (root / "times.txt").write_text(times if times is not None
+                                    else "".join(f"{0.1 * k:.6e}\n" for k in range(n)))
+    return root
+
+
+P0 = "700.0 0.0 30.0 0.0 0.0 700.0 20.0 0.0 0.0 0.0 1.0 0.0"
+
+
+@pytest.mark.parametrize("calib", [f"P0: {P0}\nP1: {P0}\n", f"{P0}\n{P0}\n"],
+                         ids=["prefixed", "bare"])
+def test_kitti_reader_takes_calib_with_or_without_prefixes(tmp_path: Path, calib: str) -> None:
+    ds = read_kitti_dataset(_kitti_folder(tmp_path, calib))
+    assert ds.camera.intrinsics.tolist() == [700.0, 700.0, 30.0, 20.0]
+    assert ds.camera.resolution == (60, 40)
+    assert ds.frame_ns == [0, 100_000_000, 200_000_000]
+    assert not ds.has_imu and ds.gt is None and ds.speed is None
+
+
+def test_kitti_reader_errors_name_file_and_line(tmp_path: Path) -> None:
+    with pytest.raises(DataError, match=r"calib.txt:2: expected 12 values"):
+        read_kitti_calib(_kitti_folder(tmp_path / "a", "# comment\nP0: 1 2 3\n") / "calib.txt")
+    with pytest.raises(DataError, match=r"times.txt: 2 stamps for 3 images"):
+        read_kitti_dataset(_kitti_folder(tmp_path / "b", P0, times="0.0\n0.1\n"))
+    with pytest.raises(DataError, match=r"times.txt:2: .*does not increase"):
+        read_kitti_dataset(_kitti_folder(tmp_path / "c", P0, times="0.0\n0.0\n0.2\n"))
+    with pytest.raises(DataError, match=r"calib.txt.*not an intrinsic matrix"):
+        read_kitti_calib(_kitti_folder(tmp_path / "d", "P0: " + "1 " * 12) / "calib.txt")
+
+
+def test_vio_run_on_a_broken_kitti_folder_exits_2_naming_the_file(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = _kitti_folder(tmp_path / "k", P0, times="0.0\nzero\n0.2\n")
+    assert vio_run.main(["--dataset", str(root), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "times.txt:2" in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_speed_reference_integrates_the_trapezoid(tmp_path: Path) -> None:
+    root = _kitti_folder(tmp_path, P0, n=3)
+    (root / "speed_yawrate.csv").write_text("t_s,speed_mps,yaw_rate_radps\n0.0,10.0,0\n"
+                                            "0.1,12.0,0\n0.2,12.0,0\n")
+    sp = read_kitti_dataset(root).speed
+    assert sp is not None
+    assert sp.distance(0, 200_000_000) == pytest.approx(1.1 + 1.2)
+    assert sp.distance(50_000_000, 100_000_000) == pytest.approx(0.05 * 11.5)

@@ -1,0 +1,125 @@
+"""Two-view geometry with several estimators, and the corner detector (vio_ros.core.vo)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from vio_ros.core.vo import features, two_view
+
+K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def _forward_pair(seed: int = 0, n: int = 300, outliers: int = 60) -> tuple[Any, Any, Any]:
+    """Points 5-40 m ahead seen before and after 1 m forward with a 2 deg yaw; some outliers."""
+    rng = np.random.default_rng(seed)
+    X = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-3, 2, n), rng.uniform(5, 40, n)])
+    yaw = np.radians(2.0)
+    R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    t = -R @ np.array([0.0, 0.0, 1.0])  # x1 = R x0 + t, the camera 1 m forward
+    uv0 = (X @ K.T)[:, :2] / X[:, 2:3]
+    X1 = X @ R.T + t
+    uv1 = (X1 @ K.T)[:, :2] / X1[:, 2:3] + rng.normal(0, 0.3, (n, 2))
+    uv1[:outliers] += rng.uniform(-40, 40, (outliers, 2))
+    return uv0, uv1, t / np.linalg.norm(t)
+
+
+def test_essential_recovers_forward_motion_and_rejects_outliers() -> None:
+    uv0, uv1, t_true = _forward_pair()
+    ess = two_view.find_essential(uv0, uv1, K, 1.5)
+    assert ess is not None
+    # an outlier shifted along its epipolar line cannot be told apart: most are
+    assert ess.count >= 220 and ess.inliers[:60].sum() <= 15
+    R, t, front = two_view.recover_pose(ess.M, uv0, uv1, K, ess.inliers)
+    assert float(t @ t_true) > 0.999
+    assert front.sum() >= 200
+
+
+def test_essential_survives_an_estimator_that_returns_nothing(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """OpenCV 5.1's USAC returns no model on real forward tracks: the others must answer."""
+    real = cv2.findEssentialMat
+
+    def usac_fails(*args: Any, **kw: Any) -> Any:
+        if kw.get("method") == cv2.USAC_MAGSAC:
+            return None, None
+        return real(*args, **kw)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", usac_fails)
+    uv0, uv1, t_true = _forward_pair(1)
+    ess = two_view.find_essential(uv0, uv1, K, 1.5)
+    assert ess is not None and ess.method != "usac_normalized"
+    _, t, _ = two_view.recover_pose(ess.M, uv0, uv1, K, ess.inliers)
+    assert float(t @ t_true) > 0.999
+
+
+def test_essential_gives_none_when_every_estimator_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(*args: Any, **kw: Any) -> Any:
+        raise cv2.error("estimator failed")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", broken)
+    uv0, uv1, _ = _forward_pair(2)
+    assert two_view.find_essential(uv0, uv1, K, 1.5) is None
+    assert two_view.find_essential(uv0[:5], uv1[:5], K, 1.5) is None  # too few pairs
+
+
+def test_homography_explains_a_rotation_better_than_a_translation() -> None:
+    rng = np.random.default_rng(3)
+    uv0 = rng.uniform([0, 0], [640, 480], (200, 2))
+    yaw = np.radians(3.0)
+    R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    H = K @ R @ np.linalg.inv(K)
+    p = np.hstack([uv0, np.ones((200, 1))]) @ H.T
+    uv1 = p[:, :2] / p[:, 2:3]
+    rot = two_view.find_homography(uv0, uv1, 1.5)
+    assert rot is not None and rot.count == 200
+    a, b, _ = _forward_pair(4, outliers=0)
+    fwd = two_view.find_homography(a, b, 1.5)
+    assert fwd is not None and fwd.count < 0.6 * len(a)
+
+
+def test_sampson_distance_is_zero_on_the_epipolar_geometry_and_grows_off_it() -> None:
+    uv0, uv1, _ = _forward_pair(5, outliers=0)
+    ess = two_view.find_essential(uv0, uv1, K, 1.5)
+    assert ess is not None
+    n0, n1 = two_view.normalize(uv0, K), two_view.normalize(uv1, K)
+    d = two_view.sampson_px(ess.M, n0, n1, 500.0)
+    assert np.median(d) < 0.5
+    shifted = two_view.normalize(uv1 + np.array([0.0, 10.0]), K)
+    assert np.median(two_view.sampson_px(ess.M, n0, shifted, 500.0)) > 2.0
+
+
+# ---------------------------------------------------------------------- features
+def test_valid_region_excludes_a_rectification_border() -> None:
+    img = np.full((200, 300), 120, np.uint8)
+    img[:, :12] = 0  # black border on the left
+    img[190:, :] = 0  # and at the bottom
+    mask = features.valid_region_mask(img, margin=16)
+    assert not mask[:, :12 + 16].any()
+    assert not mask[190 - 16:, :].any()
+    assert mask[100, 150] == 255
+    # a dark object inside the image is not a border
+    img2 = np.full((200, 300), 120, np.uint8)
+    img2[80:120, 130:170] = 0
+    assert features.valid_region_mask(img2, margin=16)[100, 150] == 255
+
+
+def test_corners_spread_over_weak_texture_beside_strong() -> None:
+    rng = np.random.default_rng(0)
+    img = np.full((240, 480), 128, np.uint8)
+    strong = (rng.random((24, 24)) > 0.5).astype(np.uint8) * 200 + 20  # high contrast
+    weak = (rng.random((24, 24)) > 0.5).astype(np.uint8) * 30 + 110  # low contrast
+    img[:, :240] = cv2.resize(strong, (240, 240), interpolation=cv2.INTER_NEAREST)
+    img[:, 240:] = cv2.resize(weak, (240, 240), interpolation=cv2.INTER_NEAREST)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)  # a lens: FAST finds no corner on perfect steps
+    det = features.CornerDetector(7, 8.0, 48.0)
+    pts, resp = det.detect(img, features.valid_region_mask(img), 120)
+    assert len(pts) == 120
+    right = pts[:, 0] >= 240
+    assert right.sum() >= 40  # without the grid rounds the strong half takes them all
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(len(pts)) * 1e9
+    assert d.min() >= 1.0
+    assert len(det.detect(img, features.valid_region_mask(img), 0)[0]) == 0
