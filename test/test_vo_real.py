@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import real_folder
+
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import read_tum
 from vio_ros.core.io.kitti import read_kitti_calib, read_kitti_dataset, read_times

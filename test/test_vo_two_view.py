@@ -33,7 +33,7 @@ def test_essential_recovers_forward_motion_and_rejects_outliers() -> None:
     assert ess is not None
     # an outlier shifted along its epipolar line cannot be told apart: most are
     assert ess.count >= 220 and ess.inliers[:60].sum() <= 15
-    R, t, front = two_view.recover_pose(ess.M, uv0, uv1, K, ess.inliers)
+    _R, t, front = two_view.recover_pose(ess.M, uv0, uv1, K, ess.inliers)
     assert float(t @ t_true) > 0.999
     assert front.sum() >= 200
 
@@ -116,7 +116,7 @@ def test_corners_spread_over_weak_texture_beside_strong() -> None:
     img[:, 240:] = cv2.resize(weak, (240, 240), interpolation=cv2.INTER_NEAREST)
     img = cv2.GaussianBlur(img, (0, 0), 1.0)  # a lens: FAST finds no corner on perfect steps
     det = features.CornerDetector(7, 8.0, 48.0)
-    pts, resp = det.detect(img, features.valid_region_mask(img), 120)
+    pts, _resp = det.detect(img, features.valid_region_mask(img), 120)
     assert len(pts) == 120
     right = pts[:, 0] >= 240
     assert right.sum() >= 40  # without the grid rounds the strong half takes them all
