@@ -114,7 +114,7 @@ def test_corners_spread_over_weak_texture_beside_strong() -> None:
     weak = (rng.random((24, 24)) > 0.5).astype(np.uint8) * 30 + 110  # low contrast
     img[:, :240] = cv2.resize(strong, (240, 240), interpolation=cv2.INTER_NEAREST)
     img[:, 240:] = cv2.resize(weak, (240, 240), interpolation=cv2.INTER_NEAREST)
-    img = cv2.GaussianBlur(img, (0, 0), 1.0)  # a lens: FAST finds no corner on perfect steps
+    img = np.asarray(cv2.GaussianBlur(img, (0, 0), 1.0), np.uint8)  # FAST skips perfect steps
     det = features.CornerDetector(7, 8.0, 48.0)
     pts, _resp = det.detect(img, features.valid_region_mask(img), 120)
     assert len(pts) == 120
