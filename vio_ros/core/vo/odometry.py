@@ -26,7 +26,7 @@ Frames: V is the camera frame of the first initialisation frame of the current m
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
@@ -41,6 +41,8 @@ from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import VoOptions
 from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.initializer import InitAttempt, Initializer
+from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -103,51 +105,6 @@ class VoStats:
         return self.inliers_sum / self.tracked_frames if self.tracked_frames else 0.0
 
 
-@dataclass
-class _Keyframe:
-    id: int
-    R_CV: Array
-    t_CV: Array
-    obs: dict[int, Array] = field(default_factory=dict)  # map point id -> ideal pixel (2,)
-
-
-@dataclass
-class _Tracks:
-    """Feature tracks of the current frame (row-aligned arrays)."""
-
-    raw: NDArray[np.float32]  # (N, 2) raw pixels
-    uv: Array  # (N, 2) ideal pixels
-    mp: NDArray[np.int64]  # (N,) map point id, -1 if none
-    anchor_kf: NDArray[np.int64]  # (N,) keyframe of the first observation, -1 if none
-    anchor_uv: Array  # (N, 2) ideal pixels there
-    desc: NDArray[np.uint8]  # (N, 32) ORB descriptor at detection
-    tid: NDArray[np.int64]  # (N,) track id (unique over the VO's life)
-
-    @classmethod
-    def empty(cls) -> _Tracks:
-        return cls(np.zeros((0, 2), np.float32), np.zeros((0, 2)), np.zeros(0, np.int64),
-                   np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8),
-                   np.zeros(0, np.int64))
-
-    def __len__(self) -> int:
-        return len(self.mp)
-
-    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> _Tracks:
-        return _Tracks(self.raw[keep], self.uv[keep], self.mp[keep], self.anchor_kf[keep],
-                       self.anchor_uv[keep], self.desc[keep], self.tid[keep])
-
-    def extend(self, other: _Tracks) -> _Tracks:
-        return _Tracks(np.vstack([self.raw, other.raw]), np.vstack([self.uv, other.uv]),
-                       np.concatenate([self.mp, other.mp]),
-                       np.concatenate([self.anchor_kf, other.anchor_kf]),
-                       np.vstack([self.anchor_uv, other.anchor_uv]),
-                       np.vstack([self.desc, other.desc]), np.concatenate([self.tid, other.tid]))
-
-
-def _invert(R: Array, t: Array) -> tuple[Array, Array]:
-    return R.T, -R.T @ t
-
-
 class VisualOdometry:
     """Monocular VO; feed frames in stamp order with :meth:`process`."""
 
@@ -165,10 +122,10 @@ class VisualOdometry:
         self.state = VoState.INITIALIZING
         self._prev_img: NDArray[np.uint8] | None = None
         self._prev_t_ns: int | None = None
-        self._tracks = _Tracks.empty()
+        self._tracks = Tracks.empty()
         self._points: dict[int, Array] = {}
         self._point_desc: dict[int, NDArray[np.uint8]] = {}
-        self._kfs: list[_Keyframe] = []
+        self._kfs: list[Keyframe] = []
         self._next_point = 0
         self._next_kf = 0
         self._frames_since_kf = 0
@@ -178,10 +135,8 @@ class VisualOdometry:
         self._t_CV: Array = np.zeros(3)
         self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
         # initialisation
-        self._ref: _Tracks | None = None
-        self._ref_frames = 0
-        self._rot_since_ref = np.eye(3)  # R_{C_cur C_ref} from the gyro prior (if any)
-        self._ref_t_ns = 0
+        self._ref: Tracks | None = None
+        self._init = Initializer(camera.K, o)
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
@@ -203,7 +158,7 @@ class VisualOdometry:
         """Drop the map; initialisation starts again with the next frame (new map id)."""
         self._deferred = None
         self._pending_obs.clear()
-        self._tracks = _Tracks.empty()
+        self._tracks = Tracks.empty()
         self._points.clear()
         self._point_desc.clear()
         self._retired.clear()
@@ -251,6 +206,11 @@ class VisualOdometry:
             self.stats.tracked_frames += 1
             self.stats.inliers_sum += result.inliers
         return result
+
+    @property
+    def init_attempt(self) -> InitAttempt:
+        """What the last initialisation attempt saw (tracks, flow, inliers, why it waits)."""
+        return self._init.last
 
     def flush(self) -> None:
         """Run the keyframe work a deferred frame left (no-op if none)."""
@@ -370,7 +330,7 @@ class VisualOdometry:
                 self._deferred = image  # mapping after the pose is out (see flush)
             else:
                 self._make_keyframe(image)
-        R_VC, p_VC = _invert(self._R_CV, self._t_CV)
+        R_VC, p_VC = invert(self._R_CV, self._t_CV)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC
         return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
@@ -418,19 +378,19 @@ class VisualOdometry:
         return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 
     # ------------------------------------------------------------------ features
-    def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> _Tracks:
+    def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> Tracks:
         """Detect new corners away from ``existing`` raw pixels, spread over the image."""
         if limit <= 0:
-            return _Tracks.empty()
+            return Tracks.empty()
         pts, _ = self._corners.detect(image, self._free_mask(image, existing), limit)
         if not len(pts):
-            return _Tracks.empty()
+            return Tracks.empty()
         got, desc0 = self._descriptors_at(image, pts)
         raw = pts[got]
         n = len(raw)
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
-        return _Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
+        return Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
                        -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
@@ -447,55 +407,33 @@ class VisualOdometry:
         self._tracks = self._detect(image, np.zeros((0, 2)), self.options.max_features)
         self._ref = self._tracks.select(np.arange(len(self._tracks)))
         self._tracks.anchor_uv = self._tracks.uv.copy()  # reference pixels ride along
-        self._ref_frames = 0
-        self._rot_since_ref = np.eye(3)
-        self._ref_t_ns = t_ns
+        self._init.restart(t_ns)
 
     def _initialize(self, image: NDArray[np.uint8], t_ns: int,
                     R_cur_prev: Array | None) -> VoResult:
         o = self.options
-        cam = self.camera
         self.state = VoState.INITIALIZING
         if self._ref is None or len(self._tracks) < o.init_min_points:
             self._start_reference(image, t_ns)
             return VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(self._tracks))
-        self._ref_frames += 1
-        if R_cur_prev is not None:
-            self._rot_since_ref = R_cur_prev @ self._rot_since_ref
         tr = self._tracks
         uv0, uv1 = tr.anchor_uv, tr.uv
-        # parallax after removing the gyro rotation (identity without a prior)
-        Hr = cam.K @ self._rot_since_ref @ np.linalg.inv(cam.K)
-        uv0_rot = cv2.perspectiveTransform(uv0.reshape(-1, 1, 2), Hr).reshape(-1, 2)
-        flow = float(np.median(np.linalg.norm(uv1 - uv0_rot, axis=1)))
-        waiting = VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(tr))
-        if flow < o.init_min_parallax_px:
-            if self._ref_frames > o.init_max_frames:
+        found = self._init.step(uv0, uv1, R_cur_prev)
+        if found is None:
+            if self._init.expired:
                 self._start_reference(image, t_ns)
-            return waiting
-        thr = o.ransac_threshold_px
-        ess = two_view.find_essential(uv0, uv1, cam.K, thr)
-        if ess is None:
-            return self._init_failed(image, waiting)
-        hom = two_view.find_homography(uv0, uv1, thr)
-        n_e, n_h = ess.count, hom.count if hom is not None else 0
-        if n_h / max(n_e + n_h, 1) > o.init_max_homography_ratio:
-            return self._init_failed(image, waiting)
-        R, t, front = two_view.recover_pose(ess.M, uv0, uv1, cam.K, ess.inliers)
-        inl = np.nonzero(front)[0]
-        X, good, angle = self._triangulate(np.eye(3), np.zeros(3), uv0[inl], R, t, uv1[inl])
-        if good.sum() < o.init_min_points or np.median(angle[good]) < o.init_min_angle_deg:
-            return self._init_failed(image, waiting)
+            return VoResult(t_ns, VoState.INITIALIZING, self.map_id, tracked=len(tr))
+        R, t = found.R, found.t
         # the new map
         self.map_id += 1
         if self.map_id > 0:
             self.stats.reinitializations += 1
-        kf0 = _Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
-        kf1 = _Keyframe(self._new_kf_id(), R, t)
+        kf0 = Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
+        kf1 = Keyframe(self._new_kf_id(), R, t)
         self._kfs = [kf0, kf1]
         mp = -np.ones(len(tr), np.int64)
-        for k, j in enumerate(inl[good]):
-            pid = self._add_point(X[good][k], tr.desc[j])
+        for X, j in zip(found.X, found.rows):
+            pid = self._add_point(X, tr.desc[j])
             kf0.obs[pid] = uv0[j]
             kf1.obs[pid] = uv1[j]
             mp[j] = pid
@@ -507,19 +445,13 @@ class VisualOdometry:
         self.state = VoState.TRACKING
         self._ref = None
         self._after_keyframe(image)
-        R_VC, p_VC = _invert(R, t)
+        R_VC, p_VC = invert(R, t)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC
-        cov = self._pose_covariance(X[good], uv1[inl][good])
-        self._unit_ns = (self._ref_t_ns, t_ns)
-        return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
+        cov = self._pose_covariance(found.X, uv1[found.rows])
+        self._unit_ns = (self._init.ref_t_ns, t_ns)
+        return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, len(found.rows),
                         len(self._tracks), len(self._points), True, self._unit_ns)
-
-    def _init_failed(self, image: NDArray[np.uint8], waiting: VoResult) -> VoResult:
-        t_ns = waiting.t_ns
-        if self._ref_frames > self.options.init_max_frames:
-            self._start_reference(image, t_ns)
-        return waiting
 
     def _new_kf_id(self) -> int:
         self._next_kf += 1
@@ -537,29 +469,8 @@ class VisualOdometry:
                      uv1: Array) -> tuple[Array, NDArray[np.bool_], Array]:
         """Points in V (N, 3), the checks passed (N,), parallax angle [deg] (N,)."""
         o = self.options
-        K = self.camera.K
-        P0 = K @ np.hstack([R0, t0.reshape(3, 1)])
-        P1 = K @ np.hstack([R1, t1.reshape(3, 1)])
-        Xh = cv2.triangulatePoints(P0, P1, uv0.T.astype(np.float64), uv1.T.astype(np.float64))
-        w = Xh[3]
-        w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-        X = (Xh[:3] / w).T
-        z0 = X @ R0[2] + t0[2]
-        z1 = X @ R1[2] + t1[2]
-        e0 = ba.reprojection_errors(R0[None], t0[None], X, np.zeros(len(X), np.int64),
-                                    np.arange(len(X)), uv0, K)
-        e1 = ba.reprojection_errors(R1[None], t1[None], X, np.zeros(len(X), np.int64),
-                                    np.arange(len(X)), uv1, K)
-        c0 = -R0.T @ t0
-        c1 = -R1.T @ t1
-        d0 = X - c0
-        d1 = X - c1
-        cosang = np.sum(d0 * d1, axis=1) / np.maximum(
-            np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1), 1e-12)
-        angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-        good = ((z0 > 0) & (z1 > 0) & (e0 < o.max_reprojection_px) & (e1 < o.max_reprojection_px)
-                & (angle >= o.triangulation_min_angle_deg) & np.all(np.isfinite(X), axis=1))
-        return X, good, angle
+        return two_view.triangulate(self.camera.K, R0, t0, uv0, R1, t1, uv1,
+                                    o.max_reprojection_px, o.triangulation_min_angle_deg)
 
     # ------------------------------------------------------------------ keyframes
     def _make_keyframe(self, image: NDArray[np.uint8]) -> None:
@@ -575,7 +486,7 @@ class VisualOdometry:
             keep = np.ones(len(tr), dtype=bool)
             keep[bad] = False
             tr = tr.select(keep)
-        kf = _Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy())
+        kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy())
         kfs = {k.id: k for k in self._kfs}
         for j in np.nonzero(tr.mp >= 0)[0]:
             kf.obs[int(tr.mp[j])] = tr.uv[j]
@@ -647,7 +558,7 @@ class VisualOdometry:
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
         self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
 
-    def _revive(self, image: NDArray[np.uint8], existing: Array) -> _Tracks:
+    def _revive(self, image: NDArray[np.uint8], existing: Array) -> Tracks:
         """
         Find retired map points again in the new keyframe: new tracks on them (maybe empty).
 
@@ -662,7 +573,7 @@ class VisualOdometry:
         pids = np.array([i for i, v in self._retired.items()
                          if kf.id - v[2] >= o.reuse_min_keyframes], dtype=np.int64)
         if len(pids) == 0:
-            return _Tracks.empty()
+            return Tracks.empty()
         X = np.array([self._retired[int(i)][0] for i in pids])
         p_C = X @ kf.R_CV.T + kf.t_CV
         front = p_C[:, 2] > 1e-6
@@ -671,14 +582,14 @@ class VisualOdometry:
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) \
             & (uv[:, 1] < cam.height)
         if not np.any(inside):
-            return _Tracks.empty()
+            return Tracks.empty()
         pids, uv = pids[inside], uv[inside]
         pts, _ = self._corners.detect(image, self._free_mask(image, existing), o.max_features)
         if not len(pts):
-            return _Tracks.empty()
+            return Tracks.empty()
         got, desc = self._descriptors_at(image, pts)
         if len(got) == 0:
-            return _Tracks.empty()
+            return Tracks.empty()
         raw = pts[got]
         kp_uv = cam.undistort(raw)
         near = cKDTree(kp_uv).query_ball_point(uv, r=o.reuse_radius_px)
@@ -708,12 +619,12 @@ class VisualOdometry:
             mps.append(pid)
         n = len(rows)
         if n == 0:
-            return _Tracks.empty()
+            return Tracks.empty()
         self.stats.revived_points += n
         sel = np.array(rows, dtype=np.int64)
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
-        return _Tracks(raw[sel], kp_uv[sel], np.array(mps, dtype=np.int64),
+        return Tracks(raw[sel], kp_uv[sel], np.array(mps, dtype=np.int64),
                        np.full(n, kf.id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
 
     def _local_ba(self) -> None:

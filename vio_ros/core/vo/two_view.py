@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.vo.ba import reprojection_errors
+
 Array = NDArray[Any]
 
 # (name, cv2 method) tried in this order; the best by re-scored inliers wins
@@ -145,3 +147,35 @@ def recover_pose(E: Array, uv0: Array, uv1: Array, K: Array,
     t = np.asarray(t, dtype=np.float64).ravel()
     t = t / max(float(np.linalg.norm(t)), 1e-12)
     return np.asarray(R, dtype=np.float64), t, m.ravel() > 0
+
+
+def triangulate(K: Array, R0: Array, t0: Array, uv0: Array, R1: Array, t1: Array, uv1: Array,
+                max_reprojection_px: float,
+                min_angle_deg: float) -> tuple[Array, NDArray[np.bool_], Array]:
+    """
+    Linear triangulation of ideal-pixel pairs seen from two poses ``T_CV = (R, t)``.
+
+    Returns the points in V (N, 3), the checks passed (N,) bool (in front of both cameras,
+    reprojection error under ``max_reprojection_px`` in both, parallax angle at least
+    ``min_angle_deg``, finite) and the parallax angle [deg] (N,).
+    """
+    P0 = K @ np.hstack([R0, t0.reshape(3, 1)])
+    P1 = K @ np.hstack([R1, t1.reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P0, P1, uv0.T.astype(np.float64), uv1.T.astype(np.float64))
+    w = Xh[3]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    X = np.asarray((Xh[:3] / w).T, dtype=np.float64)
+    z0 = X @ R0[2] + t0[2]
+    z1 = X @ R1[2] + t1[2]
+    one = np.zeros(len(X), np.int64)
+    idx = np.arange(len(X))
+    e0 = reprojection_errors(R0[None], t0[None], X, one, idx, uv0, K)
+    e1 = reprojection_errors(R1[None], t1[None], X, one, idx, uv1, K)
+    d0 = X - (-R0.T @ t0)
+    d1 = X - (-R1.T @ t1)
+    cosang = np.sum(d0 * d1, axis=1) / np.maximum(
+        np.linalg.norm(d0, axis=1) * np.linalg.norm(d1, axis=1), 1e-12)
+    angle = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    good = ((z0 > 0) & (z1 > 0) & (e0 < max_reprojection_px) & (e1 < max_reprojection_px)
+            & (angle >= min_angle_deg) & np.all(np.isfinite(X), axis=1))
+    return X, good, angle

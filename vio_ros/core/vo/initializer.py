@@ -1,0 +1,129 @@
+"""
+The VO's two-view initialisation: when and from what a new map starts.
+
+A reference frame's features are tracked by KLT; at every frame the :class:`Initializer` checks
+the tracks against the reference:
+
+1. enough parallax: the median flow after removing the rotation since the reference (the gyro's,
+   when given) is at least ``init_min_parallax_px``;
+2. an essential matrix from several robust estimators (:func:`two_view.find_essential`: no
+   dependence on one that can silently return nothing);
+3. not a homography: while a homography explains the tracks nearly as well (pure rotation, a
+   planar scene, low parallax), the two-view depths are unreliable, so it waits;
+4. the decomposition with the most points in front, triangulated with reprojection and parallax
+   checks: at least ``init_min_points`` points with a median angle of ``init_min_angle_deg``.
+
+The baseline between the two frames is one VO unit. Every attempt is recorded in
+:attr:`Initializer.last` (what the VO sees, for diagnostics: tracks, flow, inliers and why it
+waits).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.options import VoOptions
+from vio_ros.core.vo import two_view
+
+Array = NDArray[Any]
+
+
+@dataclass
+class InitAttempt:
+    """One initialisation attempt, as the VO saw it."""
+
+    frames: int = 0  # frames since the reference
+    tracks: int = 0  # tracks alive since the reference
+    flow_px: float = 0.0  # median rotation-compensated flow [px]
+    essential_inliers: int = 0
+    homography_ratio: float = 0.0  # S_H / (S_H + S_E) [-]
+    points: int = 0  # triangulated points that passed the checks
+    median_angle_deg: float = 0.0
+    reason: str = "no reference"  # "ok" or why it waits
+
+
+@dataclass
+class TwoViewMap:
+    """A successful initialisation: ``x1 = R x0 + t`` (|t| = 1 VO unit), points in frame 0."""
+
+    R: Array  # (3, 3) R_{C1 C0}
+    t: Array  # (3,)
+    rows: NDArray[np.int64]  # rows of the track arrays that got a point
+    X: Array  # (n, 3) those points in the reference camera frame [VO units]
+
+
+class Initializer:
+    """Decides, frame by frame, whether the tracks since the reference start a map."""
+
+    def __init__(self, K: Array, options: VoOptions) -> None:
+        self.K = np.asarray(K, dtype=np.float64)
+        self.options = options
+        self.frames = 0
+        self.ref_t_ns = 0
+        self._R_cur_ref = np.eye(3)  # the rotation since the reference (gyro prior)
+        self.last = InitAttempt()
+
+    def restart(self, t_ns: int) -> None:
+        """A new reference frame at ``t_ns`` [ns]."""
+        self.frames = 0
+        self.ref_t_ns = t_ns
+        self._R_cur_ref = np.eye(3)
+
+    @property
+    def expired(self) -> bool:
+        """Tell whether the reference is older than ``init_max_frames`` (start a new one)."""
+        return self.frames > self.options.init_max_frames
+
+    def step(self, uv0: Array, uv1: Array, R_cur_prev: Array | None) -> TwoViewMap | None:
+        """
+        Try the tracks of one more frame: reference pixels ``uv0`` and current ``uv1`` (N, 2).
+
+        ``R_cur_prev`` (3x3): the gyro's rotation of the previous camera frame in the current
+        one, or None. Returns the map, or None (the reason in :attr:`last`).
+        """
+        o = self.options
+        self.frames += 1
+        if R_cur_prev is not None:
+            self._R_cur_ref = R_cur_prev @ self._R_cur_ref
+        a = self.last = InitAttempt(self.frames, len(uv0))
+        if len(uv0) < o.init_min_points:
+            a.reason = "too few tracks"
+            return None
+        Hr = self.K @ self._R_cur_ref @ np.linalg.inv(self.K)
+        uv0_rot = cv2.perspectiveTransform(uv0.reshape(-1, 1, 2), Hr).reshape(-1, 2)
+        a.flow_px = float(np.median(np.linalg.norm(uv1 - uv0_rot, axis=1)))
+        if a.flow_px < o.init_min_parallax_px:
+            a.reason = "too little parallax"
+            return None
+        thr = o.ransac_threshold_px
+        ess = two_view.find_essential(uv0, uv1, self.K, thr)
+        if ess is None:
+            a.reason = "no essential matrix"
+            return None
+        a.essential_inliers = ess.count
+        hom = two_view.find_homography(uv0, uv1, thr)
+        n_h = hom.count if hom is not None else 0
+        a.homography_ratio = n_h / max(ess.count + n_h, 1)
+        if a.homography_ratio > o.init_max_homography_ratio:
+            a.reason = "a homography explains the tracks (rotation, plane or low parallax)"
+            return None
+        R, t, front = two_view.recover_pose(ess.M, uv0, uv1, self.K, ess.inliers)
+        inl = np.nonzero(front)[0]
+        X, good, angle = two_view.triangulate(self.K, np.eye(3), np.zeros(3), uv0[inl], R, t,
+                                              uv1[inl], o.max_reprojection_px,
+                                              o.triangulation_min_angle_deg)
+        a.points = int(good.sum())
+        a.median_angle_deg = float(np.median(angle[good])) if a.points else 0.0
+        if a.points < o.init_min_points:
+            a.reason = "too few triangulated points"
+            return None
+        if a.median_angle_deg < o.init_min_angle_deg:
+            a.reason = "triangulation angles too small"
+            return None
+        a.reason = "ok"
+        return TwoViewMap(R, t, inl[good], X[good])

@@ -1,0 +1,67 @@
+"""
+The VO's data: feature tracks (row-aligned arrays) and keyframes with their observations.
+
+Pixels: ``raw`` are image pixels, ``uv`` ideal (undistorted) pixels with the same K. Poses are
+``T_CV`` = (``R_CV``, ``t_CV``): the vision frame V in the camera, positions in VO units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[Any]  # float arrays and integer index arrays alike
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: id, pose T_CV and the map points it observes (id -> ideal pixel (2,))."""
+
+    id: int
+    R_CV: Array
+    t_CV: Array
+    obs: dict[int, Array] = field(default_factory=dict)  # map point id -> ideal pixel (2,)
+
+
+@dataclass
+class Tracks:
+    """Feature tracks of the current frame (row-aligned arrays)."""
+
+    raw: NDArray[np.float32]  # (N, 2) raw pixels
+    uv: Array  # (N, 2) ideal pixels
+    mp: NDArray[np.int64]  # (N,) map point id, -1 if none
+    anchor_kf: NDArray[np.int64]  # (N,) keyframe of the first observation, -1 if none
+    anchor_uv: Array  # (N, 2) ideal pixels there
+    desc: NDArray[np.uint8]  # (N, 32) ORB descriptor at detection
+    tid: NDArray[np.int64]  # (N,) track id (unique over the VO's life)
+
+    @classmethod
+    def empty(cls) -> Tracks:
+        """No tracks."""
+        return cls(np.zeros((0, 2), np.float32), np.zeros((0, 2)), np.zeros(0, np.int64),
+                   np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 32), np.uint8),
+                   np.zeros(0, np.int64))
+
+    def __len__(self) -> int:
+        return len(self.mp)
+
+    def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> Tracks:
+        """The rows ``keep`` (a mask or indices) as new tracks."""
+        return Tracks(self.raw[keep], self.uv[keep], self.mp[keep], self.anchor_kf[keep],
+                       self.anchor_uv[keep], self.desc[keep], self.tid[keep])
+
+    def extend(self, other: Tracks) -> Tracks:
+        """These tracks followed by ``other``'s."""
+        return Tracks(np.vstack([self.raw, other.raw]), np.vstack([self.uv, other.uv]),
+                       np.concatenate([self.mp, other.mp]),
+                       np.concatenate([self.anchor_kf, other.anchor_kf]),
+                       np.vstack([self.anchor_uv, other.anchor_uv]),
+                       np.vstack([self.desc, other.desc]), np.concatenate([self.tid, other.tid]))
+
+
+def invert(R: Array, t: Array) -> tuple[Array, Array]:
+    """Invert a rigid transform (R, t) -> (R', -R' t)."""
+    return R.T, -R.T @ t
