@@ -9,6 +9,9 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
   (``ground_scale``: a road plane fit and a map rescale at every keyframe);
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
+- ``real_<folder>_vo_ms_per_frame_mean`` / ``_orb_ms_per_frame_mean`` / ``_vo_to_orb_mean_ratio``:
+  the same on the real KITTI 06 and EISATS frames (VIO_DATA_DIR), throughput (the mean over
+  every frame, keyframes included), with the tracked fraction and maps of that run.
 """
 
 from __future__ import annotations
@@ -76,7 +79,44 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
         for name, ms in timed.items():
             out[f"vo_{name}_ms_per_frame_median"] = statistics.median(ms)
             out[f"vo_{name}_ms_per_frame_p95"] = float(np.percentile(ms, 95))
+        out["orb_ms_per_frame_mean"] = float(np.mean(orb_ms))
+        out["vo_to_orb_mean_ratio"] = float(np.mean(vo_ms) / np.mean(orb_ms))
+        out.update(run_real())
         return out
+
+
+def run_real(folders: tuple[str, ...] = ("kitti06_snippet", "eisats_bridge"),
+             repeats: int = 3) -> dict[str, float]:
+    """Time the VO (defaults) against ORB(1000) detectAndCompute on real frames (best of 3)."""
+    from vio_ros.core.io.kitti import read_kitti_dataset
+    from vio_ros.core.vo.odometry import VoState
+    from vio_ros.tools.datasets import data_dir
+
+    out: dict[str, float] = {}
+    for name in folders:
+        root = data_dir() / name
+        if not (root / "times.txt").is_file():
+            continue
+        ds = read_kitti_dataset(root)
+        images = [ds.image(k) for k in range(len(ds.frame_ns))]
+        orb = cv2.ORB.create(nfeatures=1000)
+        vo_means, orb_means = [], []
+        for _ in range(repeats):
+            vo = VisualOdometry(CameraModel.from_config(ds.camera), PipelineOptions().vo)
+            s = time.perf_counter()
+            states = [vo.process(img, t).state for img, t in zip(images, ds.frame_ns)]
+            vo_means.append((time.perf_counter() - s) * 1e3 / len(images))
+            s = time.perf_counter()
+            for img in images:
+                orb.detectAndCompute(img, None)
+            orb_means.append((time.perf_counter() - s) * 1e3 / len(images))
+        key = f"real_{name}"
+        out[f"{key}_vo_ms_per_frame_mean"] = min(vo_means)
+        out[f"{key}_orb_ms_per_frame_mean"] = min(orb_means)
+        out[f"{key}_vo_to_orb_mean_ratio"] = min(vo_means) / min(orb_means)
+        out[f"{key}_tracked_fraction"] = sum(st is VoState.TRACKING for st in states) / len(states)
+        out[f"{key}_maps"] = float(vo.map_id + 1)
+    return out
 
 
 if __name__ == "__main__":

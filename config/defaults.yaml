@@ -62,7 +62,7 @@ vo:
   klt_window_px: 21
   klt_levels: 3
   klt_max_fb_error_px: 1.0
-  init_min_parallax_px: 20.0
+  init_min_parallax_px: 10.0
   init_min_points: 80
   init_min_angle_deg: 1.0
   init_max_homography_ratio: 0.6

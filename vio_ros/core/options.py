@@ -154,7 +154,9 @@ class VoOptions:
     klt_levels: int = 3  # KLT pyramid levels above the base [-]
     klt_max_fb_error_px: float = 1.0  # a track must return this close to its start when
     # tracked back (forward-backward check; 0 turns it off) [px]
-    init_min_parallax_px: float = 20.0  # median feature flow before a two-view init [px]
+    init_min_parallax_px: float = 10.0  # median rotation-compensated flow before a two-view
+    # init is tried; the triangulation angles are the real test (a slow start in a wide street
+    # reaches 10 px 0.5 s before 20 px) [px]
     init_min_points: int = 80  # triangulated points needed to initialise [-]
     init_min_angle_deg: float = 1.0  # median triangulation angle needed to initialise [deg]
     init_max_homography_ratio: float = 0.6  # wait while S_H / (S_H + S_E) is above this [-]

@@ -87,8 +87,8 @@ class CornerDetector:
         kps = self._fast.detect(image, mask)
         if not kps:
             return np.zeros((0, 2), np.float32), np.zeros(0)
-        pts = np.array([k.pt for k in kps], dtype=np.float32)
-        resp = np.array([k.response for k in kps], dtype=np.float64)
+        pts = np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float32).reshape(-1, 2)
+        resp = np.fromiter((k.response for k in kps), np.float64, len(kps))
         # the strongest corner per fine cell
         fine = (pts[:, 1] // self._cell).astype(np.int64) * 100000 \
             + (pts[:, 0] // self._cell).astype(np.int64)

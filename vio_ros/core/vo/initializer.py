@@ -76,8 +76,17 @@ class Initializer:
 
     @property
     def expired(self) -> bool:
-        """Tell whether the reference is older than ``init_max_frames`` (start a new one)."""
-        return self.frames > self.options.init_max_frames
+        """
+        Tell whether to start a new reference: ``init_max_frames`` attempts failed for another
+        reason than too little parallax.
+
+        While the parallax is still growing (a standstill, or a vehicle that starts slowly) the
+        reference is kept: a new one would throw away the baseline gathered so far (a car at
+        5 m/s mean in a 30 m wide street needs about 2 s of it). Tracks that leave the image end
+        a reference anyway (fewer than ``init_min_points``).
+        """
+        return (self.frames > self.options.init_max_frames
+                and self.last.reason != "too little parallax")
 
     def step(self, uv0: Array, uv1: Array, R_cur_prev: Array | None) -> TwoViewMap | None:
         """
@@ -114,9 +123,12 @@ class Initializer:
             return None
         R, t, front = two_view.recover_pose(ess.M, uv0, uv1, self.K, ess.inliers)
         inl = np.nonzero(front)[0]
+        # a point of the first map needs the parallax the median needs, no more: a stricter
+        # triangulation_min_angle_deg (long drives) applies to the points mapped later
         X, good, angle = two_view.triangulate(self.K, np.eye(3), np.zeros(3), uv0[inl], R, t,
                                               uv1[inl], o.max_reprojection_px,
-                                              o.triangulation_min_angle_deg)
+                                              min(o.triangulation_min_angle_deg,
+                                                  o.init_min_angle_deg))
         a.points = int(good.sum())
         a.median_angle_deg = float(np.median(angle[good])) if a.points else 0.0
         if a.points < o.init_min_points:

@@ -137,6 +137,7 @@ class VisualOdometry:
         # initialisation
         self._ref: Tracks | None = None
         self._init = Initializer(camera.K, o)
+        self._valid: NDArray[np.uint8] | None = None  # where corners may be detected
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
@@ -274,11 +275,13 @@ class VisualOdometry:
         ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
         if o.klt_max_fb_error_px > 0 and np.any(ok):
             # forward-backward check: a track that does not come back to where it started slid
-            # along an edge, onto a leaf or a moving object (it would poison the map)
+            # along an edge, onto a leaf or a moving object (it would poison the map). It starts
+            # at the original pixel, so one pyramid level suffices: a consistent track stays,
+            # a drifted one slides off by more than the threshold.
             back, st_b, _ = cv2.calcOpticalFlowPyrLK(
                 image, self._prev_img, nxt[ok].reshape(-1, 1, 2).astype(np.float32),
                 tr.raw[ok].reshape(-1, 1, 2).copy(), winSize=self._klt_win,
-                maxLevel=o.klt_levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
             fb = np.linalg.norm(back.reshape(-1, 2) - tr.raw[ok], axis=1)
             idx = np.nonzero(ok)[0]
@@ -394,9 +397,15 @@ class VisualOdometry:
                        -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
-        """Return the detection mask: the valid region, 0 near ``existing`` pixels."""
-        return features.free_mask(features.valid_region_mask(image), existing,
-                                  self.options.min_feature_distance_px)
+        """
+        Return the detection mask: the valid region, 0 near ``existing`` pixels.
+
+        A rectification border does not move: the valid region is found at each new reference
+        frame (a new map) and kept for the map's keyframes.
+        """
+        if self._valid is None or self.state is not VoState.TRACKING:
+            self._valid = features.valid_region_mask(image)
+        return features.free_mask(self._valid, existing, self.options.min_feature_distance_px)
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
