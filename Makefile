@@ -13,7 +13,7 @@ export MPLBACKEND := Agg
 VIO_DATA_DIR ?= ../shared/data
 export VIO_DATA_DIR
 
-.PHONY: install demo test lint bench sweeps renders clean
+.PHONY: install demo test lint bench sweeps renders worlds clean
 
 $(VENV)/.deps: requirements/ros.txt requirements/base.txt requirements/dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -47,9 +47,14 @@ bench: $(STAMP)
 sweeps: $(STAMP)
 	$(PY) -m bench.run_sweeps --out build/sweeps
 
-# the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run (~16-20 min)
+# the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run, then the
+# worlds matrix (~25-30 min)
 renders: $(STAMP)
 	$(PY) -m bench.run_renders --out build/renders
+
+# the worlds matrix alone (8 rendered streets, ~8 min)
+worlds: $(STAMP)
+	$(PY) -m bench.run_worlds --out build/renders/worlds
 
 clean:
 	rm -rf build $(VENV) *.egg-info

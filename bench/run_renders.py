@@ -9,8 +9,11 @@ make renders: the VO issue's acceptance runs on rendered sequences along real tr
   ``vio_run --config config/euroc.yaml``. Targets: lambda within 3 % from 20 s after the filter
   starts (``max_scale_error_after_s``), fused ATE < 0.15 m.
 
+- ``worlds``: the worlds matrix of bench/run_worlds.py (8 streets the VO was not tuned on: widths,
+  speeds, rates, textures, cameras, exposure), one table row per case.
+
 Renders into ``--out`` (``--keep`` reuses a finished render), writes ``summary.json`` there and
-prints a PASS/FAIL table. Needs the shared data in ``VIO_DATA_DIR``. About 16-20 min on 2 cores.
+prints a PASS/FAIL table. Needs the shared data in ``VIO_DATA_DIR``. About 25-30 min on 2 cores.
 """
 
 from __future__ import annotations
@@ -82,9 +85,15 @@ def main(argv: list[str] | None = None) -> int:
             "path_length_m")
     summary = {name: {"metrics": {key: m.get(key) for key in keys} | {"vo": m["vo"]},
                       "checks": checks[name]} for name, m in (("kitti00", k), ("v101", v))}
+    from bench import run_worlds
+
+    run_worlds.main(["--out", str(out / "worlds")] + (["--keep"] if args.keep else []))
+    summary["worlds"] = json.loads((out / "worlds" / "worlds.json").read_text())
     with atomic_write(out / "summary.json") as fh:
         json.dump(jsonable(summary), fh, indent=2)
     for name, s in summary.items():
+        if name == "worlds":
+            continue
         m = s["metrics"]
         print(f"{name}: " + ", ".join(f"{key} {m[key]:.4g}" for key in keys
                                       if isinstance(m.get(key), float)))

@@ -66,7 +66,7 @@ TARGETS = {"start_after_motion_s": 2.0, "tracked_after_start": 0.95, "final_scal
 
 
 def config_for(world: World) -> str | None:
-    """The shipped options for the case's camera (None: the defaults)."""
+    """Return the shipped options for the case's camera (None: the defaults)."""
     return str(REPO / "config" / "malaga.yaml") if world.camera == "malaga" else None
 
 

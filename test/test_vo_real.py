@@ -27,8 +27,8 @@ def _vo_run(folder: Path, out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-def test_kitti06_real_frames_track_in_one_map_within_half_a_percent(data_dir: Path,
-                                                                   tmp_path: Path) -> None:
+def test_kitti06_real_frames_track_in_one_map_within_half_a_percent(
+        data_dir: Path, tmp_path: Path) -> None:
     folder = real_folder(data_dir, "kitti06_snippet", "times.txt")
     m = _vo_run(folder, tmp_path)
     assert m["mode"] == "vo_only"
@@ -44,8 +44,8 @@ def test_kitti06_real_frames_track_in_one_map_within_half_a_percent(data_dir: Pa
     assert len(vo) == m["vo"]["tracked_frames"]
 
 
-def test_eisats_real_drive_tracks_in_one_map_and_holds_its_unit(data_dir: Path,
-                                                              tmp_path: Path) -> None:
+def test_eisats_real_drive_tracks_in_one_map_and_holds_its_unit(
+        data_dir: Path, tmp_path: Path) -> None:
     folder = real_folder(data_dir, "eisats_bridge", "speed_yawrate.csv")
     m = _vo_run(folder, tmp_path)
     assert m["vo"]["tracked_fraction"] >= 0.95

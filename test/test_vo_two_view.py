@@ -40,7 +40,7 @@ def test_essential_recovers_forward_motion_and_rejects_outliers() -> None:
 
 def test_essential_survives_an_estimator_that_returns_nothing(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """OpenCV 5.1's USAC returns no model on real forward tracks: the others must answer."""
+    """On real forward tracks OpenCV 5.1's USAC returns no model: the others must answer."""
     real = cv2.findEssentialMat
 
     def usac_fails(*args: Any, **kw: Any) -> Any:

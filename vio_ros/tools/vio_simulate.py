@@ -109,7 +109,7 @@ def load_photos(mode: str) -> list[Image]:
 
 def default_camera(rate: float, kind: str = "malaga") -> CameraConfig:
     """
-    A forward camera at the body origin: the Málaga left camera (800x600) or ``"vga"``.
+    Return a forward camera at the body origin: the Málaga left camera (800x600) or ``"vga"``.
 
     ``"vga"``: 640x480, f = 500 px, principal point at the centre.
     """

@@ -51,7 +51,7 @@ def sim3_ate(maps: list[Trajectory], gt: Trajectory, camera: CameraConfig) -> di
 def unit_stability(maps: list[Trajectory], speed: SpeedReference,
                    window_s: float = 2.0) -> dict[str, Any]:
     """
-    The VO's unit against a speed channel: VO distance / speed distance in windows.
+    Compare the VO's unit with a speed channel: VO distance / speed distance in windows.
 
     Each map is cut into consecutive windows of ``window_s`` [s] (a last, shorter part is left
     out); the unit of a window is its VO path length over the distance the speed integrates to

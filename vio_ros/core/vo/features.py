@@ -28,8 +28,10 @@ _PATCH_RADIUS = 16
 
 def valid_region_mask(image: NDArray[np.uint8], margin: int = _PATCH_RADIUS) -> NDArray[np.uint8]:
     """
-    255 where a corner may be detected, 0 within ``margin`` px of the image edge or of a black
-    (value 0) border that touches the edge (the rectification border), as (H, W) uint8.
+    Return where corners may be detected: 255, else 0 (H, W) uint8.
+
+    0 within ``margin`` px of the image edge or of a black (value 0) border that touches the
+    edge (the rectification border).
 
     The border is found row by row and column by column: the run of zero pixels from each edge.
     """
@@ -57,7 +59,7 @@ def valid_region_mask(image: NDArray[np.uint8], margin: int = _PATCH_RADIUS) -> 
 
 
 def free_mask(base: NDArray[np.uint8], existing: Array, radius: float) -> NDArray[np.uint8]:
-    """``base`` with discs of ``radius`` px cleared around the ``existing`` (N, 2) pixels."""
+    """Return ``base`` with discs of ``radius`` px cleared around ``existing`` (N, 2) pixels."""
     mask = base.copy()
     r = int(radius)
     for x, y in np.asarray(existing).astype(np.int32):
@@ -70,6 +72,8 @@ class CornerDetector:
 
     def __init__(self, threshold: int, min_distance_px: float, grid_px: float) -> None:
         """
+        Set the detector up.
+
         ``threshold``: FAST threshold [grey levels]; ``min_distance_px``: at most one corner per
         cell of this size; ``grid_px``: the coarse cell size for the rounds [px].
         """
@@ -79,9 +83,7 @@ class CornerDetector:
 
     def detect(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
                limit: int) -> tuple[NDArray[np.float32], Array]:
-        """
-        Up to ``limit`` corners (N, 2) float32 and their FAST responses (N,), best rounds first.
-        """
+        """Return up to ``limit`` corners (N, 2) float32 and their responses (N,), best first."""
         if limit <= 0:
             return np.zeros((0, 2), np.float32), np.zeros(0)
         kps = self._fast.detect(image, mask)

@@ -69,7 +69,7 @@ class Initializer:
         self.last = InitAttempt()
 
     def restart(self, t_ns: int) -> None:
-        """A new reference frame at ``t_ns`` [ns]."""
+        """Start a new reference frame at ``t_ns`` [ns]."""
         self.frames = 0
         self.ref_t_ns = t_ns
         self._R_cur_ref = np.eye(3)
@@ -77,8 +77,10 @@ class Initializer:
     @property
     def expired(self) -> bool:
         """
-        Tell whether to start a new reference: ``init_max_frames`` attempts failed for another
-        reason than too little parallax.
+        Tell whether to start a new reference.
+
+        Yes when ``init_max_frames`` attempts failed for another reason than too little
+        parallax.
 
         While the parallax is still growing (a standstill, or a vehicle that starts slowly) the
         reference is kept: a new one would throw away the baseline gathered so far (a car at

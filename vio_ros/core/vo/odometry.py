@@ -210,7 +210,7 @@ class VisualOdometry:
 
     @property
     def init_attempt(self) -> InitAttempt:
-        """What the last initialisation attempt saw (tracks, flow, inliers, why it waits)."""
+        """Return what the last initialisation attempt saw (tracks, flow, inliers, why)."""
         return self._init.last
 
     def flush(self) -> None:
@@ -394,7 +394,7 @@ class VisualOdometry:
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
         return Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
-                       -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
+                      -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
     def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
         """
@@ -634,7 +634,7 @@ class VisualOdometry:
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
         return Tracks(raw[sel], kp_uv[sel], np.array(mps, dtype=np.int64),
-                       np.full(n, kf.id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
+                      np.full(n, kf.id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
 
     def _local_ba(self) -> None:
         o = self.options

@@ -49,17 +49,17 @@ class Tracks:
         return len(self.mp)
 
     def select(self, keep: NDArray[np.bool_] | NDArray[np.int64]) -> Tracks:
-        """The rows ``keep`` (a mask or indices) as new tracks."""
+        """Return the rows ``keep`` (a mask or indices) as new tracks."""
         return Tracks(self.raw[keep], self.uv[keep], self.mp[keep], self.anchor_kf[keep],
-                       self.anchor_uv[keep], self.desc[keep], self.tid[keep])
+                      self.anchor_uv[keep], self.desc[keep], self.tid[keep])
 
     def extend(self, other: Tracks) -> Tracks:
-        """These tracks followed by ``other``'s."""
+        """Return these tracks followed by ``other``'s."""
         return Tracks(np.vstack([self.raw, other.raw]), np.vstack([self.uv, other.uv]),
-                       np.concatenate([self.mp, other.mp]),
-                       np.concatenate([self.anchor_kf, other.anchor_kf]),
-                       np.vstack([self.anchor_uv, other.anchor_uv]),
-                       np.vstack([self.desc, other.desc]), np.concatenate([self.tid, other.tid]))
+                      np.concatenate([self.mp, other.mp]),
+                      np.concatenate([self.anchor_kf, other.anchor_kf]),
+                      np.vstack([self.anchor_uv, other.anchor_uv]),
+                      np.vstack([self.desc, other.desc]), np.concatenate([self.tid, other.tid]))
 
 
 def invert(R: Array, t: Array) -> tuple[Array, Array]:

@@ -42,7 +42,7 @@ class TwoViewModel:
 
     @property
     def count(self) -> int:
-        """Number of inliers."""
+        """Return the number of inliers."""
         return int(self.inliers.sum())
 
 
@@ -73,8 +73,8 @@ def homography_error_px(H: Array, uv0: Array, uv1: Array) -> Array:
         Hi = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return np.full(len(uv0), np.inf)
-    e = np.linalg.norm(transfer(H, uv0) - uv1, axis=1) + np.linalg.norm(transfer(Hi, uv1) - uv0,
-                                                                          axis=1)
+    e = (np.linalg.norm(transfer(H, uv0) - uv1, axis=1)
+         + np.linalg.norm(transfer(Hi, uv1) - uv0, axis=1))
     return np.asarray(0.5 * e, dtype=np.float64)
 
 
@@ -91,7 +91,7 @@ def _models(M: Any) -> list[Array]:
 def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
                    prob: float = 0.999) -> TwoViewModel | None:
     """
-    The essential matrix (x1' E x0 = 0 in normalised coordinates) with the most inliers.
+    Find the essential matrix (x1' E x0 = 0, normalised coordinates) with the most inliers.
 
     Every estimator of ``_ESTIMATORS`` runs on normalised coordinates; each model is re-scored
     by its Sampson distance under ``threshold_px`` (pixels of the mean focal length). None if
@@ -116,7 +116,7 @@ def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
 
 
 def find_homography(uv0: Array, uv1: Array, threshold_px: float) -> TwoViewModel | None:
-    """The pixel homography (uv1 ~ H uv0) with the most inliers over several estimators."""
+    """Find the pixel homography (uv1 ~ H uv0) with the most inliers over several estimators."""
     if len(uv0) < 4:
         return None
     best: TwoViewModel | None = None
@@ -136,7 +136,7 @@ def find_homography(uv0: Array, uv1: Array, threshold_px: float) -> TwoViewModel
 def recover_pose(E: Array, uv0: Array, uv1: Array, K: Array,
                  inliers: NDArray[np.bool_]) -> tuple[Array, Array, NDArray[np.bool_]]:
     """
-    The decomposition of E with the most points in front of both cameras.
+    Decompose E into the pose with the most points in front of both cameras.
 
     Returns ``R_10`` (3x3), unit ``t_10`` (3,) (x1 = R x0 + t) and the inliers that pass the
     cheirality test (N,) bool.
