@@ -122,3 +122,24 @@ def test_speed_reference_integrates_the_trapezoid(tmp_path: Path) -> None:
     assert sp is not None
     assert sp.distance(0, 200_000_000) == pytest.approx(1.1 + 1.2)
     assert sp.distance(50_000_000, 100_000_000) == pytest.approx(0.05 * 11.5)
+
+
+def test_vo_reinitialises_within_a_second_of_a_blackout(rendered_drive: Path) -> None:
+    """Two black frames mid-drive lose the map; a new one starts well within 1 s."""
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.vo.camera import CameraModel
+    from vio_ros.core.vo.odometry import VisualOdometry, VoState
+
+    ds = read_euroc_dataset(rendered_drive)
+    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+    k_dark = int(0.75 * len(ds.frame_ns))  # 9 s: the car drives
+    states = []
+    for k, (t, img) in enumerate(zip(ds.frame_ns, ds.images())):
+        if k_dark <= k < k_dark + 2:
+            img = np.zeros_like(img)
+        states.append((t, vo.process(img, t).state))
+    lost = [t for t, s in states if s is VoState.LOST]
+    assert lost, "the blackout must lose the map"
+    back = [t for t, s in states if s is VoState.TRACKING and t > lost[0]]
+    assert back and (back[0] - lost[0]) * 1e-9 <= 1.0
+    assert vo.stats.reinitializations == 1
