@@ -17,8 +17,8 @@ import pytest
 from conftest import real_folder
 
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.formats import read_tum
-from vio_ros.core.io.kitti import read_kitti_calib, read_kitti_dataset, read_times
+from vio_ros.core.io.formats import read_seconds_stamps, read_tum
+from vio_ros.core.io.kitti import read_kitti_calib, read_kitti_dataset
 from vio_ros.tools import vio_run
 
 
@@ -39,7 +39,7 @@ def test_kitti06_real_frames_track_in_one_map_within_half_a_percent(
     assert m["vo_ate_sim3_pct_of_path"] <= 0.5
     # vo.tum carries the times.txt stamps of the tracked frames
     vo = read_tum(tmp_path / "vo.tum")
-    stamps = set(read_times(folder / "times.txt"))
+    stamps = set(read_seconds_stamps(folder / "times.txt"))
     assert set(vo.t_ns.tolist()) <= stamps
     assert len(vo) == m["vo"]["tracked_frames"]
 

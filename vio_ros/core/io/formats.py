@@ -215,22 +215,28 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
                       _check_quats(path, q, nums))
 
 
+def read_seconds_stamps(path: str | Path) -> list[int]:
+    """A times file (KITTI ``times.txt``): one stamp [s] per line -> int ns, increasing."""
+    path = Path(path)
+    t: list[int] = []
+    nums: list[int] = []
+    for n, f in _lines(path):
+        if len(f) != 1:
+            raise DataError(path, f"expected 1 value (seconds), found {len(f)}", n)
+        t.append(stamp_ns_from_seconds(path, n, f[0]))
+        nums.append(n)
+    _check_increasing(path, t, nums)
+    return t
+
+
 def read_kitti(path: str | Path, times_path: str | Path) -> Trajectory:
     """KITTI poses (row-major 3x4 [R|t] per line) with a times file (seconds per line)."""
     path = Path(path)
     times_path = Path(times_path)
     poses = _lines(path)
-    times = _lines(times_path)
-    if len(times) != len(poses):
-        raise DataError(times_path, f"{len(times)} stamps for {len(poses)} poses in {path}")
-    t: list[int] = []
-    nums: list[int] = []
-    for n, f in times:
-        if len(f) != 1:
-            raise DataError(times_path, f"expected 1 value (seconds), found {len(f)}", n)
-        t.append(stamp_ns_from_seconds(times_path, n, f[0]))
-        nums.append(n)
-    _check_increasing(times_path, t, nums)
+    t = read_seconds_stamps(times_path)
+    if len(t) != len(poses):
+        raise DataError(times_path, f"{len(t)} stamps for {len(poses)} poses in {path}")
     p = np.zeros((len(poses), 3))
     q = np.zeros((len(poses), 4))
     for i, (n, f) in enumerate(poses):

@@ -31,6 +31,7 @@ from vio_ros.core.io.formats import (
     _lines,
     parse_floats,
     read_kitti,
+    read_seconds_stamps,
     stamp_ns_from_seconds,
 )
 from vio_ros.core.options import ImuNoise
@@ -69,20 +70,6 @@ def read_kitti_calib(path: str | Path) -> np.ndarray:
     raise DataError(path, "no P0 projection matrix")
 
 
-def read_times(path: str | Path) -> list[int]:
-    """``times.txt``: one stamp [s] per line -> integer ns, strictly increasing."""
-    path = Path(path)
-    out: list[int] = []
-    for n, fields in _lines(path):
-        if len(fields) != 1:
-            raise DataError(path, f"expected 1 value (seconds), found {len(fields)}", n)
-        t = stamp_ns_from_seconds(path, n, fields[0])
-        if out and t <= out[-1]:
-            raise DataError(path, f"time stamp {t} ns does not increase", n)
-        out.append(t)
-    return out
-
-
 def read_speed_csv(path: str | Path) -> SpeedReference:
     """``speed_yawrate.csv``: header, then ``t_s, speed_mps, yaw_rate_radps`` per line."""
     path = Path(path)
@@ -113,7 +100,7 @@ def read_kitti_dataset(folder: str | Path) -> EurocDataset:
     files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
     if not files:
         raise DataError(img_dir, "no images")
-    stamps = read_times(root / "times.txt")
+    stamps = read_seconds_stamps(root / "times.txt")
     if len(stamps) != len(files):
         raise DataError(root / "times.txt", f"{len(stamps)} stamps for {len(files)} images in "
                                             f"{img_dir}")

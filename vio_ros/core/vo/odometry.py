@@ -117,6 +117,7 @@ class VisualOdometry:
         self._corners = features.CornerDetector(o.fast_threshold, o.min_feature_distance_px,
                                                 o.detect_grid_px)
         self._klt_win = (o.klt_window_px, o.klt_window_px)
+        self._klt_criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
         self.stats = VoStats()
         self.map_id = -1
         self.state = VoState.INITIALIZING
@@ -270,7 +271,7 @@ class VisualOdometry:
             self._prev_img, image, tr.raw.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
             winSize=self._klt_win, maxLevel=o.klt_levels,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+            criteria=self._klt_criteria)
         nxt = nxt.reshape(-1, 2)
         ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
         if o.klt_max_fb_error_px > 0 and np.any(ok):
@@ -282,7 +283,7 @@ class VisualOdometry:
                 image, self._prev_img, nxt[ok].reshape(-1, 1, 2).astype(np.float32),
                 tr.raw[ok].reshape(-1, 1, 2).copy(), winSize=self._klt_win,
                 maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+                criteria=self._klt_criteria)
             fb = np.linalg.norm(back.reshape(-1, 2) - tr.raw[ok], axis=1)
             idx = np.nonzero(ok)[0]
             ok[idx] = st_b.ravel().astype(bool) & (fb < o.klt_max_fb_error_px)
