@@ -216,7 +216,7 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
 
 
 def read_seconds_stamps(path: str | Path) -> list[int]:
-    """A times file (KITTI ``times.txt``): one stamp [s] per line -> int ns, increasing."""
+    """Read a times file (KITTI ``times.txt``): one stamp [s] per line -> int ns, increasing."""
     path = Path(path)
     t: list[int] = []
     nums: list[int] = []
