@@ -10,7 +10,7 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
 - ``real_<folder>_vo_ms_per_frame_mean`` / ``_orb_ms_per_frame_mean`` / ``_vo_to_orb_mean_ratio``:
-  the same on the real KITTI 06 and EISATS frames (VIO_DATA_DIR), throughput (the mean over
+  the same on the real KITTI 06, EISATS and GoPro frames (VIO_DATA_DIR), throughput (the mean over
   every frame, keyframes included), with the tracked fraction and maps of that run.
 """
 
@@ -85,19 +85,30 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
         return out
 
 
-def run_real(folders: tuple[str, ...] = ("kitti06_snippet", "eisats_bridge"),
-             repeats: int = 3) -> dict[str, float]:
-    """Time the VO (defaults) against ORB(1000) detectAndCompute on real frames (best of 3)."""
-    from vio_ros.core.io.kitti import read_kitti_dataset
+REAL_FOLDERS = ("kitti06_snippet", "eisats_bridge", "gopro_karma", "gopro_max")
+
+
+def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[str, float]:
+    """
+    Time the VO (defaults) against ORB(1000) detectAndCompute on real frames (best of 3).
+
+    KITTI-layout folders (KITTI 06, EISATS) and EuRoC-layout ones (the GoPro clips, with their
+    equidistant camera); the VO alone, no gyro prior.
+    """
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
     from vio_ros.core.vo.odometry import VoState
     from vio_ros.tools.datasets import data_dir
 
     out: dict[str, float] = {}
     for name in folders:
         root = data_dir() / name
-        if not (root / "times.txt").is_file():
+        if is_kitti_folder(root):
+            ds = read_kitti_dataset(root)
+        elif (root / "mav0" / "cam0" / "data.csv").is_file():
+            ds = read_euroc_dataset(root)
+        else:
             continue
-        ds = read_kitti_dataset(root)
         images = [ds.image(k) for k in range(len(ds.frame_ns))]
         orb = cv2.ORB.create(nfeatures=1000)
         vo_means, orb_means = [], []

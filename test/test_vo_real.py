@@ -143,3 +143,22 @@ def test_vo_reinitialises_within_a_second_of_a_blackout(rendered_drive: Path) ->
     back = [t for t, s in states if s is VoState.TRACKING and t > lost[0]]
     assert back and (back[0] - lost[0]) * 1e-9 <= 1.0
     assert vo.stats.reinitializations == 1
+
+
+@pytest.mark.parametrize("name", ["gopro_karma", "gopro_max"])
+def test_gopro_real_clips_track_in_one_map_with_their_fisheye_model(data_dir: Path,
+                                                                    name: str) -> None:
+    """The GoPro clips' own (approximate) equidistant camera; the VO alone, no gyro prior."""
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.vo.camera import CameraModel
+    from vio_ros.core.vo.odometry import VisualOdometry, VoState
+
+    ds = read_euroc_dataset(real_folder(data_dir, name, "mav0/cam0/data.csv"))
+    assert ds.camera.distortion_model == "equidistant"
+    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+    states = [vo.process(img, t).state for t, img in zip(ds.frame_ns, ds.images())]
+    first = next(k for k, s in enumerate(states) if s is VoState.TRACKING)
+    assert (ds.frame_ns[first] - ds.frame_ns[0]) * 1e-9 <= 1.5
+    after = states[first:]
+    assert sum(s is VoState.TRACKING for s in after) / len(after) >= 0.95
+    assert vo.map_id == 0  # one map

@@ -37,6 +37,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, Imu
 
+from vio_ros.core.distortion import distortion_model
 from vio_ros.core.geometry import quat_normalize, rot_to_quat
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
@@ -102,7 +103,10 @@ class VioNode(Node):
                                ParameterDescriptor(description="fx, fy, cx, cy [px] (used "
                                                                "until a camera_info arrives)"))
         self.declare_parameter("camera.distortion", [0.0, 0.0, 0.0, 0.0], ParameterDescriptor(
-            description="radial-tangential k1, k2, p1, p2"))
+            description="radial-tangential k1, k2, p1, p2[, k3[, k4, k5, k6]] or equidistant "
+                        "k1..k4"))
+        self.declare_parameter("camera.distortion_model", "radtan", ParameterDescriptor(
+            description="radtan (radial-tangential, plumb_bob) or equidistant (fisheye)"))
         self.declare_parameter("camera.resolution", [800, 600], ParameterDescriptor(
             description="width, height [px]"))
         self.declare_parameter("use_camera_info", True, ParameterDescriptor(
@@ -189,12 +193,17 @@ class VioNode(Node):
         res = [int(v) for v in self.get_parameter("camera.resolution").value]
         if len(intr) != 4 or not all(np.isfinite(intr)) or min(intr[0], intr[1]) <= 0:
             raise OptionsError(f"parameter camera.intrinsics = {intr}: fx, fy > 0, cx, cy")
-        if len(dist) not in (0, 4, 5) or not all(np.isfinite(dist)):
-            raise OptionsError(f"parameter camera.distortion = {dist}: k1, k2, p1, p2 [, k3]")
+        if not all(np.isfinite(dist)):
+            raise OptionsError(f"parameter camera.distortion = {dist}: must be finite")
         if len(res) != 2 or min(res) <= 0:
             raise OptionsError(f"parameter camera.resolution = {res}: width, height > 0")
         K = np.array([[intr[0], 0.0, intr[2]], [0.0, intr[1], intr[3]], [0.0, 0.0, 1.0]])
-        return CameraModel(K, res[0], res[1], np.array(dist))
+        model = str(self.get_parameter("camera.distortion_model").value)
+        try:
+            return CameraModel(K, res[0], res[1], np.array(dist), model)
+        except DataError as exc:
+            raise OptionsError(f"parameters camera.distortion_model = {model!r}, "
+                               f"camera.distortion = {dist}: {exc}") from None
 
     def _read_noise(self) -> ImuNoise:
         noise = ImuNoise()
@@ -240,11 +249,12 @@ class VioNode(Node):
         K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
         d = np.asarray(msg.d, dtype=np.float64)
         try:
-            if msg.distortion_model not in ("", "plumb_bob", "rational_polynomial") \
-                    or not np.all(np.isfinite(d)):
-                raise DataError("camera_info: distortion_model",
-                                f"'{msg.distortion_model}' is not radial-tangential")
-            self.camera = CameraModel(K, int(msg.width), int(msg.height), d[:5])
+            if not np.all(np.isfinite(d)):
+                raise DataError("camera_info: d", "NaN or Inf coefficient")
+            # every coefficient is kept (rational_polynomial: k4..k6 too; equidistant: k1..k4)
+            self.camera = CameraModel(K, int(msg.width), int(msg.height), d,
+                                      distortion_model(msg.distortion_model,
+                                                       "camera_info: distortion_model"))
         except DataError as exc:
             self._bad("image", f"camera_info: {exc}")
             return

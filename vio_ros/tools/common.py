@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from vio_ros.core.distortion import check_distortion, distortion_model
 from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, check_overlap
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import (
@@ -123,6 +124,10 @@ def camera_from_parameters(cam: dict[str, Any], where: str) -> CameraConfig:
         if "resolution" in cam:
             w, h = (int(v) for v in cam["resolution"])
             cfg.resolution = (w, h)
+        if "distortion_model" in cam:
+            cfg.distortion_model = distortion_model(str(cam["distortion_model"]),
+                                                    f"{where}: camera.distortion_model")
+        check_distortion(cfg.distortion_model, cfg.distortion, f"{where}: camera.distortion")
     except (TypeError, ValueError):
         raise DataError(where, "camera: T_BS needs 16 numbers, intrinsics 4, resolution 2") \
             from None

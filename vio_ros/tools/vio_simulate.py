@@ -146,15 +146,20 @@ def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: 
     fx, fy, cx, cy = config.intrinsics
     width, height = config.resolution
     distorted = bool(np.any(config.distortion != 0))
-    margin = 160 if distorted else 0  # render wider, then distort into the real image size
-    K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
-    cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
-                        near_m=0.1 if world == "room" else 0.3)
+    margin = 0  # a distorted camera: render wider, then distort into the real image size
     maps = None
     if distorted:
         K0 = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        mx, my = distortion_maps(K0, config.distortion, width, height)
+        mx, my = distortion_maps(K0, config.distortion, width, height,
+                                 config.distortion_model)
+        # wide enough for every ideal pixel the distorted image sees (a fisheye's corners reach
+        # far out), capped: a ray beyond ~80 deg from the axis has no pinhole pixel
+        reach = max(-mx.min(), mx.max() - width, -my.min(), my.max() - height, 0.0)
+        margin = int(min(np.ceil(reach) + 4, 3 * max(width, height)))
         maps = (mx + margin, my + margin)
+    K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
+    cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
+                        near_m=0.1 if world == "room" else 0.3)
     planes = room_world(truth, photos=photos) if world == "room" \
         else street_world(truth, street, photos=photos)
     post = EffectsPipeline(effects or ImageEffects())

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.distortion import check_distortion, distortion_model
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset
 from vio_ros.core.io.formats import CameraConfig, ImuData
@@ -161,11 +162,14 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
                               f"{len(frames)} frames on {tp.image}")
     cam = CameraConfig(T_BS=camera.T_BS.copy(), intrinsics=camera.intrinsics.copy(),
                        distortion=camera.distortion.copy(), resolution=camera.resolution,
-                       rate_hz=camera.rate_hz)
+                       rate_hz=camera.rate_hz, distortion_model=camera.distortion_model)
     if info is not None:
         K = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
         cam.intrinsics = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-        cam.distortion = np.asarray(info.d, dtype=np.float64)[:5]
+        cam.distortion = np.asarray(info.d, dtype=np.float64)  # every coefficient
+        cam.distortion_model = distortion_model(info.distortion_model,
+                                                f"{root}: {tp.camera_info}: distortion_model")
+        check_distortion(cam.distortion_model, cam.distortion, f"{root}: {tp.camera_info}: d")
         cam.resolution = (int(info.width), int(info.height))
     if cam.resolution[0] <= 0 or not np.all(cam.intrinsics > 0):
         raise DataError(root, f"no {tp.camera_info} in the bag: give the intrinsics "

@@ -22,6 +22,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from vio_ros.core.distortion import check_distortion, distortion_model
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.geometry import Array, quat_normalize, rot_to_quat
 from vio_ros.core.io.errors import DataError
@@ -54,7 +55,9 @@ class CameraConfig:
 
     T_BS: Array = field(default_factory=lambda: np.eye(4))
     intrinsics: Array = field(default_factory=lambda: np.zeros(4))  # fx, fy, cx, cy [px]
-    distortion: Array = field(default_factory=lambda: np.zeros(4))  # k1, k2, p1, p2
+    distortion: Array = field(default_factory=lambda: np.zeros(4))  # k1, k2, p1, p2 (radtan)
+    # or k1..k4 (equidistant)
+    distortion_model: str = "radtan"  # "radtan" | "equidistant" (vio_ros.core.vo.camera)
     resolution: tuple[int, int] = (0, 0)  # width, height [px]
     rate_hz: float = 0.0
 
@@ -333,9 +336,16 @@ def read_camera_yaml(path: str | Path) -> CameraConfig:
             raise DataError(path, "'intrinsics' must be [fx, fy, cx, cy]") from None
     if "distortion_coefficients" in data:
         try:
-            cfg.distortion = np.array(data["distortion_coefficients"], dtype=np.float64)
+            cfg.distortion = np.array(data["distortion_coefficients"], dtype=np.float64).ravel()
         except (TypeError, ValueError):
             raise DataError(path, "'distortion_coefficients' must be numbers") from None
+    if "camera_model" in data and str(data["camera_model"]).lower() != "pinhole":
+        raise DataError(path, f"camera_model '{data['camera_model']}' is not supported "
+                              "(pinhole)")
+    if "distortion_model" in data:
+        cfg.distortion_model = distortion_model(str(data["distortion_model"]),
+                                                f"{path}: distortion_model")
+    check_distortion(cfg.distortion_model, cfg.distortion, f"{path}: distortion_coefficients")
     if "resolution" in data:
         res = data["resolution"]
         if not (isinstance(res, list) and len(res) == 2):
@@ -412,5 +422,6 @@ def write_camera_yaml(path: str | Path, cam: CameraConfig, comment: str = "") ->
             fh.write(f"resolution: [{cam.resolution[0]}, {cam.resolution[1]}]\n")
         fh.write("camera_model: pinhole\n")
         fh.write(f"intrinsics: [{', '.join(f'{v:.12g}' for v in cam.intrinsics)}]\n")
-        fh.write("distortion_model: radial-tangential\n")
+        kalibr = "equidistant" if cam.distortion_model == "equidistant" else "radial-tangential"
+        fh.write(f"distortion_model: {kalibr}\n")
         fh.write(f"distortion_coefficients: [{', '.join(f'{v:.12g}' for v in cam.distortion)}]\n")

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.distortion import undistort_pixels
 from vio_ros.core.geometry import Array
 
 Image = NDArray[np.uint8]
@@ -171,17 +172,19 @@ class EffectsPipeline:
         return np.asarray(np.clip(img + 0.5, 0, 255), dtype=np.uint8)
 
 
-def distortion_maps(K: Array, distortion: Array, width: int,
-                    height: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+def distortion_maps(K: Array, distortion: Array, width: int, height: int,
+                    model: str = "radtan") -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """
-    cv2.remap maps that turn an ideal pinhole image into a radial-tangential distorted one.
+    Make cv2.remap maps that turn an ideal pinhole image into a distorted one.
+
+    ``model``: radtan or equidistant (:mod:`vio_ros.core.distortion`).
 
     For every output (distorted) pixel the maps hold the ideal pixel it sees.
     """
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    ideal = cv2.undistortPoints(pts, K, np.asarray(distortion, dtype=np.float64), P=K)
-    ideal = ideal.reshape(height, width, 2).astype(np.float32)
+    pts = np.stack([u.ravel(), v.ravel()], axis=1)
+    ideal = undistort_pixels(pts, K, distortion, model).reshape(height, width, 2)
+    ideal = ideal.astype(np.float32)
     return np.ascontiguousarray(ideal[:, :, 0]), np.ascontiguousarray(ideal[:, :, 1])
 
 

@@ -1,8 +1,10 @@
 """
-Pinhole camera with optional radial-tangential distortion, as the VO uses it.
+Pinhole camera with optional distortion, as the VO uses it: radial-tangential or equidistant.
 
 The VO tracks features on the raw image and does all geometry on undistorted ("ideal") pixel
 coordinates: the pixel the point would have in a distortion-free camera with the same K.
+
+The distortion models are those of :mod:`vio_ros.core.distortion`.
 """
 
 from __future__ import annotations
@@ -10,10 +12,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.distortion import (
+    RADTAN,
+    check_distortion,
+    distortion_model,
+    project_raw,
+    undistort_pixels,
+)
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig
 
@@ -22,12 +30,17 @@ Array = NDArray[Any]  # float arrays and integer index arrays alike
 
 @dataclass
 class CameraModel:
-    """Intrinsics K (3x3) [px], distortion ``[k1, k2, p1, p2]`` (or empty), image size [px]."""
+    """
+    Intrinsics K (3x3) [px], distortion coefficients (or empty), image size [px].
+
+    ``model``: ``radtan`` (``[k1, k2, p1, p2, ...]``) or ``equidistant`` (``[k1..k4]``).
+    """
 
     K: Array
     width: int
     height: int
     distortion: Array = field(default_factory=lambda: np.zeros(0))
+    model: str = RADTAN
 
     def __post_init__(self) -> None:
         """Check the values; the error names the field."""
@@ -39,13 +52,16 @@ class CameraModel:
             raise DataError("camera resolution", f"{self.width}x{self.height} is not positive")
         if not np.all(np.isfinite(self.distortion)):
             raise DataError("camera distortion", "coefficients must be finite")
+        self.model = distortion_model(self.model, "camera distortion model")
+        check_distortion(self.model, self.distortion, "camera distortion")
 
     @classmethod
     def from_config(cls, cfg: CameraConfig) -> CameraModel:
         """Build from a camera yaml (``intrinsics`` fx fy cx cy, ``distortion``, resolution)."""
         fx, fy, cx, cy = (float(v) for v in cfg.intrinsics)
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        return cls(K, int(cfg.resolution[0]), int(cfg.resolution[1]), cfg.distortion)
+        return cls(K, int(cfg.resolution[0]), int(cfg.resolution[1]), cfg.distortion,
+                   cfg.distortion_model)
 
     @property
     def distorted(self) -> bool:
@@ -57,8 +73,13 @@ class CameraModel:
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if not self.distorted or len(uv) == 0:
             return uv.copy()
-        out = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.distortion, P=self.K)
-        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+        return undistort_pixels(uv, self.K, self.distortion, self.model)
+
+    def project_raw(self, p_C: Array) -> Array:
+        """Camera-frame points (N, 3), z > 0 -> raw pixels (N, 2) (with the distortion)."""
+        if not self.distorted:
+            return self.project(np.asarray(p_C, dtype=np.float64).reshape(-1, 3))
+        return project_raw(p_C, self.K, self.distortion, self.model)
 
     def project(self, p_C: Array) -> Array:
         """Camera-frame points (N, 3) -> ideal pixels (N, 2)."""
