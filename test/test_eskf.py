@@ -250,3 +250,63 @@ def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
     mean = float(np.mean(nees))
     assert mean < 1.71, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"
     assert max(nees) < 9.0  # no run with the truth outside 3 sigma
+
+
+def _poses_along(f: Eskf, samples: list[ImuSample], every: int) -> dict[int, PoseMeasurement]:
+    """Poses predicted by a copy of ``f`` propagated through ``samples`` (noise-free), by index."""
+    g = copy.deepcopy(f)
+    out = {}
+    rng = np.random.default_rng(5)
+    for k, s in enumerate(samples[1:], start=1):
+        g.propagate(s)
+        if k % every == 0:
+            p, q = measurement.predict(g.x)
+            out[k] = PoseMeasurement(s.t_ns, p + rng.normal(0, 0.02, 3), q)
+    return out
+
+
+def _run(f: Eskf, samples: list[ImuSample], poses: dict[int, PoseMeasurement],
+         late: dict[int, int]) -> list[np.ndarray]:
+    """Feed the IMU; pose k arrives ``late[k]`` samples after its stamp. Returns residuals."""
+    arrive: dict[int, list[int]] = {}
+    for k in poses:
+        arrive.setdefault(k + late.get(k, 0), []).append(k)
+    res = []
+    for j, s in enumerate(samples[1:], start=1):
+        f.propagate(s)
+        for k in arrive.get(j, []):
+            r = f.update_pose(poses[k])
+            assert r.accepted, r.reason
+            res.append(r.r)
+    return res
+
+
+def test_now_and_delayed_updates_interleaved_equal_the_in_order_filter() -> None:
+    """A pose at the filter's time and a later, delayed one: neither update is lost."""
+    f, samples = _filter_with_motion()
+    poses = _poses_along(f, samples, 4)  # 50 Hz poses on 200 Hz IMU
+    ref = copy.deepcopy(f)
+    rng = np.random.default_rng(2)
+    late = {k: int(rng.integers(0, 4)) for k in poses}  # 0 ("now") to 3 samples late
+    late[100], late[104] = 0, 3  # the issue's minimal case: 100 now, 104 three samples late
+    r_ref = _run(ref, samples, poses, {})
+    r_mix = _run(f, samples, poses, late)
+    assert sum(v == 0 for v in late.values()) >= 5 and sum(v > 0 for v in late.values()) >= 5
+    np.testing.assert_allclose(np.array(r_mix), np.array(r_ref), atol=1e-9)
+    np.testing.assert_allclose(f.x.p_WI, ref.x.p_WI, atol=1e-9)
+    np.testing.assert_allclose(f.P, ref.P, atol=1e-12)
+    assert f.updates == ref.updates == len(poses)
+
+
+def test_out_of_order_and_duplicate_poses_are_rejected_and_counted() -> None:
+    f, samples = _filter_with_motion()
+    poses = _poses_along(f, samples, 10)
+    for s in samples[1:61]:
+        f.propagate(s)
+    assert f.update_pose(poses[60]).accepted
+    sigma_one = f.sigma().copy()
+    dup = f.update_pose(poses[60])
+    older = f.update_pose(poses[50])  # newer then older
+    assert dup.reason == "out_of_order" and older.reason == "out_of_order"
+    assert f.updates == 1 and f.rejected == 2
+    np.testing.assert_allclose(f.sigma(), sigma_one)  # sigma is that of one update

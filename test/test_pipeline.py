@@ -253,3 +253,27 @@ def test_an_alignment_that_never_succeeds_keeps_memory_bounded() -> None:
     horizon_s = p.options.init.align_max_window_s + p.options.filter.buffer_duration_s + 2.0
     assert len(p._imu) < 200 * horizon_s
     assert len(p._att_at) <= len(p._window) + 1
+
+
+def test_out_of_order_and_duplicate_vo_poses_are_dropped_and_counted(
+        sim_drive: FusionInputs) -> None:
+    """In every phase a pose at or before the newest one taken is dropped (reason out_of_order)."""
+    a = run_fusion(sim_drive, PipelineOptions())
+    p = make(sim_drive)
+    vo = sim_drive.vo
+    j = 0
+    extra = 0
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            pose = PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j])
+            p.add_vo(pose)
+            if j % 7 == 3:  # a duplicate, and an older pose once more
+                p.add_vo(pose)
+                p.add_vo(PoseMeasurement(int(vo.t_ns[j - 1]), vo.p[j - 1], vo.q[j - 1]))
+                extra += 2
+            j += 1
+        p.add_imu(s)
+    assert p.stats.reasons["out_of_order"] == extra > 50
+    assert p.stats.vo_poses == len(vo)
+    assert p.stats.updates == a.pipeline.stats.updates
+    np.testing.assert_allclose(p.filter.x.p_WI, a.pipeline.filter.x.p_WI, atol=1e-9)

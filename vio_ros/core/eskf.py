@@ -151,6 +151,7 @@ class Eskf:
         self._since_snapshot = 0
         self.snapshot_every = 20  # IMU samples between buffered states
         self.consecutive_rejections = 0
+        self.last_pose_ns: int | None = None  # stamp of the newest VO pose used or anchored
         # (stamp, state, sigmas) right after the latest update, before any re-propagation
         self.state_at_update: tuple[int, NominalState, Array] | None = None
         self.updates = 0
@@ -170,6 +171,7 @@ class Eskf:
         """
         self.x = x.copy()
         self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
+        self.last_pose_ns = None
         self.t_ns = sample.t_ns
         self._last = sample
         self.restart_history()
@@ -322,8 +324,14 @@ class Eskf:
                                 "not_initialized")
         if z.t_ns > self.t_ns:
             return self._reject(z, "future")
+        if self.last_pose_ns is not None and z.t_ns <= self.last_pose_ns:
+            # at or before a pose already used: a duplicate, or older than one (rewinding to
+            # it would replay the newer update without that pose's successor information)
+            return self._reject(z, "out_of_order")
         if z.t_ns == self.t_ns:
-            return self._update_now(z)
+            result = self._update_now(z)
+            self._snapshot_now()
+            return result
         # Delayed: rewind to the latest snapshot at or before z.t_ns.
         snap = None
         for entry in reversed(self._snapshots):
@@ -336,7 +344,7 @@ class Eskf:
         t_now, last_now = self.t_ns, self._last
         self.x, self.P = snap[1].copy(), snap[2].copy()
         self.t_ns, self._last = snap[0], snap[3]
-        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0]]
+        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0] and e[0] < z.t_ns]
         replay: list[ImuSample] = []
         for s in later:
             if s.t_ns <= z.t_ns:
@@ -358,6 +366,21 @@ class Eskf:
         self._since_snapshot = 0
         return result
 
+    def _snapshot_now(self) -> None:
+        """
+        Store the current (just updated) state for delayed updates.
+
+        A later delayed update rewinds to the newest snapshot at or before its stamp; without
+        this one it would rewind past an update applied "now" and drop it (poses 0-1 IMU samples
+        late on a 20 Hz drive: 17 % of the updates were lost). A snapshot at the same stamp
+        (the periodic one, taken before the update) is replaced.
+        """
+        assert self.t_ns is not None and self._last is not None
+        if self._snapshots and self._snapshots[-1][0] == self.t_ns:
+            self._snapshots.pop()
+        self._snapshots.append((self.t_ns, self.x.copy(), self.P.copy(), self._last))
+        self._since_snapshot = 0
+
     def _reject(self, z: PoseMeasurement, reason: str) -> UpdateResult:
         self.rejected += 1
         return UpdateResult(z.t_ns, np.zeros(6), np.eye(6), math.nan, False, reason)
@@ -372,6 +395,7 @@ class Eskf:
 
     def _update_now(self, z: PoseMeasurement) -> UpdateResult:
         """Joseph-form update at the current time; NIS gate; inject and reset."""
+        self.last_pose_ns = z.t_ns
         H = measurement.jacobian(self.x)[:, self.active]
         r = measurement.residual(self.x, z)  # y = z - h(x)
         R = self.measurement_noise(z)
@@ -428,6 +452,8 @@ class Eskf:
         H_full[:, st.V] = np.eye(3)
         _, _, ok = self._kalman(H_full[:, self.active], -self.x.v_WI.copy(),
                                 np.eye(3) * sigma_mps**2, math.inf)
+        if ok:
+            self._snapshot_now()
         return ok
 
     # ------------------------------------------------------------------ vision frame
@@ -443,6 +469,7 @@ class Eskf:
         (and orientation) exactly; keeps lambda.
         """
         self._set_anchor(z, rotation)
+        self.last_pose_ns = z.t_ns
         if self.t_ns is not None and self._last is not None:
             self.restart_history()
 
@@ -468,6 +495,7 @@ class Eskf:
         """
         o = self.options
         self._set_anchor(z, rotation=new_map)  # the history restarts below, once
+        self.last_pose_ns = max(self.last_pose_ns or z.t_ns, z.t_ns)
         if new_map:
             for i, dim in enumerate(self.active):
                 if st.TH_VW.start <= dim < st.P_IC.start:

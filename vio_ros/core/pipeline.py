@@ -138,6 +138,7 @@ class FusionPipeline:
         self.init_ns: int | None = None  # when the filter became available (causal time)
         self._imu: deque[ImuSample] = deque()
         self._pending: list[PoseMeasurement] = []  # VO poses newer than the newest IMU sample
+        self._last_vo_ns: int | None = None  # newest VO pose taken (older ones are out of order)
         self._window: list[PoseMeasurement] = []
         self._last_imu_ns: int | None = None
         self._last_attempt_ns: int | None = None
@@ -206,6 +207,10 @@ class FusionPipeline:
             return
         if n != 1.0:
             pose = dataclasses.replace(pose, q_VC=np.asarray(pose.q_VC) / n)
+        if self._last_vo_ns is not None and pose.t_ns <= self._last_vo_ns:
+            self._count("out_of_order")  # a duplicate or an older pose: dropped, counted
+            return
+        self._last_vo_ns = pose.t_ns
         self.stats.vo_poses += 1
         self._pending.append(pose)
         self._pending.sort(key=lambda p: p.t_ns)
