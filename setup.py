@@ -15,6 +15,7 @@ console_scripts = {
     "vio_replay": "vio_ros.ros.replay:main",
     "vio_simulate": "vio_ros.tools.vio_simulate:main",
     "vio_run": "vio_ros.tools.vio_run:main",
+    "vio_calibrate": "vio_ros.tools.vio_calibrate:main",
     "vio_bag_demo": "vio_ros.tools.bag_demo:main",
 }
 

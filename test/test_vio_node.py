@@ -408,6 +408,36 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
     assert not worker._thread.is_alive()  # destroy_node stopped and joined the VO thread
 
 
+def test_equidistant_camera_info_and_the_time_offset(
+        context: Context, rendered_drive: Path) -> None:
+    """A fisheye camera_info is taken whole; an unknown model is refused naming the field."""
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds, [Parameter("time_offset_s", value=0.025)])
+    try:
+        pub = rig.helper.create_publisher(CameraInfo, "camera_info", qos_profile_sensor_data)
+        assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
+        info = CameraInfo()
+        info.width, info.height = ds.camera.resolution
+        fx, fy, cx, cy = ds.camera.intrinsics
+        info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+        info.distortion_model = "omni"
+        info.d = [0.01, 0.0, 0.0, 0.0]
+        n = rig.node.counters.bad_images
+        pub.publish(info)
+        assert rig.wait(lambda: rig.node.counters.bad_images > n)
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert "distortion_model" in values["last_error"] and "omni" in values["last_error"]
+        info.distortion_model = "equidistant"
+        pub.publish(info)
+        assert rig.wait(lambda: rig.node.counters.camera_info == 1)
+        assert rig.node.camera.model == "equidistant"
+        assert rig.node.camera.distortion.tolist() == [0.01, 0.0, 0.0, 0.0]
+        assert rig.send_image(ds.frame_ns[0], ds.image(0))
+        assert rig.node._last_image_ns == ds.frame_ns[0] + 25_000_000  # on the IMU clock
+    finally:
+        rig.close()
+
+
 def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
     from vio_ros.core.geometry import so3_exp
     from vio_ros.core.vo.worker import VoWorker

@@ -111,6 +111,9 @@ class VioNode(Node):
             description="width, height [px]"))
         self.declare_parameter("use_camera_info", True, ParameterDescriptor(
             description="take the intrinsics from the first camera_info before the first image"))
+        self.declare_parameter("time_offset_s", 0.0, ParameterDescriptor(
+            description="camera-IMU time offset, t_imu = t_cam + time_offset_s (vio_calibrate) "
+                        "[s]; image stamps are moved onto the IMU clock"))
         self.declare_parameter("use_gyro_prior", True, ParameterDescriptor(
             description="give the VO the integrated gyro rotation between frames"))
         self.declare_parameter("image_queue_size", 2, ParameterDescriptor(
@@ -130,6 +133,11 @@ class VioNode(Node):
                                "'external'")
         self.options = options
         self.camera = self._read_camera()
+        offset = float(self.get_parameter("time_offset_s").value)
+        if not (np.isfinite(offset) and abs(offset) <= 10.0):
+            raise OptionsError(f"parameter time_offset_s = {offset}: a finite offset within "
+                               "+-10 s")
+        self._offset_ns = round(offset * 1e9)
         self.queue_size = int(self.get_parameter("image_queue_size").value)
         if self.queue_size < 1:
             raise OptionsError(f"parameter image_queue_size = {self.queue_size}: must be >= 1")
@@ -266,6 +274,7 @@ class VioNode(Node):
         except MessageError as exc:
             self._bad("image", str(exc))
             return
+        t_ns += self._offset_ns  # onto the IMU clock
         cam = self.camera
         if grey.shape != (cam.height, cam.width):
             self._bad("image", f"image: height/width: {grey.shape[1]}x{grey.shape[0]} differs "

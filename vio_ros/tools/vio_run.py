@@ -29,11 +29,11 @@ from vio_ros.core.evaluation.fusion import (
 )
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
-from vio_ros.core.geometry import rot_to_quat
+from vio_ros.core.geometry import rot_to_quat, so3_log
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
-from vio_ros.core.io.formats import read_camera_yaml, read_imu_yaml, write_tum
+from vio_ros.core.io.formats import CameraConfig, read_camera_yaml, read_imu_yaml, write_tum
 from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
 from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
@@ -189,7 +189,8 @@ def vo_only_metrics(vo: VisualOdometry, results: list[VoResult], frame_s: list[f
     """metrics.json of a VO-only run: "vo" statistics, Sim(3) ATE and the unit vs the speed."""
     maps = [vo_trajectory(results, m) for m in
             sorted({r.map_id for r in results if r.state is VoState.TRACKING})]
-    m: dict[str, Any] = {"mode": "vo_only", "vo": vo_statistics(vo, results, frame_s)}
+    m: dict[str, Any] = {"mode": "vo_only", "vo": vo_statistics(vo, results, frame_s),
+                         "camera": camera_summary(ds.camera)}
     duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
     total = sum(frame_s)
     m["realtime_factor"] = duration / total if total > 0 else None
@@ -235,11 +236,13 @@ def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
     """
     vio = VisualInertialOdometry(options, ds.noise, ds.camera, use_gyro_prior)
     imu_t = ds.imu.t_ns.tolist()
+    off_ns = round(ds.camera.time_offset_s * 1e9)  # frames onto the IMU clock
     j = 0
     start = time.perf_counter()
     with tqdm(total=len(ds.frame_ns), desc="vio_run", unit="frame", disable=not progress,
               mininterval=1.0) as bar:
-        for t, image in zip(ds.frame_ns, ds.images()):
+        for t_cam, image in zip(ds.frame_ns, ds.images()):
+            t = t_cam + off_ns
             while j < len(imu_t) and imu_t[j] <= t:
                 vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
                 j += 1
@@ -274,6 +277,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
     m["scale_map_id"] = last
     lam = true_scale(vo, gt, ds.camera) if gt is not None else None
     m["vo"] = vo_statistics(vio.vo, vio.results, vio.timing.vo_s)
+    m["camera"] = camera_summary(ds.camera)
     duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
     m["realtime_factor"] = duration / runtime_s if runtime_s > 0 else None
     if gt is not None and m.get("path_length_m"):
@@ -285,6 +289,18 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
         m.update(scale_error_all_maps(vio, ds, pipe.init_ns or start))
     return m, result, inputs, lam
+
+
+def camera_summary(cam: CameraConfig) -> dict[str, Any]:
+    """Return the camera calibration a run used: intrinsics, model, offset, rotation."""
+    R = cam.T_BS[:3, :3]
+    return {"fx": float(cam.intrinsics[0]), "fy": float(cam.intrinsics[1]),
+            "cx": float(cam.intrinsics[2]), "cy": float(cam.intrinsics[3]),
+            "distortion_model": cam.distortion_model,
+            "distortion": [float(v) for v in cam.distortion],
+            "time_offset_s": cam.time_offset_s,
+            "R_IC_rotvec_rad": [float(v) for v in so3_log(R)],
+            "p_IC_m": [float(v) for v in cam.T_BS[:3, 3]]}
 
 
 def open_dataset(args: argparse.Namespace) -> EurocDataset:

@@ -38,6 +38,7 @@ from vio_ros.core.sim.imu_synth import (
     builtin_drive,
     forward_camera_T_BS,
     kitti_to_body,
+    rotation_dance,
     synthesize_imu,
 )
 from vio_ros.core.sim.renderer import (
@@ -65,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, default=0.0, help="skip this much of the trajectory [s]")
     p.add_argument("--duration", type=float, default=60.0,
                    help="seconds (built-in drive, or a cap for a given trajectory)")
+    p.add_argument("--motion", choices=["drive", "dance"], default="drive",
+                   help="built-in trajectory: a car-like drive, or a calibration dance (turns "
+                        "about all axes, little travel)")
     p.add_argument("--speed", type=float, default=7.0,
                    help="built-in drive: mean speed [m/s] (it varies by about +-70 %%)")
     p.add_argument("--standstill", type=float, default=2.0,
@@ -75,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera without --camera-config: the Málaga left camera (800x600, "
                         "f 621 px) or a 640x480 camera with f 500 px, looking forward")
     p.add_argument("--rate", type=float, default=20.0, help="camera rate [Hz]")
+    p.add_argument("--time-offset", type=float, default=0.0,
+                   help="camera clock behind the IMU's by this much: image stamps are "
+                        "t_imu - offset (t_imu = t_cam + offset, as vio_calibrate reports it); "
+                        "not written into the camera yaml [s]")
     p.add_argument("--imu-rate", type=float, default=200.0, help="synthesised IMU rate [Hz]")
     p.add_argument("--imu-config", help="Kalibr imu.yaml for the IMU noise (default MEMS)")
     p.add_argument("--imu", help="real IMU (EuRoC CSV, same clock as the trajectory) instead of "
@@ -124,6 +132,8 @@ def default_camera(rate: float, kind: str = "malaga") -> CameraConfig:
 def body_trajectory(args: argparse.Namespace) -> Trajectory:
     """Return the body poses T_WI to render along (z up), cut to --start/--duration."""
     if args.trajectory is None:
+        if args.motion == "dance":
+            return rotation_dance(args.duration, 100.0, args.seed, args.standstill)
         return builtin_drive(args.duration, 100.0, args.seed, args.standstill, args.speed)
     traj = read_trajectory(args.trajectory, args.format, args.times)
     body = kitti_to_body(traj, np.zeros(3))[0] if args.format == "kitti" else traj
@@ -187,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.speed > 0 and args.standstill >= 0 and args.street_width > 2.0):
         raise DataError("--speed/--standstill/--street-width",
                         "speed must be > 0, standstill >= 0, street width > 2 m")
+    if abs(args.time_offset) > 1.0:
+        raise DataError("--time-offset", "must be within +-1 s")
     if min(args.noise, args.blur, args.brightness) < 0:
         raise DataError("--noise/--blur/--brightness", "must be >= 0")
     noise = read_imu_yaml(args.imu_config) if args.imu_config else ImuNoise()
@@ -210,15 +222,17 @@ def main(argv: list[str] | None = None) -> int:
     render_frame = frame_renderer(truth, config, args.world, photos,
                                   ImageEffects(args.noise, args.blur, args.brightness, args.seed),
                                   StreetOptions(half_width_m=0.5 * args.street_width))
-    first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000
-    last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000
+    off_ns = round(args.time_offset * 1e9)
+    first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000 + abs(off_ns)
+    last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000 - abs(off_ns)
     frames = np.arange(first, last, int(1e9 / args.rate))
     if len(frames) < 2:
         raise DataError("--duration", "shorter than two camera frames")
 
     with tqdm(total=len(frames), desc="vio_simulate", unit="frame", mininterval=1.0) as bar:
         mav = write_euroc_folder(Path(args.out), imu=imu, noise=noise, truth=truth,
-                                 camera=config, frames=frames, render_frame=render_frame,
+                                 camera=config, frames=frames - off_ns,
+                                 render_frame=lambda t_cam: render_frame(t_cam + off_ns),
                                  progress=bar.update)
     texture = "photo" if photos else "procedural"
     print(f"vio_simulate: {len(frames)} frames ({texture} texture, {args.world}), "

@@ -60,6 +60,7 @@ class CameraConfig:
     distortion_model: str = "radtan"  # "radtan" | "equidistant" (vio_ros.core.vo.camera)
     resolution: tuple[int, int] = (0, 0)  # width, height [px]
     rate_hz: float = 0.0
+    time_offset_s: float = 0.0  # camera-IMU time offset: t_imu = t_cam + time_offset_s [s]
 
     @property
     def q_IC(self) -> Array:
@@ -353,6 +354,11 @@ def read_camera_yaml(path: str | Path) -> CameraConfig:
         cfg.resolution = (int(res[0]), int(res[1]))
     if "rate_hz" in data:
         cfg.rate_hz = _number(path, data, "rate_hz")
+    if "time_offset_s" in data:
+        cfg.time_offset_s = _number(path, data, "time_offset_s", positive=False)
+        if abs(cfg.time_offset_s) > 10.0:
+            raise DataError(path, f"'time_offset_s' = {cfg.time_offset_s} s is not a camera-IMU "
+                                  "offset (|offset| <= 10 s)")
     return cfg
 
 
@@ -425,3 +431,6 @@ def write_camera_yaml(path: str | Path, cam: CameraConfig, comment: str = "") ->
         kalibr = "equidistant" if cam.distortion_model == "equidistant" else "radial-tangential"
         fh.write(f"distortion_model: {kalibr}\n")
         fh.write(f"distortion_coefficients: [{', '.join(f'{v:.12g}' for v in cam.distortion)}]\n")
+        if cam.time_offset_s != 0.0:
+            fh.write("# camera-IMU time offset: t_imu = t_cam + time_offset_s\n")
+            fh.write(f"time_offset_s: {cam.time_offset_s:.9f}\n")

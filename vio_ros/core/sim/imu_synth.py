@@ -140,6 +140,31 @@ def builtin_drive(duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 
     return Trajectory(t_ns, p, _scipy_to_wxyz(R))
 
 
+def rotation_dance(duration_s: float = 30.0, rate_hz: float = 200.0, seed: int = 0,
+                   standstill_s: float = 1.0) -> Trajectory:
+    """
+    Simulate a calibration motion (body poses T_WI): turns about all three axes, little travel.
+
+    As one moves a sensor rig for a camera-IMU calibration: yaw, pitch and roll swing by up to
+    ~0.35 rad at 0.2-0.7 Hz (rates up to ~1 rad/s) while the body drifts by a few decimetres, so
+    the images are dominated by rotation. A standstill of ``standstill_s`` [s] first.
+    """
+    rng = np.random.default_rng(seed)
+    ph = rng.uniform(0.0, 2.0 * np.pi, 9)
+    dt = 1.0 / rate_hz
+    ts = np.arange(int(duration_s * rate_hz) + 1) * dt
+    u = np.clip((ts - standstill_s) / 1.0, 0.0, 1.0)
+    ramp = u * u * (3.0 - 2.0 * u)
+    yaw = ramp * (0.35 * np.sin(2 * np.pi * 0.23 * ts + ph[0]) - 0.35 * np.sin(ph[0]))
+    pitch = ramp * (0.25 * np.sin(2 * np.pi * 0.41 * ts + ph[1]) - 0.25 * np.sin(ph[1]))
+    roll = ramp * (0.25 * np.sin(2 * np.pi * 0.67 * ts + ph[2]) - 0.25 * np.sin(ph[2]))
+    p = np.column_stack([ramp * 0.3 * np.sin(2 * np.pi * 0.11 * ts + ph[k]) for k in (3, 4, 5)])
+    p -= p[0]
+    R = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
+    t_ns = np.round(ts * 1e9).astype(np.int64) + 1_000_000_000_000
+    return Trajectory(t_ns, p, _scipy_to_wxyz(R))
+
+
 @dataclass
 class VoSimOptions:
     """Simulated VO black box."""

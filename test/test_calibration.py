@@ -1,0 +1,102 @@
+"""Camera-IMU calibration from the data (vio_ros.core.calibration, vio_calibrate)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import real_folder
+from scipy.spatial.transform import Rotation
+
+from vio_ros.core.calibration import align_axis, axis_ratio, kabsch
+from vio_ros.core.io.formats import read_camera_yaml, read_tum, write_camera_yaml
+from vio_ros.tools import vio_calibrate, vio_run, vio_simulate
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return math.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
+
+
+def test_kabsch_and_the_one_axis_fallback() -> None:
+    rng = np.random.default_rng(0)
+    R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    a = rng.normal(size=(50, 3))
+    assert _angle_deg(kabsch(a, a @ R.T).T @ R) < 1e-9
+    assert axis_ratio(a) > 0.5
+    # rotations about one axis only: the rotation about it is not observable
+    one = np.outer(rng.normal(size=50), [0.0, 1.0, 0.0]) + rng.normal(0, 1e-4, (50, 3))
+    assert axis_ratio(one) < 0.01
+    # a prior 0.4 rad off about the (IMU's) y axis, and its y axis 0.05 rad off
+    prior = R @ Rotation.from_rotvec([0.0, 0.4, 0.0]).as_matrix() \
+        @ Rotation.from_rotvec([0.05, 0.0, 0.0]).as_matrix()
+    got = align_axis(one @ R.T, one, prior)
+    assert np.linalg.norm(got @ [0.0, 1.0, 0.0] - R @ [0.0, 1.0, 0.0]) < 1e-3  # axis aligned
+    assert _angle_deg(got.T @ prior) < 2.9  # the smallest turn: about y the prior is kept
+
+
+@pytest.fixture(scope="module")
+def dance(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Render a calibration dance: 640x480 at 20 Hz, the camera 40 ms behind the IMU."""
+    out = tmp_path_factory.mktemp("dance")
+    assert vio_simulate.main(["--motion", "dance", "--duration", "16", "--camera", "vga",
+                              "--noise", "1.0", "--time-offset", "0.040", "--seed", "2",
+                              "--out", str(out)]) == 0
+    return out
+
+
+def test_vio_calibrate_recovers_offset_rotation_and_focal(dance: Path, tmp_path: Path) -> None:
+    true = read_camera_yaml(dance / "mav0" / "cam0" / "sensor.yaml")
+    wrong = read_camera_yaml(dance / "mav0" / "cam0" / "sensor.yaml")
+    dR = Rotation.from_rotvec(np.radians(3.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    wrong.T_BS[:3, :3] = true.T_BS[:3, :3] @ dR
+    wrong.intrinsics[:2] *= 1.2
+    write_camera_yaml(tmp_path / "wrong.yaml", wrong)
+    assert vio_calibrate.main(["--dataset", str(dance), "--camera-config",
+                               str(tmp_path / "wrong.yaml"), "--out",
+                               str(tmp_path / "cam.yaml")]) == 0
+    cal = read_camera_yaml(tmp_path / "cam.yaml")
+    assert abs(cal.time_offset_s - 0.040) < 0.002
+    assert _angle_deg(cal.T_BS[:3, :3].T @ true.T_BS[:3, :3]) < 0.3
+    assert abs(cal.intrinsics[0] / true.intrinsics[0] - 1.0) < 0.02
+    report = json.loads((tmp_path / "cam_calibration.json").read_text())
+    assert report["reliable"] and report["rotation_observable"]
+    # vio_run puts the frames on the IMU clock with the offset
+    assert vio_run.main(["--dataset", str(dance), "--camera-config", str(tmp_path / "cam.yaml"),
+                         "--out", str(tmp_path / "run"), "--quiet", "--no-plots"]) in (0, 1)
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["camera"]["time_offset_s"] == pytest.approx(cal.time_offset_s)
+    cam_ns = {int(line.split(",")[0]) for line in
+              (dance / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:]}
+    off = round(cal.time_offset_s * 1e9)
+    vo = read_tum(tmp_path / "run" / "vo.tum")
+    assert len(vo) > 0 and all(int(t) - off in cam_ns for t in vo.t_ns)
+
+
+def test_gopro_karma_offset_and_focal_agree_with_independent_fits(
+        data_dir: Path, tmp_path: Path) -> None:
+    """The data README's gyro-image fits: images at t_imu + 0.015 s, a focal of about 546 px."""
+    folder = real_folder(data_dir, "gopro_karma", "mav0/imu0/data.csv")
+    assert vio_calibrate.main(["--dataset", str(folder), "--out",
+                               str(tmp_path / "cam.yaml")]) == 0
+    cal = read_camera_yaml(tmp_path / "cam.yaml")
+    assert -0.030 < cal.time_offset_s < 0.0
+    assert abs(cal.intrinsics[0] / 546.0 - 1.0) < 0.1
+    report = json.loads((tmp_path / "cam_calibration.json").read_text())
+    assert not report["rotation_observable"]  # the gimbal holds tilt and roll: pan only
+
+
+def test_gopro_max_stabilised_video_is_flagged_not_written(
+        data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = real_folder(data_dir, "gopro_max", "mav0/imu0/data.csv")
+    assert vio_calibrate.main(["--dataset", str(folder), "--out",
+                               str(tmp_path / "cam.yaml")]) == 0
+    assert "stabilised" in capsys.readouterr().err
+    report = json.loads((tmp_path / "cam_calibration.json").read_text())
+    assert not report["reliable"] and report["written"] == "input"
+    cal = read_camera_yaml(tmp_path / "cam.yaml")
+    given = read_camera_yaml(folder / "mav0" / "cam0" / "sensor.yaml")
+    np.testing.assert_allclose(cal.T_BS, given.T_BS)
+    assert cal.time_offset_s == 0.0
