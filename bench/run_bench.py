@@ -112,6 +112,9 @@ def main() -> int:
     from bench import vo_bench
 
     res.update(vo_bench.run())
+    from bench import calibration_bench
+
+    res.update(calibration_bench.run())
     from bench import node_bench
 
     res.update(node_bench.run())
