@@ -434,6 +434,11 @@ def test_equidistant_camera_info_and_the_time_offset(
         assert rig.node.camera.distortion.tolist() == [0.01, 0.0, 0.0, 0.0]
         assert rig.send_image(ds.frame_ns[0], ds.image(0))
         assert rig.node._last_image_ns == ds.frame_ns[0] + 25_000_000  # on the IMU clock
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert values["time_offset_s"] == "0.025000"
+        assert values["camera_distortion_model"] == "equidistant"
+        assert float(values["camera_fx"]) == pytest.approx(fx)
+        assert len(values["R_IC_rotvec_rad"].split()) == 3
     finally:
         rig.close()
 

@@ -38,7 +38,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_
 from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from vio_ros.core.distortion import distortion_model
-from vio_ros.core.geometry import quat_normalize, rot_to_quat
+from vio_ros.core.geometry import quat_normalize, rot_to_quat, so3_log
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
@@ -447,6 +447,13 @@ class VioNode(Node):
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),
             "scale_restarts": str(st.reasons.get("scale_restart", 0)),  # lambda0 re-check
+            "out_of_order_vo": str(st.reasons.get("out_of_order", 0)),
+            # the camera calibration in use (vio_calibrate: offset, rotation, focal length)
+            "time_offset_s": f"{self._offset_ns * 1e-9:.6f}",
+            "camera_fx": f"{self.camera.K[0, 0]:.3f}",
+            "camera_fy": f"{self.camera.K[1, 1]:.3f}",
+            "camera_distortion_model": self.camera.model,
+            "R_IC_rotvec_rad": " ".join(f"{v:.6f}" for v in so3_log(self._R_IC)),
             "imu_messages": str(c.imu),
             "bad_imu_messages": str(c.bad_imu),
             "bad_vo_messages": str(c.bad_vo),
