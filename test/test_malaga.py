@@ -182,3 +182,27 @@ def test_extract_reader_accepts_the_a0_folder_name(extract: Path, tmp_path: Path
     assert ext.images_dir.name.endswith("a=0_800x600_Images") and ext.left and ext.right
     with pytest.raises(DataError, match="not a directory"):
         find_extract(tmp_path / "missing")
+
+
+def test_no_sample_is_lost_at_the_real_epoch(tmp_path: Path) -> None:
+    """Málaga stamps (~1.26e18 ns); the first image shares the first IMU stamp: counts equal."""
+    body = builtin_drive(6.0, 100.0, seed=1)
+    shift = 1_261_470_000_123_457_000 - int(body.t_ns[0])  # a real epoch, on the microsecond
+    body.t_ns = body.t_ns + shift
+    imu, truth = synthesize_imu(body, ImuNoise(), SynthOptions(rate_hz=100.0, seed=3))
+    root = write_malaga_extract(tmp_path, NAME, truth, imu, image_rate_hz=5.0, stereo=False)
+    ext = find_extract(root)
+    t0 = int(imu.t_ns[0])
+    first = f"img_CAMERA1_{t0 // 10**9}.{(t0 % 10**9) // 1000:06d}_left.jpg"
+    shutil.copy(ext.left[0][1], ext.left[0][1].parent / first)
+    listing = root / f"{NAME}_IMAGES.txt"
+    listing.write_text(first + "\n" + listing.read_text())
+    ext = find_extract(root)
+    assert ext.left[0][0] == t0  # the first image at the first IMU stamp
+    bag = tmp_path / "bag"
+    assert malaga_to_bag.main([str(root), "-o", str(bag)]) == 0
+    msgs = read_bag(bag)
+    rows = read_malaga_imu(ext.imu_file)
+    assert len(msgs["/imu/data"]) == len(rows.t_ns)
+    assert len(msgs["/camera/image_raw"]) == len(ext.left)
+    assert msgs["/imu/data"][0][0] == t0 and msgs["/camera/image_raw"][0][0] == t0

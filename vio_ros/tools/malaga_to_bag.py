@@ -111,8 +111,10 @@ def convert(args: argparse.Namespace) -> dict[str, int]:
         cam.resolution = MALAGA_RESOLUTION
     noise = read_imu_yaml(args.imu_config) if args.imu_config else ImuNoise(
         1.0e-3, 1.75e-4, 2.0e-4, 2.0e-5, 100.0)
-    t_start = int(imu.t_ns[0] + args.start * 1e9)
-    t_end = int(imu.t_ns[-1] if args.duration <= 0 else t_start + args.duration * 1e9)
+    # integer ns: float64 cannot hold 1.26e18 ns exactly, and a first stamp rounded up lost
+    # the first IMU sample and image of an extract
+    t_start = int(imu.t_ns[0]) + round(args.start * 1e9)
+    t_end = int(imu.t_ns[-1]) if args.duration <= 0 else t_start + round(args.duration * 1e9)
     out = Path(args.output)
     if out.exists():
         raise DataError(out, "exists already (rosbag2 refuses to overwrite)")
