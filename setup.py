@@ -10,7 +10,7 @@ console_scripts = {
     "vio_sweep": "vio_ros.tools.vio_sweep:main",
     "vio_synth_imu": "vio_ros.tools.vio_synth_imu:main",
     "vio_demo": "vio_ros.tools.vio_demo:main",
-    "vio_node": "vio_ros.ros.vio_node:main",
+    "vio_node": "vio_ros.ros.node_main:main",
     "malaga_to_bag": "vio_ros.tools.malaga_to_bag:main",
     "vio_replay": "vio_ros.ros.replay:main",
     "vio_simulate": "vio_ros.tools.vio_simulate:main",

@@ -219,7 +219,7 @@ def test_invalid_parameters_fail_at_start_up(context: Context, param: str, value
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_clean_shutdown_on_signals(sig: signal.Signals) -> None:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "vio_ros.ros.vio_node"], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "vio_ros.ros.node_main"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(2.0)  # a separate process: nothing to poll for but its start-up
@@ -229,6 +229,34 @@ def test_clean_shutdown_on_signals(sig: signal.Signals) -> None:
         proc.kill()
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+
+
+def test_twenty_stops_at_random_moments_are_clean() -> None:
+    """SIGINT or SIGTERM from 0.2 s after the start on: imports, construction, spin."""
+    rng = np.random.default_rng(14)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    delays = rng.uniform(0.2, 3.0, 20)
+    sigs = [signal.SIGINT if k % 2 == 0 else signal.SIGTERM for k in range(20)]
+    bad: list[str] = []
+    for batch in range(0, 20, 4):  # four processes at a time
+        procs = [subprocess.Popen([sys.executable, "-m", "vio_ros.ros.node_main"], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for _ in range(4)]
+        start = time.monotonic()
+        order = sorted(range(4), key=lambda i: delays[batch + i])
+        try:
+            for i in order:
+                time.sleep(max(0.0, start + delays[batch + i] - time.monotonic()))
+                procs[i].send_signal(sigs[batch + i])
+            for i, proc in enumerate(procs):
+                _, err = proc.communicate(timeout=20)
+                if proc.returncode != 0 or "Traceback" in err:
+                    bad.append(f"{sigs[batch + i].name} at {delays[batch + i]:.2f} s: exit "
+                               f"{proc.returncode}: {err[-300:]}")
+        finally:
+            for proc in procs:
+                proc.kill()
+    assert not bad, "\n".join(bad)
 
 
 def test_bad_parameter_exits_2_with_one_line() -> None:

@@ -20,6 +20,7 @@ them on; bad messages are counted, never fatal. Topics (all remappable):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
@@ -486,9 +487,16 @@ def main(argv: list[str] | None = None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # a SIGINT/SIGTERM shuts the context down wherever the node is, also while it is still
+        # being built (create_publisher: "rcl node's context is invalid") or inside spin: that
+        # is a stop, not an error. Anything else with the context alive is a real error.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
-            node.destroy_node()
+            with contextlib.suppress(Exception):  # the context may be gone already
+                node.destroy_node()
         rclpy.try_shutdown()
     return code
 
