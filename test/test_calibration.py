@@ -100,3 +100,49 @@ def test_gopro_max_stabilised_video_is_flagged_not_written(
     given = read_camera_yaml(folder / "mav0" / "cam0" / "sensor.yaml")
     np.testing.assert_allclose(cal.T_BS, given.T_BS)
     assert cal.time_offset_s == 0.0
+
+
+def test_imu_noise_density_is_measured_from_white_noise_under_slow_motion() -> None:
+    from vio_ros.core.imu_noise import check_noise
+    from vio_ros.core.io.formats import ImuData
+    from vio_ros.core.options import ImuNoise
+
+    rng = np.random.default_rng(1)
+    rate, n = 200.0, 4000
+    t = np.arange(n) / rate
+    slow = np.column_stack([np.sin(0.5 * t), np.cos(0.3 * t), 0.2 * t])  # motion, not noise
+    w = 0.3 * slow + rng.normal(0, 2e-3 * np.sqrt(rate), (n, 3))  # density 2e-3 rad/s/rtHz
+    a = 2.0 * slow + rng.normal(0, 0.02 * np.sqrt(rate), (n, 3))
+    imu = ImuData((t * 1e9).astype(np.int64), w, a)
+    chk = check_noise(imu, ImuNoise(gyro_noise_density=1.6e-4, accel_noise_density=2.8e-3), 3.0)
+    assert chk is not None and chk.contradicted
+    assert chk.gyro_density == pytest.approx(2e-3, rel=0.08)
+    assert chk.accel_density == pytest.approx(0.02, rel=0.08)
+    used = chk.adopted(ImuNoise(), 3.0)
+    assert used.gyro_noise_density * 3.0 == pytest.approx(chk.gyro_density)
+    quiet = check_noise(imu, ImuNoise(gyro_noise_density=1e-3, accel_noise_density=1e-2), 3.0)
+    assert quiet is not None and not quiet.contradicted
+
+
+def test_gopro_karma_vio_with_calibration_matches_the_drone_path(
+        data_dir: Path, tmp_path: Path) -> None:
+    """vio_calibrate, then vio_run: it initialises, tracks, and its path is the drone's +-10 %."""
+    folder = real_folder(data_dir, "gopro_karma", "reference/lned.csv")
+    assert vio_calibrate.main(["--dataset", str(folder), "--out",
+                               str(tmp_path / "cam.yaml")]) == 0
+    assert vio_run.main(["--dataset", str(folder), "--camera-config", str(tmp_path / "cam.yaml"),
+                         "--imu-noise", "auto", "--out", str(tmp_path / "run"), "--quiet",
+                         "--no-plots"]) == 0
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["vo"]["tracked_fraction"] >= 0.8 and m["updates"] > 100
+    noise = m["imu_noise_from_data"]
+    assert noise["adopted"] and 0.7e-3 < noise["gyro_density"] < 3.7e-3  # the README's range
+    assert m["camera"]["time_offset_s"] != 0.0
+    fused = read_tum(tmp_path / "run" / "trajectory.tum")
+    ref = np.loadtxt(folder / "reference" / "lned.csv", delimiter=",", comments="#")
+    t_ref = ref[:, 0].astype(np.int64)
+    k = (t_ref >= fused.t_ns[0]) & (t_ref <= fused.t_ns[-1])
+    assert (t_ref[k][-1] - t_ref[k][0]) * 1e-9 >= 5.0
+    length = float(np.sum(np.linalg.norm(np.diff(fused.interpolate(t_ref[k]).p, axis=0), axis=1)))
+    ref_length = float(np.sum(np.linalg.norm(np.diff(ref[k, 2:5], axis=0), axis=1)))
+    assert abs(length / ref_length - 1.0) < 0.10

@@ -10,6 +10,7 @@ units) and the VO statistics in metrics.json (key "vo").
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -30,6 +31,7 @@ from vio_ros.core.evaluation.fusion import (
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
 from vio_ros.core.geometry import rot_to_quat, so3_log
+from vio_ros.core.imu_noise import check_noise
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
@@ -75,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="process this many seconds [s]")
     p.add_argument("--initial-scale", default=None,
                    help="lambda0 [VO units per metre], or 'auto' (default: the config's)")
+    p.add_argument("--imu-noise", choices=["config", "auto"], default="config",
+                   help="config: the configured IMU noise (the data's white-noise density is "
+                        "measured and reported); auto: where the data contradict it (above 2x "
+                        "the configured density x filter.imu_noise_inflation), use the data's")
     p.add_argument("--no-gyro-prior", action="store_true",
                    help="do not give the VO the gyro rotation between frames")
     p.add_argument("--no-plots", action="store_true")
@@ -349,8 +355,22 @@ def main(argv: list[str] | None = None) -> int:
     ds = open_dataset(args).window(args.start, args.duration)
     if not ds.has_imu:
         return main_vo_only(ds, options, Path(args.out), not args.quiet)
+    noise_check = check_noise(ds.imu, ds.noise, options.filter.imu_noise_inflation)
+    adopted = noise_check is not None and noise_check.contradicted and args.imu_noise == "auto"
+    if noise_check is not None and noise_check.contradicted:
+        print(f"vio_run: the IMU data are noisier than configured: gyro "
+              f"{noise_check.gyro_density:.2e} rad/s/sqrt(Hz) (configured x inflation "
+              f"{noise_check.gyro_configured:.2e}), accel {noise_check.accel_density:.2e} "
+              f"m/s^2/sqrt(Hz) ({noise_check.accel_configured:.2e})"
+              + ("; using the data's" if adopted else "; --imu-noise auto would use them"),
+              file=sys.stderr)
+    if adopted and noise_check is not None:
+        ds.noise = noise_check.adopted(ds.noise, options.filter.imu_noise_inflation)
     vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
+    if noise_check is not None:
+        m["imu_noise_from_data"] = dataclasses.asdict(noise_check) | {
+            "adopted": adopted, "used": dataclasses.asdict(ds.noise)}
     out = Path(args.out)
     write_outputs(out, result, m)
     write_tum(out / "vo.tum", vo_trajectory(vio.results))
