@@ -277,3 +277,31 @@ def test_out_of_order_and_duplicate_vo_poses_are_dropped_and_counted(
     assert p.stats.vo_poses == len(vo)
     assert p.stats.updates == a.pipeline.stats.updates
     np.testing.assert_allclose(p.filter.x.p_WI, a.pipeline.filter.x.p_WI, atol=1e-9)
+
+
+def test_dead_reckoning_after_the_standstill_until_the_filter_starts(
+        sim_drive: FusionInputs) -> None:
+    """No VO: after the standstill the filter runs on the IMU alone, its sigma growing."""
+    p = make(sim_drive)
+    sigmas: list[float] = []
+    for s in sim_drive.imu.samples():
+        p.add_imu(s)
+        if p.dead_reckoning:
+            sigmas.append(float(np.linalg.norm(p.filter.sigma()[0:3])))
+    assert p.motion_ns is not None and p.phase is Phase.WAITING and p.dead_reckoning
+    assert len(sigmas) > 1000
+    assert np.all(np.diff(sigmas) >= -1e-9) and sigmas[-1] > 10 * sigmas[0]
+    # a VO that starts with the motion (a monocular VO needs it): dead reckoning ends when the
+    # alignment starts the filter
+    q = make(sim_drive)
+    vo = sim_drive.vo
+    j = int(np.searchsorted(vo.t_ns, p.motion_ns))
+    seen = False
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            q.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        q.add_imu(s)
+        seen |= q.dead_reckoning
+        assert not (q.dead_reckoning and q.phase is Phase.RUNNING)
+    assert seen and q.phase is Phase.RUNNING and not q.dead_reckoning

@@ -343,6 +343,45 @@ class ImageRig(Rig):
             self.wait(lambda: False, 0.0)
 
 
+def test_odometry_without_gaps_while_the_vo_cannot_start(context: Context,
+                                                         rendered_drive: Path) -> None:
+    """Black frames (no VO): IMU dead reckoning after the standstill, covariance growing."""
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds, [Parameter("vo_init_warn_s", value=3.0),
+                                 Parameter("odometry_rate_hz", value=50.0)])
+    try:
+        imu = ds.imu
+        black = np.zeros((ds.camera.resolution[1], ds.camera.resolution[0]), np.uint8)
+        j = 0
+        for t in ds.frame_ns:
+            while j < len(imu) and imu.t_ns[j] <= t:
+                assert rig.send_imu(int(imu.t_ns[j]), imu.w[j], imu.a[j])
+                j += 1
+            assert rig.send_image(t, black)
+        while j < len(imu):
+            assert rig.send_imu(int(imu.t_ns[j]), imu.w[j], imu.a[j])
+            j += 1
+        rig.wait(lambda: False, 0.2)
+        node = rig.node
+        assert node.pipeline.phase is not Phase.RUNNING and node.pipeline.dead_reckoning
+        stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                           for m in rig.odom])
+        assert (stamps[0] - imu.t_ns[0]) * 1e-9 < 1.0
+        assert (imu.t_ns[-1] - stamps[-1]) * 1e-9 < 0.1
+        assert np.max(np.diff(stamps)) * 1e-9 <= 0.5  # no gap, through standstill and motion
+        motion = node.pipeline.motion_ns
+        assert motion is not None
+        var = np.array([m.pose.covariance[0] + m.pose.covariance[7] for m in rig.odom])
+        after = var[stamps > motion]
+        assert len(after) > 100 and np.all(np.diff(after) >= -1e-12) and after[-1] > after[0]
+        status = node.diagnostic_status()
+        assert "dead reckoning" in status.message
+        assert {kv.key: kv.value for kv in status.values}["filter_state"] == "dead_reckoning"
+        assert node._vo_warned  # told once what the VO sees
+    finally:
+        rig.close()
+
+
 def test_internal_vo_gives_metric_odometry_from_images(context: Context,
                                                        rendered_drive: Path) -> None:
     ds = read_euroc_dataset(rendered_drive)

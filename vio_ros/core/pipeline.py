@@ -155,6 +155,8 @@ class FusionPipeline:
         self.standstill_records: list[FusionRecord] = []  # zero-velocity phase before the VO
         self._holding = False
         self._hold_over = False
+        self._dead_reckoning = False  # after the standstill, IMU only until the filter starts
+        self.motion_ns: int | None = None  # when the IMU first showed motion after a standstill
         self._next_zupt_ns = 0
         # configured lambda0: the data since the filter start, for the batch re-check
         self._check_imu: list[ImuSample] | None = None
@@ -195,6 +197,16 @@ class FusionPipeline:
     def holding(self) -> bool:
         """Tell whether the filter runs on zero-velocity updates (standstill, no VO yet)."""
         return self._holding and self.phase is Phase.WAITING
+
+    @property
+    def dead_reckoning(self) -> bool:
+        """
+        Tell whether the filter runs on the IMU alone.
+
+        That is: moving after a standstill, before the VO-IMU alignment starts the filter. Its
+        covariance grows as the IMU noise and biases say.
+        """
+        return self._dead_reckoning and self.phase is not Phase.RUNNING
 
     def add_vo(self, pose: PoseMeasurement) -> None:
         """Add one VO camera pose (applied once the IMU has reached its stamp)."""
@@ -263,6 +275,12 @@ class FusionPipeline:
         VO starts (the VO-IMU alignment then starts the filter as usual).
         """
         init = self.options.init
+        if self._dead_reckoning:
+            if self.phase is Phase.RUNNING:
+                self._dead_reckoning = False  # the alignment started the filter
+            else:
+                self.filter.propagate(sample)
+            return
         if not self._holding:
             if (not init.standstill_updates or self._hold_over or self.static is None
                     or self._R_att is None or self.phase is not Phase.WAITING):
@@ -278,8 +296,9 @@ class FusionPipeline:
             self._holding = True
             self._next_zupt_ns = sample.t_ns
             return
-        if self.phase is not Phase.WAITING:
-            self._holding, self._hold_over = False, True
+        if self.phase is not Phase.WAITING:  # the VO started: IMU only until the alignment
+            self._holding, self._hold_over, self._dead_reckoning = False, True, True
+            self.filter.propagate(sample)
             return
         f = self.filter
         f.propagate(sample)
@@ -289,7 +308,9 @@ class FusionPipeline:
         horizon = sample.t_ns - int(init.static_window_s * 1e9)
         recent = [s for s in self._imu if s.t_ns >= horizon]
         if detect_static(recent, init, self.options.filter.gravity) is None:
-            self._holding, self._hold_over = False, True  # moving: wait for the VO
+            # moving: IMU only (growing covariance) until the VO-IMU alignment starts the filter
+            self._holding, self._hold_over, self._dead_reckoning = False, True, True
+            self.motion_ns = sample.t_ns
             return
         f.update_zero_velocity(init.zupt_sigma)
         x, sigma = f.x, f.sigma()

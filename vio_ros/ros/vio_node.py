@@ -112,6 +112,9 @@ class VioNode(Node):
             description="width, height [px]"))
         self.declare_parameter("use_camera_info", True, ParameterDescriptor(
             description="take the intrinsics from the first camera_info before the first image"))
+        self.declare_parameter("vo_init_warn_s", 5.0, ParameterDescriptor(
+            description="warn once when the filter has not started this long after the motion "
+                        "started, with what the VO sees [s]"))
         self.declare_parameter("time_offset_s", 0.0, ParameterDescriptor(
             description="camera-IMU time offset, t_imu = t_cam + time_offset_s (vio_calibrate) "
                         "[s]; image stamps are moved onto the IMU clock"))
@@ -139,6 +142,10 @@ class VioNode(Node):
             raise OptionsError(f"parameter time_offset_s = {offset}: a finite offset within "
                                "+-10 s")
         self._offset_ns = round(offset * 1e9)
+        self._vo_init_warn_s = float(self.get_parameter("vo_init_warn_s").value)
+        if not self._vo_init_warn_s > 0.0:
+            raise OptionsError(f"parameter vo_init_warn_s = {self._vo_init_warn_s}: must be > 0")
+        self._vo_warned = False
         self.queue_size = int(self.get_parameter("image_queue_size").value)
         if self.queue_size < 1:
             raise OptionsError(f"parameter image_queue_size = {self.queue_size}: must be >= 1")
@@ -247,10 +254,31 @@ class VioNode(Node):
             del self._imu_rate_window[:200]
         due = (self._last_odom_ns is None or self._odom_period_ns == 0
                or sample.t_ns - self._last_odom_ns >= self._odom_period_ns)
-        if due and (self.pipeline.phase is Phase.RUNNING or self.pipeline.holding):
+        pipe = self.pipeline
+        if due and (pipe.phase is Phase.RUNNING or pipe.holding or pipe.dead_reckoning):
             self._publish_odometry(sample.t_ns, sample.w)
             self._last_odom_ns = sample.t_ns
+        self._warn_if_vo_does_not_start(sample.t_ns)
         self._scale_if_updated()
+
+    def _warn_if_vo_does_not_start(self, t_ns: int) -> None:
+        """Log once at WARN when the VO has not started ``vo_init_warn_s`` after the motion."""
+        m = self.pipeline.motion_ns
+        if self._vo_warned or m is None or self.pipeline.phase is Phase.RUNNING \
+                or (t_ns - m) * 1e-9 < self._vo_init_warn_s:
+            return
+        self._vo_warned = True
+        seen = "no images yet"
+        if self.worker is not None:
+            a = self.worker.vo.init_attempt  # replaced whole per attempt: a consistent read
+            seen = (f"VO {self.vo_state}: {a.tracks} tracks, median flow {a.flow_px:.1f} px, "
+                    f"{a.essential_inliers} essential-matrix inliers, homography ratio "
+                    f"{a.homography_ratio:.2f}, {a.points} points at median "
+                    f"{a.median_angle_deg:.2f} deg ({a.reason})")
+        self.get_logger().warning(
+            f"moving for {self._vo_init_warn_s:g} s and the filter has not started "
+            f"({self.pipeline.phase.value}); odometry is IMU dead reckoning, its covariance "
+            f"growing. {seen}")
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         if self.worker is not None or not self.get_parameter("use_camera_info").value:
@@ -419,10 +447,14 @@ class VioNode(Node):
             status.level, status.message = DiagnosticStatus.WARN, "VO lost; re-initialising"
         elif not running:
             status.level = DiagnosticStatus.WARN
-            status.message = (f"holding the standstill (VO {self.vo_state})"
-                              if self.pipeline.holding
-                              else f"initialising ({self.pipeline.phase.value}, "
-                                   f"VO {self.vo_state})")
+            if self.pipeline.holding:
+                status.message = f"holding the standstill (VO {self.vo_state})"
+            elif self.pipeline.dead_reckoning:
+                status.message = (f"IMU dead reckoning, covariance growing: the filter has not "
+                                  f"started ({self.pipeline.phase.value}, VO {self.vo_state})")
+            else:
+                status.message = (f"initialising ({self.pipeline.phase.value}, "
+                                  f"VO {self.vo_state})")
         elif not self._converged():
             status.level, status.message = DiagnosticStatus.WARN, "scale not converged"
         else:
@@ -432,7 +464,8 @@ class VioNode(Node):
             "lambda": f"{f.scale:.6f}" if running else "nan",
             "sigma_lambda": f"{f.scale_sigma():.6f}" if running else "nan",
             "converged": str(self._converged()).lower(),
-            "filter_state": "holding" if self.pipeline.holding else self.pipeline.phase.value,
+            "filter_state": ("holding" if self.pipeline.holding else "dead_reckoning"
+                             if self.pipeline.dead_reckoning else self.pipeline.phase.value),
             "vo_state": self.vo_state,
             "images": str(c.images),
             "bad_images": str(c.bad_images),
