@@ -25,7 +25,11 @@ def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
     assert int(d["dropped_frames"]) <= 0.02 * int(d["images"]), d
     # config/malaga.yaml: the node's VO holds its unit with the road at most keyframes
     assert int(d["vo_ground_fits"]) > 0.5 * int(d["vo_keyframes"]) > 0, d
-    assert m["ate_se3_m"] < 0.1 * m["path_length_m"]
+    # lambda and ATE (two runs here: final error 0.8 % and 3.0 %, within 5 % after 4.5-5.8 s,
+    # ATE 1.2-1.6 % of the 63 m path; the bounds leave room for a loaded CI machine)
+    assert m["final_scale_error"] is not None and m["final_scale_error"] < 0.06
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 10.0
+    assert m["ate_se3_m"] < 0.04 * m["path_length_m"]
     for name in ("scale.png", "topview.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
     assert (tmp_path / "demo" / "demo_bag" / "metadata.yaml").is_file()

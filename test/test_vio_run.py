@@ -77,9 +77,9 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     """Black frames make the VO lose track; its new map's unit is measured by the filter."""
     import cv2
 
-    from vio_ros.core.evaluation.alignment import umeyama
-    from vio_ros.core.geometry import quats_to_rots
+    from vio_ros.core.evaluation.fusion import true_scale
     from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.trajectory import Trajectory
 
     gap = tmp_path / "gap"
     shutil.copytree(rendered_drive, gap)
@@ -98,9 +98,7 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     vo = read_tum(out / "vo.tum")
     after = vo.t_ns > ds.frame_ns[cut + 8]
     assert ds.gt is not None
-    g = ds.gt.interpolate(vo.t_ns[after])
-    p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), ds.camera.T_BS[:3, 3])
-    lam2 = 1.0 / umeyama(vo.p[after], p_c, with_scale=True).scale
+    lam2 = true_scale(Trajectory(vo.t_ns[after], vo.p[after], vo.q[after]), ds.gt, ds.camera)
     assert abs(m["final_scale"] / lam2 - 1.0) < 0.1
     # the per-map evaluation sees both maps, each against its own unit
     vio, _ = vio_run.run(ds, vio_run.PipelineOptions(), progress=False)

@@ -132,7 +132,8 @@ def evaluate(rec: Recorder, truth: Trajectory, camera: CameraConfig) -> dict[str
     p_vo = np.array([p for _, p in rec.vo])
     g = truth.interpolate(t_vo)
     p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), camera.T_BS[:3, 3])
-    lam = 1.0 / umeyama(p_vo, p_c, with_scale=True).scale
+    # the project's one definition (evaluation.fusion.true_scale): the Sim(3) scale GT -> VO
+    lam = umeyama(p_c, p_vo, with_scale=True).scale
     t_od = np.array([t for t, _ in rec.odom], dtype=np.int64)
     p_od = np.array([p for _, p in rec.odom])
     inside = (t_od >= truth.t_ns[0]) & (t_od <= truth.t_ns[-1])
