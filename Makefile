@@ -3,6 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.vio_ros_installed
+TF_STAMP := $(VENV)/.tf2_msgs_built
 SOURCES := $(shell find vio_ros -name '*.py') setup.py setup.cfg package.xml $(wildcard config/*.yaml) $(wildcard lib/vio_ros/*)
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
@@ -20,7 +21,13 @@ $(VENV)/.deps: requirements/ros.txt requirements/base.txt requirements/dev.txt
 	$(PY) -m pip install -q -r requirements/ros.txt -r requirements/base.txt -r requirements/dev.txt
 	touch $@
 
-$(STAMP): $(VENV)/.deps $(SOURCES)
+# tf2_msgs/TFMessage for /tf: not on PyPI, generated from its .msg into the venv (interfaces/)
+$(TF_STAMP): $(VENV)/.deps requirements/tf.txt interfaces/build.sh $(wildcard interfaces/tf2_msgs/*) interfaces/tf2_msgs/msg/TFMessage.msg
+	$(PY) -m pip install -q -r requirements/tf.txt
+	interfaces/build.sh $(VENV) build/interfaces
+	touch $@
+
+$(STAMP): $(VENV)/.deps $(TF_STAMP) $(SOURCES)
 	$(PY) -m pip install -q --no-deps --no-build-isolation .
 	touch $@
 

@@ -54,6 +54,8 @@ init:
   standstill_updates: true
   zupt_sigma: 0.02
   zupt_interval_s: 0.1
+  moving_start_speed_sigma: 10.0
+  moving_start_tilt_sigma: 0.05
 vo:
   max_features: 400
   fast_threshold: 7

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vio_ros.core.evaluation.fusion import FusionInputs
@@ -41,6 +42,20 @@ def real_folder(data_dir: Path, name: str, marker: str) -> Path:
 def sim_drive() -> FusionInputs:
     """Simulate a 40 s drive: noisy IMU with biases, VO at scale 2.5."""
     return simulated_inputs(40.0, 2.5, 3)
+
+
+@pytest.fixture(scope="session")
+def moving_drive(sim_drive: FusionInputs) -> FusionInputs:
+    """sim_drive from 3 s on (accelerating at about 4 m/s^2): no standstill at the start."""
+    from dataclasses import replace
+
+    from vio_ros.core.io.formats import ImuData
+
+    imu, vo = sim_drive.imu, sim_drive.vo
+    k = int(np.searchsorted(imu.t_ns, imu.t_ns[0] + 3_000_000_000))
+    j = int(np.searchsorted(vo.t_ns, imu.t_ns[k]))
+    return replace(sim_drive, imu=ImuData(imu.t_ns[k:], imu.w[k:], imu.a[k:]),
+                   vo=replace(vo, t_ns=vo.t_ns[j:], p=vo.p[j:], q=vo.q[j:]))
 
 
 @pytest.fixture(scope="session")

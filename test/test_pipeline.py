@@ -305,3 +305,59 @@ def test_dead_reckoning_after_the_standstill_until_the_filter_starts(
         seen |= q.dead_reckoning
         assert not (q.dead_reckoning and q.phase is Phase.RUNNING)
     assert seen and q.phase is Phase.RUNNING and not q.dead_reckoning
+
+
+def test_dead_reckoning_from_a_moving_start(sim_drive: FusionInputs,
+                                            moving_drive: FusionInputs) -> None:
+    """Moving from the first sample: IMU odometry after static_window_s, honest sigma."""
+    from vio_ros.core.geometry import quat_to_rot
+
+    assert sim_drive.gt is not None
+    moving = moving_drive
+    p = make(moving)
+    t_first = None
+    sig_p: list[float] = []
+    tilt_err: list[tuple[float, float]] = []
+    gt = sim_drive.gt
+    for s in moving.imu.samples():
+        p.add_imu(s)
+        assert not p.holding  # never a standstill here
+        if p.dead_reckoning:
+            t_first = s.t_ns if t_first is None else t_first
+            sig = p.filter.sigma()
+            sig_p.append(float(np.linalg.norm(sig[0:3])))
+            k = int(np.searchsorted(gt.t_ns, s.t_ns))
+            if k < len(gt) and len(sig_p) % 50 == 1:
+                z = np.array([0.0, 0.0, 1.0])
+                up_est = quat_to_rot(p.filter.x.q_WI).T @ z
+                up_true = quat_to_rot(gt.q[k]).T @ z
+                err = float(np.arccos(np.clip(up_est @ up_true, -1.0, 1.0)))
+                tilt_err.append((err, float(np.hypot(sig[6], sig[7]))))
+    assert t_first is not None and p.motion_ns == int(moving.imu.t_ns[0])
+    # odometry from static_window_s (0.5 s) after the first sample, and on until the end
+    assert (t_first - int(moving.imu.t_ns[0])) * 1e-9 <= 0.52
+    assert p.dead_reckoning and len(sig_p) > 0.95 * len(moving.imu)
+    assert np.all(np.diff(sig_p) >= -1e-9) and sig_p[-1] > 100.0  # unknown speed: it grows
+    # the tilt from the mean accelerometer is inside 3 sigma, and sigma is not vacuous
+    errs = np.array(tilt_err)
+    assert np.all(errs[:, 0] < 3.0 * errs[:, 1]), errs[errs[:, 0] >= 3.0 * errs[:, 1]]
+    assert errs[0, 1] < 1.0 and np.all(errs[:, 0] > 0.2 * errs[:, 1])  # 4 m/s^2 forward
+    # with the VO, the alignment takes over from the dead reckoning
+    q = make(moving)
+    vo = moving.vo
+    j = 0
+    seen = False
+    for s in moving.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            q.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        q.add_imu(s)
+        seen |= q.dead_reckoning
+    assert seen and q.phase is Phase.RUNNING and not q.dead_reckoning
+    # off: nothing before the alignment
+    off = PipelineOptions()
+    off.init.moving_start_speed_sigma = 0.0
+    r = make(moving, off)
+    for s in list(moving.imu.samples())[:1000]:
+        r.add_imu(s)
+        assert not r.dead_reckoning and not r.holding

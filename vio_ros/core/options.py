@@ -120,9 +120,19 @@ class InitOptions:
     # with zero-velocity updates while the IMU stays still (a parked truck gets odometry)
     zupt_sigma: float = 0.02  # zero-velocity update noise [m/s]
     zupt_interval_s: float = 0.1  # zero-velocity update period [s]
+    moving_start_speed_sigma: float = 10.0  # no standstill at the start (the IMU moves from its
+    # first samples): dead-reckon from v = 0 with this std until the alignment starts the
+    # filter, so odometry never waits for the VO; 0 = publish nothing until then [m/s]
+    moving_start_tilt_sigma: float = 0.05  # ... roll/pitch from the mean accelerometer over
+    # static_window_s, with at least this std (0.05 rad = 0.5 m/s^2 of unmodelled acceleration)
+    # [rad]
 
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
+        _require(self, "moving_start_speed_sigma", self.moving_start_speed_sigma >= 0.0,
+                 "must be >= 0 (0 = off)")
+        _require(self, "moving_start_tilt_sigma", self.moving_start_tilt_sigma > 0.0,
+                 "must be > 0")
         _require(self, "initial_scale", self.initial_scale >= 0.0, "must be >= 0 (0 = auto)")
         for name in ("static_window_s", "static_gyro_std", "static_accel_std", "static_max_vo_rate",
                      "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",

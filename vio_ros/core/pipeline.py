@@ -35,7 +35,7 @@ from vio_ros.core.initialization import (
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
-from vio_ros.core.state import NominalState
+from vio_ros.core.state import TH, NominalState
 
 
 class Phase(Enum):
@@ -156,7 +156,8 @@ class FusionPipeline:
         self._holding = False
         self._hold_over = False
         self._dead_reckoning = False  # after the standstill, IMU only until the filter starts
-        self.motion_ns: int | None = None  # when the IMU first showed motion after a standstill
+        self.motion_ns: int | None = None  # when the IMU first showed motion (after a standstill,
+        # or its first sample when there was none)
         self._next_zupt_ns = 0
         # configured lambda0: the data since the filter start, for the batch re-check
         self._check_imu: list[ImuSample] | None = None
@@ -195,8 +196,8 @@ class FusionPipeline:
 
     @property
     def holding(self) -> bool:
-        """Tell whether the filter runs on zero-velocity updates (standstill, no VO yet)."""
-        return self._holding and self.phase is Phase.WAITING
+        """Tell whether the filter runs on zero-velocity updates (standstill, before the start)."""
+        return self._holding and self.phase is not Phase.RUNNING
 
     @property
     def dead_reckoning(self) -> bool:
@@ -269,10 +270,13 @@ class FusionPipeline:
 
     def _standstill(self, sample: ImuSample) -> None:
         """
-        Before the first VO pose: hold the filter at the standstill with zero-velocity updates.
+        Before the filter starts: odometry from the IMU, at standstill or moving.
 
-        Starts once the standstill is detected; ends for good when the IMU shows motion or the
-        VO starts (the VO-IMU alignment then starts the filter as usual).
+        After a detected standstill the filter holds it with zero-velocity updates while the IMU
+        stays still (whether or not the VO has started), then dead-reckons on the IMU once it
+        moves. Without a standstill (moving from the first samples, or a "standstill" the VO
+        showed to be a constant-rate turn) it dead-reckons from :meth:`_start_moving`. Either
+        way the VO-IMU alignment starts the filter proper as usual.
         """
         init = self.options.init
         if self._dead_reckoning:
@@ -281,9 +285,18 @@ class FusionPipeline:
             else:
                 self.filter.propagate(sample)
             return
+        if self.phase is Phase.RUNNING or not init.standstill_updates:
+            self._holding = False
+            return
+        moving_start = init.moving_start_speed_sigma > 0.0
         if not self._holding:
-            if (not init.standstill_updates or self._hold_over or self.static is None
-                    or self._R_att is None or self.phase is not Phase.WAITING):
+            if self._hold_over or not self._static_checked:
+                return
+            if self.static is None:
+                if moving_start:
+                    self._start_moving(sample)
+                return
+            if self._R_att is None:
                 return
             x = NominalState()
             x.q_WI = rot_to_quat(self._R_att)
@@ -296,9 +309,12 @@ class FusionPipeline:
             self._holding = True
             self._next_zupt_ns = sample.t_ns
             return
-        if self.phase is not Phase.WAITING:  # the VO started: IMU only until the alignment
-            self._holding, self._hold_over, self._dead_reckoning = False, True, True
-            self.filter.propagate(sample)
+        if self.static is None:  # the VO saw the "standstill" turn: it was a steady cruise
+            self._holding = False
+            if moving_start:
+                self._start_moving(sample)
+            else:
+                self._hold_over = True
             return
         f = self.filter
         f.propagate(sample)
@@ -318,6 +334,36 @@ class FusionPipeline:
             sample.t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(),
             x.b_g.copy(), sigma, math.nan, math.nan, math.nan, True, False))
         self._bound(self.standstill_records)
+
+    def _start_moving(self, sample: ImuSample) -> None:
+        """
+        No standstill at the start: dead-reckon on the IMU until the alignment starts the filter.
+
+        Roll and pitch come from the mean accelerometer over the IMU buffer (static_window_s and
+        more), with a std that covers the unmodelled acceleration; the velocity is unknown (zero
+        with ``moving_start_speed_sigma``), the gyro bias zero with its configured std. The
+        heading defines the odometry frame. The covariance then grows as the IMU says.
+        """
+        init, g = self.options.init, self.options.filter.gravity
+        a = np.array([s.a for s in self._imu])
+        a_mean = a.mean(axis=0)
+        # what the mean cannot tell from gravity: a horizontal acceleration a_h adds to the norm
+        # only as |a|^2 = g^2 + a_h^2; plus the norm's departure from g and the spread around it
+        norm = float(np.linalg.norm(a_mean))
+        unknown = (math.sqrt(max(norm**2 - g**2, 0.0)) + abs(norm - g)
+                   + float(np.linalg.norm(a.std(axis=0))))
+        tilt_sigma = max(init.moving_start_tilt_sigma, math.atan2(unknown, g))
+        x = NominalState()
+        x.q_WI = rot_to_quat(rot_between(a_mean, np.array([0.0, 0.0, 1.0])))
+        x.q_IC, x.p_IC = self.q_IC.copy(), self.p_IC.copy()
+        if init.initial_scale > 0.0:
+            x.s = math.log(init.initial_scale)
+        f = self.filter
+        sig = f.default_sigmas(1.0, init.moving_start_speed_sigma)
+        sig[TH.start:TH.start + 2] = tilt_sigma  # roll, pitch
+        f.initialize(sample, x, sig)
+        self._hold_over, self._dead_reckoning = True, True
+        self.motion_ns = self._imu[0].t_ns  # moving since the first sample
 
     def _remember_camera(self, t_ns: int) -> None:
         """Keep the camera position p_WC [m] at IMU rate for the last buffer_duration_s + 5 s."""
@@ -651,6 +697,9 @@ class FusionPipeline:
             f.P[3:6, 15] = -v0 * sigma_s**2
             f.P[15, 3:6] = -v0 * sigma_s**2
         f.anchor(first)  # also makes this state the first snapshot for delayed updates
+        # the standstill hold may have gone on while the VO window filled: the records from the
+        # first window pose on come from the filter proper now
+        self.standstill_records = [r for r in self.standstill_records if r.t_ns < first.t_ns]
         self.phase = Phase.RUNNING
         self.init_ns = self._window[-1].t_ns
         window = self._window[1:]

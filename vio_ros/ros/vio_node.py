@@ -15,7 +15,8 @@ them on; bad messages are counted, never fatal. Topics (all remappable):
   ``~/scale`` (geometry_msgs/Vector3Stamped: x = lambda, y = sigma_lambda [VO units / m],
   z = 1 when converged), ``~/vo_pose`` (geometry_msgs/PoseWithCovarianceStamped: the internal
   VO's camera pose in its own frame and unit, frame_id ``vo_map_<id>``), optional ``~/path``
-  (nav_msgs/Path)
+  (nav_msgs/Path), ``/tf`` (``frame_id -> child_frame_id`` with every odometry message, parameter
+  ``publish_tf``; see :mod:`vio_ros.ros.tf`)
 """
 
 from __future__ import annotations
@@ -25,12 +26,18 @@ import dataclasses
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, Vector3Stamped
+from geometry_msgs.msg import (
+    PoseStamped,
+    PoseWithCovarianceStamped,
+    TransformStamped,
+    Vector3Stamped,
+)
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -58,6 +65,7 @@ from vio_ros.ros.conversions import (
     vo_pose_msg,
 )
 from vio_ros.ros.parameters import declare_options, option_descriptions, read_options
+from vio_ros.ros.tf import make_tf_sender, transform_from_odometry
 
 # best effort subscribers accept both reliable and best-effort publishers
 IMU_QOS = QoSProfile(depth=400, history=HistoryPolicy.KEEP_LAST,
@@ -76,6 +84,7 @@ class NodeCounters:
     bad_vo: int = 0
     imu_gaps: int = 0
     odometry: int = 0
+    tf: int = 0
     images: int = 0
     bad_images: int = 0
     camera_info: int = 0
@@ -124,6 +133,8 @@ class VioNode(Node):
             description="frames waiting for the VO thread; the oldest is dropped beyond [-]"))
         self.declare_parameter("frame_id", "odom")
         self.declare_parameter("child_frame_id", "base_link")
+        self.declare_parameter("publish_tf", True, ParameterDescriptor(
+            description="broadcast frame_id -> child_frame_id on /tf with every odometry message"))
         self.declare_parameter("publish_path", False)
         self.declare_parameter("odometry_rate_hz", 0.0, ParameterDescriptor(
             description="odometry publication rate [Hz]; 0 = every IMU sample",
@@ -183,6 +194,13 @@ class VioNode(Node):
         self.pub_path = (self.create_publisher(Path, "~/path", 1)
                          if self.get_parameter("publish_path").value else None)
         self._path = Path()
+        self._send_tf: Callable[[TransformStamped], None] | None = None
+        self.tf_backend = "off"
+        if self.get_parameter("publish_tf").value:
+            self._send_tf, backend = make_tf_sender(self)
+            self.tf_backend = backend if self._send_tf is not None else "unavailable"
+            if self._send_tf is None:
+                self.get_logger().warning(f"publish_tf: no /tf broadcast: {backend}")
         self.gyro = GyroIntegrator()
         self._R_IC = R.copy()
         self.use_gyro_prior = bool(self.get_parameter("use_gyro_prior").value)
@@ -406,6 +424,9 @@ class VioNode(Node):
                            f.P[0:9, 0:9], w_var, self.frame_id, self.child_frame_id)
         self.pub_odom.publish(msg)
         self.counters.odometry += 1
+        if self._send_tf is not None:
+            self._send_tf(transform_from_odometry(msg))
+            self.counters.tf += 1
         if self.pub_path is not None and self.counters.odometry % 20 == 0:
             ps = PoseStamped()
             ps.header = msg.header
@@ -488,6 +509,7 @@ class VioNode(Node):
             "camera_fy": f"{self.camera.K[1, 1]:.3f}",
             "camera_distortion_model": self.camera.model,
             "R_IC_rotvec_rad": " ".join(f"{v:.6f}" for v in so3_log(self._R_IC)),
+            "tf": f"{self.tf_backend} ({c.tf} sent)",
             "imu_messages": str(c.imu),
             "bad_imu_messages": str(c.bad_imu),
             "bad_vo_messages": str(c.bad_vo),
