@@ -14,7 +14,7 @@ export MPLBACKEND := Agg
 VIO_DATA_DIR ?= ../shared/data
 export VIO_DATA_DIR
 
-.PHONY: install demo test lint bench sweeps renders worlds clean
+.PHONY: install demo test lint bench soak sweeps renders worlds clean
 
 $(VENV)/.deps: requirements/ros.txt requirements/base.txt requirements/dev.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,12 @@ test: lint
 
 bench: $(STAMP)
 	$(PY) -m bench.run_bench --out build/bench.json
+
+# hours of running: 30 min of a rendered shuttle drive (IMU 200 Hz, 640x480 at 20 Hz) replayed at
+# 2x by vio_replay in its own process into vio_node; RSS, drops, latency (~20 min, ~11 GB of bag
+# in build/soak while it runs) -> build/soak/soak.json and build/bench.json ("soak")
+soak: $(STAMP)
+	$(PY) -m bench.soak_bench --rate 2 --out build/soak --bench-json build/bench.json
 
 # the full 42-case sweeps of the foundation issue (real data in $(VIO_DATA_DIR))
 sweeps: $(STAMP)

@@ -38,9 +38,12 @@ def check(s: dict[str, object]) -> dict[str, bool]:
 
     return {
         "final<2%": num("max_final_scale_error") < 0.02,
-        "median_t5<10s": num("median_t_within_5pct") < 10.0,
-        "coverage>=0.95": -num("min_sigma_coverage") <= -0.95,
+        # every case (issue 13), not the median
+        "max_t5<=10s": num("max_t_within_5pct") <= 10.0,
+        "coverage_from_init>=0.95": -num("min_sigma_coverage") <= -0.95,
         "ate<=1.5xVO": num("max_ate_ratio") <= 1.5,
+        "nis_mean_in_[3,12]": s.get("min_nis_mean") is not None
+        and num("min_nis_mean") >= 3.0 and num("max_nis_mean") <= 12.0,
     }
 
 

@@ -310,3 +310,60 @@ def test_out_of_order_and_duplicate_poses_are_rejected_and_counted() -> None:
     assert dup.reason == "out_of_order" and older.reason == "out_of_order"
     assert f.updates == 1 and f.rejected == 2
     np.testing.assert_allclose(f.sigma(), sigma_one)  # sigma is that of one update
+
+
+@pytest.mark.parametrize("new_map", [True, False])
+def test_a_delayed_reanchor_anchors_at_the_poses_stamp(new_map: bool) -> None:
+    """
+    The anchor is the state at the pose's stamp, as a delayed update would use.
+
+    (It used to take the current state: a pose 40 ms late on a body moving at 1 m/s put the new
+    map's origin 4 cm off.) A delayed re-anchor equals one made in order.
+    """
+    f_a, samples = _filter_with_motion()
+    f_b = copy.deepcopy(f_a)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    z = PoseMeasurement(samples[100].t_ns, np.array([7.0, 3.0, -1.0]), q, map_id=1)
+    for s in samples[1:101]:
+        f_a.propagate(s)
+    f_a.reanchor(z, new_map=new_map, sigma_s=0.1, scale=2.0)
+    p_pred, _ = measurement.predict(f_a.x)  # in order: the state at the stamp predicts z
+    np.testing.assert_allclose(p_pred, z.p_VC, atol=1e-12)
+    for s in samples[101:]:
+        f_a.propagate(s)
+    for s in samples[1:109]:  # 8 samples (40 ms) late
+        f_b.propagate(s)
+    f_b.reanchor(z, new_map=new_map, sigma_s=0.1, scale=2.0)
+    for s in samples[109:]:
+        f_b.propagate(s)
+    np.testing.assert_allclose(f_b.x.p_VW, f_a.x.p_VW, atol=1e-12)
+    np.testing.assert_allclose(f_b.x.p_pivot, f_a.x.p_pivot, atol=1e-12)
+    np.testing.assert_allclose(f_b.x.q_VW, f_a.x.q_VW, atol=1e-12)
+    np.testing.assert_allclose(f_b.P, f_a.P, atol=1e-12)
+    assert f_b.scale == pytest.approx(2.0) and f_b.last_pose_ns == z.t_ns
+
+
+def test_a_new_map_keeps_the_camera_extrinsics_covariance() -> None:
+    """Re-anchoring for a new map resets the V frame's rows, not q_IC's or p_IC's."""
+    o = FilterOptions()
+    o.estimate_cam_rotation = o.estimate_cam_position = True
+    f = Eskf(o, ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([1.0, 0.0, 0.0])
+    samples = [ImuSample(k * 5_000_000, np.array([0.0, 0.0, 0.1]), np.array([0.2, 0.0, 9.81]))
+               for k in range(60)]
+    f.initialize(samples[0], x, f.default_sigmas(0.2))
+    for s in samples[1:]:
+        f.propagate(s)
+    act = list(f.active)
+    ic = [act.index(d) for d in range(st.TH_IC.start, st.P_IC.stop)]
+    vw = [act.index(d) for d in range(st.TH_VW.start, st.P_VW.stop) if d in act]
+    f.P[np.ix_(ic, ic)] += 0.3 * np.eye(len(ic)) * 1e-4  # something learnt about them
+    before = f.P[np.ix_(ic, ic)].copy()
+    f.reanchor(PoseMeasurement(samples[-1].t_ns, np.zeros(3), np.array([1.0, 0, 0, 0])))
+    np.testing.assert_allclose(f.P[np.ix_(ic, ic)], before, atol=1e-15)
+    sig = f.default_sigmas(1.0)
+    for i in vw:
+        assert f.P[i, i] == pytest.approx(sig[act[i]] ** 2)  # as at the filter start
+        assert np.count_nonzero(f.P[i, :]) == 1
+    assert f.P[act.index(st.P_VW.start), act.index(st.P_VW.start)] < 1e-10  # not a radian

@@ -137,7 +137,12 @@ def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
     assert np.linalg.norm(small_angle_error(x.q_IC, true_q)) < 0.5 * 0.035
     assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
     assert p.stats.rejected_updates <= 2
-    assert np.all(p.filter.sigma()[22:28] > 0.0)
+    # the extrinsics' sigma shrank from its start (0.05 rad, 0.1 m) and covers the error; the
+    # rotation's third axis is at 3.2 sigma (0.0136 rad against 0.0043): over-confident
+    sig = p.filter.sigma()
+    assert np.all(sig[22:25] < 0.5 * 0.05) and np.all(sig[25:28] < 0.1)
+    assert np.all(np.abs(x.p_IC - true_p) < 3.0 * sig[25:28])
+    assert np.all(np.abs(small_angle_error(x.q_IC, true_q)) < 3.5 * sig[22:25])
 
 
 def _cruise(rate_vo: float) -> FusionPipeline:
@@ -361,3 +366,27 @@ def test_dead_reckoning_from_a_moving_start(sim_drive: FusionInputs,
     for s in list(moving.imu.samples())[:1000]:
         r.add_imu(s)
         assert not r.dead_reckoning and not r.holding
+
+
+def test_the_velocity_prior_for_a_configured_lambda0_takes_the_lever_arm_off() -> None:
+    """A body turning on the spot: its camera 2 m ahead moves at 1 m/s, the body does not."""
+    from collections import deque
+
+    from vio_ros.core.geometry import rot_to_quat, so3_exp
+    from vio_ros.core.options import ImuNoise
+
+    p_IC = np.array([2.0, 0.0, 0.0])
+    pipe = FusionPipeline(PipelineOptions(), ImuNoise(), q_IC=np.array([1.0, 0.0, 0.0, 0.0]),
+                          p_IC=p_IC)
+    w = np.array([0.0, 0.0, 0.5])
+    lam = 3.0
+    poses = []
+    for k in range(21):  # 20 Hz over 1 s; V = W, camera = body orientation
+        t = k * 0.05
+        R = so3_exp(w * t)
+        poses.append(PoseMeasurement(10**9 + k * 50_000_000, lam * (R @ p_IC), rot_to_quat(R)))
+    pipe._window = poses
+    pipe._imu = deque(ImuSample(10**9 + k * 5_000_000, w, np.array([0.0, 0.0, 9.81]))
+                      for k in range(201))
+    v = pipe._body_velocity_from_vo(lam)
+    assert np.linalg.norm(v) < 0.05, v  # the camera's own velocity is 1 m/s (fit: 2.4 %)

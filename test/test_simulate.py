@@ -42,3 +42,45 @@ def test_bad_arguments_are_one_line(tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_simulate", "--rate", "0",
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "must be > 0" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_shuttle_drive_is_periodic_and_smooth() -> None:
+    from vio_ros.core.sim.imu_synth import shuttle_drive, shuttle_road
+
+    rate = 200.0
+    b = shuttle_drive(130.0, rate, lap_s=60.0, distance_m=120.0, standstill_s=4.0)
+    n = int(60 * rate)
+    np.testing.assert_allclose(b.p[n:2 * n], b.p[:n], atol=1e-9)  # the same pose every lap
+    np.testing.assert_allclose(b.q[n:2 * n], b.q[:n], atol=1e-12)
+    x = b.p[:, 0]
+    t = (b.t_ns - b.t_ns[0]) * 1e-9
+    assert np.all(x[t < 4.0] == 0.0) and abs(x[int(32 * rate)] - 120.0) < 1e-9
+    assert abs(x[int(62 * rate)]) < 1e-9  # back at the start, in reverse
+    v = np.gradient(x, 1.0 / rate)
+    a = np.gradient(v, 1.0 / rate)
+    assert abs(v.max() - 2 * 120.0 / 26.0) < 0.01 and abs(v.min() + 2 * 120.0 / 26.0) < 0.01
+    assert np.abs(a).max() < 2 * np.pi * 120.0 / 26.0**2 * 1.01  # no jumps in acceleration
+    assert np.abs(np.diff(a[2:-2])).max() < 0.01
+    road = shuttle_road(60.0, 120.0, 4.0)
+    assert road.p[0, 0] == 0.0 and road.p[-1, 0] > 199.0
+    assert np.all(np.diff(road.p[:, 0]) >= 0.0)  # driven once, forward
+
+
+def test_shuttle_motion_renders(tmp_path: Path) -> None:
+    assert vio_simulate.main(["--motion", "shuttle", "--duration", "12", "--rate", "2",
+                              "--camera", "vga", "--speed", "8", "--out", str(tmp_path)]) == 0
+    mav = tmp_path / "mav0"
+    gt = read_euroc_groundtruth(mav / "state_groundtruth_estimate0" / "data.csv")
+    d = 8.0 * (30.0 - 2.0) / 2.0  # top speed 8 m/s: 112 m one way
+    t = (gt.t_ns - gt.t_ns[0]) * 1e-9
+    assert np.all(np.abs(gt.p[t < 1.9, 0]) < 1e-6) and 0.1 * d < gt.p[-1, 0] < 0.5 * d
+    rows = (mav / "cam0" / "data.csv").read_text().splitlines()[1:]
+    img = cv2.imread(str(mav / "cam0" / "data" / rows[-1].split(",")[1]), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape == (480, 640) and img.std() > 10.0
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_simulate", "--motion",
+                          "shuttle", "--standstill", "29.5", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "--standstill" in res.stderr and "Traceback" not in res.stderr

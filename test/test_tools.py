@@ -17,7 +17,7 @@ import pytest
 
 from vio_ros.core.eskf import Eskf, ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs
-from vio_ros.core.geometry import quat_to_rot, rot_to_quat, small_angle_error
+from vio_ros.core.geometry import quat_to_rot, small_angle_error
 from vio_ros.core.io.formats import (
     read_camera_yaml,
     read_euroc_imu,
@@ -132,8 +132,15 @@ def test_vio_sweep_small_grid(sim_drive: FusionInputs, tmp_path: Path) -> None:
     assert s["cases"] == 4
     assert s["max_final_scale_error"] < 0.03
     for key in ("rms_final_scale_error_rel", "rms_final_scale_error_abs",
-                "median_t_within_5pct", "max_t_within_5pct", "min_sigma_coverage"):
+                "median_t_within_5pct", "max_t_within_5pct", "min_sigma_coverage",
+                "min_sigma_coverage_after_t5", "mean_scale_rms_error_abs"):
         assert s[key] is not None
+    # two true scales x two offsets: with s = ln(lambda) and R ~ lambda, two experiments
+    assert s["independent_experiments"] == 2
+    assert 0.0 < s["min_nis_mean"] <= s["max_nis_mean"] < 100.0
+    assert 0.0 < s["min_scale_nees_mean"] <= s["max_scale_nees_mean"]
+    # coverage from the filter start counts the first seconds too: never above the later one
+    assert s["min_sigma_coverage"] <= s["min_sigma_coverage_after_t5"]
     rows = (out / "summary.csv").read_text().splitlines()
     assert len(rows) == 5
     assert (out / "convergence.png").stat().st_size > 0
@@ -181,8 +188,17 @@ def test_synth_imu_noise_free_integrates_back_to_the_trajectory(tmp_path: Path) 
     # and the body truth is the camera trajectory moved by the lever arm
     cam_pos = truth.p + np.einsum("nij,j->ni", np.array([quat_to_rot(q) for q in truth.q]),
                                   cam.T_BS[:3, 3])
-    assert np.all(np.isfinite(cam_pos))
-    assert rot_to_quat(np.eye(3))[0] == 1.0
+    # ... which is the KITTI camera trajectory written above (the drive's positions; stamps
+    # from times.txt), while the body itself is the lever arm's 1.3 m away from it
+    from vio_ros.core.trajectory import Trajectory
+
+    drive = builtin_drive(30.0, 10.0, seed=5)
+    drive = Trajectory(drive.t_ns - drive.t_ns[0], drive.p, drive.q)
+    t = drive.t_ns[drive.t_ns <= truth.t_ns[-1]]
+    got = Trajectory(truth.t_ns, cam_pos, truth.q).interpolate(t).p
+    np.testing.assert_allclose(got, drive.interpolate(t).p, atol=1e-6)
+    body_off = np.linalg.norm(truth.interpolate(t).p - drive.interpolate(t).p, axis=1)
+    np.testing.assert_allclose(body_off, np.hypot(0.5, 1.2), atol=1e-6)
 
 
 def read_imu_yaml_free():  # type: ignore[no-untyped-def]
@@ -241,3 +257,29 @@ def test_print_options_round_trips_and_matches_the_shipped_defaults(tmp_path: Pa
     res = run_cli("vio_ros.tools.vio_sweep", "--config", str(tmp_path / "c.yaml"),
                   "--print-options")
     assert "scale_random_walk: 0.001" in res.stdout
+
+
+def test_true_scale_uses_the_span_the_filter_fused(sim_drive: FusionInputs) -> None:
+    """VO poses outside the IMU's span were never fused: they do not set the true scale."""
+    from dataclasses import replace
+
+    from vio_ros.core.evaluation.fusion import fused_span, true_scale
+    from vio_ros.core.trajectory import Trajectory
+
+    assert sim_drive.gt is not None
+    vo = sim_drive.vo
+    t_half = int(vo.t_ns[len(vo) // 2])
+    # a VO whose unit doubles half-way; the IMU covers only the first half
+    p = vo.p.copy()
+    late = vo.t_ns > t_half
+    p[late] = p[late] * 2.0 - vo.p[late][0]
+    vo2 = Trajectory(vo.t_ns, p, vo.q)
+    imu = sim_drive.imu
+    k = int(np.searchsorted(imu.t_ns, t_half))
+    inputs = replace(sim_drive, vo=vo2, imu=type(imu)(imu.t_ns[:k], imu.w[:k], imu.a[:k]))
+    span = fused_span(inputs)
+    assert span == (int(imu.t_ns[0]), int(imu.t_ns[k - 1]))
+    lam_fused = true_scale(vo2, sim_drive.gt, sim_drive.camera, span)
+    lam_all = true_scale(vo2, sim_drive.gt, sim_drive.camera)
+    assert lam_fused == pytest.approx(2.5, rel=0.005)
+    assert lam_all > 2.9  # the unfused second half pulls it towards 5

@@ -412,7 +412,11 @@ def test_internal_vo_gives_metric_odometry_from_images(context: Context,
         values = {kv.key: kv.value for kv in status.values}
         assert values["vo_state"] == "tracking" and values["dropped_frames"] == "0"
         assert int(values["updates"]) > 100
-        assert float(values["image_to_odometry_latency_ms_p95"]) > 0.0  # speed: make bench
+        # a latency for every VO update after the start, delayed ones included (speed: make bench)
+        frames_after = int(np.sum(np.asarray(ds.frame_ns) > init_ns))
+        assert int(values["latency_samples"]) >= 0.95 * frames_after, (values, frames_after)
+        lat = [float(values[f"image_to_odometry_latency_ms_{k}"]) for k in ("p50", "p95", "p99")]
+        assert 0.0 < lat[0] <= lat[1] <= lat[2] < 1000.0
         assert float(values["sigma_lambda"]) < 0.1 * float(values["lambda"])
     finally:
         rig.close()

@@ -64,12 +64,18 @@ def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> 
     png.write_bytes(b"not a png")
     r = run("--dataset", str(tmp_path / "b2"))
     assert r.returncode == 2 and png.name in r.stderr and "Traceback" not in r.stderr
-    # a window of the drive runs and reports its frames
-    r = run("--dataset", str(rendered_drive), "--start", "1", "--duration", "4")
-    assert r.returncode in (0, 1), r.stderr
+    # a window of the drive runs, reports its frames, and the filter starts inside it
+    r = run("--dataset", str(rendered_drive), "--start", "1", "--duration", "8")
+    assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert 75 <= m["vo"]["frames"] <= 82
+    assert 155 <= m["vo"]["frames"] <= 162
     assert np.isfinite(m["realtime_factor"])
+    assert m["init_delay_s"] is not None and m["final_scale_error"] < 0.03  # 0.7 % measured
+    # 4 s: the motion starts 1 s in; too short for the alignment: exit 1, nothing invented
+    r = run("--dataset", str(rendered_drive), "--start", "1", "--duration", "4")
+    assert r.returncode == 1, r.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["init_delay_s"] is None and m["final_scale_error"] is None
 
 
 def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
@@ -106,7 +112,8 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     both = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=0.0)
     too_late = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=1e3)
     assert both["max_scale_error_after_s_all_maps"] is not None
-    assert both["max_scale_error_after_s_all_maps"] < 0.5 and too_late == {
+    # each map against its own unit: 2.1 % at worst measured
+    assert both["max_scale_error_after_s_all_maps"] < 0.05 and too_late == {
         "max_scale_error_after_s_all_maps": None, "median_scale_error_after_s_all_maps": None}
     assert m["max_scale_error_after_s_all_maps"] is None  # the drive is shorter than 20 s
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 from scipy.stats import chi2
@@ -45,6 +46,8 @@ def _block_idx(r0: int, c0: int, diag_only: bool = False) -> list[int]:
         return [(r0 + i) * 15 + c0 + i for i in range(3)]
     return [(r0 + i) * 15 + c0 + j for i in range(3) for j in range(3)]
 
+
+_T = TypeVar("_T")
 
 # flat indices into the 15x15 F buffer, in the order _integrate writes the values
 _F_IDX = np.array(_block_idx(0, 3, True) + _block_idx(3, 6) + _block_idx(3, 9)
@@ -328,35 +331,47 @@ class Eskf:
             # at or before a pose already used: a duplicate, or older than one (rewinding to
             # it would replay the newer update without that pose's successor information)
             return self._reject(z, "out_of_order")
-        if z.t_ns == self.t_ns:
-            result = self._update_now(z)
+        result = self._at_stamp(z.t_ns, lambda: self._update_now(z))
+        return self._reject(z, "too_old") if result is None else result
+
+    def _at_stamp(self, t_ns: int, apply: Callable[[], _T]) -> _T | None:
+        """
+        Run ``apply`` with the filter at ``t_ns``, then bring it back to the current time.
+
+        At the current time it runs at once; else (a delayed pose) the filter rewinds to the
+        latest snapshot at or before ``t_ns``, propagates to it, runs ``apply``, stores the
+        result as a snapshot and re-propagates the newer IMU samples. Returns None (nothing
+        run) when ``t_ns`` is older than the buffer.
+        """
+        assert self.t_ns is not None
+        if t_ns == self.t_ns:
+            result = apply()
             self._snapshot_now()
             return result
-        # Delayed: rewind to the latest snapshot at or before z.t_ns.
         snap = None
         for entry in reversed(self._snapshots):
-            if entry[0] <= z.t_ns:
+            if entry[0] <= t_ns:
                 snap = entry
                 break
         if snap is None:
-            return self._reject(z, "too_old")
+            return None
         later = [s for s in self._imu_buffer if s.t_ns > snap[0]]
         t_now, last_now = self.t_ns, self._last
         self.x, self.P = snap[1].copy(), snap[2].copy()
         self.t_ns, self._last = snap[0], snap[3]
-        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0] and e[0] < z.t_ns]
+        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0] and e[0] < t_ns]
         replay: list[ImuSample] = []
         for s in later:
-            if s.t_ns <= z.t_ns:
+            if s.t_ns <= t_ns:
                 self._integrate(self._last, s)
                 self._last, self.t_ns = s, s.t_ns
             else:
                 replay.append(s)
-        if self.t_ns < z.t_ns and replay:
-            mid = interpolate_imu(self._last, replay[0], z.t_ns)
+        if self.t_ns < t_ns and replay:
+            mid = interpolate_imu(self._last, replay[0], t_ns)
             self._integrate(self._last, mid)
             self._last, self.t_ns = mid, mid.t_ns
-        result = self._update_now(z)
+        result = apply()
         self._snapshots = deque(kept_snapshots)
         self._snapshots.append((self.t_ns, self.x.copy(), self.P.copy(), self._last))
         for s in replay:
@@ -482,7 +497,7 @@ class Eskf:
         x.p_VW = z.p_VC.copy()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
-                 sigma_s: float | None = None) -> None:
+                 sigma_s: float | None = None, scale: float | None = None) -> None:
         """
         Re-anchor the vision frame at ``z``.
 
@@ -491,26 +506,43 @@ class Eskf:
         ``new_map=False`` (persistent rejections: the VO jumped within its map): re-anchor the
         position only, so a VO glitch cannot rotate the rest of the trajectory.
         ``sigma_s``: std of s for the new map when its lambda was measured (else
-        ``reanchor_sigma_s``).
+        ``reanchor_sigma_s``); ``scale``: that measured lambda [VO units / m] (else lambda keeps
+        its value). Applied at the pose's stamp, like a delayed update.
         """
-        o = self.options
-        self._set_anchor(z, rotation=new_map)  # the history restarts below, once
+        self.consecutive_rejections = 0
+        if self.t_ns is None or self._last is None:
+            return
         self.last_pose_ns = max(self.last_pose_ns or z.t_ns, z.t_ns)
+        # at the pose's stamp: the state then is what z's position and orientation belong to
+        # (a delayed pose anchored on the current state was off by the motion since its stamp)
+        if z.t_ns > self.t_ns or self._at_stamp(
+                z.t_ns, lambda: self._reanchor_now(z, new_map, sigma_s, scale)) is None:
+            self._reanchor_now(z, new_map, sigma_s, scale)  # too old for the buffer: now
+            self.restart_history()
+
+    def _reanchor_now(self, z: PoseMeasurement, new_map: bool, sigma_s: float | None,
+                      scale: float | None) -> bool:
+        """Re-anchor at the current state (see :meth:`reanchor`); returns True."""
+        o = self.options
+        if scale is not None:
+            self.x.s = math.log(scale)
+        self._set_anchor(z, rotation=new_map)
         if new_map:
+            # a new V: its frame errors restart as at the filter start (the anchor defines
+            # it); the camera-IMU extrinsics and everything else keep their covariance
+            sig = self.default_sigmas(1.0)
             for i, dim in enumerate(self.active):
-                if st.TH_VW.start <= dim < st.P_IC.start:
+                if st.TH_VW.start <= dim < st.P_VW.stop:
                     self.P[i, :] = 0.0
                     self.P[:, i] = 0.0
-                    self.P[i, i] = o.sigma_vision_rollpitch0**2
+                    self.P[i, i] = sig[dim] ** 2
             if sigma_s is None:
                 self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
             else:  # lambda of the new map was measured: its error is independent of the rest
                 self.P[st.S, :] = 0.0
                 self.P[:, st.S] = 0.0
                 self.P[st.S, st.S] = sigma_s**2
-        self.consecutive_rejections = 0
-        if self.t_ns is not None and self._last is not None:
-            self.restart_history()
+        return True
 
     # ------------------------------------------------------------------ read-out
     def sigma(self) -> Array:

@@ -538,7 +538,7 @@ class FusionPipeline:
             # With lambda0 given, the alignment's v0 and b_a absorb the lambda0 error; start
             # from the VO's own velocity in metres instead (v = v_VO / lambda0, exactly the
             # correlation the filter is initialised with) and a zero bias.
-            result.v0_V = vo_velocity(self._window) / fixed
+            result.v0_V = self._body_velocity_from_vo(fixed)
             result.b_a = np.zeros(3)
             if g_V is None:
                 # no standstill: gravity from the alignment with lambda free, which does not
@@ -557,6 +557,23 @@ class FusionPipeline:
             self._check_vo = list(self._window)
             self._check_g_V = g_V
         self._start_filter(result, metric_v0=fixed is not None)
+
+    def _body_velocity_from_vo(self, scale: float) -> Array:
+        """
+        Return the body's velocity [m/s] in V at the first window pose (VO and lambda0).
+
+        The VO gives the camera's velocity; the body's is v_C - R_VI (w_I x p_IC), with the
+        gyro rate (less the standstill's bias) at that pose: the lever arm of a camera on the
+        cab roof is metres, so a turn makes the two differ.
+        """
+        first = self._window[0]
+        v_C = vo_velocity(self._window) / scale
+        near = min(self._imu, key=lambda s: abs(s.t_ns - first.t_ns), default=None)
+        if near is None:
+            return v_C
+        w_I = near.w - (self.static.gyro_bias if self.static is not None else 0.0)
+        R_VI = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
+        return np.asarray(v_C - R_VI @ np.cross(w_I, self.p_IC), dtype=np.float64)
 
     def _align(self, imu: list[ImuSample], poses: list[PoseMeasurement], fixed: float | None,
                g_V: Array | None) -> AlignmentResult | None:
@@ -726,10 +743,9 @@ class FusionPipeline:
         if self._map_id is not None and pose.map_id != self._map_id:
             self._map_id = pose.map_id
             lam = self.new_map_scale(pose)
-            if lam is not None:  # the new unit, measured; else lambda keeps its value, opened
-                f.x.s = math.log(lam)
+            # the new unit, measured (else lambda keeps its value, its variance opened)
             f.reanchor(pose, sigma_s=self.options.filter.reanchor_metric_sigma_s
-                       if lam is not None else None)
+                       if lam is not None else None, scale=lam)
             self.stats.reanchors += 1
             self._record(pose.t_ns, math.nan, True, replayed)
             return

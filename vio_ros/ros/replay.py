@@ -92,8 +92,13 @@ def play(args: argparse.Namespace) -> dict[str, int]:
             raise DataError(path, f"none of the topics {args.topics} is in the bag")
         node = Replayer(conns, args.clock)
         try:
-            if args.wait_for_subscribers and not node.wait_for_subscribers():
-                print("vio_replay: warning: not every topic has a subscriber", file=sys.stderr)
+            if args.wait_for_subscribers:
+                if not node.wait_for_subscribers():
+                    print("vio_replay: warning: not every topic has a subscriber",
+                          file=sys.stderr)
+                # the publisher sees the match first; give the subscriber's side a moment,
+                # or its first best-effort messages can be lost
+                time.sleep(0.3)
             t_first = reader.start_time + int(args.start * 1e9)
             wall0 = time.monotonic()
             counts = {c.topic: 0 for c in conns}

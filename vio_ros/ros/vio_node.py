@@ -48,6 +48,7 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from vio_ros.core.distortion import distortion_model
 from vio_ros.core.geometry import quat_normalize, rot_to_quat, so3_log
 from vio_ros.core.io.errors import DataError
+from vio_ros.core.latency import LatencyHistogram
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.core.sim.renderer import MALAGA_K
@@ -207,7 +208,10 @@ class VioNode(Node):
         self.worker: VoWorker | None = None
         self.vo_state = "waiting for images" if self.vo_source == "internal" else "external"
         self._last_image_ns: int | None = None
-        self._latency_ms: list[float] = []
+        # image arrival -> the first odometry message that includes its VO update, for every
+        # update (on arrival or delayed until the IMU reaches its stamp), over the whole run
+        self.latency = LatencyHistogram()
+        self._awaiting: deque[tuple[int, float]] = deque(maxlen=1000)  # (stamp, arrival)
         # (image stamp [ns], time.monotonic() when odometry with its update went out)
         self.fused_images: deque[tuple[int, float]] = deque(maxlen=2000)
         self._vo_ms: list[float] = []
@@ -276,6 +280,7 @@ class VioNode(Node):
         if due and (pipe.phase is Phase.RUNNING or pipe.holding or pipe.dead_reckoning):
             self._publish_odometry(sample.t_ns, sample.w)
             self._last_odom_ns = sample.t_ns
+            self._settle_latency()
         self._warn_if_vo_does_not_start(sample.t_ns)
         self._scale_if_updated()
 
@@ -360,17 +365,15 @@ class VioNode(Node):
         self.counters.vo += 1
         n = self.pipeline.stats.updates + self.pipeline.stats.rejected_updates
         self.pipeline.add_vo(meas)
+        if self.pipeline.phase is Phase.RUNNING:
+            self._awaiting.append((meas.t_ns, out.received_s))
         self._scale_if_updated()
         done = self.pipeline.stats.updates + self.pipeline.stats.rejected_updates
         if done > n and self.pipeline.phase is Phase.RUNNING and self._last_imu_ns is not None:
             x = self.pipeline.filter
             w = self.gyro_last()
             self._publish_odometry(x.t_ns or self._last_imu_ns, w)
-            now = time.monotonic()
-            self._latency_ms.append((now - out.received_s) * 1e3)
-            self.fused_images.append((r.t_ns, now))
-            if len(self._latency_ms) > 400:
-                del self._latency_ms[:200]
+            self._settle_latency()
         if len(self._vo_ms) > 400:
             del self._vo_ms[:200]
 
@@ -381,7 +384,20 @@ class VioNode(Node):
 
     def latency_ms(self, q: float = 95.0) -> float:
         """Return the image arrival -> odometry-with-that-update latency percentile [ms]."""
-        return float(np.percentile(self._latency_ms, q)) if self._latency_ms else float("nan")
+        return self.latency.percentile(q)
+
+    def _settle_latency(self) -> None:
+        """After an odometry message: the images whose VO update it includes get their latency."""
+        f = self.pipeline.filter
+        last = f.last_pose_ns if self.pipeline.phase is Phase.RUNNING else None
+        if last is None:
+            self._awaiting.clear()  # restarted or not running: those poses were not filtered
+            return
+        now = time.monotonic()
+        while self._awaiting and self._awaiting[0][0] <= last:
+            t_ns, arrival = self._awaiting.popleft()
+            self.latency.add((now - arrival) * 1e3)
+            self.fused_images.append((t_ns, now))
 
     def destroy_node(self) -> None:
         """Stop and join the VO thread, then destroy the node."""
@@ -498,6 +514,9 @@ class VioNode(Node):
             "vo_ground_fits": str(vo_stats.ground_fits if vo_stats else 0),  # vo.ground_scale
             "image_to_odometry_latency_ms_p50": f"{self.latency_ms(50):.2f}",
             "image_to_odometry_latency_ms_p95": f"{self.latency_ms(95):.2f}",
+            "image_to_odometry_latency_ms_p99": f"{self.latency_ms(99):.2f}",
+            "image_to_odometry_latency_ms_max": f"{self.latency.max_ms:.2f}",
+            "latency_samples": str(self.latency.count),  # every VO update, the whole run
             "updates": str(st.updates),
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
-from vio_ros.core.geometry import quats_to_rots
+from vio_ros.core.evaluation.fusion import true_scale
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, read_imu_yaml
 from vio_ros.core.sim.imu_synth import SynthOptions, builtin_drive, synthesize_imu
@@ -130,10 +130,10 @@ def evaluate(rec: Recorder, truth: Trajectory, camera: CameraConfig) -> dict[str
                                     f"{len(rec.vo)}): see build/ros_log")
     t_vo = np.array([t for t, _ in rec.vo], dtype=np.int64)
     p_vo = np.array([p for _, p in rec.vo])
-    g = truth.interpolate(t_vo)
-    p_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), camera.T_BS[:3, 3])
-    # the project's one definition (evaluation.fusion.true_scale): the Sim(3) scale GT -> VO
-    lam = umeyama(p_c, p_vo, with_scale=True).scale
+    q_vo = np.tile([1.0, 0.0, 0.0, 0.0], (len(t_vo), 1))  # the scale uses positions only
+    # the project's one definition: the Sim(3) scale GT -> VO over the poses the node fused
+    # (each came with the IMU running)
+    lam = true_scale(Trajectory(t_vo, p_vo, q_vo), truth, camera)
     t_od = np.array([t for t, _ in rec.odom], dtype=np.int64)
     p_od = np.array([p for _, p in rec.odom])
     inside = (t_od >= truth.t_ns[0]) & (t_od <= truth.t_ns[-1])

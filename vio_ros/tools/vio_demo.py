@@ -14,7 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from vio_ros.core.evaluation.fusion import FusionInputs, metrics, run_fusion, true_scale
+from vio_ros.core.evaluation.fusion import (
+    FusionInputs,
+    fused_span,
+    metrics,
+    run_fusion,
+    true_scale,
+)
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.options import ImuNoise, PipelineOptions
@@ -65,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     m = metrics(result, inputs)
     out = Path(args.out)
     write_outputs(out, result, m)
-    lam = true_scale(inputs.vo, inputs.gt, inputs.camera) if inputs.gt is not None else None
+    lam = true_scale(inputs.vo, inputs.gt, inputs.camera, fused_span(inputs)) \
+        if inputs.gt is not None else None
     fusion_plots(result, inputs, out, lam)
     print(f"vio_demo: simulated drive {m['path_length_m']:.0f} m, {args.duration:.0f} s; "
           f"true lambda {m['true_scale']:.4f}")

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vio_ros.core.evaluation.fusion import metrics, run_fusion, scaled, true_scale
+from vio_ros.core.evaluation.fusion import fused_span, metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.pipeline import Phase
@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         raise DataError("--vo-scale", f"{args.vo_scale} must be > 0")
     options = load_options(args.config)
     inputs = load_inputs(args)
-    lam_true = (true_scale(scaled(inputs.vo, args.vo_scale), inputs.gt, inputs.camera)
+    lam_true = (true_scale(scaled(inputs.vo, args.vo_scale), inputs.gt, inputs.camera,
+                           fused_span(inputs))
                 if inputs.gt is not None else None)
     options.init.initial_scale = resolve_initial_scale(args, lam_true)
     result = run_fusion(inputs, options, args.vo_scale)

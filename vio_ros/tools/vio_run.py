@@ -24,6 +24,7 @@ from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.fusion import (
     FusionInputs,
     FusionResult,
+    fused_span,
     metrics,
     scale_diagnostics,
     true_scale,
@@ -134,7 +135,9 @@ def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns
     if ds.gt is None:
         return out
     map_of = {r.t_ns: r.map_id for r in vio.results if r.state is VoState.TRACKING}
-    lam = {m: true_scale(traj, ds.gt, ds.camera) for m, traj in vo_maps_in_truth(vio.results, ds)}
+    span = (int(ds.imu.t_ns[0]), int(ds.imu.t_ns[-1])) if len(ds.imu) else None
+    lam = {m: true_scale(traj, ds.gt, ds.camera, span)
+           for m, traj in vo_maps_in_truth(vio.results, ds)}
     errs = [abs(r.scale / lam[map_of[r.t_ns]] - 1.0) for r in vio.pipeline.records
             if not r.replayed and (r.t_ns - start_ns) * 1e-9 >= after_s
             and map_of.get(r.t_ns) in lam and math.isfinite(r.scale)]
@@ -281,7 +284,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
     m = metrics(result, inputs, int(vo.t_ns[0]) if last is not None and last > 0 and len(vo)
                 else None)
     m["scale_map_id"] = last
-    lam = true_scale(vo, gt, ds.camera) if gt is not None else None
+    lam = true_scale(vo, gt, ds.camera, fused_span(inputs)) if gt is not None else None
     m["vo"] = vo_statistics(vio.vo, vio.results, vio.timing.vo_s)
     m["camera"] = camera_summary(ds.camera)
     duration = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9

@@ -39,6 +39,8 @@ from vio_ros.core.sim.imu_synth import (
     forward_camera_T_BS,
     kitti_to_body,
     rotation_dance,
+    shuttle_drive,
+    shuttle_road,
     synthesize_imu,
 )
 from vio_ros.core.sim.renderer import (
@@ -66,13 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, default=0.0, help="skip this much of the trajectory [s]")
     p.add_argument("--duration", type=float, default=60.0,
                    help="seconds (built-in drive, or a cap for a given trajectory)")
-    p.add_argument("--motion", choices=["drive", "dance"], default="drive",
-                   help="built-in trajectory: a car-like drive, or a calibration dance (turns "
-                        "about all axes, little travel)")
+    p.add_argument("--motion", choices=["drive", "dance", "shuttle"], default="drive",
+                   help="built-in trajectory: a car-like drive, a calibration dance (turns "
+                        "about all axes, little travel), or a haul truck's shuttle (60 s laps: "
+                        "out, stop, back in reverse, stop)")
     p.add_argument("--speed", type=float, default=7.0,
-                   help="built-in drive: mean speed [m/s] (it varies by about +-70 %%)")
+                   help="built-in drive: mean speed; shuttle: top speed [m/s]")
     p.add_argument("--standstill", type=float, default=2.0,
-                   help="built-in drive: seconds at rest before it drives [s]")
+                   help="built-in drive: seconds at rest before it drives; shuttle: at each "
+                        "stop [s]")
     p.add_argument("--street-width", type=float, default=16.0,
                    help="street world: facade to facade [m]")
     p.add_argument("--camera", choices=["malaga", "vga"], default="malaga",
@@ -129,11 +133,22 @@ def default_camera(rate: float, kind: str = "malaga") -> CameraConfig:
         resolution=(800, 600), rate_hz=rate)
 
 
+SHUTTLE_LAP_S = 60.0  # --motion shuttle: one lap (out, stop, back, stop) [s]
+
+
+def shuttle_distance(args: argparse.Namespace) -> float:
+    """Return the shuttle's one-way distance [m]: its top speed (2 D / leg) is --speed."""
+    return float(args.speed) * (0.5 * SHUTTLE_LAP_S - args.standstill) / 2.0
+
+
 def body_trajectory(args: argparse.Namespace) -> Trajectory:
     """Return the body poses T_WI to render along (z up), cut to --start/--duration."""
     if args.trajectory is None:
         if args.motion == "dance":
             return rotation_dance(args.duration, 100.0, args.seed, args.standstill)
+        if args.motion == "shuttle":
+            return shuttle_drive(args.duration, 100.0, SHUTTLE_LAP_S, shuttle_distance(args),
+                                 args.standstill)
         return builtin_drive(args.duration, 100.0, args.seed, args.standstill, args.speed)
     traj = read_trajectory(args.trajectory, args.format, args.times)
     body = kitti_to_body(traj, np.zeros(3))[0] if args.format == "kitti" else traj
@@ -146,12 +161,14 @@ def body_trajectory(args: argparse.Namespace) -> Trajectory:
 
 def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: list[Image],
                    effects: ImageEffects | None = None,
-                   street: StreetOptions | None = None) -> Callable[[int], Image]:
+                   street: StreetOptions | None = None,
+                   world_path: Trajectory | None = None) -> Callable[[int], Image]:
     """
     Return ``render(t_ns) -> image`` for the camera ``config`` moving with the body ``truth``.
 
-    The world (street or room) is built around the path; a distorted camera is rendered wider
-    as a pinhole and then distorted into its real image size.
+    The world (street or room) is built around ``world_path`` (default the body's own path: give
+    one that runs each stretch of road once when the body drives it back and forth); a distorted
+    camera is rendered wider as a pinhole and then distorted into its real image size.
     """
     fx, fy, cx, cy = config.intrinsics
     width, height = config.resolution
@@ -170,8 +187,9 @@ def frame_renderer(truth: Trajectory, config: CameraConfig, world: str, photos: 
     K = np.array([[fx, 0, cx + margin], [0, fy, cy + margin], [0, 0, 1.0]])
     cam = PinholeCamera(K=K, width=width + 2 * margin, height=height + 2 * margin,
                         near_m=0.1 if world == "room" else 0.3)
-    planes = room_world(truth, photos=photos) if world == "room" \
-        else street_world(truth, street, photos=photos)
+    path = truth if world_path is None else world_path
+    planes = room_world(path, photos=photos) if world == "room" \
+        else street_world(path, street, photos=photos)
     post = EffectsPipeline(effects or ImageEffects())
     T_BS = config.T_BS
 
@@ -197,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.speed > 0 and args.standstill >= 0 and args.street_width > 2.0):
         raise DataError("--speed/--standstill/--street-width",
                         "speed must be > 0, standstill >= 0, street width > 2 m")
+    if args.motion == "shuttle" and not args.standstill < 0.5 * SHUTTLE_LAP_S - 1.0:
+        raise DataError("--standstill", f"{args.standstill} s: a shuttle stop must be shorter "
+                                        f"than {0.5 * SHUTTLE_LAP_S - 1.0:.0f} s")
     if abs(args.time_offset) > 1.0:
         raise DataError("--time-offset", "must be within +-1 s")
     if min(args.noise, args.blur, args.brightness) < 0:
@@ -219,9 +240,12 @@ def main(argv: list[str] | None = None) -> int:
         else default_camera(args.rate, args.camera)
     config.rate_hz = args.rate
     photos = load_photos(args.texture)
+    road = shuttle_road(SHUTTLE_LAP_S, shuttle_distance(args), args.standstill) \
+        if args.motion == "shuttle" and args.trajectory is None else None
     render_frame = frame_renderer(truth, config, args.world, photos,
                                   ImageEffects(args.noise, args.blur, args.brightness, args.seed),
-                                  StreetOptions(half_width_m=0.5 * args.street_width))
+                                  StreetOptions(half_width_m=0.5 * args.street_width),
+                                  world_path=road)
     off_ns = round(args.time_offset * 1e9)
     first = max(int(truth.t_ns[0]), int(imu.t_ns[0])) + 100_000_000 + abs(off_ns)
     last = min(int(truth.t_ns[-1]), int(imu.t_ns[-1])) - 100_000_000 - abs(off_ns)

@@ -87,22 +87,38 @@ def run_fusion(inputs: FusionInputs, options: PipelineOptions, vo_scale: float =
     return FusionResult(pipe.records, pipe, time.perf_counter() - start, vo)
 
 
-def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig) -> float:
+def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
+               span_ns: tuple[int, int] | None = None) -> float:
     """
     Sim(3) scale of the VO camera positions to the ground-truth camera positions.
 
-    (VO units per metre), over their common time span.
+    (VO units per metre; the GT -> VO similarity), over their common time span, cut to
+    ``span_ns`` (first, last stamp [ns]) when given: the span the filter fused, i.e. the IMU's
+    (:func:`fused_span`). Every tool and test uses this one definition.
     """
-    vo_c, gt_c = common_camera_positions(vo, gt, camera)
+    vo_c, gt_c = common_camera_positions(vo, gt, camera, span_ns)
     return umeyama(gt_c, vo_c, with_scale=True).scale
 
 
-def common_camera_positions(vo: Trajectory, gt: Trajectory,
-                            camera: CameraConfig) -> tuple[Array, Array]:
-    """(VO positions, GT camera positions p_WI + R_WI p_IC) at the VO stamps inside the GT."""
+def fused_span(inputs: FusionInputs) -> tuple[int, int] | None:
+    """Return the IMU's (first, last) stamp [ns]: VO poses outside it are never fused."""
+    t = inputs.imu.t_ns
+    return (int(t[0]), int(t[-1])) if len(t) else None
+
+
+def common_camera_positions(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
+                            span_ns: tuple[int, int] | None = None) -> tuple[Array, Array]:
+    """
+    (VO positions, GT camera positions p_WI + R_WI p_IC) at the VO stamps inside the GT.
+
+    ``span_ns``: only the VO stamps inside this (first, last) span [ns] too.
+    """
     mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
+    if span_ns is not None:
+        mask &= (vo.t_ns >= span_ns[0]) & (vo.t_ns <= span_ns[1])
     if mask.sum() < 3:
-        raise DataError("ground truth", "fewer than 3 VO poses inside the ground truth's span")
+        raise DataError("ground truth", "fewer than 3 VO poses inside the ground truth's span"
+                        + (" and the IMU's" if span_ns is not None else ""))
     g = gt.interpolate(vo.t_ns[mask])
     gt_c = g.p + np.einsum("nij,j->ni", quats_to_rots(g.q), camera.p_IC)
     return vo.p[mask], gt_c
@@ -156,9 +172,11 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     if not recs or pipe.first_vo_ns is None:  # never initialised: every truth metric is null
         out.update(dict.fromkeys(("true_scale", "final_scale_error", "scale_rms_error_abs",
                                   "t_within_5pct", "t_within_2pct", "sigma_coverage",
+                                  "sigma_coverage_after_t5", "scale_nees_mean",
                                   "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")))
         return out
-    lam = true_scale(result.vo, gt, inputs.camera)
+    span = fused_span(inputs)
+    lam = true_scale(result.vo, gt, inputs.camera, span)
     t0 = pipe.first_vo_ns if scale_from_ns is None else max(pipe.first_vo_ns, scale_from_ns)
     t = np.array([(r.t_ns - t0) * 1e-9 for r in recs])
     s = np.array([r.scale for r in recs])
@@ -166,21 +184,24 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     err = np.abs(s - lam) / lam
     t5 = _t_within(t, err, 0.05)
     t2 = _t_within(t, err, 0.02)
-    cov = None
-    if t5 is not None:
-        sel = t >= t5
-        cov = float(np.mean(np.abs(s[sel] - lam) <= 3.0 * sig[sel]))
+    inside = np.abs(s - lam) <= 3.0 * sig
+    cov_t5 = float(np.mean(inside[t >= t5])) if t5 is not None else None
     all_recs = [r for r in result.records if gt.t_ns[0] <= r.t_ns <= gt.t_ns[-1]]
     fused = np.array([r.p_WI for r in all_recs]).reshape(-1, 3)
     g_body = gt.interpolate(np.array([r.t_ns for r in all_recs], dtype=np.int64))
-    vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera)
+    vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera, span)
     out.update({
         "true_scale": lam,
         "final_scale_error": float(err[-1]),
         "scale_rms_error_abs": float(np.sqrt(np.mean((s - lam) ** 2))),
         "t_within_5pct": t5,
         "t_within_2pct": t2,
-        "sigma_coverage": cov,
+        # 3 sigma around lambda covers the truth: from the filter start to the end, and (the
+        # older figure, from a start chosen with the truth) from t_within_5pct on
+        "sigma_coverage": float(np.mean(inside)),
+        "sigma_coverage_after_t5": cov_t5,
+        # lambda's NEES (1 dof: 1 when sigma is honest) from the filter start
+        "scale_nees_mean": float(np.mean(((s - lam) / sig) ** 2)),
         "ate_se3_m": ate_rms(fused, g_body.p, umeyama(fused, g_body.p, with_scale=False))
         if len(fused) >= 3 else None,
         "ate_posyaw_m": ate_rms(fused, g_body.p, umeyama(fused, g_body.p, yaw_only=True))

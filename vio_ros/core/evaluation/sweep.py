@@ -13,6 +13,7 @@ import numpy as np
 
 from vio_ros.core.evaluation.fusion import (
     FusionInputs,
+    fused_span,
     metrics,
     run_fusion,
     scaled,
@@ -53,7 +54,8 @@ def run_case(case: SweepCase, inputs: FusionInputs | None = None,
     inputs = inputs or _INPUTS
     options = copy.deepcopy(options or _OPTIONS)
     assert inputs is not None and options is not None and inputs.gt is not None
-    lam = true_scale(scaled(inputs.vo, case.vo_scale), inputs.gt, inputs.camera)
+    lam = true_scale(scaled(inputs.vo, case.vo_scale), inputs.gt, inputs.camera,
+                     fused_span(inputs))
     options.init.initial_scale = 0.0 if case.offset is None else case.offset * lam
     result = run_fusion(inputs, options, case.vo_scale)
     m = metrics(result, inputs)
@@ -96,8 +98,24 @@ def _indexed(item: tuple[int, SweepCase]) -> tuple[int, CaseResult]:
     return item[0], run_case(item[1])
 
 
+def independent_experiments(results: Sequence[CaseResult]) -> int:
+    """
+    Count the cases that are not repeats of another: different lambda errors over time.
+
+    With s = ln(lambda) and a VO noise proportional to lambda, multiplying the VO by any true
+    scale gives the same relative errors (to ~1e-11): six true scales x seven offsets are seven
+    experiments, not 42. Cases whose relative-error curves agree to 1e-7 count once.
+    """
+    kept: list[Array] = []
+    for r in results:
+        e = np.asarray(r.rel_error, dtype=np.float64)
+        if not any(len(k) == len(e) and np.allclose(k, e, rtol=0.0, atol=1e-7) for k in kept):
+            kept.append(e)
+    return len(kept)
+
+
 def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
-    """summary.json: worst/RMS final errors, convergence times, minimum sigma coverage."""
+    """summary.json: worst/RMS final errors, convergence times, coverage, NIS and NEES."""
     def vals(key: str) -> list[float]:
         return [r.metrics[key] for r in results if r.metrics.get(key) is not None]
 
@@ -107,10 +125,13 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
     t5 = [r.metrics.get("t_within_5pct") for r in results]
     t5_num = [math.inf if v is None else v for v in t5]
     cov = [r.metrics.get("sigma_coverage") for r in results]
+    cov_t5 = [r.metrics.get("sigma_coverage_after_t5") for r in results]
+    nis, nees = vals("nis_mean"), vals("scale_nees_mean")
     ate_ratio = [r.metrics["ate_se3_m"] / r.metrics["vo_ate_sim3_m"] for r in results
                  if r.metrics.get("ate_se3_m") is not None and r.metrics.get("vo_ate_sim3_m")]
     return {
         "cases": len(results),
+        "independent_experiments": independent_experiments(results),
         "max_final_scale_error": max(fe) if len(fe) == len(results) and fe else None,
         "rms_final_scale_error_rel": float(np.sqrt(np.mean(np.square(fe)))) if fe else None,
         "rms_final_scale_error_abs": float(np.sqrt(np.mean(np.square(abs_err))))
@@ -121,7 +142,15 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "max_t_within_5pct": _finite_or_none(float(np.max(t5_num))) if t5_num else None,
         "cases_never_within_5pct": sum(v is None for v in t5),
         "cases_restarted": sum(bool(r.metrics.get("scale_restarted")) for r in results),
+        # from the filter start to the end (and, as before, from t_within_5pct on)
         "min_sigma_coverage": (min(0.0 if c is None else c for c in cov) if cov else None),
+        "min_sigma_coverage_after_t5": (min(0.0 if c is None else c for c in cov_t5)
+                                        if cov_t5 else None),
+        # the VO update's NIS (6 dof: 6 when R and P are honest) and lambda's NEES (1 dof)
+        "min_nis_mean": min(nis) if nis else None,
+        "max_nis_mean": max(nis) if nis else None,
+        "min_scale_nees_mean": min(nees) if nees else None,
+        "max_scale_nees_mean": max(nees) if nees else None,
         "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
         "max_ate_se3_m": max(vals("ate_se3_m")) if vals("ate_se3_m") else None,
         "vo_ate_sim3_m": vals("vo_ate_sim3_m")[0] if vals("vo_ate_sim3_m") else None,

@@ -140,6 +140,55 @@ def builtin_drive(duration_s: float = 60.0, rate_hz: float = 200.0, seed: int = 
     return Trajectory(t_ns, p, _scipy_to_wxyz(R))
 
 
+def shuttle_drive(duration_s: float = 60.0, rate_hz: float = 200.0, lap_s: float = 60.0,
+                  distance_m: float = 120.0, standstill_s: float = 4.0) -> Trajectory:
+    """
+    Simulate a haul truck's shuttle (body poses T_WI): out, stop, back in reverse, stop; repeated.
+
+    Each lap of ``lap_s`` [s] is a standstill of ``standstill_s`` [s], ``distance_m`` [m] forward
+    (speed ``2 D / T`` at most, zero speed and acceleration at both ends), a standstill, and the
+    same way back in reverse. The lateral weave (1 m over 60 m), pitch and roll depend on the
+    position along the road only, so the motion is periodic: the camera is at the same pose at
+    the same time of every lap (one lap of images serves any number of laps).
+    """
+    leg = 0.5 * lap_s - standstill_s
+    if not (leg > 0.0 and distance_m > 0.0):
+        raise ValueError("shuttle_drive: need lap_s > 2 * standstill_s and distance_m > 0")
+    dt = 1.0 / rate_hz
+    ts = np.arange(round(duration_s * rate_hz) + 1) * dt
+    tau = np.mod(ts, lap_s)
+    u_out = np.clip((tau - standstill_s) / leg, 0.0, 1.0)
+    u_back = np.clip((tau - 2.0 * standstill_s - leg) / leg, 0.0, 1.0)
+
+    def h(u: Array) -> Array:  # 0 -> 1 with zero first and second derivatives at both ends
+        return u - np.sin(2.0 * np.pi * u) / (2.0 * np.pi)
+
+    x = distance_m * (h(u_out) - h(u_back))
+    k = 2.0 * np.pi / 60.0
+    y = 1.0 * np.sin(k * x)
+    yaw = np.arctan(1.0 * k * np.cos(k * x))  # the heading follows the road, also in reverse
+    pitch = 0.01 * np.sin(2.0 * np.pi * x / 37.0)
+    roll = 0.01 * np.sin(2.0 * np.pi * x / 23.0)
+    p = np.column_stack([x, y, np.zeros_like(x)])  # a flat road; pitch and roll from the body
+    R = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
+    t_ns = np.round(ts * 1e9).astype(np.int64) + 1_000_000_000_000
+    return Trajectory(t_ns, p, _scipy_to_wxyz(R))
+
+
+def shuttle_road(lap_s: float = 60.0, distance_m: float = 120.0, standstill_s: float = 4.0,
+                 beyond_m: float = 80.0, rate_hz: float = 50.0) -> Trajectory:
+    """
+    Return the road of :func:`shuttle_drive`, driven once (to build the street world around).
+
+    The out leg of a shuttle ``beyond_m`` [m] longer on the same road, so the street also runs
+    on past the far stop, where the camera looks.
+    """
+    longer = shuttle_drive(lap_s, rate_hz, lap_s, distance_m + beyond_m, standstill_s)
+    t = (longer.t_ns - longer.t_ns[0]) * 1e-9
+    leg = (t >= standstill_s) & (t <= 0.5 * lap_s)
+    return Trajectory(longer.t_ns[leg], longer.p[leg], longer.q[leg])
+
+
 def rotation_dance(duration_s: float = 30.0, rate_hz: float = 200.0, seed: int = 0,
                    standstill_s: float = 1.0) -> Trajectory:
     """
