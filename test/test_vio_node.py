@@ -408,6 +408,14 @@ def test_internal_vo_gives_metric_odometry_from_images(context: Context,
         al = umeyama(p[keep], g, with_scale=False)
         path = float(np.sum(np.linalg.norm(np.diff(g, axis=0), axis=1)))
         assert ate_rms(p[keep], g, al) < 0.03 * path, (ate_rms(p[keep], g, al), path)
+        # the distance driven over the last 8 s against the truth's (issue 14: within 10 %;
+        # 2.0 % measured: 81.9 m against 80.3 m)
+        last8 = t >= t[-1] - 8 * 10**9
+        step = max(1, int(np.sum(last8)) // 80)  # ~0.1 s steps: the noise does not add up
+        d_odom = float(np.sum(np.linalg.norm(np.diff(p[last8][::step], axis=0), axis=1)))
+        g8 = ds.gt.interpolate(t[last8][::step]).p
+        d_true = float(np.sum(np.linalg.norm(np.diff(g8, axis=0), axis=1)))
+        assert d_true > 20.0 and abs(d_odom / d_true - 1.0) < 0.10, (d_odom, d_true)
         status = node.diagnostic_status()
         values = {kv.key: kv.value for kv in status.values}
         assert values["vo_state"] == "tracking" and values["dropped_frames"] == "0"
