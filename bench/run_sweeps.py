@@ -1,10 +1,16 @@
 """
-make sweeps: the foundation issue's acceptance sweeps on the shared real data.
+make sweeps: the acceptance sweeps on the shared real data.
 
-EuRoC V1_02 and KITTI 00, each with the 42 offset cases and with automatic lambda0 (6 cases).
+EuRoC V1_02 and KITTI 00, each with the 42 offset cases and with automatic lambda0 (6 cases):
+the thesis' protocol. With s = ln(lambda) and a VO noise proportional to lambda, its six true
+scales give identical relative errors, so the 42 cases are 7 experiments (each summary counts
+them: ``independent_experiments``). The ``*_variety`` sweeps hold independent experiments:
+segments that start at several times of each sequence (mid-drive, no standstill) and, for the
+synthesised KITTI IMU, several noise seeds; each with the 7 offsets and automatic lambda0.
+
 Writes build/sweeps/<name>/{summary.json,summary.csv,convergence.png} and prints a table of the
-acceptance criteria (final error < 2 %, median t_within_5pct < 10 s, min sigma coverage >= 0.95,
-ATE_se3 <= 1.5 x VO oracle ATE).
+acceptance criteria, every case: final error < 2 %, t_within_5pct <= 10 s, 3 sigma coverage from
+the filter start >= 0.95, ATE_se3 <= 1.5 x the VO oracle's, NIS mean in [3, 12] (6 dof).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import os
 import time
 from pathlib import Path
 
+from vio_ros.core.evaluation.fusion import FusionInputs, segment
 from vio_ros.core.evaluation.plots import sweep_plot
 from vio_ros.core.evaluation.sweep import (
     DEFAULT_OFFSETS,
@@ -47,6 +54,18 @@ def check(s: dict[str, object]) -> dict[str, bool]:
     }
 
 
+def variety_inputs(dataset: str, inputs: FusionInputs) -> list[tuple[str, FusionInputs]]:
+    """Independent experiments: segments from several start times; KITTI also IMU seeds."""
+    if dataset == "euroc":  # 35 s of IMU with the estimator's poses: 3 starts, to the end
+        return [(f"from {t:g} s", segment(inputs, t, None)) for t in (0.0, 5.0, 10.0)]
+    out = []
+    for seed in (0, 1, 2):
+        full = inputs if seed == 0 else kitti00(seed=seed)
+        for t in (0.0, 150.0, 300.0):
+            out.append((f"seed {seed} from {t:g} s", segment(full, t, 150.0)))
+    return out
+
+
 def main() -> int:
     """Run the sweeps."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -57,28 +76,39 @@ def main() -> int:
     out = Path(args.out)
     offsets = [SweepCase(s, o) for s in DEFAULT_TRUE_SCALES for o in DEFAULT_OFFSETS]
     auto = [SweepCase(s, None) for s in DEFAULT_TRUE_SCALES]
+    variety = [SweepCase(1.0, o) for o in DEFAULT_OFFSETS] + [SweepCase(1.0, None)]
     table = {}
     for dataset, loader in (("euroc", euroc_v102), ("kitti", kitti00)):
         if args.only and args.only != dataset:
             continue
         inputs = loader()
-        for mode, cases in (("offsets", offsets), ("auto", auto)):
+        sweeps: list[tuple[str, list[tuple[str, FusionInputs]], list[SweepCase]]] = [
+            ("offsets", [("all", inputs)], offsets), ("auto", [("all", inputs)], auto),
+            ("variety", list(variety_inputs(dataset, inputs)), variety)]
+        for mode, segments, cases in sweeps:
             name = f"{dataset}_{mode}"
             t = time.perf_counter()
-            results = run_sweep(inputs, PipelineOptions(), cases, args.jobs)
+            results = []
+            for label, seg in segments:
+                for r in run_sweep(seg, PipelineOptions(), cases, args.jobs):
+                    r.metrics["segment"] = label
+                    results.append(r)
             wall = time.perf_counter() - t
             s = summarize(results)
+            s["segments"] = [label for label, _ in segments]
             s["wall_s"] = wall
             d = out / name
             d.mkdir(parents=True, exist_ok=True)
             with atomic_write(d / "summary.json") as fh:
                 json.dump(jsonable(s), fh, indent=2)
             with atomic_write(d / "summary.csv") as fh:
-                fh.write(",".join(COLUMNS) + "\n")
+                cols = ["segment", *COLUMNS]
+                fh.write(",".join(cols) + "\n")
                 for r in results:
                     fh.write(",".join("" if r.metrics.get(c) is None else str(r.metrics[c])
-                                      for c in COLUMNS) + "\n")
-            sweep_plot([(f"x{r.case.vo_scale:g} @{r.case.offset}", r.t, r.rel_error)
+                                      for c in cols) + "\n")
+            sweep_plot([(f"{r.metrics['segment']} x{r.case.vo_scale:g} @{r.case.offset}", r.t,
+                         r.rel_error)
                         for r in results], d / "convergence.png")
             table[name] = (s, check(s))
             print(f"{name}: {json.dumps(jsonable(s))}", flush=True)

@@ -283,3 +283,20 @@ def test_true_scale_uses_the_span_the_filter_fused(sim_drive: FusionInputs) -> N
     lam_all = true_scale(vo2, sim_drive.gt, sim_drive.camera)
     assert lam_fused == pytest.approx(2.5, rel=0.005)
     assert lam_all > 2.9  # the unfused second half pulls it towards 5
+
+
+def test_segment_cuts_every_stream_to_the_window(sim_drive: FusionInputs) -> None:
+    from vio_ros.core.evaluation.fusion import segment
+    from vio_ros.core.io.errors import DataError
+
+    seg = segment(sim_drive, 10.0, 20.0)
+    t0 = max(int(sim_drive.imu.t_ns[0]), int(sim_drive.vo.t_ns[0])) + 10 * 10**9
+    assert seg.gt is not None
+    for t in (seg.imu.t_ns, seg.vo.t_ns, seg.gt.t_ns):
+        assert t[0] >= t0 and t[-1] <= t0 + 20 * 10**9
+        assert (t[-1] - t[0]) * 1e-9 > 19.8
+    assert len(seg.imu) == len(seg.imu.w) == len(seg.imu.a)
+    to_end = segment(sim_drive, 30.0, None)
+    assert to_end.imu.t_ns[-1] == sim_drive.imu.t_ns[-1]
+    with pytest.raises(DataError, match="segment from 100"):
+        segment(sim_drive, 100.0, 5.0)

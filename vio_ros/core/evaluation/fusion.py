@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
@@ -98,6 +100,32 @@ def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
     """
     vo_c, gt_c = common_camera_positions(vo, gt, camera, span_ns)
     return umeyama(gt_c, vo_c, with_scale=True).scale
+
+
+def segment(inputs: FusionInputs, start_s: float, duration_s: float | None) -> FusionInputs:
+    """
+    Cut the IMU, VO and truth to ``[t0 + start_s, t0 + start_s + duration_s]`` [s].
+
+    t0 is the later of the first IMU and VO stamps; ``duration_s`` None runs to the end. A
+    segment starts wherever the recording is (moving, mid-drive): another experiment on the
+    same sequence, not a repeat.
+    """
+    t0 = max(int(inputs.imu.t_ns[0]), int(inputs.vo.t_ns[0])) + round(start_s * 1e9)
+    t1 = None if duration_s is None else t0 + round(duration_s * 1e9)
+
+    def cut(t: NDArray[np.int64]) -> NDArray[np.bool_]:
+        return (t >= t0) & (t <= t1) if t1 is not None else t >= t0
+
+    imu, vo, gt = inputs.imu, inputs.vo, inputs.gt
+    mi, mv = cut(imu.t_ns), cut(vo.t_ns)
+    if mi.sum() < 10 or mv.sum() < 10:
+        raise DataError(inputs.vo_name, f"segment from {start_s} s: fewer than 10 IMU samples "
+                                        "or VO poses")
+    return dataclasses.replace(
+        inputs, imu=ImuData(imu.t_ns[mi], imu.w[mi], imu.a[mi]),
+        vo=Trajectory(vo.t_ns[mv], vo.p[mv], vo.q[mv]),
+        gt=None if gt is None else Trajectory(gt.t_ns[cut(gt.t_ns)], gt.p[cut(gt.t_ns)],
+                                              gt.q[cut(gt.t_ns)]))
 
 
 def fused_span(inputs: FusionInputs) -> tuple[int, int] | None:
