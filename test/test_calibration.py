@@ -146,3 +146,61 @@ def test_gopro_karma_vio_with_calibration_matches_the_drone_path(
     length = float(np.sum(np.linalg.norm(np.diff(fused.interpolate(t_ref[k]).p, axis=0), axis=1)))
     ref_length = float(np.sum(np.linalg.norm(np.diff(ref[k, 2:5], axis=0), axis=1)))
     assert abs(length / ref_length - 1.0) < 0.10
+
+
+def _vo_vs_gyro_deg(vio: vio_run.VisualInertialOdometry, imu: object,
+                    step: int = 30) -> list[float]:
+    """Rotation of the camera body per ~1 s: the VO's (as fused) against the gyro's [deg]."""
+    from vio_ros.core.geometry import quat_to_rot, so3_log
+    from vio_ros.core.vio import GyroIntegrator
+
+    gyro = GyroIntegrator(horizon_s=60.0)
+    for t, w in zip(imu.t_ns.tolist(), imu.w):  # type: ignore[attr-defined]
+        gyro.add(t, w)
+    fused = [r for r in vio.results if r.measurement() is not None]
+    out = []
+    for a, b in zip(fused[::step], fused[step::step]):
+        R_g = gyro.rotation(a.t_ns, b.t_ns)
+        if R_g is None:
+            continue
+        qa, qb = (vio.fused_q_VC(r) for r in (a, b))
+        R_vo = quat_to_rot(qa).T @ quat_to_rot(qb)
+        out.append(math.degrees(float(np.linalg.norm(so3_log(R_vo.T @ R_g)))))
+    return out
+
+
+def test_gopro_max_image_orientation_undoes_the_stabilisation(data_dir: Path,
+                                                               tmp_path: Path) -> None:
+    """
+    With IORI undone per frame, the VO's rotations are the camera body's: they match the gyro.
+
+    Measured over ten 1 s steps: median 2.0 deg (max 13.9) without, 0.34 (max 0.96) with it.
+    """
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.io.formats import read_image_orientation
+
+    folder = real_folder(data_dir, "gopro_max", "reference/iori.csv")
+    ds = read_euroc_dataset(folder)
+    ori = read_image_orientation(folder / "reference" / "iori.csv")
+    assert len(ori) == 316
+    raw, _ = vio_run.run(ds, vio_run.PipelineOptions(), True, False)
+    undone, _ = vio_run.run(ds, vio_run.PipelineOptions(), True, False, ori)
+    e_raw, e_undone = _vo_vs_gyro_deg(raw, ds.imu), _vo_vs_gyro_deg(undone, ds.imu)
+    assert len(e_raw) >= 8 and len(e_undone) >= 8
+    assert float(np.median(e_raw)) > 1.5 and max(e_raw) > 5.0
+    assert float(np.median(e_undone)) < 0.3 * float(np.median(e_raw)) and max(e_undone) < 1.5
+    # vio_run reports it; a broken file is named with its line
+    out = tmp_path / "o"
+    vio_run.main(["--dataset", str(folder), "--image-orientation",
+                  str(folder / "reference" / "iori.csv"), "--out", str(out), "--quiet",
+                  "--no-plots", "--duration", "3"])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["image_orientation"]["samples"] == 316
+    bad = tmp_path / "iori.csv"
+    lines = (folder / "reference" / "iori.csv").read_text().splitlines()
+    lines[3] = lines[3].rsplit(",", 1)[0] + ",nan"
+    bad.write_text("\n".join(lines) + "\n")
+    from vio_ros.core.io.errors import DataError
+
+    with pytest.raises(DataError, match=r"iori.csv:4"):
+        read_image_orientation(bad)

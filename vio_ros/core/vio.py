@@ -9,15 +9,24 @@ frames fed in stamp order. The node uses the same parts split over its threads: 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.eskf import ImuSample
-from vio_ros.core.geometry import Array, quat_to_rot, so3_exp
+from vio_ros.core.geometry import (
+    Array,
+    quat_multiply,
+    quat_normalize,
+    quat_to_rot,
+    rot_to_quat,
+    so3_exp,
+)
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.pipeline import FusionPipeline
@@ -90,11 +99,16 @@ class VisualInertialOdometry:
     VO and fusion for offline runs: call :meth:`add_imu` and :meth:`add_image` in stamp order.
 
     ``camera`` holds ``T_BS`` (camera in the IMU) and the intrinsics; ``use_gyro_prior`` passes
-    the integrated gyro rotation between frames to the VO.
+    the integrated gyro rotation between frames to the VO. ``image_rotation(t_ns)``: for an
+    electronically stabilised video, the rotation A (3x3) from camera-body into image
+    coordinates at frame ``t_ns`` (GoPro IORI), or None; the VO then tracks the stabilised
+    images, its prior is A0 R_C0C1 A1^T, and each pose goes to the filter as the camera body's
+    (R_VC = R_VS A).
     """
 
     def __init__(self, options: PipelineOptions, noise: ImuNoise, camera: CameraConfig,
-                 use_gyro_prior: bool = True) -> None:
+                 use_gyro_prior: bool = True,
+                 image_rotation: Callable[[int], Array | None] | None = None) -> None:
         self.options = options
         self.camera = camera
         self.pipeline = FusionPipeline(options, noise, q_IC=camera.q_IC, p_IC=camera.p_IC)
@@ -103,6 +117,8 @@ class VisualInertialOdometry:
         self.use_gyro_prior = use_gyro_prior
         self._R_IC = quat_to_rot(camera.q_IC)
         self._last_frame_ns: int | None = None
+        self._last_A: Array | None = None
+        self.image_rotation = image_rotation
         self.results: list[VoResult] = []
         self.timing = FrameTiming()
 
@@ -113,19 +129,33 @@ class VisualInertialOdometry:
             self.gyro.add(sample.t_ns, sample.w)
         return ok
 
+    def fused_q_VC(self, result: VoResult) -> Array:
+        """Return the camera body's orientation [w,x,y,z] in V that ``result`` gave the filter."""
+        meas = result.measurement()
+        if meas is None:
+            raise ValueError("the VO did not track this frame")
+        A = self.image_rotation(result.t_ns) if self.image_rotation is not None else None
+        return meas.q_VC if A is None else quat_normalize(quat_multiply(meas.q_VC,
+                                                                        rot_to_quat(A)))
+
     def add_image(self, image: NDArray[np.uint8], t_ns: int) -> VoResult:
         """Run the VO on one grey frame; a tracked pose goes to the filter (at its stamp)."""
+        A = self.image_rotation(t_ns) if self.image_rotation is not None else None
         prior = None
         if self.use_gyro_prior and self._last_frame_ns is not None:
             R_II = self.gyro.rotation(self._last_frame_ns, t_ns)
             if R_II is not None:
                 prior = camera_rotation_prior(R_II, self._R_IC)
+                if A is not None and self._last_A is not None:
+                    prior = self._last_A @ prior @ A.T  # between the stabilised images
         start = time.perf_counter()
         result = self.vo.process(image, t_ns, prior)
         self.timing.vo_s.append(time.perf_counter() - start)
-        self._last_frame_ns = t_ns
+        self._last_frame_ns, self._last_A = t_ns, A
         self.results.append(result)
         meas = result.measurement()
         if meas is not None:
+            if A is not None:  # the stabilised image's pose -> the camera body's
+                meas = dataclasses.replace(meas, q_VC=self.fused_q_VC(result))
             self.pipeline.add_vo(meas)
         return result

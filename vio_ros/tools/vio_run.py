@@ -14,6 +14,7 @@ import dataclasses
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +32,18 @@ from vio_ros.core.evaluation.fusion import (
 )
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
-from vio_ros.core.geometry import rot_to_quat, so3_log
+from vio_ros.core.geometry import Array, quats_to_rots, rot_to_quat, so3_log
 from vio_ros.core.imu_noise import check_noise
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
-from vio_ros.core.io.formats import CameraConfig, read_camera_yaml, read_imu_yaml, write_tum
+from vio_ros.core.io.formats import (
+    CameraConfig,
+    read_camera_yaml,
+    read_image_orientation,
+    read_imu_yaml,
+    write_tum,
+)
 from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
 from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
@@ -84,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the configured density x filter.imu_noise_inflation), use the data's")
     p.add_argument("--no-gyro-prior", action="store_true",
                    help="do not give the VO the gyro rotation between frames")
+    p.add_argument("--image-orientation", metavar="CSV",
+                   help="electronically stabilised video: the per-frame rotation from camera "
+                        "body to image (GoPro IORI: t[ns],frame,q_w,q_x,q_y,q_z, camera clock); "
+                        "undone on every VO pose and gyro prior")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--print-options", action=PrintOptions, help="print the default options")
@@ -236,16 +247,40 @@ def main_vo_only(ds: EurocDataset, options: PipelineOptions, out: Path, progress
     return 0
 
 
+def image_rotation_lookup(orientation: Trajectory, off_ns: int,
+                          max_gap_ns: int = 20_000_000) -> Callable[[int], Array | None]:
+    """
+    Return ``A(t_ns)``: the image orientation's rotation (3x3) nearest to ``t_ns - off_ns``.
+
+    ``t_ns`` is on the IMU clock, the orientation on the camera's; None when no sample is within
+    ``max_gap_ns`` [ns].
+    """
+    t = orientation.t_ns
+    R = quats_to_rots(orientation.q)
+
+    def lookup(t_ns: int) -> Array | None:
+        tc = t_ns - off_ns
+        k = int(np.searchsorted(t, tc))
+        best = min((i for i in (k - 1, k) if 0 <= i < len(t)), key=lambda i: abs(t[i] - tc))
+        return R[best] if abs(int(t[best]) - tc) <= max_gap_ns else None
+
+    return lookup
+
+
 def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
-        progress: bool = True) -> tuple[VisualInertialOdometry, float]:
+        progress: bool = True, image_orientation: Trajectory | None = None,
+        ) -> tuple[VisualInertialOdometry, float]:
     """
     Feed every IMU sample and frame in stamp order; return the run and its wall time [s].
 
     One thread processes (deterministic); a reader thread decodes the next frames meanwhile.
+    ``image_orientation``: a stabilised video's per-frame camera-to-image rotation (IORI).
     """
-    vio = VisualInertialOdometry(options, ds.noise, ds.camera, use_gyro_prior)
-    imu_t = ds.imu.t_ns.tolist()
     off_ns = round(ds.camera.time_offset_s * 1e9)  # frames onto the IMU clock
+    lookup = image_rotation_lookup(image_orientation, off_ns) \
+        if image_orientation is not None else None
+    vio = VisualInertialOdometry(options, ds.noise, ds.camera, use_gyro_prior, lookup)
+    imu_t = ds.imu.t_ns.tolist()
     j = 0
     start = time.perf_counter()
     with tqdm(total=len(ds.frame_ns), desc="vio_run", unit="frame", disable=not progress,
@@ -369,8 +404,13 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     if adopted and noise_check is not None:
         ds.noise = noise_check.adopted(ds.noise, options.filter.imu_noise_inflation)
-    vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet)
+    orientation = read_image_orientation(args.image_orientation) \
+        if args.image_orientation else None
+    vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet, orientation)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
+    if orientation is not None:
+        m["image_orientation"] = {"file": str(args.image_orientation),
+                                  "samples": len(orientation)}
     if noise_check is not None:
         m["imu_noise_from_data"] = dataclasses.asdict(noise_check) | {
             "adopted": adopted, "used": dataclasses.asdict(ds.noise)}

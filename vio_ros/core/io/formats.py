@@ -219,6 +219,30 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
                       _check_quats(path, q, nums))
 
 
+def read_image_orientation(path: str | Path) -> Trajectory:
+    """
+    Per-frame image orientation (GoPro IORI): ``t[ns], frame_index, q_w, q_x, q_y, q_z``.
+
+    ``q`` rotates camera-body coordinates into those of the (electronically stabilised) image,
+    Hamilton. Returned as a Trajectory with zero positions; stamps must increase.
+    """
+    path = Path(path)
+    t: list[int] = []
+    rows: list[list[float]] = []
+    nums: list[int] = []
+    for n, f in _lines(path):
+        if len(f) != 6:
+            raise DataError(path, f"expected 6 values (t[ns] frame q_w q_x q_y q_z), found "
+                                  f"{len(f)}", n)
+        t.append(_stamp_ns_int(path, n, f[0]))
+        rows.append(parse_floats(path, n, f[2:], 4, "q_w q_x q_y q_z"))
+        nums.append(n)
+    keep = _check_increasing(path, t, nums)
+    q = np.array(rows)[keep]
+    return Trajectory(np.array(t, dtype=np.int64)[keep], np.zeros((len(keep), 3)),
+                      _check_quats(path, q, [nums[i] for i in keep]))
+
+
 def read_seconds_stamps(path: str | Path) -> list[int]:
     """Read a times file (KITTI ``times.txt``): one stamp [s] per line -> int ns, increasing."""
     path = Path(path)
