@@ -169,8 +169,8 @@ def _vo_vs_gyro_deg(vio: vio_run.VisualInertialOdometry, imu: object,
     return out
 
 
-def test_gopro_max_image_orientation_undoes_the_stabilisation(data_dir: Path,
-                                                               tmp_path: Path) -> None:
+def test_gopro_max_image_orientation_undoes_the_stabilisation(
+        data_dir: Path, tmp_path: Path) -> None:
     """
     With IORI undone per frame, the VO's rotations are the camera body's: they match the gyro.
 
