@@ -86,3 +86,28 @@ def test_world_from_vision_levels_gravity_and_zeroes_the_heading() -> None:
     np.testing.assert_allclose(R_WV @ g_V, [0, 0, -9.81], atol=1e-9)
     x_body = R_WV @ R_VI0[:, 0]
     assert abs(np.arctan2(x_body[1], x_body[0])) < 1e-9
+
+
+def test_alignment_gravity_sigma_is_honest_with_noise() -> None:
+    """No standstill: the gravity direction's std covers its error; 0 when gravity is given."""
+    from vio_ros.core.geometry import rot_to_quat
+
+    imu0, poses0, T = drive(True, 0.0)
+    q_IC = rot_to_quat(T[:3, :3])
+    exact = align(list(imu0.samples()), poses0[30:70], q_IC=q_IC, p_IC=T[:3, 3],
+                  b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
+    assert exact is not None
+    g_true = exact.g_V / np.linalg.norm(exact.g_V)  # the same V frame (same VO seed)
+    imu, poses, _ = drive(False, 0.02)
+    ratios = []
+    for start in range(10, 110, 20):
+        a = align(list(imu.samples()), poses[start:start + 40], q_IC=q_IC, p_IC=T[:3, 3],
+                  b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
+        assert a is not None and 0.0 < a.gravity_sigma < 0.1
+        err = float(np.arccos(np.clip(a.g_V @ g_true / 9.81, -1.0, 1.0)))
+        ratios.append(err / a.gravity_sigma)
+    # the angle is the norm of two axes: sqrt(2) sigma on average when honest
+    assert np.sqrt(np.mean(np.square(ratios))) < 3.0, ratios
+    given = align(list(imu.samples()), poses[10:50], q_IC=q_IC, p_IC=T[:3, 3], b_g=np.zeros(3),
+                  gravity=9.81, accel_bias_prior=0.1, g_V_fixed=exact.g_V)
+    assert given is not None and given.gravity_sigma == 0.0

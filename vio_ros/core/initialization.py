@@ -56,6 +56,9 @@ class AlignmentResult:
     b_a: Array
     residual_rms_m: float
     frames: int
+    # std of the gravity direction [rad] (largest of its two tangent axes); 0 when gravity was
+    # given (a standstill's)
+    gravity_sigma: float = 0.0
 
     @property
     def rel_sigma(self) -> float:
@@ -247,8 +250,11 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
     b_a = sol[c_ba:c_ba + 3]
     v0 = sol[c_v:c_v + 3]
     pos_res = np.concatenate([res[6 * k:6 * k + 3] for k in range(m)]) * position_sigma_floor
+    g_sigma = 0.0
+    if ng == 2:  # tangent-space gravity: its unknowns are angles [rad]
+        g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0)))
     return AlignmentResult(scale, scale_sigma, v0, gravity * g_dir, b_a,
-                           float(np.sqrt(np.mean(pos_res**2))), n)
+                           float(np.sqrt(np.mean(pos_res**2))), n, g_sigma)
 
 
 def world_from_vision(g_V: Array, R_VI0: Array, yaw0: float = 0.0) -> Array:

@@ -704,7 +704,13 @@ class FusionPipeline:
             start = interpolate_imu(before[-1], samples[0], first.t_ns) if samples else before[-1]
         else:
             start = samples.pop(0)
-        f.initialize(start, x, f.default_sigmas(sigma_s))
+        sig = f.default_sigmas(sigma_s)
+        if a.gravity_sigma > 0.0:
+            # gravity from the alignment (no standstill): roll and pitch are as uncertain as
+            # its gravity direction, inflated as lambda's is (the standstill's figure is not)
+            sig[TH.start:TH.start + 2] = np.maximum(
+                sig[TH.start:TH.start + 2], init.align_sigma_inflation * a.gravity_sigma)
+        f.initialize(start, x, sig)
         if metric_v0:
             # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
             # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
