@@ -284,6 +284,22 @@ def test_out_of_order_and_duplicate_vo_poses_are_dropped_and_counted(
     np.testing.assert_allclose(p.filter.x.p_WI, a.pipeline.filter.x.p_WI, atol=1e-9)
 
 
+def _dead_reckons_until_the_filter_starts(q: FusionPipeline, inputs: FusionInputs,
+                                          vo_from_ns: int) -> bool:
+    """Feed the IMU and the VO poses from ``vo_from_ns``; dead reckoning, then the filter."""
+    vo = inputs.vo
+    j = int(np.searchsorted(vo.t_ns, vo_from_ns))
+    seen = False
+    for s in inputs.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            q.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        q.add_imu(s)
+        seen |= q.dead_reckoning
+        assert not (q.dead_reckoning and q.phase is Phase.RUNNING)
+    return seen and q.phase is Phase.RUNNING and not q.dead_reckoning
+
+
 def test_dead_reckoning_after_the_standstill_until_the_filter_starts(
         sim_drive: FusionInputs) -> None:
     """No VO: after the standstill the filter runs on the IMU alone, its sigma growing."""
@@ -299,17 +315,7 @@ def test_dead_reckoning_after_the_standstill_until_the_filter_starts(
     # a VO that starts with the motion (a monocular VO needs it): dead reckoning ends when the
     # alignment starts the filter
     q = make(sim_drive)
-    vo = sim_drive.vo
-    j = int(np.searchsorted(vo.t_ns, p.motion_ns))
-    seen = False
-    for s in sim_drive.imu.samples():
-        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
-            q.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
-            j += 1
-        q.add_imu(s)
-        seen |= q.dead_reckoning
-        assert not (q.dead_reckoning and q.phase is Phase.RUNNING)
-    assert seen and q.phase is Phase.RUNNING and not q.dead_reckoning
+    assert _dead_reckons_until_the_filter_starts(q, sim_drive, p.motion_ns)
 
 
 def test_dead_reckoning_from_a_moving_start(sim_drive: FusionInputs,
@@ -348,17 +354,7 @@ def test_dead_reckoning_from_a_moving_start(sim_drive: FusionInputs,
     assert np.all(errs[:, 0] < 3.0 * errs[:, 1]), errs[errs[:, 0] >= 3.0 * errs[:, 1]]
     assert errs[0, 1] < 1.0 and np.all(errs[:, 0] > 0.2 * errs[:, 1])  # 4 m/s^2 forward
     # with the VO, the alignment takes over from the dead reckoning
-    q = make(moving)
-    vo = moving.vo
-    j = 0
-    seen = False
-    for s in moving.imu.samples():
-        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
-            q.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
-            j += 1
-        q.add_imu(s)
-        seen |= q.dead_reckoning
-    assert seen and q.phase is Phase.RUNNING and not q.dead_reckoning
+    assert _dead_reckons_until_the_filter_starts(make(moving), moving, 0)
     # off: nothing before the alignment
     off = PipelineOptions()
     off.init.moving_start_speed_sigma = 0.0

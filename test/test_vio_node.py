@@ -462,6 +462,15 @@ def test_bad_images_are_counted_and_the_node_survives(context: Context,
         rig.close()
 
 
+def _camera_info(ds: EurocDataset) -> CameraInfo:
+    """Build a CameraInfo with the dataset camera's size and K (no distortion set)."""
+    info = CameraInfo()
+    info.width, info.height = ds.camera.resolution
+    fx, fy, cx, cy = ds.camera.intrinsics
+    info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    return info
+
+
 def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path) -> None:
     ds = read_euroc_dataset(rendered_drive)
     rig = ImageRig(context, ds, [Parameter("camera.intrinsics", value=[500.0, 500.0, 1.0, 1.0]),
@@ -469,10 +478,8 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
     try:
         pub = rig.helper.create_publisher(CameraInfo, "camera_info", qos_profile_sensor_data)
         assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
-        info = CameraInfo()
-        info.width, info.height = ds.camera.resolution
-        fx, fy, cx, cy = ds.camera.intrinsics
-        info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+        info = _camera_info(ds)
+        fx = ds.camera.intrinsics[0]
         info.d = [0.0] * 5
         info.distortion_model = "plumb_bob"
         pub.publish(info)
@@ -495,10 +502,7 @@ def test_equidistant_camera_info_and_the_time_offset(
     try:
         pub = rig.helper.create_publisher(CameraInfo, "camera_info", qos_profile_sensor_data)
         assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
-        info = CameraInfo()
-        info.width, info.height = ds.camera.resolution
-        fx, fy, cx, cy = ds.camera.intrinsics
-        info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+        info = _camera_info(ds)
         info.distortion_model = "omni"
         info.d = [0.01, 0.0, 0.0, 0.0]
         n = rig.node.counters.bad_images
@@ -516,7 +520,7 @@ def test_equidistant_camera_info_and_the_time_offset(
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["time_offset_s"] == "0.025000"
         assert values["camera_distortion_model"] == "equidistant"
-        assert float(values["camera_fx"]) == pytest.approx(fx)
+        assert float(values["camera_fx"]) == pytest.approx(ds.camera.intrinsics[0])
         assert len(values["R_IC_rotvec_rad"].split()) == 3
     finally:
         rig.close()

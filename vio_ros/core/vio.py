@@ -87,6 +87,11 @@ def camera_rotation_prior(R_II: Array, R_IC: Array) -> Array:
     return np.asarray(R_IC.T @ R_II @ R_IC, dtype=np.float64)
 
 
+def _body_q_VC(q_VS: Array, A: Array | None) -> Array:
+    """Return the camera body's orientation from a stabilised image's (R_VC = R_VS A)."""
+    return q_VS if A is None else quat_normalize(quat_multiply(q_VS, rot_to_quat(A)))
+
+
 @dataclass
 class FrameTiming:
     """Per-frame VO wall time [s] (for the statistics and the benchmark)."""
@@ -135,8 +140,7 @@ class VisualInertialOdometry:
         if meas is None:
             raise ValueError("the VO did not track this frame")
         A = self.image_rotation(result.t_ns) if self.image_rotation is not None else None
-        return meas.q_VC if A is None else quat_normalize(quat_multiply(meas.q_VC,
-                                                                        rot_to_quat(A)))
+        return _body_q_VC(meas.q_VC, A)
 
     def add_image(self, image: NDArray[np.uint8], t_ns: int) -> VoResult:
         """Run the VO on one grey frame; a tracked pose goes to the filter (at its stamp)."""
@@ -156,6 +160,6 @@ class VisualInertialOdometry:
         meas = result.measurement()
         if meas is not None:
             if A is not None:  # the stabilised image's pose -> the camera body's
-                meas = dataclasses.replace(meas, q_VC=self.fused_q_VC(result))
+                meas = dataclasses.replace(meas, q_VC=_body_q_VC(meas.q_VC, A))
             self.pipeline.add_vo(meas)
         return result
