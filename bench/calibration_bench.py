@@ -58,17 +58,23 @@ def run() -> dict[str, float]:
         out.update(_case(d, "vga_radtan", ["--camera", "vga", "--seed", "2"], 0.040))
         out.update(_case(d, "gopro_like_fisheye", ["--camera-config", str(d / "fisheye.yaml"),
                                                    "--seed", "4"], -0.030))
-        for clip in ("gopro_karma", "gopro_max"):
+        # the MAX clip is electronically stabilised: also with its IORI undone
+        for clip, key, extra in (("gopro_karma", "gopro_karma", []),
+                                 ("gopro_max", "gopro_max", []),
+                                 ("gopro_max", "gopro_max_iori",
+                                  ["--image-orientation", "reference/iori.csv"])):
             root = data_dir() / clip
             if not (root / "mav0" / "imu0" / "data.csv").is_file():
                 continue
-            cam = d / f"{clip}.yaml"
-            assert vio_calibrate.main(["--dataset", str(root), "--out", str(cam)]) == 0
-            rep = json.loads((d / f"{clip}_calibration.json").read_text())
-            out[f"calib_{clip}_time_offset_ms"] = 1e3 * rep["time_offset_s"]
-            out[f"calib_{clip}_fx"] = rep["fx"]
-            out[f"calib_{clip}_rotation_change_deg"] = rep["rotation_change_deg"]
-            out[f"calib_{clip}_reliable"] = float(rep["reliable"])
+            cam = d / f"{key}.yaml"
+            extra = [str(root / a) if a.endswith(".csv") else a for a in extra]
+            assert vio_calibrate.main(["--dataset", str(root), "--out", str(cam), *extra]) == 0
+            rep = json.loads((d / f"{key}_calibration.json").read_text())
+            out[f"calib_{key}_time_offset_ms"] = 1e3 * rep["time_offset_s"]
+            out[f"calib_{key}_fx"] = rep["fx"]
+            out[f"calib_{key}_rotation_change_deg"] = rep["rotation_change_deg"]
+            out[f"calib_{key}_relative_residual"] = rep["relative_residual"]
+            out[f"calib_{key}_reliable"] = float(rep["reliable"])
     return out
 
 

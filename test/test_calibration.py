@@ -102,6 +102,33 @@ def test_gopro_max_stabilised_video_is_flagged_not_written(
     assert cal.time_offset_s == 0.0
 
 
+def test_gopro_max_calibrates_with_the_stabilisation_undone_and_its_vio_follows_the_gps(
+        data_dir: Path, tmp_path: Path) -> None:
+    """
+    IORI turns the images' rotations back into the body's: the fit is reliable, the VIO works.
+
+    Measured: offset +15.7 ms (the data README: t_image = t_imu - 0.015 s), residual 23 % of
+    the rotation, fx 440 px; the fused path 1.7 % short of the GPS path over 9.1 s.
+    """
+    folder = real_folder(data_dir, "gopro_max", "reference/gps5.csv")
+    iori = str(folder / "reference" / "iori.csv")
+    cam = tmp_path / "cam.yaml"
+    assert vio_calibrate.main(["--dataset", str(folder), "--image-orientation", iori,
+                               "--out", str(cam)]) == 0
+    report = json.loads((tmp_path / "cam_calibration.json").read_text())
+    assert report["reliable"] and report["written"] == "estimate"
+    assert 0.008 < report["time_offset_s"] < 0.025
+    assert read_camera_yaml(cam).time_offset_s == pytest.approx(report["time_offset_s"])
+    out = tmp_path / "run"
+    assert vio_run.main(["--dataset", str(folder), "--camera-config", str(cam),
+                         "--image-orientation", iori, "--out", str(out), "--quiet",
+                         "--no-plots"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo"]["tracked_fraction"] >= 0.9 and m["camera"]["time_offset_s"] > 0.0
+    assert m["init_at_end_of_data"]  # a 10.5 s walk: the alignment stays above 10 %
+    assert _path_vs_gps(out / "trajectory.tum", folder) == pytest.approx(1.0, abs=0.10)
+
+
 def test_imu_noise_density_is_measured_from_white_noise_under_slow_motion() -> None:
     from vio_ros.core.imu_noise import check_noise
     from vio_ros.core.io.formats import ImuData
@@ -169,6 +196,30 @@ def _vo_vs_gyro_deg(vio: vio_run.VisualInertialOdometry, imu: object,
     return out
 
 
+def _path_vs_gps(fused: vio_run.VisualInertialOdometry | Path, folder: Path) -> float:
+    """
+    Fused path length / GPS path length (horizontal, ~1 s steps) over the fused span.
+
+    ``fused``: a run, or a trajectory.tum.
+    """
+    gps = np.loadtxt(folder / "reference" / "gps5.csv", delimiter=",", comments="#")
+    t = gps[:, 0].astype(np.int64)
+    lat, lon = np.radians(gps[:, 1]), np.radians(gps[:, 2])
+    xy = 6378137.0 * np.column_stack([(lon - lon[0]) * np.cos(lat[0]), lat - lat[0]])
+    if isinstance(fused, Path):
+        traj = read_tum(fused)
+        t_f, p_f = traj.t_ns, traj.p
+    else:
+        t_f = np.array([r.t_ns for r in fused.pipeline.records])
+        p_f = np.array([r.p_WI for r in fused.pipeline.records])
+    k = np.nonzero((t >= t_f[0]) & (t <= t_f[-1]))[0]
+    k = k[::max(1, round(len(t) / ((t[-1] - t[0]) * 1e-9)))]  # ~1 s steps
+    assert (t[k[-1]] - t[k[0]]) * 1e-9 >= 5.0
+    p_k = np.column_stack([np.interp(t[k], t_f, p_f[:, i]) for i in range(3)])
+    return float(np.sum(np.linalg.norm(np.diff(p_k, axis=0), axis=1))
+                 / np.sum(np.linalg.norm(np.diff(xy[k], axis=0), axis=1)))
+
+
 def test_gopro_max_image_orientation_undoes_the_stabilisation(
         data_dir: Path, tmp_path: Path) -> None:
     """
@@ -189,6 +240,12 @@ def test_gopro_max_image_orientation_undoes_the_stabilisation(
     assert len(e_raw) >= 8 and len(e_undone) >= 8
     assert float(np.median(e_raw)) > 1.5 and max(e_raw) > 5.0
     assert float(np.median(e_undone)) < 0.3 * float(np.median(e_raw)) and max(e_undone) < 1.5
+    # the 10.5 s walk never gives a 10 % alignment: the filter starts when the clip ends, from
+    # the whole window (lambda0 +-19-23 %); its path is then the GPS path's +-15 %, with the
+    # stabilisation undone or not (measured 0.88 and 0.99 over 9.2 s)
+    for vio in (raw, undone):
+        assert vio.pipeline.started_at_end
+        assert _path_vs_gps(vio, folder) == pytest.approx(1.0, abs=0.15)
     # vio_run reports it; a broken file is named with its line
     out = tmp_path / "o"
     vio_run.main(["--dataset", str(folder), "--image-orientation",
@@ -204,3 +261,20 @@ def test_gopro_max_image_orientation_undoes_the_stabilisation(
 
     with pytest.raises(DataError, match=r"iori.csv:4"):
         read_image_orientation(bad)
+
+
+def test_pair_rotations_of_a_stabilised_video_are_turned_back_into_the_body_s() -> None:
+    """Rays r_img = A r_body: the images' pair rotation R_img gives R_body = A1^T R_img A0."""
+    from vio_ros.core.calibration import PairTracks
+
+    rng = np.random.default_rng(3)
+    A0, A1, R_body = (Rotation.from_rotvec(rng.normal(0, 0.2, 3)).as_matrix() for _ in range(3))
+    r0 = rng.normal(0, 1, (30, 3)) + np.array([0.0, 0.0, 3.0])
+    r0 /= np.linalg.norm(r0, axis=1, keepdims=True)
+    r1 = r0 @ R_body.T
+    R_img = kabsch(r0 @ A0.T, r1 @ A1.T)
+    pair = PairTracks(0, 1, np.zeros((0, 2)), np.zeros((0, 2)), A0, A1)
+    np.testing.assert_allclose(pair.body_rotation(R_img), R_body, atol=1e-9)
+    np.testing.assert_allclose(pair.image_rotation(R_body), R_img, atol=1e-9)
+    plain = PairTracks(0, 1, np.zeros((0, 2)), np.zeros((0, 2)))
+    np.testing.assert_allclose(plain.body_rotation(R_img), R_img)

@@ -386,3 +386,41 @@ def test_the_velocity_prior_for_a_configured_lambda0_takes_the_lever_arm_off() -
                       for k in range(201))
     v = pipe._body_velocity_from_vo(lam)
     assert np.linalg.norm(v) < 0.05, v  # the camera's own velocity is 1 m/s (fit: 2.4 %)
+
+
+def test_a_clip_shorter_than_the_longest_window_starts_at_the_end_of_the_data(
+        sim_drive: FusionInputs) -> None:
+    """
+    An alignment that never gets precise enough starts the filter when the data end.
+
+    Its lambda0 and std are the whole window's (honest: the truth inside 3 sigma); every
+    record is a replay. Without finish() the run has no metric estimate at all.
+    """
+    from vio_ros.core.evaluation.fusion import segment
+
+    clip = segment(sim_drive, 0.0, 9.0)  # a 2 s standstill, then 7 s of motion
+    options = PipelineOptions()
+    options.init.align_target_rel_sigma = 1e-6  # never precise enough during the clip
+    p = make(clip, options)
+    vo = clip.vo
+    j = 0
+    for s in clip.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        p.add_imu(s)
+    assert p.phase is Phase.ALIGNING and not p.records
+    p.finish()
+    assert p.phase is Phase.RUNNING and p.started_at_end
+    a = p.alignment
+    assert a is not None and abs(a.scale - 2.5) < 3.0 * a.scale_sigma
+    assert a.rel_sigma > 1e-6
+    assert len(p.records) > 50 and all(r.replayed for r in p.records)
+    last = p.records[-1]
+    assert abs(last.scale - 2.5) < 3.0 * last.scale_sigma
+    # the whole drive: the filter starts on its own; finish() then changes nothing
+    r = run_fusion(sim_drive, PipelineOptions())
+    assert r.pipeline.phase is Phase.RUNNING and not r.pipeline.started_at_end
+    n = len(r.pipeline.records)
+    r.pipeline.finish()
+    assert len(r.pipeline.records) == n

@@ -26,7 +26,7 @@ the IMU (body) frame, so its rotation is ``R_IC = R_CI^T``. Stamps are integer n
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -72,6 +72,22 @@ class PairTracks:
     t1_ns: int
     raw0: Array
     raw1: Array
+    # a stabilised video: the rotation (3x3) from camera body into image coordinates at each
+    # frame (GoPro IORI), None for a plain camera
+    A0: Array | None = None
+    A1: Array | None = None
+
+    def body_rotation(self, R_img: Array) -> Array:
+        """Return the camera body's ``R_{C1 C0}`` from the images' (rays: r1 = R r0)."""
+        if self.A0 is None or self.A1 is None:
+            return R_img
+        return np.asarray(self.A1.T @ R_img @ self.A0, dtype=np.float64)
+
+    def image_rotation(self, R_body: Array) -> Array:
+        """Return the images' ``R_{C1 C0}`` from the camera body's (inverse of body_rotation)."""
+        if self.A0 is None or self.A1 is None:
+            return R_body
+        return np.asarray(self.A1 @ R_body @ self.A0.T, dtype=np.float64)
 
 
 @dataclass
@@ -104,8 +120,15 @@ class CalibrationResult:
 
 
 def track_pairs(images: Iterable[NDArray[np.uint8]], stamps: list[int],
-                max_tracks: int = 300) -> list[PairTracks]:
-    """KLT tracks (forward-backward checked) between every two consecutive frames."""
+                max_tracks: int = 300,
+                image_rotation: Callable[[int], Array | None] | None = None,
+                ) -> list[PairTracks]:
+    """
+    KLT tracks (forward-backward checked) between every two consecutive frames.
+
+    ``image_rotation(t_ns)``: a stabilised video's rotation A (3x3) from camera body into image
+    coordinates at frame ``t_ns`` (pairs without one on both frames are left out).
+    """
     detector = features.CornerDetector(10, 10.0, 48.0)
     out: list[PairTracks] = []
     prev: NDArray[np.uint8] | None = None
@@ -122,9 +145,13 @@ def track_pairs(images: Iterable[NDArray[np.uint8]], stamps: list[int],
                 p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
                 ok = (st.ravel() > 0) & (st2.ravel() > 0) \
                     & (np.linalg.norm(back - p0, axis=1) < 1.0)
-                if ok.sum() >= 8:
+                A0 = A1 = None
+                if image_rotation is not None:
+                    A0, A1 = image_rotation(stamps[k - 1]), image_rotation(stamps[k])
+                usable = image_rotation is None or (A0 is not None and A1 is not None)
+                if ok.sum() >= 8 and usable:
                     out.append(PairTracks(stamps[k - 1], stamps[k], p0[ok].astype(np.float64),
-                                          p1[ok].astype(np.float64)))
+                                          p1[ok].astype(np.float64), A0, A1))
         prev = img
     return out
 
@@ -259,7 +286,7 @@ def _focal_cost(scale: float, pairs: list[PairTracks], base: CameraModel, R_CI: 
     cam = CameraModel(K, base.width, base.height, base.distortion, base.model)
     sq: list[Array] = []
     for pair, th in zip(pairs, theta_I):
-        R_C1C0 = cv2.Rodrigues(R_CI @ th)[0].T  # rays: r1 = R_{C1 C0} r0
+        R_C1C0 = pair.image_rotation(cv2.Rodrigues(R_CI @ th)[0].T)  # rays: r1 = R r0
         uv0, uv1 = cam.undistort(pair.raw0), cam.undistort(pair.raw1)
         p = _rays(uv0, K) @ R_C1C0.T
         pred = cam.project(p[p[:, 2] > 1e-6])
@@ -312,6 +339,7 @@ def calibrate(pairs: list[PairTracks], imu: ImuData, camera: CameraConfig,
             if got is None:
                 continue
             R_C1C0, rot_only, _ = got
+            R_C1C0 = pair.body_rotation(R_C1C0)
             th = so3_log(R_C1C0.T)  # theta_C: the rotation of frame 1 in frame 0 (C0 <- C1)
             if np.degrees(np.linalg.norm(th)) >= o.min_rotation_deg:
                 rows.append((pair, th, rot_only))

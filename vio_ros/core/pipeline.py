@@ -166,6 +166,7 @@ class FusionPipeline:
         self._check_last_ns = 0
         self.scale_check: ScaleCheck | None = None  # the configured lambda0's re-check
         self._replaying_after: int | None = None  # a restart replays: no records up to here
+        self.started_at_end = False  # the filter was started by :meth:`finish`
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -228,6 +229,21 @@ class FusionPipeline:
         self._pending.append(pose)
         self._pending.sort(key=lambda p: p.t_ns)
         self._flush_pending()
+
+    def finish(self) -> None:
+        """
+        Tell the pipeline that no more data will come (offline runs: the end of a recording).
+
+        If the filter is still waiting for a confident VO-IMU alignment, the alignment over the
+        whole window is accepted as at ``init.align_max_window_s``: when it fits and the VO
+        moved, the filter starts from it, with its honest (wide) lambda std, and replays the
+        window. Waiting longer cannot make it more precise, and a clip shorter than the longest
+        window (a 10 s hand-held clip) would otherwise never get a metric trajectory.
+        ``started_at_end`` tells that this happened. Online (the node) the data never end.
+        """
+        if self.phase is Phase.ALIGNING and self._window:
+            self._try_initialize(final=True)
+            self.started_at_end = self.phase is Phase.RUNNING
 
     # ------------------------------------------------------------------ internals
     def _count(self, reason: str) -> None:
@@ -506,29 +522,35 @@ class FusionPipeline:
             self._att_hist.clear()
             self._att_at.clear()
 
-    def _try_initialize(self) -> None:
+    def _try_initialize(self, final: bool = False) -> None:
+        """
+        Start the filter from the alignment over the window once it is ready.
+
+        ``final``: the data have ended; accept the window as at the longest one.
+        """
         init = self.options.init
         first, last = self._window[0], self._window[-1]
         span_s = (last.t_ns - first.t_ns) * NS
+        longest = 0.0 if final else init.align_max_window_s
         fixed = init.initial_scale if init.initial_scale > 0.0 else None
         min_window = init.align_min_window_s if fixed is None else init.align_min_window_fixed_s
         if span_s < min_window or len(self._window) < 3:
             return
         if self._last_attempt_ns is not None and last.t_ns - self._last_attempt_ns < 250_000_000 \
-                and span_s < init.align_max_window_s:
+                and span_s < longest:
             return
         self._last_attempt_ns = last.t_ns
         g_V = self._gravity_in_vision()  # from the standstill, if any
         result = self._align(list(self._imu), self._window, fixed, g_V)
         if result is None:
-            if span_s >= init.align_max_window_s:  # give up on this window, slide it
+            if span_s >= longest:  # give up on this window, slide it
                 self._window = self._window[len(self._window) // 2:]
             return
         disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
         fits = result.residual_rms_m < init.align_max_residual
         good = self._confident(result, self._window) if fixed is None \
             else disp_m >= init.align_min_displacement_m
-        if not good and span_s < init.align_max_window_s:
+        if not good and span_s < longest:
             return
         if not good and (disp_m < init.align_min_displacement_m or not fits):
             # no motion, or a window the model cannot explain (a VO transient): slide it

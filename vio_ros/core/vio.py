@@ -24,12 +24,14 @@ from vio_ros.core.geometry import (
     quat_multiply,
     quat_normalize,
     quat_to_rot,
+    quats_to_rots,
     rot_to_quat,
     so3_exp,
 )
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.pipeline import FusionPipeline
+from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult
 
@@ -90,6 +92,26 @@ def camera_rotation_prior(R_II: Array, R_IC: Array) -> Array:
 def _body_q_VC(q_VS: Array, A: Array | None) -> Array:
     """Return the camera body's orientation from a stabilised image's (R_VC = R_VS A)."""
     return q_VS if A is None else quat_normalize(quat_multiply(q_VS, rot_to_quat(A)))
+
+
+def image_rotation_lookup(orientation: Trajectory, off_ns: int,
+                          max_gap_ns: int = 20_000_000) -> Callable[[int], Array | None]:
+    """
+    Return ``A(t_ns)``: the image orientation's rotation (3x3) nearest to ``t_ns - off_ns``.
+
+    ``t_ns`` is on the IMU clock, the orientation on the camera's; None when no sample is within
+    ``max_gap_ns`` [ns].
+    """
+    t = orientation.t_ns
+    R = quats_to_rots(orientation.q)
+
+    def lookup(t_ns: int) -> Array | None:
+        tc = t_ns - off_ns
+        k = int(np.searchsorted(t, tc))
+        best = min((i for i in (k - 1, k) if 0 <= i < len(t)), key=lambda i: abs(t[i] - tc))
+        return R[best] if abs(int(t[best]) - tc) <= max_gap_ns else None
+
+    return lookup
 
 
 @dataclass

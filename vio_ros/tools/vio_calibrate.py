@@ -22,7 +22,8 @@ import numpy as np
 from vio_ros.core.calibration import CalibrationOptions, calibrate, track_pairs
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import read_euroc_dataset
-from vio_ros.core.io.formats import read_camera_yaml, write_camera_yaml
+from vio_ros.core.io.formats import read_camera_yaml, read_image_orientation, write_camera_yaml
+from vio_ros.core.vio import image_rotation_lookup
 from vio_ros.tools.common import cli, write_json
 
 
@@ -34,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-offset", type=float, default=0.2,
                    help="search the time offset within +- this [s]")
     p.add_argument("--no-focal", action="store_true", help="keep the focal length")
+    p.add_argument("--image-orientation", metavar="IORI.csv",
+                   help="an electronically stabilised video's per-frame rotation from camera "
+                        "body to image (GoPro IORI: t[ns],frame,q_w,q_x,q_y,q_z): the images' "
+                        "rotations are turned back into the camera body's before the fit")
     p.add_argument("--out", required=True, help="camera yaml to write")
     return p
 
@@ -51,7 +56,10 @@ def main(argv: list[str] | None = None) -> int:
         raise DataError("--max-offset", "must be in (0, 1] s")
     ds = read_euroc_dataset(args.dataset)
     base = read_camera_yaml(args.camera_config) if args.camera_config else ds.camera
-    pairs = track_pairs(ds.images(), ds.frame_ns)
+    lookup = None
+    if args.image_orientation:
+        lookup = image_rotation_lookup(read_image_orientation(args.image_orientation), 0)
+    pairs = track_pairs(ds.images(), ds.frame_ns, image_rotation=lookup)
     result = calibrate(pairs, ds.imu, base, CalibrationOptions(
         max_offset_s=args.max_offset, estimate_focal=not args.no_focal))
     if result.pairs < 10:
@@ -70,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         "residual_deg": result.residual_deg, "relative_residual": result.relative_residual,
         "reliable": result.reliable, "rotation_observable": result.rotation_observable,
         "axis_ratio": result.axis_ratio, "written": "estimate" if result.reliable else "input",
+        "image_orientation": args.image_orientation,
         "history": result.history}
     write_json(out.with_name(out.stem + "_calibration.json"), report)
     print(f"vio_calibrate: {len(pairs)} frame pairs ({result.pairs} rotating, "
@@ -84,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     if not result.reliable:
         print("vio_calibrate: warning: the images do not rotate with the gyro (relative "
               f"residual {result.relative_residual:.2f}; a stabilised video?): {out} holds the "
-              "input camera unchanged, the estimates are in the json only", file=sys.stderr)
+              "input camera unchanged, the estimates are in the json only"
+              + ("" if args.image_orientation else "; --image-orientation undoes GoPro's"),
+              file=sys.stderr)
     return 0
 
 

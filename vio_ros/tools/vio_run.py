@@ -14,7 +14,6 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,7 @@ from vio_ros.core.evaluation.fusion import (
 )
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
-from vio_ros.core.geometry import Array, quats_to_rots, rot_to_quat, so3_log
+from vio_ros.core.geometry import rot_to_quat, so3_log
 from vio_ros.core.imu_noise import check_noise
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
 from vio_ros.core.io.errors import DataError
@@ -48,7 +47,7 @@ from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
 from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.trajectory import Trajectory
-from vio_ros.core.vio import VisualInertialOdometry
+from vio_ros.core.vio import VisualInertialOdometry, image_rotation_lookup
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
 from vio_ros.tools.common import (
@@ -247,26 +246,6 @@ def main_vo_only(ds: EurocDataset, options: PipelineOptions, out: Path, progress
     return 0
 
 
-def image_rotation_lookup(orientation: Trajectory, off_ns: int,
-                          max_gap_ns: int = 20_000_000) -> Callable[[int], Array | None]:
-    """
-    Return ``A(t_ns)``: the image orientation's rotation (3x3) nearest to ``t_ns - off_ns``.
-
-    ``t_ns`` is on the IMU clock, the orientation on the camera's; None when no sample is within
-    ``max_gap_ns`` [ns].
-    """
-    t = orientation.t_ns
-    R = quats_to_rots(orientation.q)
-
-    def lookup(t_ns: int) -> Array | None:
-        tc = t_ns - off_ns
-        k = int(np.searchsorted(t, tc))
-        best = min((i for i in (k - 1, k) if 0 <= i < len(t)), key=lambda i: abs(t[i] - tc))
-        return R[best] if abs(int(t[best]) - tc) <= max_gap_ns else None
-
-    return lookup
-
-
 def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
         progress: bool = True, image_orientation: Trajectory | None = None,
         ) -> tuple[VisualInertialOdometry, float]:
@@ -295,6 +274,7 @@ def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
         while j < len(imu_t):
             vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
             j += 1
+    vio.pipeline.finish()  # the recording ends: a short clip's alignment is taken as it is
     return vio, time.perf_counter() - start
 
 
@@ -425,6 +405,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
+    if vio.pipeline.started_at_end and vio.pipeline.alignment is not None:
+        a = vio.pipeline.alignment
+        print(f"vio_run: warning: the VO-IMU alignment never reached its target precision "
+              f"({100 * options.init.align_target_rel_sigma:.0f} %); the filter was started at "
+              f"the end of the data from the whole window: lambda0 {a.scale:.4g} +- "
+              f"{100 * a.rel_sigma:.0f} %", file=sys.stderr)
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)
         if held:

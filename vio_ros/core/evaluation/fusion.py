@@ -86,6 +86,7 @@ def run_fusion(inputs: FusionInputs, options: PipelineOptions, vo_scale: float =
             pipe.add_vo(PoseMeasurement(vo_t[j], vo.p[j], vo.q[j]))
             j += 1
         pipe.add_imu(ImuSample(t, w, a))
+    pipe.finish()
     return FusionResult(pipe.records, pipe, time.perf_counter() - start, vo)
 
 
@@ -172,7 +173,9 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     poses ``inputs.vo`` holds, when the VO re-initialised); the trajectory metrics use all.
     """
     pipe = result.pipeline
-    recs = [r for r in result.records if not r.replayed
+    # causal records only (a replay re-estimates the past with a lambda0 from later data), but
+    # a filter started at the end of the data (pipe.finish) has nothing else
+    recs = [r for r in result.records if (not r.replayed or pipe.started_at_end)
             and (scale_from_ns is None or r.t_ns >= scale_from_ns)]
     stats = pipe.stats
     out: dict[str, Any] = {
@@ -186,6 +189,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "init_delay_s": ((pipe.init_ns - pipe.first_vo_ns) * 1e-9
                          if pipe.init_ns is not None and pipe.first_vo_ns is not None else None),
         "initial_scale": pipe.alignment.scale if pipe.alignment else None,
+        "initial_scale_rel_sigma": pipe.alignment.rel_sigma if pipe.alignment else None,
+        "init_at_end_of_data": pipe.started_at_end,
         "rejection_reasons": dict(stats.reasons),
         "scale_check": _scale_check(pipe),
         "scale_restarted": pipe.scale_check.restarted if pipe.scale_check else None,
