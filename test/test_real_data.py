@@ -37,7 +37,9 @@ def test_euroc_v102_scale(data_dir: Path, case: SweepCase) -> None:
 
 # A car at nearly constant speed carries little scale information: from a wrong lambda0 the
 # filter alone needs 20+ s here; the batch re-check (InitOptions.scale_check_s) restarts it.
-KITTI_CASES = [SweepCase(2.0, 0.8), SweepCase(0.5, 1.3), SweepCase(1.0, None)]
+# Offset 0.9 took 17.6 s before the filter started with the alignment's gravity sigma (7.0 s).
+KITTI_CASES = [SweepCase(2.0, 0.8), SweepCase(1.0, 0.9), SweepCase(0.5, 1.3),
+               SweepCase(1.0, None)]
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +54,8 @@ def test_kitti00_scale(kitti: FusionInputs, case: SweepCase) -> None:
     assert m["t_within_5pct"] is not None and m["t_within_5pct"] < 10.0
     assert m["sigma_coverage"] >= 0.95
     assert m["ate_se3_m"] <= 1.5 * m["vo_ate_sim3_m"]
-    if case.offset is not None:  # 20-30 % off: the re-check saw it and restarted the filter
+    if case.offset is not None and abs(case.offset - 1.0) >= 0.2:
+        # 20-30 % off: the re-check saw it and restarted the filter
         assert m["scale_check"] is not None and m["scale_check"]["restarted"]
 
 
