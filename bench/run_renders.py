@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     keys = ("final_scale_error", "max_scale_error_after_s", "final_scale_error_vs_mean_unit",
             "local_scale_error_median", "local_scale_error_max", "ate_se3_m", "vo_ate_sim3_m",
             "path_length_m", "t_within_5pct", "sigma_coverage", "sigma_coverage_after_t5",
-            "nis_mean", "scale_nees_mean")
+            "nis_mean", "scale_nees_mean", "local_sigma_coverage", "local_scale_nees_mean")
     summary = {name: {"metrics": {key: m.get(key) for key in keys} | {"vo": m["vo"]},
                       "checks": checks[name]} for name, m in (("kitti00", k), ("v101", v))}
     from bench import run_worlds

@@ -183,6 +183,15 @@ def test_scale_diagnostics_read_the_vo_unit_three_ways(sim_drive: FusionInputs) 
     assert d["max_scale_error_after_s"] < 0.05
     assert d["local_scale_error_median"] < 0.03
     assert d["local_scale_error_median"] <= d["local_scale_error_max"] < 0.2
+    # lambda's 3 sigma against the local unit, every 1 s: honest here; a sigma 1000x too
+    # small covers nothing
+    assert d["local_samples"] >= 10 and d["local_sigma_coverage"] >= 0.95
+    assert d["local_scale_nees_mean"] < 3.0
+    import dataclasses
+
+    tight = [dataclasses.replace(x, scale_sigma=1e-3 * x.scale_sigma) for x in r.records]
+    bad = scale_diagnostics(tight, sim_drive.vo, sim_drive.gt, sim_drive.camera, p.init_ns)
+    assert bad["local_sigma_coverage"] < 0.5 and bad["local_scale_nees_mean"] > 100.0
     late = scale_diagnostics(r.records, sim_drive.vo, sim_drive.gt, sim_drive.camera,
                              p.init_ns, after_s=1e6)
     assert late["max_scale_error_after_s"] is None  # no record that late

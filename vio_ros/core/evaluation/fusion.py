@@ -298,7 +298,8 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     t_vo = vo.t_ns[mask]
     out: dict[str, Any] = dict.fromkeys(("max_scale_error_after_s", "vo_mean_unit",
                                          "final_scale_error_vs_mean_unit",
-                                         "local_scale_error_median", "local_scale_error_max"))
+                                         "local_scale_error_median", "local_scale_error_max",
+                                         "local_sigma_coverage", "local_scale_nees_mean"))
     out["after_s"] = after_s
     if not recs or len(vo_c) < 12:
         return out
@@ -323,4 +324,32 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     if errs:
         out["local_scale_error_median"] = float(np.median(errs))
         out["local_scale_error_max"] = float(np.max(errs))
+    out.update(_local_coverage(recs, t_vo, vo_c, gt_c, w))
     return out
+
+
+def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Array,
+                    w: int) -> dict[str, Any]:
+    """
+    Lambda's 3 sigma against the VO's local unit: every 1 s, the Sim(3) scale over +-``w`` ns.
+
+    ``local_sigma_coverage``: the fraction of those instants whose local unit lies within 3
+    sigma of lambda; ``local_scale_nees_mean``: lambda's NEES (1 dof) against it. A VO whose
+    unit wanders needs a sigma that covers the wander, not only the whole-run scale.
+    """
+    from vio_ros.core.evaluation.alignment import umeyama
+
+    t_rec = np.array([r.t_ns for r in recs])
+    inside, nees = [], []
+    for tc in range(int(max(t_vo[0] + w, t_rec[0])), int(t_vo[-1]) - w + 1, 1_000_000_000):
+        sel = np.abs(t_vo - tc) <= w
+        i = int(np.searchsorted(t_rec, tc))
+        if sel.sum() < 10 or i >= len(recs):
+            continue
+        local = umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale
+        z = (recs[i].scale - local) / max(recs[i].scale_sigma, 1e-12)
+        inside.append(abs(z) <= 3.0)
+        nees.append(z * z)
+    return {"local_sigma_coverage": float(np.mean(inside)) if inside else None,
+            "local_scale_nees_mean": float(np.mean(nees)) if nees else None,
+            "local_samples": len(inside)}
