@@ -10,7 +10,7 @@ from typing import Any
 from vio_ros.core.evaluation.fusion import fused_span, metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.pipeline import Phase
+from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.tools.common import add_input_args, cli, load_inputs, load_options, write_outputs
 
 
@@ -83,12 +83,24 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
     print(summary_line(m, lam_true) + f" -> {out}")
+    warn_started_at_end("vio_fuse", result.pipeline)
     if result.pipeline.phase is not Phase.RUNNING:
         print(f"vio_fuse: warning: the filter never initialised ({result.pipeline.phase.value}): "
               f"the VO ({len(result.vo)} poses) never showed enough motion for "
               "the alignment; the outputs hold no estimate", file=sys.stderr)
         return 1
     return 0
+
+
+def warn_started_at_end(prog: str, pipe: FusionPipeline) -> None:
+    """Say on stderr when the filter was started only at the end of the data (pipe.finish)."""
+    a = pipe.alignment
+    if not pipe.started_at_end or a is None:
+        return
+    print(f"{prog}: warning: the VO-IMU alignment never reached its target precision "
+          f"({100 * pipe.options.init.align_target_rel_sigma:.0f} %); the filter was started at "
+          f"the end of the data from the whole window: lambda0 {a.scale:.4g} +- "
+          f"{100 * a.rel_sigma:.0f} %", file=sys.stderr)
 
 
 if __name__ == "__main__":

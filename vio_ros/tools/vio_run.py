@@ -59,7 +59,7 @@ from vio_ros.tools.common import (
     write_json,
     write_outputs,
 )
-from vio_ros.tools.vio_fuse import summary_line
+from vio_ros.tools.vio_fuse import summary_line, warn_started_at_end
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -405,12 +405,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
-    if vio.pipeline.started_at_end and vio.pipeline.alignment is not None:
-        a = vio.pipeline.alignment
-        print(f"vio_run: warning: the VO-IMU alignment never reached its target precision "
-              f"({100 * options.init.align_target_rel_sigma:.0f} %); the filter was started at "
-              f"the end of the data from the whole window: lambda0 {a.scale:.4g} +- "
-              f"{100 * a.rel_sigma:.0f} %", file=sys.stderr)
+    warn_started_at_end("vio_run", vio.pipeline)
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)
         if held:
