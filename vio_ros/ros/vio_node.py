@@ -571,7 +571,13 @@ def main(argv: list[str] | None = None) -> int:
         if node is not None:
             with contextlib.suppress(Exception):  # the context may be gone already
                 node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            rclpy.try_shutdown()
+        except Exception:
+            # a signal's own shutdown can land between try_shutdown's ok() check and its
+            # shutdown ("rcl_shutdown already called"): a stop, as long as the context is down
+            if rclpy.ok():
+                raise
     return code
 
 
