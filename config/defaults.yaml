@@ -3,6 +3,8 @@ filter:
   gravity: 9.81
   imu_noise_inflation: 3.0
   scale_random_walk: 0.002
+  scale_wander_sigma: 0.0
+  scale_wander_tau_s: 30.0
   vision_rollpitch_random_walk: 0.0001
   vision_yaw_random_walk: 0.001
   vision_position_random_walk: 0.05

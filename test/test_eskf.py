@@ -8,14 +8,16 @@ gating, and Monte-Carlo consistency (NEES) of the scale.
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from vio_ros.core import measurement
 from vio_ros.core import state as st
 from vio_ros.core.eskf import Eskf, ImuSample
-from vio_ros.core.evaluation.fusion import run_fusion, true_scale
+from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion, true_scale
 from vio_ros.core.geometry import (
     quat_exp,
     quat_multiply,
@@ -367,3 +369,99 @@ def test_a_new_map_keeps_the_camera_extrinsics_covariance() -> None:
         assert f.P[i, i] == pytest.approx(sig[act[i]] ** 2)  # as at the filter start
         assert np.count_nonzero(f.P[i, :]) == 1
     assert f.P[act.index(st.P_VW.start), act.index(st.P_VW.start)] < 1e-10  # not a radian
+
+
+def _wandering_vo(inputs: FusionInputs, sigma: float, tau_s: float,
+                  seed: int) -> tuple[FusionInputs, NDArray[np.float64]]:
+    """Return the VO with its unit wandering as exp(w(t)), w first-order Gauss-Markov."""
+    import dataclasses
+
+    from vio_ros.core.trajectory import Trajectory
+
+    vo = inputs.vo
+    rng = np.random.default_rng(seed)
+    t = vo.t_ns * 1e-9
+    w = np.zeros(len(t))
+    for k in range(1, len(t)):
+        phi = math.exp(-(t[k] - t[k - 1]) / tau_s)
+        w[k] = phi * w[k - 1] + sigma * math.sqrt(1.0 - phi**2) * rng.normal()
+    unit = np.exp(w)
+    p = vo.p.copy()
+    p[1:] = vo.p[0] + np.cumsum(np.diff(vo.p, axis=0) * unit[1:, None], axis=0)
+    return dataclasses.replace(inputs, vo=Trajectory(vo.t_ns.copy(), p, vo.q.copy())), unit
+
+
+def test_the_unit_wander_model_keeps_lambda_honest_for_a_wandering_vo() -> None:
+    """
+    A VO whose unit wanders (3 %, 20 s): lambda's 3 sigma covers the unit it has at each pose.
+
+    Without the model lambda is a random walk whose sigma shrinks below the wander (measured
+    NEES 4.1-6.8, coverage 0.71-0.84 over 3 seeds); with it NEES 1.0-1.8, coverage >= 0.99.
+    """
+    inputs, unit = _wandering_vo(simulated_inputs(150.0, 2.5, 2), 0.03, 20.0, 2)
+    nees = {}
+    for sigma in (0.0, 0.03):
+        o = PipelineOptions()
+        o.filter.scale_wander_sigma, o.filter.scale_wander_tau_s = sigma, 20.0
+        recs = [r for r in run_fusion(inputs, o).records if not r.replayed]
+        t = np.array([r.t_ns for r in recs])
+        truth = 2.5 * np.interp(t, inputs.vo.t_ns, unit)
+        z = (np.array([r.scale for r in recs]) - truth) / np.array([r.scale_sigma
+                                                                    for r in recs])
+        nees[sigma] = float(np.mean(z**2))
+        if sigma > 0.0:
+            assert np.mean(np.abs(z) <= 3.0) >= 0.95
+            assert np.all(np.abs(np.array([r.scale for r in recs[-50:]]) / truth[-50:] - 1)
+                          < 0.05)
+    assert nees[0.03] < 2.5 < nees[0.0]
+
+
+def test_the_unit_wander_model_is_gauss_markov_between_updates() -> None:
+    """Without updates s relaxes to m as exp(-t/tau), and var(s - m) to sigma_w^2."""
+    o = FilterOptions(scale_wander_sigma=0.02, scale_wander_tau_s=10.0, scale_random_walk=0.0)
+    f = Eskf(o, ImuNoise())
+    x = NominalState()
+    x.s = 0.1
+    f.initialize(ImuSample(0, np.zeros(3), np.array([0.0, 0.0, 9.81])), x,
+                 f.default_sigmas(0.05))
+    x0 = f.x.copy()
+    assert x0.m == pytest.approx(0.1)
+    f.x.s = 0.2  # a wander of +0.1 about m
+    P = f.P
+    im = len(f.active) - 1
+    assert P[15, 15] == pytest.approx(0.05**2 + 0.02**2) and P[im, im] == pytest.approx(0.05**2)
+    for k in range(1, 2001):  # 20 s at 100 Hz
+        f.propagate(ImuSample(k * 10_000_000, np.zeros(3), np.array([0.0, 0.0, 9.81])))
+    assert f.x.s - f.x.m == pytest.approx(0.1 * math.exp(-2.0), rel=1e-6)
+    d = np.zeros(len(f.active))
+    d[15], d[im] = 1.0, -1.0
+    var_w = float(d @ f.P @ d)  # var(s - m): from 0.02^2 towards 0.02^2 (stationary)
+    assert var_w == pytest.approx(0.02**2, rel=1e-2)
+    assert f.P[im, im] == pytest.approx(0.05**2)  # m does not walk (random walk 0 here)
+
+
+def test_the_vo_unit_wander_is_measured_from_a_run_with_truth() -> None:
+    """scale_diagnostics estimates the wander's std and time constant from the local unit."""
+    from vio_ros.core.evaluation.fusion import scale_diagnostics, unit_wander
+
+    base = simulated_inputs(150.0, 2.5, 2)
+    wander, _ = _wandering_vo(base, 0.03, 20.0, 2)
+    got = {}
+    for name, inp in (("still", base), ("wander", wander)):
+        r = run_fusion(inp, PipelineOptions())
+        assert inp.gt is not None and r.pipeline.init_ns is not None
+        got[name] = scale_diagnostics(r.records, inp.vo, inp.gt, inp.camera, r.pipeline.init_ns)
+    # smoothed by the +-10 s fit, so below the 3 % it was made with, and far above none
+    assert 0.01 < got["wander"]["vo_unit_wander_sigma"] < 0.03
+    assert got["still"]["vo_unit_wander_sigma"] < 0.3 * got["wander"]["vo_unit_wander_sigma"]
+    assert 5.0 <= got["wander"]["vo_unit_wander_tau_s"] <= 40.0
+    # the estimator itself, on an exact Gauss-Markov series (1 s steps)
+    rng = np.random.default_rng(0)
+    w = np.zeros(4000)
+    phi = math.exp(-1.0 / 15.0)
+    for k in range(1, len(w)):
+        w[k] = phi * w[k - 1] + 0.02 * math.sqrt(1 - phi**2) * rng.normal()
+    est = unit_wander(w)
+    assert est["vo_unit_wander_sigma"] == pytest.approx(0.02, rel=0.15)
+    assert est["vo_unit_wander_tau_s"] == pytest.approx(15.0, rel=0.3)
+    assert unit_wander(w[:10]) == {"vo_unit_wander_sigma": None, "vo_unit_wander_tau_s": None}

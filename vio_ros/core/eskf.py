@@ -3,8 +3,14 @@ Error-state Kalman filter: IMU propagation, VO pose updates, delayed updates, re
 
 The filter knows no ROS and no files. Time is integer nanoseconds. The covariance ``P`` is kept
 over the *active* error dimensions only (fixed states such as the vision-frame yaw have exactly
-zero variance and are never corrected); :attr:`Eskf.active` maps them into the 28-dim layout of
+zero variance and are never corrected); :attr:`Eskf.active` maps them into the N_ERR layout of
 :mod:`vio_ros.core.state`.
+
+The VO's unit: ``s = ln(lambda)`` is what a pose measures now. By default it is a random walk.
+With ``scale_wander_sigma`` > 0 it is the sum of a slow mean ``m`` (random walk) and a
+first-order Gauss-Markov wander ``s - m`` (stationary std ``scale_wander_sigma``, correlation
+time ``scale_wander_tau_s``): a monocular VO's unit drifts slowly and back, which white noise on
+the poses does not describe, and lambda's std must cover it.
 """
 
 from __future__ import annotations
@@ -126,7 +132,12 @@ class Eskf:
             active += list(range(st.TH_IC.start, st.TH_IC.stop))
         if options.estimate_cam_position:
             active += list(range(st.P_IC.start, st.P_IC.stop))
+        self._wander = options.scale_wander_sigma > 0.0
+        if self._wander:
+            active += [st.M]
         self.active = np.array(active, dtype=int)  # active error dims in the N_ERR layout
+        self._im = len(active) - 1 if self._wander else -1  # row of m in P
+        self._tau = options.scale_wander_tau_s
         n = len(active)
         self._qdiag = np.zeros(n)  # continuous noise density per active dim [unit^2/s]
         self._qdiag[3:6] = self._q_a
@@ -134,6 +145,9 @@ class Eskf:
         self._qdiag[9:12] = self._q_ba
         self._qdiag[12:15] = self._q_bg
         self._qdiag[15] = self._q_s
+        if self._wander:  # s - m is Gauss-Markov: driving density 2 sigma^2 / tau; m walks
+            self._qdiag[15] = 2.0 * options.scale_wander_sigma**2 / self._tau
+            self._qdiag[self._im] = self._q_s
         for i, dim in enumerate(active):
             if st.TH_VW.start <= dim < st.TH_VW.start + 2:
                 self._qdiag[i] = self._q_vw
@@ -166,19 +180,43 @@ class Eskf:
         """Tell whether :meth:`initialize` was called."""
         return self.t_ns is not None
 
-    def initialize(self, sample: ImuSample, x: NominalState, sigmas: Array) -> None:
+    def initialize(self, sample: ImuSample, x: NominalState, sigmas: Array,
+                   velocity_from_vo: bool = False) -> None:
         """
-        Start at ``sample.t_ns`` with nominal state ``x`` and std devs ``sigmas`` (28,).
+        Start at ``sample.t_ns`` with nominal state ``x`` and std devs ``sigmas`` (N_ERR,).
 
-        Entries for inactive (fixed) dims are ignored.
+        Entries for inactive (fixed) dims are ignored. ``velocity_from_vo``: ``x.v_WI`` was
+        measured in VO units and divided by lambda0 (v = v_VO / lambda), so dv = -v ds: the
+        filter starts with that correlation (without it, it blames a wrong lambda0 on v).
         """
         self.x = x.copy()
         self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
+        if velocity_from_vo:
+            v0, var_s = self.x.v_WI, self.P[st.S, st.S]
+            self.P[3:6, 3:6] += np.outer(v0, v0) * var_s
+            self.P[3:6, st.S] = -v0 * var_s
+            self.P[st.S, 3:6] = -v0 * var_s
+        if self._wander:
+            self._start_mean()
         self.last_pose_ns = None
         self.t_ns = sample.t_ns
         self._last = sample
         self.restart_history()
         self._refresh_noise()
+
+    def _start_mean(self) -> None:
+        """
+        Start the wander model from s: m = s, as uncertain as s was, plus the wander's std on s.
+
+        s = m + w with w ~ N(0, sigma_w^2) independent of m: P_mm = P_ms = P_ss(before) and
+        P_ss = P_ss(before) + sigma_w^2; m's other correlations are s's.
+        """
+        im = self._im
+        self.x.m = self.x.s
+        self.P[im, :] = self.P[st.S, :]
+        self.P[:, im] = self.P[:, st.S]
+        self.P[im, im] = self.P[st.S, st.S]
+        self.P[st.S, st.S] += self.options.scale_wander_sigma**2
 
     def restart_history(self) -> None:
         """
@@ -308,6 +346,12 @@ class Eskf:
         # P <- blockdiag(F, I) P blockdiag(F, I)^T: F on the IMU rows, then on the IMU columns
         P[:15, :] = F @ P[:15, :]
         P[:, :15] = P[:, :15] @ F.T
+        if self._wander:  # s -> phi s + (1 - phi) m, m unchanged (exact for the step)
+            phi = math.exp(-dt / self._tau)
+            im = self._im
+            x.s = phi * x.s + (1.0 - phi) * x.m
+            P[15, :] = phi * P[15, :] + (1.0 - phi) * P[im, :]
+            P[:, 15] = phi * P[:, 15] + (1.0 - phi) * P[:, im]
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
         P.flat[:: P.shape[0] + 1] += self._qdiag_eff * dt
 
@@ -542,6 +586,11 @@ class Eskf:
                 self.P[st.S, :] = 0.0
                 self.P[:, st.S] = 0.0
                 self.P[st.S, st.S] = sigma_s**2
+            if self._wander:  # a new unit: its mean starts again from it
+                if sigma_s is None:
+                    self.P[st.S, st.S] = max(self.P[st.S, st.S] - o.scale_wander_sigma**2,
+                                             0.0)
+                self._start_mean()
         return True
 
     # ------------------------------------------------------------------ read-out

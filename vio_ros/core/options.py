@@ -39,7 +39,12 @@ class FilterOptions:
     gravity: float = 9.81  # magnitude of gravitational acceleration [m/s^2]
     imu_noise_inflation: float = 3.0  # multiplies every IMU density (datasheet figures are
     # optimistic for a moving platform; Kalibr advises inflating them) [-]
-    scale_random_walk: float = 2.0e-3  # random walk of s = ln(lambda) [1/sqrt(s)]
+    scale_random_walk: float = 2.0e-3  # random walk of s = ln(lambda) [1/sqrt(s)] (with the
+    # unit-wander model on: of the mean m that s wanders about)
+    scale_wander_sigma: float = 0.0  # the VO's unit wanders about its mean: first-order
+    # Gauss-Markov s - m with this stationary std (a monocular VO's scale drift is slow and
+    # correlated, not white); 0 = off (s is a random walk) [-]
+    scale_wander_tau_s: float = 30.0  # ... and this correlation time [s]
     vision_rollpitch_random_walk: float = 1.0e-4  # random walk of roll/pitch of q_VW [rad/sqrt(s)]
     vision_yaw_random_walk: float = 1.0e-3  # random walk of the yaw of q_VW when estimated
     vision_position_random_walk: float = 0.05  # random walk of p_VW when estimated, scaled
@@ -77,7 +82,8 @@ class FilterOptions:
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
                      "reanchor_metric_sigma_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
-        for name in ("scale_random_walk", "vision_rollpitch_random_walk",
+        _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
+        for name in ("scale_random_walk", "scale_wander_sigma", "vision_rollpitch_random_walk",
                      "vision_yaw_random_walk", "vision_position_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,

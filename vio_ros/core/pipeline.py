@@ -732,15 +732,9 @@ class FusionPipeline:
             # its gravity direction, inflated as lambda's is (the standstill's figure is not)
             sig[TH.start:TH.start + 2] = np.maximum(
                 sig[TH.start:TH.start + 2], init.align_sigma_inflation * a.gravity_sigma)
-        f.initialize(start, x, sig)
-        if metric_v0:
-            # v0 was measured in VO units and divided by lambda0: v0 = v_VO / lambda, so
-            # dv = -v0 ds. Without this correlation the filter blames a wrong lambda0 on v.
-            # (The automatic alignment solved v0 against the IMU instead: no such coupling.)
-            v0 = x.v_WI
-            f.P[3:6, 3:6] += np.outer(v0, v0) * sigma_s**2
-            f.P[3:6, 15] = -v0 * sigma_s**2
-            f.P[15, 3:6] = -v0 * sigma_s**2
+        # with lambda0 given, v0 was measured in VO units: dv = -v0 ds (the automatic alignment
+        # solved v0 against the IMU instead: no such coupling)
+        f.initialize(start, x, sig, velocity_from_vo=metric_v0)
         f.anchor(first)  # also makes this state the first snapshot for delayed updates
         # the standstill hold may have gone on while the VO window filled: the records from the
         # first window pose on come from the filter proper now

@@ -1,7 +1,12 @@
 """
 Nominal state and error-state layout of the ESKF.
 
-Error state (28): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC.
+Error state (29): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
+dm.
+
+``s`` is the log of the VO's unit now (what a pose measures); ``m`` the slowly varying mean it
+wanders about (first-order Gauss-Markov: s - m decays with a time constant), estimated only when
+the unit-wander model is on.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -26,7 +31,8 @@ TH_VW = slice(16, 19)  # attitude error of q_VW (right, W) [rad]
 P_VW = slice(19, 22)  # p_VW [VO units]
 TH_IC = slice(22, 25)  # attitude error of q_IC (local, C) [rad]
 P_IC = slice(25, 28)  # p_IC [m]
-N_ERR = 28
+M = 28  # m: the mean of s the VO's unit wanders about [-]
+N_ERR = 29
 
 
 @dataclass
@@ -45,6 +51,7 @@ class NominalState:
     p_IC: Array = field(default_factory=lambda: np.zeros(3))  # camera position in I [m]
     p_pivot: Array = field(default_factory=lambda: np.zeros(3))  # W point the scale pivots
     # about (a constant of the measurement model, not estimated) [m]
+    m: float = 0.0  # the mean ln(lambda) the unit wanders about (Gauss-Markov model) [-]
 
     @property
     def scale(self) -> float:
@@ -56,7 +63,7 @@ class NominalState:
         return NominalState(self.p_WI.copy(), self.v_WI.copy(), self.q_WI.copy(),
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
-                            self.p_pivot.copy())
+                            self.p_pivot.copy(), self.m)
 
     def inject(self, dx: Array) -> None:
         """Apply an error-state correction ``dx`` (28,) to the nominal state in place."""
@@ -70,6 +77,7 @@ class NominalState:
         self.p_VW = self.p_VW + dx[P_VW]
         self.q_IC = quat_normalize(quat_multiply(self.q_IC, quat_exp(dx[TH_IC])))
         self.p_IC = self.p_IC + dx[P_IC]
+        self.m = self.m + float(dx[M])
 
     @property
     def R_WI(self) -> Array:

@@ -299,7 +299,8 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     out: dict[str, Any] = dict.fromkeys(("max_scale_error_after_s", "vo_mean_unit",
                                          "final_scale_error_vs_mean_unit",
                                          "local_scale_error_median", "local_scale_error_max",
-                                         "local_sigma_coverage", "local_scale_nees_mean"))
+                                         "local_sigma_coverage", "local_scale_nees_mean",
+                                         "vo_unit_wander_sigma", "vo_unit_wander_tau_s"))
     out["after_s"] = after_s
     if not recs or len(vo_c) < 12:
         return out
@@ -340,7 +341,7 @@ def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Ar
     from vio_ros.core.evaluation.alignment import umeyama
 
     t_rec = np.array([r.t_ns for r in recs])
-    inside, nees = [], []
+    inside, nees, units = [], [], []
     for tc in range(int(max(t_vo[0] + w, t_rec[0])), int(t_vo[-1]) - w + 1, 1_000_000_000):
         sel = np.abs(t_vo - tc) <= w
         i = int(np.searchsorted(t_rec, tc))
@@ -350,6 +351,32 @@ def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Ar
         z = (recs[i].scale - local) / max(recs[i].scale_sigma, 1e-12)
         inside.append(abs(z) <= 3.0)
         nees.append(z * z)
+        units.append(math.log(local))
     return {"local_sigma_coverage": float(np.mean(inside)) if inside else None,
             "local_scale_nees_mean": float(np.mean(nees)) if nees else None,
-            "local_samples": len(inside)}
+            "local_samples": len(inside)} | unit_wander(np.array(units))
+
+
+def unit_wander(log_units: Array, step_s: float = 1.0) -> dict[str, Any]:
+    """
+    Measure the VO's unit wander for the filter's Gauss-Markov model: std, correlation time.
+
+    ``log_units``: ln of the VO's local unit every ``step_s`` s (N,). Returns
+    ``vo_unit_wander_sigma`` (std of ln unit about its mean [-]) and ``vo_unit_wander_tau_s``
+    (the lag where its autocorrelation first falls below 1/e [s]); None with fewer than 20
+    samples or no such lag. The local unit is a windowed fit, so both describe the wander as
+    smoothed by that window (set ``filter.scale_wander_sigma`` / ``_tau_s`` from them).
+    """
+    out: dict[str, Any] = {"vo_unit_wander_sigma": None, "vo_unit_wander_tau_s": None}
+    if len(log_units) < 20:
+        return out
+    d = log_units - log_units.mean()
+    var = float(np.mean(d * d))
+    out["vo_unit_wander_sigma"] = math.sqrt(var)
+    if var <= 0.0:
+        return out
+    for lag in range(1, len(d) // 2):
+        if float(np.mean(d[:-lag] * d[lag:])) / var < math.exp(-1.0):
+            out["vo_unit_wander_tau_s"] = lag * step_s
+            break
+    return out
