@@ -46,6 +46,7 @@ init:
   align_position_sigma: 0.02
   align_velocity_sigma: 0.05
   align_keyframe_interval_s: 0.5
+  align_vo_observed: false
   vo_settle_s: 1.0
   vo_settle_fixed_s: 0.0
   align_max_residual: 0.05

@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import pytest
 
 from vio_ros.core.eskf import ImuSample
-from vio_ros.core.initialization import align, detect_static, world_from_vision
+from vio_ros.core.initialization import (
+    align,
+    align_vo_observed,
+    detect_static,
+    world_from_vision,
+)
 from vio_ros.core.io.formats import ImuData
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, InitOptions
@@ -32,11 +40,16 @@ def drive(noise_free: bool, vo_noise: float) -> tuple[ImuData, list[PoseMeasurem
     return imu, poses, T
 
 
-def test_alignment_recovers_scale_and_gravity_exactly_without_noise() -> None:
+SOLVERS = pytest.mark.parametrize("solve", [align, align_vo_observed],
+                                  ids=["vo_regressor", "vo_observed"])
+
+
+@SOLVERS
+def test_alignment_recovers_scale_and_gravity_exactly_without_noise(solve: Any) -> None:
     imu, poses, T = drive(True, 0.0)
     from vio_ros.core.geometry import rot_to_quat
 
-    a = align(list(imu.samples()), poses[30:70], q_IC=rot_to_quat(T[:3, :3]), p_IC=T[:3, 3],
+    a = solve(list(imu.samples()), poses[30:70], q_IC=rot_to_quat(T[:3, :3]), p_IC=T[:3, 3],
               b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
     assert a is not None
     assert abs(a.scale - 2.0) < 1e-3
@@ -44,22 +57,24 @@ def test_alignment_recovers_scale_and_gravity_exactly_without_noise() -> None:
     assert np.linalg.norm(a.b_a) < 1e-3
 
 
-def test_alignment_sigma_is_honest_with_noise() -> None:
+@SOLVERS
+def test_alignment_sigma_is_honest_with_noise(solve: Any) -> None:
     imu, poses, T = drive(False, 0.02)
     from vio_ros.core.geometry import rot_to_quat
 
     errors = []
     for start in range(10, 110, 20):
-        a = align(list(imu.samples()), poses[start:start + 40], q_IC=rot_to_quat(T[:3, :3]),
+        a = solve(list(imu.samples()), poses[start:start + 40], q_IC=rot_to_quat(T[:3, :3]),
                   p_IC=T[:3, 3], b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
         assert a is not None
         errors.append((a.scale - 2.0) / a.scale_sigma)
     assert np.sqrt(np.mean(np.square(errors))) < 3.0, errors
 
 
-def test_alignment_refuses_a_degenerate_window() -> None:
+@SOLVERS
+def test_alignment_refuses_a_degenerate_window(solve: Any) -> None:
     imu, poses, _ = drive(True, 0.0)
-    assert align(list(imu.samples()), poses[:2], q_IC=np.array([1.0, 0, 0, 0]),
+    assert solve(list(imu.samples()), poses[:2], q_IC=np.array([1.0, 0, 0, 0]),
                  p_IC=np.zeros(3), b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1) is None
 
 
@@ -88,7 +103,8 @@ def test_world_from_vision_levels_gravity_and_zeroes_the_heading() -> None:
     assert abs(np.arctan2(x_body[1], x_body[0])) < 1e-9
 
 
-def test_alignment_gravity_sigma_is_honest_with_noise() -> None:
+@SOLVERS
+def test_alignment_gravity_sigma_is_honest_with_noise(solve: Any) -> None:
     """No standstill: the gravity direction's std covers its error; 0 when gravity is given."""
     from vio_ros.core.geometry import rot_to_quat
 
@@ -101,13 +117,47 @@ def test_alignment_gravity_sigma_is_honest_with_noise() -> None:
     imu, poses, _ = drive(False, 0.02)
     ratios = []
     for start in range(10, 110, 20):
-        a = align(list(imu.samples()), poses[start:start + 40], q_IC=q_IC, p_IC=T[:3, 3],
+        a = solve(list(imu.samples()), poses[start:start + 40], q_IC=q_IC, p_IC=T[:3, 3],
                   b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
         assert a is not None and 0.0 < a.gravity_sigma < 0.1
         err = float(np.arccos(np.clip(a.g_V @ g_true / 9.81, -1.0, 1.0)))
         ratios.append(err / a.gravity_sigma)
     # the angle is the norm of two axes: sqrt(2) sigma on average when honest
     assert np.sqrt(np.mean(np.square(ratios))) < 3.0, ratios
-    given = align(list(imu.samples()), poses[10:50], q_IC=q_IC, p_IC=T[:3, 3], b_g=np.zeros(3),
+    given = solve(list(imu.samples()), poses[10:50], q_IC=q_IC, p_IC=T[:3, 3], b_g=np.zeros(3),
                   gravity=9.81, accel_bias_prior=0.1, g_V_fixed=exact.g_V)
     assert given is not None and given.gravity_sigma == 0.0
+
+
+def test_vo_noise_biases_lambda_as_a_regressor_not_as_the_observation() -> None:
+    """
+    Errors in variables: the VO's noise inflates lambda when the VO displacement is a regressor.
+
+    20 windows of 6 s (0.5 s keyframes), VO noise 0.05: measured +78 % mean error with
+    :func:`align`, +0.7 % with :func:`align_vo_observed`; the latter also with a known lambda
+    and gravity returns the velocity and bias it was given.
+    """
+    from vio_ros.core.geometry import rot_to_quat
+
+    imu, poses, T = drive(False, 0.05)
+    q = rot_to_quat(T[:3, :3])
+    errs: dict[str, list[float]] = {"regressor": [], "observed": []}
+    for start in range(0, 140, 7):
+        for key, solve in (("regressor", align), ("observed", align_vo_observed)):
+            a = solve(list(imu.samples()), poses[start:start + 60], q_IC=q, p_IC=T[:3, 3],
+                      b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1,
+                      keyframe_interval_s=0.5)
+            assert a is not None
+            errs[key].append(a.scale / 2.0 - 1.0)
+    assert np.mean(errs["regressor"]) > 0.3
+    observed = np.array(errs["observed"])
+    assert abs(np.mean(observed)) < max(0.03, 3 * np.std(observed) / np.sqrt(len(observed)))
+    free = align_vo_observed(list(imu.samples()), poses[30:90], q_IC=q, p_IC=T[:3, 3],
+                             b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
+    assert free is not None
+    fixed = align_vo_observed(list(imu.samples()), poses[30:90], q_IC=q, p_IC=T[:3, 3],
+                              b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1,
+                              fixed_scale=free.scale, g_V_fixed=free.g_V)
+    assert fixed is not None and fixed.scale_sigma == 0.0
+    np.testing.assert_allclose(fixed.v0_V, free.v0_V, atol=1e-6)
+    np.testing.assert_allclose(fixed.b_a, free.b_a, atol=1e-6)

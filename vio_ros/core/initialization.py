@@ -257,6 +257,144 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
                            float(np.sqrt(np.mean(pos_res**2))), n, g_sigma)
 
 
+def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array,
+                      p_IC: Array, b_g: Array, gravity: float, accel_bias_prior: float,
+                      fixed_scale: float | None = None, g_V_fixed: Array | None = None,
+                      position_sigma_floor: float = 0.02, velocity_sigma: float = 0.05,
+                      keyframe_interval_s: float = 0.0) -> AlignmentResult | None:
+    """
+    Solve the VO-IMU alignment of :func:`align` with the VO displacements as the observations.
+
+    :func:`align` regresses the IMU terms on ``mu dz``: the VO's noisy displacement is a
+    regressor, and its noise attenuates mu = 1/lambda (errors in variables: lambda comes out
+    too large by about the VO's noise-to-signal variance ratio; +22 % on a rendered car at
+    5 m/s, where the VO's 0.5 s second differences err by 64 mm against 138 mm of motion).
+    Here lambda multiplies the IMU terms instead, which carry little noise, and the VO
+    displacement is what is observed. With u_k = lambda v_k, G = lambda g, B = lambda b_a
+    (VO units) the equations stay linear:
+
+        u_k dt + G dt^2/2 - R_k J_a B + lambda (R_k alpha_k + (R_k+1 - R_k) p_IC) = dz_k
+        u_k+1 - u_k - G dt + R_k J_b B - lambda R_k beta_k                       = 0
+
+    |g| = gravity by tangent-space refinement (G = lambda gravity g_dir + basis xi), the b_a
+    prior as B / lambda; rows weighted by the metric sigmas times lambda (from a first pass).
+    Same arguments and result as :func:`align`.
+    """
+    if keyframe_interval_s > 0.0 and poses:
+        kept = [poses[0]]
+        for p in poses[1:]:
+            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
+                kept.append(p)
+        poses = kept
+    if len(poses) < 3:
+        return None
+    try:
+        pre = _preintegrate(imu, poses, b_g)
+    except ValueError:
+        return None
+    R_CI = quat_to_rot(q_IC).T
+    R = [quat_to_rot(p.q_VC) @ R_CI for p in poses]
+    z = np.array([p.p_VC for p in poses])
+    n, m = len(poses), len(poses) - 1
+    free_scale = fixed_scale is None
+    lam_fixed = 1.0 if fixed_scale is None else float(fixed_scale)
+
+    def system(g_dir: Array | None, lam: float) -> tuple[Array, Array, int, int]:
+        """Weighted rows (and the b_a prior at ``lam``): A, y, first g column, first B column."""
+        ng = 3 if g_dir is None else (0 if g_V_fixed is not None else 2)
+        c_g = 1 if free_scale else 0
+        c_b = c_g + ng
+        c_u = c_b + 3
+        A = np.zeros((6 * m + 3, c_u + 3 * n))
+        y = np.zeros(6 * m + 3)
+        wp = 1.0 / (np.sqrt(2.0) * position_sigma_floor * lam)  # VO units
+        wv = 1.0 / (velocity_sigma * lam)
+        g0 = np.zeros(3) if g_dir is None else gravity * g_dir
+        basis = _tangent_basis(g_dir) * gravity if (g_dir is not None and ng == 2) else None
+        for k, (dt, alpha, beta, Ja, Jb) in enumerate(pre):
+            r = 6 * k
+            imu_p = R[k] @ alpha + (R[k + 1] - R[k]) @ p_IC + 0.5 * g0 * dt * dt
+            imu_v = -(R[k] @ beta) - g0 * dt
+            y[r:r + 3] = (z[k + 1] - z[k]) * wp
+            if free_scale:
+                A[r:r + 3, 0] = imu_p * wp
+                A[r + 3:r + 6, 0] = imu_v * wv
+            else:  # lambda known: its terms go to the observation side
+                y[r:r + 3] -= lam_fixed * imu_p * wp
+                y[r + 3:r + 6] -= lam_fixed * imu_v * wv
+            A[r:r + 3, c_u + 3 * k:c_u + 3 * k + 3] = dt * np.eye(3) * wp
+            A[r + 3:r + 6, c_u + 3 * k:c_u + 3 * k + 3] = -np.eye(3) * wv
+            A[r + 3:r + 6, c_u + 3 * k + 3:c_u + 3 * k + 6] = np.eye(3) * wv
+            if ng == 3:
+                A[r:r + 3, c_g:c_g + 3] = 0.5 * dt * dt * np.eye(3) * wp
+                A[r + 3:r + 6, c_g:c_g + 3] = -dt * np.eye(3) * wv
+            elif ng == 2 and basis is not None:
+                A[r:r + 3, c_g:c_g + 2] = 0.5 * dt * dt * basis * wp
+                A[r + 3:r + 6, c_g:c_g + 2] = -dt * basis * wv
+            A[r:r + 3, c_b:c_b + 3] = -(R[k] @ Ja) * wp
+            A[r + 3:r + 6, c_b:c_b + 3] = (R[k] @ Jb) * wv
+        A[6 * m:, c_b:c_b + 3] = np.eye(3) / (lam * accel_bias_prior)
+        return A, y, c_g, c_b
+
+    def solve(g_dir: Array | None) -> tuple[Array, Array, Array, int, int] | None:
+        lam = lam_fixed
+        for _ in range(3):  # the weights and the b_a prior depend on lambda
+            A, y, c_g, c_b = system(g_dir, lam)
+            sol, *_ = np.linalg.lstsq(A, y, rcond=None)
+            if not np.all(np.isfinite(sol)):
+                return None
+            if free_scale:
+                if not sol[0] > 0.0:
+                    return None
+                lam = float(sol[0])
+        A, y, c_g, c_b = system(g_dir, lam)
+        sol, *_ = np.linalg.lstsq(A, y, rcond=None)
+        return np.asarray(sol, dtype=np.float64), A, y, c_g, c_b
+
+    if g_V_fixed is not None:
+        g_dir = g_V_fixed / np.linalg.norm(g_V_fixed)
+        out = solve(g_dir)
+    else:
+        out = solve(None)
+        if out is None:
+            return None
+        sol, _, _, c_g, _ = out
+        G = sol[c_g:c_g + 3]
+        if np.linalg.norm(G) < 1e-9:
+            return None
+        g_dir = G / np.linalg.norm(G)
+        for _ in range(4):  # refine on the sphere |g| = gravity
+            out = solve(g_dir)
+            if out is None:
+                return None
+            sol, _, _, c_g, _ = out
+            lam = float(sol[0]) if free_scale else lam_fixed
+            g_new = g_dir + _tangent_basis(g_dir) @ (sol[c_g:c_g + 2] / lam)
+            g_dir = g_new / np.linalg.norm(g_new)
+        out = solve(g_dir)
+    if out is None:
+        return None
+    sol, A, y, c_g, c_b = out
+    res = A @ sol - y
+    dof = max(len(res) - A.shape[1], 1)
+    chi2_dof = float(res @ res) / dof
+    try:
+        cov = np.linalg.inv(A.T @ A) * max(chi2_dof, 1.0)
+    except np.linalg.LinAlgError:
+        return None
+    lam = float(sol[0]) if free_scale else lam_fixed
+    scale_sigma = float(np.sqrt(max(cov[0, 0], 0.0))) if free_scale else 0.0
+    ng = c_b - c_g
+    c_u = c_b + 3
+    pos_res = np.concatenate([res[6 * k:6 * k + 3] for k in range(m)]) * position_sigma_floor
+    g_sigma = 0.0
+    if ng == 2:  # xi = lambda x the tangent angle [rad]
+        g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0))) / lam
+    return AlignmentResult(lam, scale_sigma, sol[c_u:c_u + 3] / lam, gravity * g_dir,
+                           sol[c_b:c_b + 3] / lam, float(np.sqrt(np.mean(pos_res**2))), n,
+                           g_sigma)
+
+
 def world_from_vision(g_V: Array, R_VI0: Array, yaw0: float = 0.0) -> Array:
     """R_WV (3x3): maps gravity g_V to -z of W, yaw chosen so the body x axis at t0 has ``yaw0``."""
     R_tilt = rot_between(g_V, np.array([0.0, 0.0, -1.0]))  # takes V to a gravity-aligned frame

@@ -111,6 +111,9 @@ class InitOptions:
     align_position_sigma: float = 0.02  # VO position noise assumed by the alignment [m]
     align_velocity_sigma: float = 0.05  # IMU/VO-rotation velocity noise per keyframe step [m/s]
     align_keyframe_interval_s: float = 0.5  # spacing of the poses used by the alignment [s]
+    align_vo_observed: bool = False  # solve the alignment with the VO displacements as the
+    # observations and lambda on the IMU terms (no errors-in-variables bias from the VO's
+    # noise; initialization.align_vo_observed); False: lambda^-1 on the VO displacements [-]
     vo_settle_s: float = 1.0  # automatic lambda0: VO poses this soon after the VO (re)starts
     # are not used (a VO's first frames carry its start-up transient) [s]
     vo_settle_fixed_s: float = 0.0  # the same with a configured lambda0 [s]

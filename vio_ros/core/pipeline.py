@@ -30,6 +30,7 @@ from vio_ros.core.initialization import (
     AlignmentResult,
     StaticInit,
     align,
+    align_vo_observed,
     detect_static,
     world_from_vision,
 )
@@ -602,12 +603,13 @@ class FusionPipeline:
         """Run the VO-IMU alignment with the configured noise model (lambda free if not fixed)."""
         init = self.options.init
         b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
-        return align(imu, poses, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
-                     gravity=self.options.filter.gravity,
-                     accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
-                     g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
-                     velocity_sigma=init.align_velocity_sigma,
-                     keyframe_interval_s=init.align_keyframe_interval_s)
+        solver = align_vo_observed if init.align_vo_observed else align
+        return solver(imu, poses, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
+                      gravity=self.options.filter.gravity,
+                      accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
+                      g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
+                      velocity_sigma=init.align_velocity_sigma,
+                      keyframe_interval_s=init.align_keyframe_interval_s)
 
     def _settled(self, poses: list[PoseMeasurement]) -> list[PoseMeasurement]:
         """Return the poses from ``vo_settle_s`` after the first on (no VO start-up transient)."""
