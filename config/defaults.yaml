@@ -27,6 +27,7 @@ filter:
   vo_sigma_theta: 0.05
   use_vo_covariance: false
   nis_gate_probability: 0.999
+  update_iterations: 1
   max_consecutive_rejections: 5
   reanchor_sigma_s: 0.5
   reanchor_metric_sigma_s: 0.1

@@ -27,7 +27,7 @@ from vio_ros.core.geometry import (
     so3_exp,
 )
 from vio_ros.core.measurement import PoseMeasurement
-from vio_ros.core.options import FilterOptions, ImuNoise, PipelineOptions
+from vio_ros.core.options import FilterOptions, ImuNoise, OptionsError, PipelineOptions
 from vio_ros.core.state import NominalState
 from vio_ros.tools.vio_demo import simulated_inputs
 
@@ -252,6 +252,70 @@ def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
     mean = float(np.mean(nees))
     assert mean < 1.71, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"
     assert max(nees) < 9.0  # no run with the truth outside 3 sigma
+
+
+def test_scale_nees_and_nis_are_consistent_both_ways_with_the_true_noise_model() -> None:
+    """
+    With the simulation's own noise (no inflation) the filter is consistent from both sides.
+
+    20 seeded drives as above, the filter given the simulated IMU densities (inflation 1) and
+    VO noise (0.02 m, 0.003 rad), the iterated update: the mean NEES of s at the end lies in
+    the two-sided 95 % band of the mean of 20 1-dof chi-square draws, [0.48, 1.71] (measured
+    1.09; the default options give 0.026, their noise being sized for real VOs), and the mean
+    NIS (6 dof) in [3, 12] (measured 4.5). With one linearisation the same filter diverges in
+    some runs (lambda halves within 0.3 s of the start: NEES 310).
+    """
+    options = PipelineOptions()
+    f = options.filter
+    f.sigma_s0, f.imu_noise_inflation, f.vo_sigma_p, f.vo_sigma_theta = 0.1, 1.0, 0.02, 0.003
+    f.update_iterations = 5
+    rng = np.random.default_rng(5)
+    nees, nis = [], []
+    for seed in range(20):
+        inputs = simulated_inputs(25.0, 1.7, 100 + seed)
+        assert inputs.gt is not None
+        lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
+        run_options = copy.deepcopy(options)
+        run_options.init.initial_scale = lam * float(np.exp(rng.normal(0.0, 0.1)))
+        result = run_fusion(inputs, run_options)
+        r = result.records[-1]
+        nees.append((np.log(r.scale) - np.log(lam)) ** 2 / (r.sigma[st.S] ** 2))
+        stats = result.pipeline.stats
+        nis.append(stats.nis_sum / stats.updates)
+    assert 0.48 < float(np.mean(nees)) < 1.71, np.round(nees, 2)
+    assert 3.0 < float(np.mean(nis)) < 12.0, np.round(nis, 2)
+
+
+def test_the_iterated_update_equals_the_ekf_for_a_linear_step_and_reaches_the_map() -> None:
+    """One update 10 m from the pivot with lambda 40 % off: the iterations land near the truth."""
+    def one_update(iterations: int, ds: float) -> float:
+        o = FilterOptions(vo_sigma_p=0.02, vo_sigma_theta=0.003, update_iterations=iterations,
+                          nis_gate_probability=0.0)
+        f = Eskf(o, ImuNoise())
+        x = NominalState()
+        x.s = math.log(1.7)
+        f.initialize(ImuSample(0, np.zeros(3), np.array([0.0, 0.0, 9.81])), x,
+                     f.default_sigmas(0.5))
+        z0_p, z0_q = measurement.predict(f.x)
+        f.anchor(PoseMeasurement(0, z0_p, z0_q))
+        f.propagate(ImuSample(10_000_000, np.zeros(3), np.array([0.0, 0.0, 9.81])))
+        truth = f.x.copy()
+        truth.p_WI = truth.p_WI + np.array([10.0, 0.0, 0.0])
+        z_p, z_q = measurement.predict(truth)  # the true state's exact measurement
+        f.x.p_WI = truth.p_WI + np.array([0.05, 0.0, 0.0])  # the filter 5 cm off, ...
+        f.x.s = truth.s + ds  # ... and lambda off by ds in log
+        f.P[0:3, 0:3] = np.eye(3) * 0.1**2
+        f.restart_history()
+        assert f.update_pose(PoseMeasurement(10_000_000, z_p, z_q)).accepted
+        return abs(f.x.s - truth.s)
+
+    # lambda right, 5 cm off: nearly linear, the two agree
+    assert one_update(5, 0.0) == pytest.approx(one_update(1, 0.0), rel=0.01)
+    # lambda 40 % off: one linearisation of exp(s) misses; the iterations do not
+    far_1, far_5 = one_update(1, math.log(1.4)), one_update(5, math.log(1.4))
+    assert far_5 < 0.25 * far_1, (far_1, far_5)
+    with pytest.raises(OptionsError, match="update_iterations"):
+        FilterOptions(update_iterations=0).validate()
 
 
 def _poses_along(f: Eskf, samples: list[ImuSample], every: int) -> dict[int, PoseMeasurement]:

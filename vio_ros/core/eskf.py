@@ -458,7 +458,10 @@ class Eskf:
         H = measurement.jacobian(self.x)[:, self.active]
         r = measurement.residual(self.x, z)  # y = z - h(x)
         R = self.measurement_noise(z)
-        S, nis, ok = self._kalman(H, r, R, self._gate)
+        if self.options.update_iterations > 1:
+            S, nis, ok = self._iterated(z, H, r, R)
+        else:
+            S, nis, ok = self._kalman(H, r, R, self._gate)
         if S is None:
             return self._reject(z, "singular")
         if not ok:
@@ -470,6 +473,60 @@ class Eskf:
         self.consecutive_rejections = 0
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
         return UpdateResult(z.t_ns, r, S, nis, True)
+
+    def _iterated(self, z: PoseMeasurement, H: Array, r: Array,
+                  R: Array) -> tuple[Array | None, float, bool]:
+        """
+        Apply the iterated EKF update (Gauss-Newton on the posterior), gated on the first NIS.
+
+        With a precise VO and a wide prior on s, one linearisation of lambda = exp(s) overshoots
+        (a step of -0.65 in s is a factor 0.52, not the linear 0.35) and the filter diverges.
+        Each iteration re-linearises h at x_i = x_0 ⊞ dx_i:
+        dx_i+1 = K_i (z - h(x_i) + H_i dx_i), K_i = P H_i^T (H_i P H_i^T + R)^-1, until the step
+        changes by less than 1e-9 or ``update_iterations`` are done; P from the last K, H (Joseph
+        form). The error of x_i against x_0 is taken as dx_i (exact for every additive state,
+        first order for the rotations).
+        """
+        P0 = self.P
+        PHt = P0 @ H.T
+        S = 0.5 * (H @ PHt + R + (H @ PHt + R).T)
+        try:
+            S_inv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return None, math.nan, False
+        nis = float(r @ S_inv @ r)
+        if not np.isfinite(nis) or nis > self._gate:
+            return S, nis, False
+        x0 = self.x
+        K = PHt @ S_inv
+        dx_a = K @ r
+        Hi = H
+        for _ in range(self.options.update_iterations - 1):
+            xi = x0.copy()
+            dx = np.zeros(st.N_ERR)
+            dx[self.active] = dx_a
+            xi.inject(dx)
+            Hi = measurement.jacobian(xi)[:, self.active]
+            ri = measurement.residual(xi, z)
+            PHt_i = P0 @ Hi.T
+            S_i = Hi @ PHt_i + R
+            try:
+                K = PHt_i @ np.linalg.inv(0.5 * (S_i + S_i.T))
+            except np.linalg.LinAlgError:
+                break
+            new = K @ (ri + Hi @ dx_a)
+            done = float(np.max(np.abs(new - dx_a))) < 1e-9
+            dx_a = new
+            if done:
+                break
+        IKH = np.eye(P0.shape[0]) - K @ Hi
+        P = IKH @ P0 @ IKH.T + K @ R @ K.T
+        self.P = 0.5 * (P + P.T)
+        dx = np.zeros(st.N_ERR)
+        dx[self.active] = dx_a
+        self.x.inject(dx)
+        self._refresh_noise()
+        return S, nis, True
 
     def _kalman(self, H: Array, r: Array, R: Array,
                 gate: float) -> tuple[Array | None, float, bool]:

@@ -69,6 +69,8 @@ class FilterOptions:
     vo_sigma_theta: float = 0.05  # VO orientation noise [rad] (covers slow VO heading drift)
     use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
     nis_gate_probability: float = 0.999  # chi-square gate on the update NIS (0 disables) [-]
+    update_iterations: int = 1  # VO pose update: 1 = EKF, more = iterated EKF (re-linearised
+    # at each iterate; a precise VO with a wide prior on lambda needs it) [-]
     max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
     reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit) [-]
     reanchor_metric_sigma_s: float = 0.1  # ... when the new unit was measured from the
@@ -90,6 +92,7 @@ class FilterOptions:
                  "must be in [0, 1)")
         _require(self, "max_consecutive_rejections", self.max_consecutive_rejections >= 1,
                  "must be >= 1")
+        _require(self, "update_iterations", self.update_iterations >= 1, "must be >= 1")
 
 
 @dataclass
