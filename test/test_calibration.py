@@ -103,7 +103,7 @@ def test_gopro_max_stabilised_video_is_flagged_not_written(
 
 
 def test_gopro_max_calibrates_with_the_stabilisation_undone_and_its_vio_follows_the_gps(
-        data_dir: Path, tmp_path: Path) -> None:
+        data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """
     IORI turns the images' rotations back into the body's: the fit is reliable, the VIO works.
 
@@ -127,6 +127,14 @@ def test_gopro_max_calibrates_with_the_stabilisation_undone_and_its_vio_follows_
     assert m["vo"]["tracked_fraction"] >= 0.9 and m["camera"]["time_offset_s"] > 0.0
     assert m["init_at_end_of_data"]  # a 10.5 s walk: the alignment stays above 10 %
     assert _path_vs_gps(out / "trajectory.tum", folder) == pytest.approx(1.0, abs=0.10)
+    # another clip's orientation (stamps an hour later) is named, before any tracking
+    other = _another_clips_iori(folder, tmp_path)
+    capsys.readouterr()
+    assert vio_calibrate.main(["--dataset", str(folder), "--image-orientation", str(other),
+                               "--out", str(tmp_path / "c2.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "other_iori.csv: no sample within 20 ms" in err and "Traceback" not in err
+    assert not (tmp_path / "c2.yaml").exists()
 
 
 def test_imu_noise_density_is_measured_from_white_noise_under_slow_motion() -> None:
@@ -196,6 +204,16 @@ def _vo_vs_gyro_deg(vio: vio_run.VisualInertialOdometry, imu: object,
     return out
 
 
+def _another_clips_iori(folder: Path, tmp_path: Path) -> Path:
+    """Write the clip's IORI with every stamp an hour later (covers none of its frames)."""
+    lines = (folder / "reference" / "iori.csv").read_text().splitlines()
+    shifted = [lines[0]] + [f"{int(r.split(',', 1)[0]) + 3_600_000_000_000},{r.split(',', 1)[1]}"
+                            for r in lines[1:] if r.strip()]
+    other = tmp_path / "other_iori.csv"
+    other.write_text("\n".join(shifted) + "\n")
+    return other
+
+
 def _path_vs_gps(fused: vio_run.VisualInertialOdometry | Path, folder: Path) -> float:
     """
     Fused path length / GPS path length (horizontal, ~1 s steps) over the fused span.
@@ -261,6 +279,10 @@ def test_gopro_max_image_orientation_undoes_the_stabilisation(
 
     with pytest.raises(DataError, match=r"iori.csv:4"):
         read_image_orientation(bad)
+    r = vio_run.main(["--dataset", str(folder), "--image-orientation",
+                      str(_another_clips_iori(folder, tmp_path)), "--out", str(tmp_path / "o2"),
+                      "--quiet", "--no-plots"])
+    assert r == 2 and not (tmp_path / "o2" / "metrics.json").exists()
 
 
 def test_pair_rotations_of_a_stabilised_video_are_turned_back_into_the_body_s() -> None:

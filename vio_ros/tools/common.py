@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vio_ros.core.distortion import check_distortion, distortion_model
 from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, check_overlap
@@ -220,3 +221,28 @@ def jsonable(obj: Any) -> Any:
     if isinstance(obj, np.integer):
         return int(obj)
     return obj
+
+
+def read_covering_orientation(path: str, frame_ns: list[int] | NDArray[np.int64],
+                              prog: str) -> Trajectory:
+    """
+    Read an image-orientation file (GoPro IORI) that must cover the frames (camera clock).
+
+    Raises DataError naming the file when no frame has a sample within 20 ms (another clip's
+    file); warns on stderr with the count when only some frames have none (those frames are
+    then taken as unstabilised).
+    """
+    from vio_ros.core.io.formats import read_image_orientation
+    from vio_ros.core.vio import image_rotation_lookup
+
+    orientation = read_image_orientation(path)
+    lookup = image_rotation_lookup(orientation, 0)
+    missing = sum(lookup(int(t)) is None for t in frame_ns)
+    if len(frame_ns) and missing == len(frame_ns):
+        raise DataError(path, f"no sample within 20 ms of any frame (orientation "
+                              f"{orientation.t_ns[0]}..{orientation.t_ns[-1]} ns, frames "
+                              f"{frame_ns[0]}..{frame_ns[-1]} ns): another clip's?")
+    if missing:
+        print(f"{prog}: warning: {path} has no sample within 20 ms of {missing} of "
+              f"{len(frame_ns)} frames: those are taken as unstabilised", file=sys.stderr)
+    return orientation

@@ -22,9 +22,9 @@ import numpy as np
 from vio_ros.core.calibration import CalibrationOptions, calibrate, track_pairs
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import read_euroc_dataset
-from vio_ros.core.io.formats import read_camera_yaml, read_image_orientation, write_camera_yaml
+from vio_ros.core.io.formats import read_camera_yaml, write_camera_yaml
 from vio_ros.core.vio import image_rotation_lookup
-from vio_ros.tools.common import cli, write_json
+from vio_ros.tools.common import cli, read_covering_orientation, write_json
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     base = read_camera_yaml(args.camera_config) if args.camera_config else ds.camera
     lookup = None
     if args.image_orientation:
-        lookup = image_rotation_lookup(read_image_orientation(args.image_orientation), 0)
+        lookup = image_rotation_lookup(
+            read_covering_orientation(args.image_orientation, ds.frame_ns, "vio_calibrate"), 0)
     pairs = track_pairs(ds.images(), ds.frame_ns, image_rotation=lookup)
     result = calibrate(pairs, ds.imu, base, CalibrationOptions(
         max_offset_s=args.max_offset, estimate_focal=not args.no_focal))

@@ -39,7 +39,6 @@ from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.io.formats import (
     CameraConfig,
     read_camera_yaml,
-    read_image_orientation,
     read_imu_yaml,
     write_tum,
 )
@@ -56,6 +55,7 @@ from vio_ros.tools.common import (
     cli,
     load_options,
     node_parameters,
+    read_covering_orientation,
     write_json,
     write_outputs,
 )
@@ -384,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     if adopted and noise_check is not None:
         ds.noise = noise_check.adopted(ds.noise, options.filter.imu_noise_inflation)
-    orientation = read_image_orientation(args.image_orientation) \
+    orientation = read_covering_orientation(args.image_orientation, ds.frame_ns, "vio_run") \
         if args.image_orientation else None
     vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet, orientation)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
