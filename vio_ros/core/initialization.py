@@ -124,6 +124,33 @@ def _tangent_basis(g_dir: Array) -> Array:
     return np.stack([b1, np.cross(g_dir, b1)], axis=1)
 
 
+def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g: Array,
+            keyframe_interval_s: float,
+            ) -> tuple[list[PoseMeasurement], list[tuple[float, Array, Array, Array, Array]],
+                       list[Array], Array] | None:
+    """
+    Return the alignment's data: poses kept, their preintegrated IMU, R_VI per pose, p_VC (n, 3).
+
+    Poses at least ``keyframe_interval_s`` apart (0: all); None with fewer than 3 or when the
+    IMU does not span them.
+    """
+    if keyframe_interval_s > 0.0 and poses:
+        kept = [poses[0]]
+        for p in poses[1:]:
+            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
+                kept.append(p)
+        poses = kept
+    if len(poses) < 3:
+        return None
+    try:
+        pre = _preintegrate(imu, poses, b_g)
+    except ValueError:
+        return None
+    R_CI = quat_to_rot(q_IC).T
+    return (poses, pre, [quat_to_rot(p.q_VC) @ R_CI for p in poses],
+            np.array([p.p_VC for p in poses]))
+
+
 def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_IC: Array,
           b_g: Array, gravity: float, accel_bias_prior: float,
           fixed_scale: float | None = None, g_V_fixed: Array | None = None,
@@ -147,21 +174,10 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
     displacements ``dz`` (a noisy regressor) biases mu towards 0 (lambda too large); longer
     baselines make that bias negligible.
     """
-    if keyframe_interval_s > 0.0 and poses:
-        kept = [poses[0]]
-        for p in poses[1:]:
-            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
-                kept.append(p)
-        poses = kept
-    if len(poses) < 3:
+    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s)
+    if window is None:
         return None
-    try:
-        pre = _preintegrate(imu, poses, b_g)
-    except ValueError:
-        return None
-    R_CI = quat_to_rot(q_IC).T
-    R = [quat_to_rot(p.q_VC) @ R_CI for p in poses]
-    z = np.array([p.p_VC for p in poses])
+    poses, pre, R, z = window
     n = len(poses)
     m = n - 1
     # column layout: [mu?] [g (3) or tangent (2)] [b_a (3)] [v_0 .. v_n-1 (3n)]
@@ -280,21 +296,10 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
     prior as B / lambda; rows weighted by the metric sigmas times lambda (from a first pass).
     Same arguments and result as :func:`align`.
     """
-    if keyframe_interval_s > 0.0 and poses:
-        kept = [poses[0]]
-        for p in poses[1:]:
-            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
-                kept.append(p)
-        poses = kept
-    if len(poses) < 3:
+    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s)
+    if window is None:
         return None
-    try:
-        pre = _preintegrate(imu, poses, b_g)
-    except ValueError:
-        return None
-    R_CI = quat_to_rot(q_IC).T
-    R = [quat_to_rot(p.q_VC) @ R_CI for p in poses]
-    z = np.array([p.p_VC for p in poses])
+    poses, pre, R, z = window
     n, m = len(poses), len(poses) - 1
     free_scale = fixed_scale is None
     lam_fixed = 1.0 if fixed_scale is None else float(fixed_scale)
