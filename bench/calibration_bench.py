@@ -59,15 +59,14 @@ def run() -> dict[str, float]:
         out.update(_case(d, "gopro_like_fisheye", ["--camera-config", str(d / "fisheye.yaml"),
                                                    "--seed", "4"], -0.030))
         # the MAX clip is electronically stabilised: also with its IORI undone
-        for clip, key, extra in (("gopro_karma", "gopro_karma", []),
-                                 ("gopro_max", "gopro_max", []),
-                                 ("gopro_max", "gopro_max_iori",
-                                  ["--image-orientation", "reference/iori.csv"])):
+        for clip, key, iori in (("gopro_karma", "gopro_karma", None),
+                                ("gopro_max", "gopro_max", None),
+                                ("gopro_max", "gopro_max_iori", "reference/iori.csv")):
             root = data_dir() / clip
             if not (root / "mav0" / "imu0" / "data.csv").is_file():
                 continue
             cam = d / f"{key}.yaml"
-            extra = [str(root / a) if a.endswith(".csv") else a for a in extra]
+            extra = [] if iori is None else ["--image-orientation", str(root / iori)]
             assert vio_calibrate.main(["--dataset", str(root), "--out", str(cam), *extra]) == 0
             rep = json.loads((d / f"{key}_calibration.json").read_text())
             out[f"calib_{key}_time_offset_ms"] = 1e3 * rep["time_offset_s"]

@@ -226,6 +226,28 @@ def test_nis_gate_rejects_a_spike() -> None:
     assert f.rejected == 1 and f.consecutive_rejections == 1
 
 
+def _monte_carlo_scale(options: PipelineOptions) -> tuple[list[float], list[float]]:
+    """
+    Return the NEES of s at the end and the mean NIS of 20 seeded simulated drives.
+
+    Each drive gets a configured lambda0 drawn from N(ln lambda, 0.1) (the filter's sigma_s0).
+    """
+    rng = np.random.default_rng(5)
+    nees, nis = [], []
+    for seed in range(20):
+        inputs = simulated_inputs(25.0, 1.7, 100 + seed)
+        assert inputs.gt is not None
+        lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
+        run_options = copy.deepcopy(options)
+        run_options.init.initial_scale = lam * float(np.exp(rng.normal(0.0, 0.1)))
+        result = run_fusion(inputs, run_options)
+        r = result.records[-1]
+        nees.append(float((np.log(r.scale) - np.log(lam)) ** 2 / (r.sigma[st.S] ** 2)))
+        stats = result.pipeline.stats
+        nis.append(stats.nis_sum / stats.updates)
+    return nees, nis
+
+
 def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
     """
     Check the scale's NEES over 20 seeded simulated drives.
@@ -237,18 +259,7 @@ def test_scale_nees_is_not_over_confident_over_monte_carlo_runs() -> None:
     """
     options = PipelineOptions()
     options.filter.sigma_s0 = 0.1
-    rng = np.random.default_rng(5)
-    nees = []
-    for seed in range(20):
-        inputs = simulated_inputs(25.0, 1.7, 100 + seed)
-        assert inputs.gt is not None
-        lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
-        run_options = copy.deepcopy(options)
-        run_options.init.initial_scale = lam * float(np.exp(rng.normal(0.0, 0.1)))
-        result = run_fusion(inputs, run_options)
-        r = result.records[-1]
-        s_err = np.log(r.scale) - np.log(lam)
-        nees.append(s_err**2 / (r.sigma[st.S] ** 2))
+    nees, _ = _monte_carlo_scale(options)
     mean = float(np.mean(nees))
     assert mean < 1.71, f"scale NEES {mean:.2f} (values {np.round(nees, 2)})"
     assert max(nees) < 9.0  # no run with the truth outside 3 sigma
@@ -269,19 +280,7 @@ def test_scale_nees_and_nis_are_consistent_both_ways_with_the_true_noise_model()
     f = options.filter
     f.sigma_s0, f.imu_noise_inflation, f.vo_sigma_p, f.vo_sigma_theta = 0.1, 1.0, 0.02, 0.003
     f.update_iterations = 5
-    rng = np.random.default_rng(5)
-    nees, nis = [], []
-    for seed in range(20):
-        inputs = simulated_inputs(25.0, 1.7, 100 + seed)
-        assert inputs.gt is not None
-        lam = true_scale(inputs.vo, inputs.gt, inputs.camera)
-        run_options = copy.deepcopy(options)
-        run_options.init.initial_scale = lam * float(np.exp(rng.normal(0.0, 0.1)))
-        result = run_fusion(inputs, run_options)
-        r = result.records[-1]
-        nees.append((np.log(r.scale) - np.log(lam)) ** 2 / (r.sigma[st.S] ** 2))
-        stats = result.pipeline.stats
-        nis.append(stats.nis_sum / stats.updates)
+    nees, nis = _monte_carlo_scale(options)
     assert 0.48 < float(np.mean(nees)) < 1.71, np.round(nees, 2)
     assert 3.0 < float(np.mean(nis)) < 12.0, np.round(nis, 2)
 

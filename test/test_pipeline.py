@@ -17,6 +17,17 @@ def make(inputs: FusionInputs, options: PipelineOptions | None = None) -> Fusion
                           p_IC=inputs.camera.p_IC)
 
 
+def _feed(p: FusionPipeline, inputs: FusionInputs) -> None:
+    """Add every IMU sample and VO pose in stamp order (as run_fusion, without finish())."""
+    vo = inputs.vo
+    j = 0
+    for s in inputs.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
+            j += 1
+        p.add_imu(s)
+
+
 def test_bad_vo_quaternions_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
     p = make(sim_drive)
     for s in list(sim_drive.imu.samples())[:400]:
@@ -126,13 +137,7 @@ def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
     q0 = quat_multiply(true_q, quat_exp(np.array([0.0, 0.035, 0.0])))
     p0 = true_p + np.array([0.05, 0.0, 0.0])
     p = FusionPipeline(o, sim_drive.noise, q_IC=q0, p_IC=p0)
-    vo = sim_drive.vo
-    j = 0
-    for s in sim_drive.imu.samples():
-        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
-            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
-            j += 1
-        p.add_imu(s)
+    _feed(p, sim_drive)
     x = p.filter.x
     assert np.linalg.norm(small_angle_error(x.q_IC, true_q)) < 0.5 * 0.035
     assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
@@ -411,13 +416,7 @@ def test_a_clip_shorter_than_the_longest_window_starts_at_the_end_of_the_data(
     options = PipelineOptions()
     options.init.align_target_rel_sigma = 1e-6  # never precise enough during the clip
     p = make(clip, options)
-    vo = clip.vo
-    j = 0
-    for s in clip.imu.samples():
-        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
-            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]))
-            j += 1
-        p.add_imu(s)
+    _feed(p, clip)
     assert p.phase is Phase.ALIGNING and not p.records
     p.finish()
     assert p.phase is Phase.RUNNING and p.started_at_end
