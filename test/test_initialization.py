@@ -161,3 +161,24 @@ def test_vo_noise_biases_lambda_as_a_regressor_not_as_the_observation() -> None:
     assert fixed is not None and fixed.scale_sigma == 0.0
     np.testing.assert_allclose(fixed.v0_V, free.v0_V, atol=1e-6)
     np.testing.assert_allclose(fixed.b_a, free.b_a, atol=1e-6)
+
+
+def test_preintegration_cache_gives_the_uncached_alignment() -> None:
+    # the pipeline keeps the IMU pairs of its last alignment for the next (the window grows)
+    from vio_ros.core.geometry import rot_to_quat
+
+    imu, poses, T = drive(False, 0.02)
+    kw: dict[str, Any] = {"q_IC": rot_to_quat(T[:3, :3]), "p_IC": T[:3, 3], "b_g": np.zeros(3),
+                          "gravity": 9.81, "accel_bias_prior": 0.1}
+    cache: dict[Any, Any] = {}
+    samples = list(imu.samples())
+    for end in (40, 50, 60):
+        cached = align(samples, poses[10:end], preintegration_cache=cache, **kw)
+        plain = align(samples, poses[10:end], **kw)
+        assert cached is not None and plain is not None
+        assert cached.scale == plain.scale and np.array_equal(cached.g_V, plain.g_V)
+        assert len(cache) == end - 11  # this call's pairs only
+    other = align(samples, poses[10:60], preintegration_cache=cache,
+                  **{**kw, "b_g": np.full(3, 1e-3)})  # another gyro bias: nothing reused
+    plain = align(samples, poses[10:60], **{**kw, "b_g": np.full(3, 1e-3)})
+    assert other is not None and plain is not None and other.scale == plain.scale

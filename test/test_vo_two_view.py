@@ -123,3 +123,21 @@ def test_corners_spread_over_weak_texture_beside_strong() -> None:
     d = np.linalg.norm(pts[:, None] - pts[None], axis=2) + np.eye(len(pts)) * 1e9
     assert d.min() >= 1.0
     assert len(det.detect(img, features.valid_region_mask(img), 0)[0]) == 0
+
+
+def test_corners_of_a_larger_mask_filtered_by_a_smaller_are_its_own() -> None:
+    # a keyframe runs FAST once and filters its corners per mask (search, then new features):
+    # that must be what FAST gives with the smaller mask itself
+    rng = np.random.default_rng(3)
+    img = np.asarray(cv2.resize((rng.random((60, 80)) * 255).astype(np.uint8), (320, 240),
+                                interpolation=cv2.INTER_LINEAR), np.uint8)
+    det = features.CornerDetector(7, 8.0, 48.0)
+    valid = features.valid_region_mask(img)
+    free = features.free_mask(valid, rng.uniform([0, 0], [320, 240], (60, 2)), 12.0)
+    pts, resp = det.corners(img, valid)
+    own_pts, own_resp = det.corners(img, free)
+    keep = features.inside(pts, free)
+    assert 0 < keep.sum() < len(pts)
+    assert np.array_equal(pts[keep], own_pts) and np.array_equal(resp[keep], own_resp)
+    a, b = det.select(pts[keep], resp[keep], 50), det.detect(img, free, 50)
+    assert np.array_equal(a[0], b[0])

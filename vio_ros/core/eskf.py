@@ -399,7 +399,12 @@ class Eskf:
                 break
         if snap is None:
             return None
-        later = [s for s in self._imu_buffer if s.t_ns > snap[0]]
+        later: list[ImuSample] = []  # the buffer's samples after the snapshot, newest last
+        for s in reversed(self._imu_buffer):
+            if s.t_ns <= snap[0]:
+                break
+            later.append(s)
+        later.reverse()
         t_now, last_now = self.t_ns, self._last
         self.x, self.P = snap[1].copy(), snap[2].copy()
         self.t_ns, self._last = snap[0], snap[3]

@@ -66,14 +66,22 @@ class AlignmentResult:
         return self.scale_sigma / self.scale
 
 
+Preintegrated = tuple[float, Array, Array, Array, Array]
+PreintegrationCache = dict[tuple[int, int, bytes], Preintegrated]
+
+
 def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array,
-                  ) -> list[tuple[float, Array, Array, Array, Array]]:
+                  cache: PreintegrationCache | None = None) -> list[Preintegrated]:
     """
     Per consecutive pose pair.
 
     (dt [s], alpha (3,), beta (3,), J_alpha (3x3), J_beta (3x3)) in the IMU frame of the earlier
     pose; alpha/beta integrate the raw specific force, the J's the rotation (so the bias enters as
     ``alpha - J_alpha b_a``).
+
+    ``cache``: the pairs of an earlier call (keyed by both stamps and b_g), reused, and replaced
+    by this call's pairs. The IMU stream arrives in order, so a pair's samples do not change
+    once a sample at or after its later stamp exists (which this call requires).
     """
     t_first, t_last = poses[0].t_ns, poses[-1].t_ns
     before = [s for s in imu if s.t_ns <= t_first]
@@ -82,12 +90,19 @@ def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array
         raise ValueError("IMU samples do not span the VO window")
     inside = [s for s in imu if t_first < s.t_ns < t_last]
     stream = [before[-1], *inside, after[0]]
-    out = []
+    out: list[Preintegrated] = []
+    used: PreintegrationCache = {}
+    bias_key = np.asarray(b_g, dtype=np.float64).tobytes()
     j = 0
     for k in range(len(poses) - 1):
         t0, t1 = poses[k].t_ns, poses[k + 1].t_ns
         while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
             j += 1
+        key = (t0, t1, bias_key)
+        if cache is not None and key in cache:
+            out.append(cache[key])
+            used[key] = cache[key]
+            continue
         # samples spanning [t0, t1], cut exactly at the pose stamps
         seg = [interpolate_imu(stream[j], stream[j + 1], t0)]
         i = j + 1
@@ -113,6 +128,10 @@ def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array
             Jb = Jb + Rm * dt
             R = R1
         out.append(((t1 - t0) * NS, alpha, beta, Ja, Jb))
+        used[key] = out[-1]
+    if cache is not None:
+        cache.clear()
+        cache.update(used)
     return out
 
 
@@ -125,9 +144,8 @@ def _tangent_basis(g_dir: Array) -> Array:
 
 
 def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g: Array,
-            keyframe_interval_s: float,
-            ) -> tuple[list[PoseMeasurement], list[tuple[float, Array, Array, Array, Array]],
-                       list[Array], Array] | None:
+            keyframe_interval_s: float, cache: PreintegrationCache | None = None,
+            ) -> tuple[list[PoseMeasurement], list[Preintegrated], list[Array], Array] | None:
     """
     Return the alignment's data: poses kept, their preintegrated IMU, R_VI per pose, p_VC (n, 3).
 
@@ -143,7 +161,7 @@ def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g
     if len(poses) < 3:
         return None
     try:
-        pre = _preintegrate(imu, poses, b_g)
+        pre = _preintegrate(imu, poses, b_g, cache)
     except ValueError:
         return None
     R_CI = quat_to_rot(q_IC).T
@@ -155,7 +173,8 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
           b_g: Array, gravity: float, accel_bias_prior: float,
           fixed_scale: float | None = None, g_V_fixed: Array | None = None,
           position_sigma_floor: float = 0.02, velocity_sigma: float = 0.05,
-          keyframe_interval_s: float = 0.0) -> AlignmentResult | None:
+          keyframe_interval_s: float = 0.0,
+          preintegration_cache: PreintegrationCache | None = None) -> AlignmentResult | None:
     """
     Solve the VO-IMU alignment over ``poses`` (>= 3) and the IMU samples spanning them.
 
@@ -172,9 +191,10 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
 
     ``keyframe_interval_s``: use only poses at least this far apart. VO noise on the short
     displacements ``dz`` (a noisy regressor) biases mu towards 0 (lambda too large); longer
-    baselines make that bias negligible.
+    baselines make that bias negligible. ``preintegration_cache``: a dict the caller keeps
+    between calls over a growing window (see :func:`_preintegrate`).
     """
-    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s)
+    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s, preintegration_cache)
     if window is None:
         return None
     poses, pre, R, z = window
@@ -277,7 +297,9 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
                       p_IC: Array, b_g: Array, gravity: float, accel_bias_prior: float,
                       fixed_scale: float | None = None, g_V_fixed: Array | None = None,
                       position_sigma_floor: float = 0.02, velocity_sigma: float = 0.05,
-                      keyframe_interval_s: float = 0.0) -> AlignmentResult | None:
+                      keyframe_interval_s: float = 0.0,
+                      preintegration_cache: PreintegrationCache | None = None,
+                      ) -> AlignmentResult | None:
     """
     Solve the VO-IMU alignment of :func:`align` with the VO displacements as the observations.
 
@@ -296,7 +318,7 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
     prior as B / lambda; rows weighted by the metric sigmas times lambda (from a first pass).
     Same arguments and result as :func:`align`.
     """
-    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s)
+    window = _window(imu, poses, q_IC, b_g, keyframe_interval_s, preintegration_cache)
     if window is None:
         return None
     poses, pre, R, z = window

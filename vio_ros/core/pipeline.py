@@ -28,6 +28,7 @@ from vio_ros.core.geometry import (
 )
 from vio_ros.core.initialization import (
     AlignmentResult,
+    PreintegrationCache,
     StaticInit,
     align,
     align_vo_observed,
@@ -141,6 +142,7 @@ class FusionPipeline:
         self._pending: list[PoseMeasurement] = []  # VO poses newer than the newest IMU sample
         self._last_vo_ns: int | None = None  # newest VO pose taken (older ones are out of order)
         self._window: list[PoseMeasurement] = []
+        self._preintegrated: PreintegrationCache = {}  # the last alignment's IMU pairs
         self._last_imu_ns: int | None = None
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
@@ -609,7 +611,8 @@ class FusionPipeline:
                       accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
                       g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
                       velocity_sigma=init.align_velocity_sigma,
-                      keyframe_interval_s=init.align_keyframe_interval_s)
+                      keyframe_interval_s=init.align_keyframe_interval_s,
+                      preintegration_cache=self._preintegrated)
 
     def _settled(self, poses: list[PoseMeasurement]) -> list[PoseMeasurement]:
         """Return the poses from ``vo_settle_s`` after the first on (no VO start-up transient)."""

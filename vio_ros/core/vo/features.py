@@ -67,6 +67,12 @@ def free_mask(base: NDArray[np.uint8], existing: Array, radius: float) -> NDArra
     return mask
 
 
+def inside(pts: NDArray[np.float32], mask: NDArray[np.uint8]) -> NDArray[np.bool_]:
+    """Return which integer pixels (N, 2) (x, y) lie where ``mask`` is non-zero."""
+    ij = np.asarray(pts).astype(np.int64)
+    return np.asarray(mask[ij[:, 1], ij[:, 0]] > 0, dtype=bool)
+
+
 class CornerDetector:
     """FAST corners, non-maximum suppressed on a fine grid and spread over a coarse one."""
 
@@ -86,11 +92,27 @@ class CornerDetector:
         """Return up to ``limit`` corners (N, 2) float32 and their responses (N,), best first."""
         if limit <= 0:
             return np.zeros((0, 2), np.float32), np.zeros(0)
+        return self.select(*self.corners(image, mask), limit)
+
+    def corners(self, image: NDArray[np.uint8],
+                mask: NDArray[np.uint8]) -> tuple[NDArray[np.float32], Array]:
+        """
+        Return every FAST corner inside ``mask``: pixels (N, 2) float32 and responses (N,).
+
+        In OpenCV's order; a subset of them by :func:`inside` is what a smaller mask would give
+        (FAST filters its corners by the mask after detecting).
+        """
         kps = self._fast.detect(image, mask)
         if not kps:
             return np.zeros((0, 2), np.float32), np.zeros(0)
         pts = np.asarray(cv2.KeyPoint.convert(kps), dtype=np.float32).reshape(-1, 2)
-        resp = np.fromiter((k.response for k in kps), np.float64, len(kps))
+        return pts, np.fromiter((k.response for k in kps), np.float64, len(kps))
+
+    def select(self, pts: NDArray[np.float32], resp: Array,
+               limit: int) -> tuple[NDArray[np.float32], Array]:
+        """Return up to ``limit`` of the corners (N, 2) with responses (N,), spread, best first."""
+        if limit <= 0 or not len(pts):
+            return np.zeros((0, 2), np.float32), np.zeros(0)
         # the strongest corner per fine cell
         fine = (pts[:, 1] // self._cell).astype(np.int64) * 100000 \
             + (pts[:, 0] // self._cell).astype(np.int64)

@@ -380,11 +380,17 @@ class VisualOdometry:
         return np.asarray(0.5 * (cov + cov.T), dtype=np.float64)
 
     # ------------------------------------------------------------------ features
-    def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int) -> Tracks:
-        """Detect new corners away from ``existing`` raw pixels, spread over the image."""
+    def _detect(self, image: NDArray[np.uint8], existing: Array, limit: int,
+                corners: tuple[NDArray[np.float32], Array] | None = None) -> Tracks:
+        """
+        Detect new corners away from ``existing`` raw pixels, spread over the image.
+
+        ``corners``: the image's FAST corners (pixels, responses) in the valid region, when a
+        caller already has them (one FAST run per keyframe).
+        """
         if limit <= 0:
             return Tracks.empty()
-        pts, _ = self._corners.detect(image, self._free_mask(image, existing), limit)
+        pts, _ = self._corners.select(*self._free_corners(image, existing, corners), limit)
         if not len(pts):
             return Tracks.empty()
         got, desc0 = self._descriptors_at(image, pts)
@@ -395,16 +401,27 @@ class VisualOdometry:
         return Tracks(raw, self.camera.undistort(raw), -np.ones(n, np.int64),
                       -np.ones(n, np.int64), np.zeros((n, 2)), desc0, tid)
 
-    def _free_mask(self, image: NDArray[np.uint8], existing: Array) -> NDArray[np.uint8]:
+    def _valid_region(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """
-        Return the detection mask: the valid region, 0 near ``existing`` pixels.
+        Return the mask of the image's valid region (no rectification border).
 
         A rectification border does not move: the valid region is found at each new reference
         frame (a new map) and kept for the map's keyframes.
         """
         if self._valid is None or self.state is not VoState.TRACKING:
             self._valid = features.valid_region_mask(image)
-        return features.free_mask(self._valid, existing, self.options.min_feature_distance_px)
+        return self._valid
+
+    def _free_corners(self, image: NDArray[np.uint8], existing: Array,
+                      corners: tuple[NDArray[np.float32], Array] | None,
+                      ) -> tuple[NDArray[np.float32], Array]:
+        """FAST corners of the valid region away from ``existing`` pixels: (pixels, responses)."""
+        free = features.free_mask(self._valid_region(image), existing,
+                                  self.options.min_feature_distance_px)
+        if corners is None:
+            return self._corners.corners(image, free)
+        keep = features.inside(corners[0], free)
+        return corners[0][keep], corners[1][keep]
 
     def _descriptors_at(self, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:
         """ORB descriptors at raw pixels: (indices that got one, (n, 32) descriptors)."""
@@ -553,9 +570,11 @@ class VisualOdometry:
             del self._point_desc[pid]
         while len(self._retired) > o.reuse_max_points:
             del self._retired[next(iter(self._retired))]
-        if self._retired:
-            tr = self._tracks = tr.extend(self._revive(image, tr.raw))
-        new = self._detect(image, tr.raw, o.max_features - len(tr))
+        corners = None
+        if self._retired:  # the search and the new features share one FAST run
+            corners = self._corners.corners(image, self._valid_region(image))
+            tr = self._tracks = tr.extend(self._revive(image, tr.raw, corners))
+        new = self._detect(image, tr.raw, o.max_features - len(tr), corners)
         if len(new):
             kf = self._kfs[-1]
             new.anchor_kf[:] = kf.id
@@ -566,14 +585,16 @@ class VisualOdometry:
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
         self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
 
-    def _revive(self, image: NDArray[np.uint8], existing: Array) -> Tracks:
+    def _revive(self, image: NDArray[np.uint8], existing: Array,
+                corners: tuple[NDArray[np.float32], Array]) -> Tracks:
         """
         Find retired map points again in the new keyframe: new tracks on them (maybe empty).
 
         Each retired point in front of the keyframe is projected with its pose; ORB features
         detected away from the ``existing`` tracks (raw pixels) within ``reuse_radius_px`` are
         compared by descriptor (best under ``reuse_max_distance`` bits and clearly better than the
-        second best); a feature goes to one point at most.
+        second best); a feature goes to one point at most. ``corners``: the keyframe's FAST
+        corners in the valid region (pixels, responses).
         """
         o = self.options
         kf, cam = self._kfs[-1], self.camera
@@ -592,7 +613,8 @@ class VisualOdometry:
         if not np.any(inside):
             return Tracks.empty()
         pids, uv = pids[inside], uv[inside]
-        pts, _ = self._corners.detect(image, self._free_mask(image, existing), o.max_features)
+        pts, _ = self._corners.select(*self._free_corners(image, existing, corners),
+                                      o.max_features)
         if not len(pts):
             return Tracks.empty()
         got, desc = self._descriptors_at(image, pts)
