@@ -9,7 +9,8 @@ Two solvers minimise the same cost:
 
 - :func:`solve`: Levenberg-Marquardt on the normal equations with the points eliminated by the
   Schur complement (3x3 point blocks inverted in one vectorised step, a dense reduced camera
-  system). This is what the VO runs: ~3 ms per iteration for 6 keyframes and 500 points.
+  system). This is what the VO runs: ~2 ms per iteration for 6 keyframes and 400 points (the
+  reduced camera system is one matrix product over the points, W_p stacked per point).
 - :func:`solve_scipy`: scipy ``least_squares`` (TRF, Huber loss) with the same analytic sparse
   Jacobian. Kept as the reference the tests compare against. Measured on the rendered drive it
   takes ~70 ms per local BA with an exact LSMR inner solve; capping LSMR at 10-30 iterations
@@ -152,7 +153,13 @@ def _sum(summer: csr_matrix, values: Array) -> Array:
 
 
 def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaResult:
-    """Refine the free poses and all points by Schur-complement Levenberg-Marquardt."""
+    """
+    Refine the free poses and all points by Schur-complement Levenberg-Marquardt.
+
+    The point-pose blocks are gathered per point, W_p (6 F, 3) over the F free keyframes
+    (zeros where unseen), so the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T is one
+    matrix product over all points.
+    """
     pb = problem
     free = np.nonzero(np.logical_not(pb.fixed))[0]
     slot = -np.ones(len(pb.fixed), dtype=np.int64)
@@ -160,32 +167,11 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
     nf, npt = len(free), len(pb.points)
     obs_slot = slot[pb.obs_kf]
     on_free = obs_slot >= 0
-    # pairs of observations of the same point by two free keyframes (for the Schur complement)
-    order = np.argsort(pb.obs_pt, kind="stable")
-    pt_sorted = pb.obs_pt[order]
-    starts = np.searchsorted(pt_sorted, np.arange(npt))
-    counts = np.bincount(pb.obs_pt, minlength=npt)
-    width = int(counts.max()) if npt else 0
-    table = -np.ones((npt, width), dtype=np.int64)  # observation indices per point
-    for c in range(width):
-        has = counts > c
-        table[has, c] = order[starts[has] + c]
-    a_idx, b_idx = [], []
-    for c1 in range(width):
-        for c2 in range(width):
-            ok = (table[:, c1] >= 0) & (table[:, c2] >= 0)
-            ma, mb = table[ok, c1], table[ok, c2]
-            keep = on_free[ma] & on_free[mb]
-            a_idx.append(ma[keep])
-            b_idx.append(mb[keep])
-    pa = np.concatenate(a_idx) if a_idx else np.zeros(0, np.int64)
-    pbb = np.concatenate(b_idx) if b_idx else np.zeros(0, np.int64)
-
     to_pt = _summer(pb.obs_pt, npt)
     free_obs = np.nonzero(on_free)[0]
     to_slot = _summer(obs_slot[free_obs], nf)
-    to_pt_free = _summer(pb.obs_pt[free_obs], npt)
-    to_pair = _summer(obs_slot[pa] * nf + obs_slot[pbb], nf * nf)
+    # (point, free keyframe) cells: a point's blocks for every free keyframe, in S's order
+    to_cell = _summer(pb.obs_pt[free_obs] * nf + obs_slot[free_obs], npt * nf)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
     p_C, RX, r = _project(R, t, X, pb)
     cost = _huber_cost(r, huber_px)
@@ -208,22 +194,19 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
             Jp_w = Jp * w[free_obs, None, None]
             U = _sum(to_slot, _tt(Jp_w) @ Jp)
             gp = _sum(to_slot, _mv(_tt(Jp_w), r[free_obs]))
-            W = np.zeros((len(r), 6, 3))
-            W[free_obs] = _tt(Jp_w) @ J_pt[free_obs]
-            Y = W @ V_inv[pb.obs_pt]  # W V^-1
-            S = -_sum(to_pair, Y[pa] @ _tt(W[pbb])).reshape(nf, nf, 6, 6)
+            Wp = _sum(to_cell, _tt(Jp_w) @ J_pt[free_obs]).reshape(npt, 6 * nf, 3)
+            Y = Wp @ V_inv  # W_p V_p^-1 (npt, 6 F, 3)
+            S_full = -(Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
+                       @ Wp.transpose(1, 0, 2).reshape(6 * nf, 3 * npt).T)
             for k in range(nf):
-                S[k, k] += U[k] + mu * np.diag(np.diag(U[k])) + 1e-9 * np.eye(6)
-            Yg = _mv(Y[free_obs], gx[pb.obs_pt[free_obs]])
-            b = _sum(to_slot, Yg) - gp
-            S_full = S.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
+                blk = slice(6 * k, 6 * k + 6)
+                S_full[blk, blk] += U[k] + mu * np.diag(np.diag(U[k])) + 1e-9 * np.eye(6)
+            b = np.einsum("pas,ps->a", Y, gx) - gp.ravel()
             try:
-                dp = np.linalg.solve(S_full, b.ravel())
+                dp = np.linalg.solve(S_full, b)
             except np.linalg.LinAlgError:
                 break
-            dpk = dp.reshape(nf, 6)
-            Wt_dp = _sum(to_pt_free, _mv(_tt(W[free_obs]), dpk[obs_slot[free_obs]]))
-            dx = _mv(V_inv, -gx - Wt_dp)
+            dx = _mv(V_inv, -gx - np.einsum("pas,a->ps", Wp, dp))
         else:
             dp = np.zeros(0)
             dx = _mv(V_inv, -gx)
