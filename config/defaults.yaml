@@ -68,6 +68,7 @@ vo:
   klt_window_px: 21
   klt_levels: 3
   klt_max_fb_error_px: 1.0
+  klt_back_levels: 3
   init_min_parallax_px: 10.0
   init_min_points: 80
   init_min_angle_deg: 1.0

@@ -350,3 +350,50 @@ def test_ground_scale_undoes_a_jump_of_the_maps_unit(drive: EurocDataset) -> Non
     assert fits_off == 0 and fits_on > 10
     assert after_off / before_off > 1.06  # the jump stays (measured 1.081; 0.996 with it)
     assert abs(after_on / before_on - 1.0) < 0.03  # ground_scale took it back
+
+
+def _blurred_texture(seed: int, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    small = (rng.random((shape[0] // 6, shape[1] // 6)) * 255).astype(np.uint8)
+    big = cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return np.asarray(cv2.GaussianBlur(big, (0, 0), 1.2), np.uint8)
+
+
+@pytest.mark.parametrize("back_levels", [1, 3])
+def test_forward_backward_check_drops_tracks_an_occluder_took(back_levels: int) -> None:
+    # the scene moves (+6, +3) px; an object with its own texture covers part of the image.
+    # Tracks there must go (the check, with the shipped backward levels and with all of
+    # them; VINS-Fusion tracks back over 2 levels), tracks elsewhere stay on the true motion
+    import dataclasses
+
+    from vio_ros.core.vo.tracks import Tracks
+
+    H, W = 240, 320
+    big = _blurred_texture(1, (H + 40, W + 40))
+    img0, img1 = big[20:20 + H, 20:20 + W].copy(), big[17:17 + H, 14:14 + W].copy()
+    img1[60:180, 180:300] = _blurred_texture(2, (120, 120))
+    grid = np.stack(np.meshgrid(np.arange(30, 290, 10), np.arange(30, 210, 10)), -1)
+    g = grid.reshape(-1, 2).astype(np.float32)
+    n = len(g)
+    dest = g + [6.0, 3.0]
+    covered = (dest[:, 0] >= 180) & (dest[:, 1] >= 60) & (dest[:, 1] < 180)
+    far = (dest[:, 0] < 180 - 15) | (dest[:, 1] < 60 - 15) | (dest[:, 1] >= 180 + 15)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    kept = {}
+    for fb in (1.0, 0.0):
+        vo = VisualOdometry(CameraModel(K, W, H, np.zeros(4), "radtan"), dataclasses.replace(
+            VoOptions(), klt_back_levels=back_levels, klt_max_fb_error_px=fb))
+        vo._tracks = Tracks(g.copy(), g.astype(float), -np.ones(n, np.int64),
+                            -np.ones(n, np.int64), np.zeros((n, 2)), np.zeros((n, 32), np.uint8),
+                            np.arange(n))
+        vo._prev_img = img0
+        vo._track_klt(img1, None)
+        tr = vo._tracks
+        kept[fb] = np.isin(np.arange(n), tr.tid)
+        on_far = far[tr.tid]
+        assert np.abs(tr.raw[on_far] - dest[tr.tid[on_far]]).max() < 0.05
+    assert kept[0.0][covered].all()  # without the check every covered track stays
+    assert kept[1.0][covered].mean() < 0.35, kept[1.0][covered].mean()
+    assert kept[1.0][far].all()

@@ -176,6 +176,9 @@ class VoOptions:
     klt_levels: int = 3  # KLT pyramid levels above the base [-]
     klt_max_fb_error_px: float = 1.0  # a track must return this close to its start when
     # tracked back (forward-backward check; 0 turns it off) [px]
+    klt_back_levels: int = 3  # pyramid levels above the base for that check. It starts at the
+    # track's start, so it needs no coarse levels for a large motion; 1 (VINS-Fusion) saves 8 %
+    # of the VO's time on KITTI 06 but raised the worlds matrix's VO ATE by 43 % (8 cases) [-]
     init_min_parallax_px: float = 10.0  # median rotation-compensated flow before a two-view
     # init is tried; the triangulation angles are the real test (a slow start in a wide street
     # reaches 10 px 0.5 s before 20 px) [px]
@@ -234,7 +237,7 @@ class VoOptions:
         """Raise OptionsError naming the first invalid field."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("reuse_min_keyframes", "klt_max_fb_error_px"):
+            if f.name in ("reuse_min_keyframes", "klt_max_fb_error_px", "klt_back_levels"):
                 _require(self, f.name, value >= 0, "must be >= 0")
             elif f.name == "ground_camera_pitch_deg":
                 _require(self, f.name, abs(value) < 80.0, "must be within (-80, 80)")

@@ -274,13 +274,12 @@ class VisualOdometry:
         ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
         if o.klt_max_fb_error_px > 0 and np.any(ok):
             # forward-backward check: a track that does not come back to where it started slid
-            # along an edge, onto a leaf or a moving object (it would poison the map). All the
-            # pyramid levels: with one (faster) the rendered V1_01 flight's lambda error after
-            # 20 s rose from 3.2 % to 6.6 %.
+            # along an edge, onto a leaf or a moving object (it would poison the map). Over
+            # ``klt_back_levels``: all of them by default (see the option).
             back, st_b, _ = cv2.calcOpticalFlowPyrLK(
                 image, self._prev_img, nxt[ok].reshape(-1, 1, 2).astype(np.float32),
                 tr.raw[ok].reshape(-1, 1, 2).copy(), winSize=self._klt_win,
-                maxLevel=o.klt_levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                maxLevel=o.klt_back_levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                 criteria=self._klt_criteria)
             fb = np.linalg.norm(back.reshape(-1, 2) - tr.raw[ok], axis=1)
             idx = np.nonzero(ok)[0]
