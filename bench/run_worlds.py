@@ -13,9 +13,16 @@ whole range and in combinations no parameter was tuned on:
 - the two cameras;
 - exposure changes (a per-frame gain random walk) or none.
 
-One row per case: the VO's start after the motion starts, its tracked fraction after that,
-re-initialisations, Sim(3) ATE and the final lambda error. Targets (issue 11): start <= 2 s after
-the motion, tracked >= 95 % from there on, final lambda error <= 3 %.
+One row per case and run: the VO's start after the motion starts, its tracked fraction after
+that, re-initialisations, Sim(3) ATE and the final lambda error. Targets (issue 11): start <= 2 s
+after the motion, tracked >= 95 % from there on, final lambda error <= 3 %.
+
+Each case runs from several start times inside its standstill (``--starts``, default 0 and
+0.5 s): the same world and motion, but every frame, IMU sample and decision the VO and the filter
+make shifts, which is enough to move single results (a rounding-level change in the BA moved
+final lambda errors by up to 3.7 points). A case passes only if every run does; the summary's
+"worst" is over all runs, and "runs" says how many it rests on (not independent experiments:
+the same world and IMU noise).
 """
 
 from __future__ import annotations
@@ -70,8 +77,9 @@ def config_for(world: World) -> str | None:
     return str(REPO / "config" / "malaga.yaml") if world.camera == "malaga" else None
 
 
-def run_case(world: World, out: Path, keep: bool = False) -> dict[str, Any]:
-    """Render one world (unless ``keep`` finds it), run vio_run, return its row."""
+def run_case(world: World, out: Path, keep: bool = False,
+             start_s: float = 0.0) -> dict[str, Any]:
+    """Render one world (unless ``keep`` finds it), run vio_run from ``start_s``, return its row."""
     data = out / world.name
     if not (keep and (data / "mav0" / "cam0" / "data.csv").exists()):
         args = ["--duration", str(world.duration_s), "--standstill", str(STANDSTILL_S),
@@ -81,8 +89,9 @@ def run_case(world: World, out: Path, keep: bool = False) -> dict[str, Any]:
                 "--noise", "1.0", "--seed", str(world.seed), "--out", str(data)]
         if vio_simulate.main(args) != 0:
             raise SystemExit(f"run_worlds: vio_simulate failed for {world.name}")
-    run_out = out / f"{world.name}_run"
-    argv = ["--dataset", str(data), "--out", str(run_out), "--quiet", "--no-plots"]
+    run_out = out / (f"{world.name}_run" if start_s == 0.0 else f"{world.name}_run_{start_s:g}s")
+    argv = ["--dataset", str(data), "--out", str(run_out), "--quiet", "--no-plots",
+            "--start", str(start_s)]
     cfg = config_for(world)
     if cfg:
         argv += ["--config", cfg]
@@ -91,9 +100,11 @@ def run_case(world: World, out: Path, keep: bool = False) -> dict[str, Any]:
         else {}
     vo = m.get("vo", {})
     first = vo.get("first_tracked_s")
-    # the first frame is 0.1 s after the first IMU sample; the drive starts STANDSTILL_S after it
-    start = None if first is None else first + 0.1 - STANDSTILL_S
-    row = {"case": asdict(world), "config": cfg or "defaults", "exit_code": code,
+    # the first frame is 0.1 s after the first IMU sample (then start_s later, to within a
+    # frame); the drive starts STANDSTILL_S after it
+    start = None if first is None else first + 0.1 + start_s - STANDSTILL_S
+    row = {"case": asdict(world), "start_s": start_s, "config": cfg or "defaults",
+           "exit_code": code,
            "start_after_motion_s": start,
            "tracked_after_start": vo.get("tracked_fraction_after_init"),
            "reinitializations": vo.get("reinitializations"), "maps": vo.get("maps"),
@@ -118,13 +129,14 @@ def _fmt(v: Any, spec: str) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """One line per case (the issue's table)."""
-    head = (f"{'case':34s} {'start s':>7s} {'tracked':>7s} {'reinit':>6s} {'VO ATE m':>8s} "
+    head = (f"{'case':40s} {'start s':>7s} {'tracked':>7s} {'reinit':>6s} {'VO ATE m':>8s} "
             f"{'ATE %':>6s} {'lambda err':>10s} {'t5 s':>6s}  result")
     lines = [head]
     for r in rows:
         ok = all(r["checks"].values())
+        name = r["case"]["name"] + (f" +{r['start_s']:g}s" if r.get("start_s") else "")
         lines.append(
-            f"{r['case']['name']:34s} {_fmt(r['start_after_motion_s'], '7.2f')} "
+            f"{name:40s} {_fmt(r['start_after_motion_s'], '7.2f')} "
             f"{_fmt(r['tracked_after_start'], '7.1%')} {_fmt(r['reinitializations'], '6d')} "
             f"{_fmt(r['vo_ate_sim3_m'], '8.3f')} {_fmt(r['vo_ate_sim3_pct_of_path'], '6.2f')} "
             f"{_fmt(r['final_scale_error'], '10.2%')} {_fmt(r['t_within_5pct_s'], '6.1f')}  "
@@ -139,25 +151,43 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", action="store_true", help="reuse renders already in --out")
     ap.add_argument("--only", nargs="*", help="case names (default: all)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--starts", type=float, nargs="+", default=[0.0, 0.5],
+                    help="start times inside the standstill, one run each [s]")
     args = ap.parse_args(argv)
+    if any(not 0.0 <= s < STANDSTILL_S - 1.0 for s in args.starts):
+        ap.error(f"--starts: each within [0, {STANDSTILL_S - 1.0:g}) s (inside the standstill)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cases = [w for w in CASES if not args.only or w.name in args.only]
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        rows = list(pool.map(run_case, cases, [out] * len(cases), [args.keep] * len(cases)))
-    summary = {"cases": rows, "targets": TARGETS,
-               "passed": sum(all(r["checks"].values()) for r in rows), "total": len(rows),
+        # every case's first run renders it; the other starts reuse the render
+        first, *others = args.starts
+        rows = list(pool.map(run_case, cases, [out] * len(cases), [args.keep] * len(cases),
+                             [first] * len(cases)))
+        more = [(w, s) for s in others for w in cases]
+        rows += list(pool.map(run_case, [w for w, _ in more], [out] * len(more),
+                              [True] * len(more), [s for _, s in more]))
+    rows.sort(key=lambda r: (CASES.index(next(w for w in CASES if w.name == r["case"]["name"])),
+                             r["start_s"]))
+    passed = {w.name: all(all(r["checks"].values()) for r in rows if r["case"]["name"] == w.name)
+              for w in cases}
+    summary = {"cases": rows, "targets": TARGETS, "starts_s": args.starts,
+               "runs": len(rows),  # same worlds and IMU noise, different starts
+               "passed": sum(passed.values()), "total": len(cases),
                "worst": {k: max((r[k] for r in rows if r[k] is not None), default=None)
                          for k in ("start_after_motion_s", "final_scale_error",
                                    "vo_ate_sim3_pct_of_path")}
+               | {"t_within_5pct_s": max((r["t_within_5pct_s"] for r in rows
+                                         if r["t_within_5pct_s"] is not None), default=None),
+                  "never_within_5pct": sum(r["t_within_5pct_s"] is None for r in rows)}
                | {"tracked_after_start": min((r["tracked_after_start"] for r in rows
                                               if r["tracked_after_start"] is not None),
                                              default=None)}}
     with atomic_write(out / "worlds.json") as fh:
         json.dump(jsonable(summary), fh, indent=2)
     print(table(rows))
-    print(f"worlds: {summary['passed']}/{summary['total']} cases pass; worst: "
-          + json.dumps(jsonable(summary["worst"])))
+    print(f"worlds: {summary['passed']}/{summary['total']} cases pass in every run; worst over "
+          f"{len(rows)} runs: " + json.dumps(jsonable(summary["worst"])))
     sys.stdout.flush()
     return 0
 
