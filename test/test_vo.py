@@ -222,7 +222,7 @@ def test_multi_view_points_get_every_keyframe_view(drive: EurocDataset) -> None:
     def views(opts: VoOptions) -> tuple[float, list[VoResult]]:
         vo = VisualOdometry(CameraModel.from_config(drive.camera), opts)
         res = [vo.process(drive.image(k), t) for k, t in enumerate(drive.frame_ns)]
-        seen = Counter(p for kf in vo._kfs for p in kf.obs)
+        seen = Counter(p for kf in vo._map.kfs for p in kf.obs)
         return float(np.mean(list(seen.values()))), res
 
     two_view, _ = views(VoOptions())
@@ -329,8 +329,8 @@ def test_ground_scale_undoes_a_jump_of_the_maps_unit(drive: EurocDataset) -> Non
             if jumped < 0 and res[-1].keyframe and vo.stats.keyframes >= 14:
                 jumped = k  # the whole map grows by 10 % about the camera: the unit jumps
                 c = -vo._R_CV.T @ vo._t_CV
-                vo._points = {i: c + 1.1 * (X - c) for i, X in vo._points.items()}
-                for kf in vo._kfs:
+                vo._map.points = {i: c + 1.1 * (X - c) for i, X in vo._map.points.items()}
+                for kf in vo._map.kfs:
                     kf.t_CV = -kf.R_CV @ (c + 1.1 * (-kf.R_CV.T @ kf.t_CV - c))
                 vo._t_CV = -vo._R_CV @ c
                 vo._vel = None
@@ -368,7 +368,7 @@ def test_forward_backward_check_drops_tracks_an_occluder_took(back_levels: int) 
     # them; VINS-Fusion tracks back over 2 levels), tracks elsewhere stay on the true motion
     import dataclasses
 
-    from vio_ros.core.vo.tracks import Tracks
+    from vio_ros.core.vo.tracker import KltTracker
 
     H, W = 240, 320
     big = _blurred_texture(1, (H + 40, W + 40))
@@ -376,24 +376,50 @@ def test_forward_backward_check_drops_tracks_an_occluder_took(back_levels: int) 
     img1[60:180, 180:300] = _blurred_texture(2, (120, 120))
     grid = np.stack(np.meshgrid(np.arange(30, 290, 10), np.arange(30, 210, 10)), -1)
     g = grid.reshape(-1, 2).astype(np.float32)
-    n = len(g)
     dest = g + [6.0, 3.0]
     covered = (dest[:, 0] >= 180) & (dest[:, 1] >= 60) & (dest[:, 1] < 180)
     far = (dest[:, 0] < 180 - 15) | (dest[:, 1] < 60 - 15) | (dest[:, 1] >= 180 + 15)
-    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
     kept = {}
     for fb in (1.0, 0.0):
-        vo = VisualOdometry(CameraModel(K, W, H, np.zeros(4), "radtan"), dataclasses.replace(
-            VoOptions(), klt_back_levels=back_levels, klt_max_fb_error_px=fb))
-        vo._tracks = Tracks(g.copy(), g.astype(float), -np.ones(n, np.int64),
-                            -np.ones(n, np.int64), np.zeros((n, 2)), np.zeros((n, 32), np.uint8),
-                            np.arange(n))
-        vo._prev_img = img0
-        vo._track_klt(img1, None)
-        tr = vo._tracks
-        kept[fb] = np.isin(np.arange(n), tr.tid)
-        on_far = far[tr.tid]
-        assert np.abs(tr.raw[on_far] - dest[tr.tid[on_far]]).max() < 0.05
+        klt = KltTracker(dataclasses.replace(VoOptions(), klt_back_levels=back_levels,
+                                             klt_max_fb_error_px=fb))
+        nxt, kept[fb] = klt.track(img0, img1, g.copy(), g.copy())
+        on_far = far & kept[fb]
+        assert np.abs(nxt[on_far] - dest[on_far]).max() < 0.05
     assert kept[0.0][covered].all()  # without the check every covered track stays
     assert kept[1.0][covered].mean() < 0.35, kept[1.0][covered].mean()
     assert kept[1.0][far].all()
+
+
+def test_local_map_retires_unseen_points_and_finds_them_again() -> None:
+    from vio_ros.core.vo.local_map import LocalMap
+    from vio_ros.core.vo.tracks import Keyframe
+
+    rng = np.random.default_rng(5)
+    opts = VoOptions(reuse_map_points=True, reuse_min_views=2, reuse_max_points=3)
+    lm = LocalMap(opts)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    cam = CameraModel(K, 640, 480, np.zeros(4), "radtan")
+    X = np.column_stack([rng.uniform(-2, 2, 5), rng.uniform(-1, 1, 5), rng.uniform(4, 8, 5)])
+    desc = rng.integers(0, 256, (5, 32), dtype=np.uint8)
+    pids = [lm.add_point(x, d) for x, d in zip(X, desc)]
+    lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+    for p in pids[:4]:
+        lm.views[p] = 2  # seen by two keyframes of a window: worth keeping
+    lm.cull(live={pids[0]})  # one still tracked; none seen by the keyframe
+    assert set(lm.points) == {pids[0]}
+    assert list(lm.retired) == pids[1:4]  # the fifth was seen once only: deleted
+    lm.retired[pids[4]] = (X[4], desc[4], 0)
+    lm.cull(live={pids[0]})
+    assert list(lm.retired) == pids[2:5]  # at most reuse_max_points, the oldest dropped
+    # the next keyframe sees them again: features at their pixels, two with their descriptors
+    lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+    in_view, uv = lm.retired_in_view(cam)
+    assert list(in_view) == pids[2:5]
+    kp_desc = desc[2:5].copy()
+    kp_desc[1] = ~kp_desc[1]  # the middle point's feature looks different: no match
+    pairs = lm.match_retired(in_view, uv, uv + 0.5, kp_desc)
+    assert sorted(pairs) == [(0, pids[2]), (2, pids[4])]
+    assert set(lm.points) == {pids[0], pids[2], pids[4]} and lm.anchored == {pids[2], pids[4]}
+    assert list(lm.retired) == [pids[3]]
+    assert np.allclose(lm.kfs[-1].obs[pids[2]], uv[0] + 0.5)

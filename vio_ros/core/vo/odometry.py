@@ -22,6 +22,11 @@ Pipeline per frame (all in the caller's thread; no threads inside):
 
 Frames: V is the camera frame of the first initialisation frame of the current map; poses are
 ``T_VC`` (camera in V) with positions in VO units.
+
+This file is the frame loop and the keyframe decisions; the work is in its neighbours:
+:mod:`.tracker` (KLT), :mod:`.initializer` and :mod:`.two_view` (the start of a map),
+:mod:`.local_map` (points, the BA window, culling, retired points), :mod:`.features`,
+:mod:`.ba` and :mod:`.ground`.
 """
 
 from __future__ import annotations
@@ -33,7 +38,6 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from vio_ros.core.geometry import rot_to_quat, skew
 from vio_ros.core.io.errors import DataError
@@ -42,6 +46,8 @@ from vio_ros.core.options import VoOptions
 from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
+from vio_ros.core.vo.local_map import LocalMap
+from vio_ros.core.vo.tracker import KltTracker
 from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
@@ -116,19 +122,14 @@ class VisualOdometry:
         self._orb = cv2.ORB.create(nlevels=1)  # descriptors only, at the base level
         self._corners = features.CornerDetector(o.fast_threshold, o.min_feature_distance_px,
                                                 o.detect_grid_px)
-        self._klt_win = (o.klt_window_px, o.klt_window_px)
-        self._klt_criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
+        self._klt = KltTracker(o)
         self.stats = VoStats()
         self.map_id = -1
         self.state = VoState.INITIALIZING
         self._prev_img: NDArray[np.uint8] | None = None
         self._prev_t_ns: int | None = None
         self._tracks = Tracks.empty()
-        self._points: dict[int, Array] = {}
-        self._point_desc: dict[int, NDArray[np.uint8]] = {}
-        self._kfs: list[Keyframe] = []
-        self._next_point = 0
-        self._next_kf = 0
+        self._map = LocalMap(o)
         self._frames_since_kf = 0
         self._kf_mapped = 0
         self._kf_uv: dict[int, Array] = {}  # map point -> ideal pixel at the last keyframe
@@ -143,14 +144,6 @@ class VisualOdometry:
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
         self._next_track = 0
-        # keyframe observations of tracks not yet triangulated: track id -> [(kf id, uv)]; they
-        # join the point once it exists, so the local BA sees every view, not just two
-        self._pending_obs: dict[int, list[tuple[int, Array]]] = {}
-        # points that left the BA window (position in V, descriptor), oldest first, and the
-        # revived ones, which the BA then holds fixed: the map's unit as it was when they were made
-        self._retired: dict[int, tuple[Array, NDArray[np.uint8], int]] = {}  # + keyframe id
-        self._views: dict[int, int] = {}  # most keyframes of one BA window that saw a point
-        self._anchored: set[int] = set()
         p = np.radians(o.ground_camera_pitch_deg)
         self._down_C = np.array([0.0, np.cos(p), np.sin(p)])  # the road's normal, camera frame
         self._ground = self._new_ground()
@@ -159,14 +152,8 @@ class VisualOdometry:
     def reset(self) -> None:
         """Drop the map; initialisation starts again with the next frame (new map id)."""
         self._deferred = None
-        self._pending_obs.clear()
         self._tracks = Tracks.empty()
-        self._points.clear()
-        self._point_desc.clear()
-        self._retired.clear()
-        self._anchored.clear()
-        self._views.clear()
-        self._kfs.clear()
+        self._map.clear()
         self._kf_uv.clear()
         self._ref = None
         self._vel = None
@@ -258,35 +245,14 @@ class VisualOdometry:
             mapped = tr.mp >= 0
             if np.any(mapped):
                 R_p, t_p = self._predict(R_cur_prev)
-                X = np.array([self._points[i] for i in tr.mp[mapped]])
+                X = self._map.positions(tr.mp[mapped])
                 p_C = X @ R_p.T + t_p
                 ok = p_C[:, 2] > 0.05
                 idx = np.nonzero(mapped)[0][ok]
                 guess[idx] = cam.project_raw(p_C[ok]).astype(np.float32)
-        o = self.options
         assert self._prev_img is not None
-        nxt, status, _ = cv2.calcOpticalFlowPyrLK(
-            self._prev_img, image, tr.raw.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
-            winSize=self._klt_win, maxLevel=o.klt_levels,
-            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-            criteria=self._klt_criteria)
-        nxt = nxt.reshape(-1, 2)
-        ok = status.ravel().astype(bool) & np.all(np.isfinite(nxt), axis=1)
-        if o.klt_max_fb_error_px > 0 and np.any(ok):
-            # forward-backward check: a track that does not come back to where it started slid
-            # along an edge, onto a leaf or a moving object (it would poison the map). Over
-            # ``klt_back_levels``: all of them by default (see the option).
-            back, st_b, _ = cv2.calcOpticalFlowPyrLK(
-                image, self._prev_img, nxt[ok].reshape(-1, 1, 2).astype(np.float32),
-                tr.raw[ok].reshape(-1, 1, 2).copy(), winSize=self._klt_win,
-                maxLevel=o.klt_back_levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                criteria=self._klt_criteria)
-            fb = np.linalg.norm(back.reshape(-1, 2) - tr.raw[ok], axis=1)
-            idx = np.nonzero(ok)[0]
-            ok[idx] = st_b.ravel().astype(bool) & (fb < o.klt_max_fb_error_px)
-        ok &= (nxt[:, 0] >= 0) & (nxt[:, 0] < cam.width - 1) & (nxt[:, 1] >= 0) \
-            & (nxt[:, 1] < cam.height - 1)
-        tr.raw = nxt.astype(np.float32)
+        nxt, ok = self._klt.track(self._prev_img, image, tr.raw, guess)
+        tr.raw = nxt
         self._tracks = tr.select(ok)
         self._tracks.uv = cam.undistort(self._tracks.raw)
 
@@ -298,7 +264,7 @@ class VisualOdometry:
         mapped = np.nonzero(tr.mp >= 0)[0]
         if len(mapped) < o.min_tracked_points:
             return self._lose(image, t_ns, len(tr))
-        X = np.array([self._points[i] for i in tr.mp[mapped]])
+        X = self._map.positions(tr.mp[mapped])
         uv = tr.uv[mapped]
         R_p, t_p = self._predict(R_cur_prev)
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -335,7 +301,7 @@ class VisualOdometry:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R_VC, p_VC
         return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, int(good.sum()),
-                        len(self._tracks), len(self._points), is_kf, self._unit_ns)
+                        len(self._tracks), len(self._map.points), is_kf, self._unit_ns)
 
     def _need_keyframe(self, n_mapped: int) -> bool:
         o = self.options
@@ -454,10 +420,10 @@ class VisualOdometry:
             self.stats.reinitializations += 1
         kf0 = Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
         kf1 = Keyframe(self._new_kf_id(), R, t)
-        self._kfs = [kf0, kf1]
+        self._map.kfs = [kf0, kf1]
         mp = -np.ones(len(tr), np.int64)
         for X, j in zip(found.X, found.rows):
-            pid = self._add_point(X, tr.desc[j])
+            pid = self._map.add_point(X, tr.desc[j])
             kf0.obs[pid] = uv0[j]
             kf1.obs[pid] = uv1[j]
             mp[j] = pid
@@ -475,19 +441,11 @@ class VisualOdometry:
         cov = self._pose_covariance(found.X, uv1[found.rows])
         self._unit_ns = (self._init.ref_t_ns, t_ns)
         return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, len(found.rows),
-                        len(self._tracks), len(self._points), True, self._unit_ns)
+                        len(self._tracks), len(self._map.points), True, self._unit_ns)
 
     def _new_kf_id(self) -> int:
-        self._next_kf += 1
         self.stats.keyframes += 1
-        return self._next_kf - 1
-
-    def _add_point(self, X: Array, desc: NDArray[np.uint8]) -> int:
-        pid = self._next_point
-        self._next_point += 1
-        self._points[pid] = np.asarray(X, dtype=np.float64)
-        self._point_desc[pid] = desc
-        return pid
+        return self._map.new_keyframe_id()
 
     def _triangulate(self, R0: Array, t0: Array, uv0: Array, R1: Array, t1: Array,
                      uv1: Array) -> tuple[Array, NDArray[np.bool_], Array]:
@@ -504,14 +462,15 @@ class VisualOdometry:
         mapped = np.nonzero(tr.mp >= 0)[0]
         if len(mapped):
             got, desc = self._descriptors_at(image, tr.raw[mapped])
-            ref = np.array([self._point_desc[int(i)] for i in tr.mp[mapped[got]]])
+            ref = np.array([self._map.desc[int(i)] for i in tr.mp[mapped[got]]])
             dist = np.unpackbits(np.bitwise_xor(desc, ref), axis=1).sum(axis=1)
             bad = mapped[got[dist > o.descriptor_max_distance]]
             keep = np.ones(len(tr), dtype=bool)
             keep[bad] = False
             tr = tr.select(keep)
         kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy())
-        kfs = {k.id: k for k in self._kfs}
+        lm = self._map
+        kfs = {k.id: k for k in lm.kfs}
         for j in np.nonzero(tr.mp >= 0)[0]:
             kf.obs[int(tr.mp[j])] = tr.uv[j]
         # triangulate unmapped tracks against their first keyframe
@@ -527,27 +486,25 @@ class VisualOdometry:
                                            kf.R_CV, kf.t_CV, tr.uv[sel])
             for k in np.nonzero(good)[0]:
                 j = sel[k]
-                pid = self._add_point(X[k], tr.desc[j])
+                pid = lm.add_point(X[k], tr.desc[j])
                 anchor.obs[pid] = tr.anchor_uv[j]
                 kf.obs[pid] = tr.uv[j]
                 tr.mp[j] = pid
-                for kid, uv in self._pending_obs.pop(int(tr.tid[j]), []):
+                for kid, uv in lm.pending_obs.pop(int(tr.tid[j]), []):
                     if kid in kfs:
                         kfs[kid].obs[pid] = uv
         if o.multi_view_points:  # this keyframe's view of the tracks still waiting for parallax
             alive = {int(i) for i in tr.tid}
-            self._pending_obs = {i: v for i, v in self._pending_obs.items() if i in alive}
+            lm.pending_obs = {i: v for i, v in lm.pending_obs.items() if i in alive}
             waiting = (tr.mp < 0) & (tr.anchor_kf >= 0) & (tr.anchor_kf != kf.id)
             for j in np.nonzero(waiting)[0]:
-                self._pending_obs.setdefault(int(tr.tid[j]), []).append(
+                lm.pending_obs.setdefault(int(tr.tid[j]), []).append(
                     (kf.id, tr.uv[j].copy()))
         new_anchor = (tr.mp < 0) & (tr.anchor_kf < 0)
         tr.anchor_kf[new_anchor] = kf.id
         tr.anchor_uv[new_anchor] = tr.uv[new_anchor]
         self._tracks = tr
-        self._kfs.append(kf)
-        if len(self._kfs) > o.ba_window:
-            self._kfs = self._kfs[-o.ba_window:]
+        lm.push_keyframe(kf)
         self._local_ba()
         self._hold_unit_with_ground()
         self._after_keyframe(image)
@@ -556,26 +513,14 @@ class VisualOdometry:
         """Cull, detect new features, remember the keyframe's pixels."""
         o = self.options
         tr = self._tracks
-        live = {int(i) for i in tr.mp[tr.mp >= 0]}
-        for k in self._kfs:
-            live.update(k.obs)
-        for pid in [p for p in self._points if p not in live]:
-            if o.reuse_map_points and self._views.get(pid, 0) >= o.reuse_min_views:
-                self._retired[pid] = (self._points[pid], self._point_desc[pid],
-                                      self._kfs[-1].id)
-            self._views.pop(pid, None)
-            self._anchored.discard(pid)
-            del self._points[pid]
-            del self._point_desc[pid]
-        while len(self._retired) > o.reuse_max_points:
-            del self._retired[next(iter(self._retired))]
+        self._map.cull({int(i) for i in tr.mp[tr.mp >= 0]})
         corners = None
-        if self._retired:  # the search and the new features share one FAST run
+        if self._map.retired:  # the search and the new features share one FAST run
             corners = self._corners.corners(image, self._valid_region(image))
             tr = self._tracks = tr.extend(self._revive(image, tr.raw, corners))
         new = self._detect(image, tr.raw, o.max_features - len(tr), corners)
         if len(new):
-            kf = self._kfs[-1]
+            kf = self._map.kfs[-1]
             new.anchor_kf[:] = kf.id
             new.anchor_uv = new.uv.copy()
             tr = tr.extend(new)
@@ -589,31 +534,16 @@ class VisualOdometry:
         """
         Find retired map points again in the new keyframe: new tracks on them (maybe empty).
 
-        Each retired point in front of the keyframe is projected with its pose; ORB features
-        detected away from the ``existing`` tracks (raw pixels) within ``reuse_radius_px`` are
-        compared by descriptor (best under ``reuse_max_distance`` bits and clearly better than the
-        second best); a feature goes to one point at most. ``corners``: the keyframe's FAST
-        corners in the valid region (pixels, responses).
+        ORB features detected away from the ``existing`` tracks (raw pixels) are matched to the
+        retired points in view (:meth:`LocalMap.match_retired`). ``corners``: the keyframe's
+        FAST corners in the valid region (pixels, responses).
         """
-        o = self.options
-        kf, cam = self._kfs[-1], self.camera
-        # optionally only points retired a while ago (``reuse_min_keyframes``)
-        pids = np.array([i for i, v in self._retired.items()
-                         if kf.id - v[2] >= o.reuse_min_keyframes], dtype=np.int64)
+        lm, cam = self._map, self.camera
+        pids, uv = lm.retired_in_view(cam)
         if len(pids) == 0:
             return Tracks.empty()
-        X = np.array([self._retired[int(i)][0] for i in pids])
-        p_C = X @ kf.R_CV.T + kf.t_CV
-        front = p_C[:, 2] > 1e-6
-        uv = np.full((len(pids), 2), -1e9)
-        uv[front] = cam.project(p_C[front])
-        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) \
-            & (uv[:, 1] < cam.height)
-        if not np.any(inside):
-            return Tracks.empty()
-        pids, uv = pids[inside], uv[inside]
         pts, _ = self._corners.select(*self._free_corners(image, existing, corners),
-                                      o.max_features)
+                                      self.options.max_features)
         if not len(pts):
             return Tracks.empty()
         got, desc = self._descriptors_at(image, pts)
@@ -621,93 +551,28 @@ class VisualOdometry:
             return Tracks.empty()
         raw = pts[got]
         kp_uv = cam.undistort(raw)
-        near = cKDTree(kp_uv).query_ball_point(uv, r=o.reuse_radius_px)
-        found: list[tuple[int, int, int]] = []  # (distance, candidate, feature)
-        for c, js in enumerate(near):
-            if not js:
-                continue
-            ref = self._retired[int(pids[c])][1]
-            d = np.unpackbits(np.bitwise_xor(desc[js], ref), axis=1).sum(axis=1)
-            order = np.argsort(d)
-            best = int(d[order[0]])
-            if best > o.reuse_max_distance or (len(d) > 1 and best > 0.8 * d[order[1]]):
-                continue
-            found.append((best, c, int(js[order[0]])))
-        used: set[int] = set()
-        rows, mps = [], []
-        for _, c, j in sorted(found):
-            if j in used:
-                continue
-            used.add(j)
-            pid = int(pids[c])
-            Xp, d_ref, _ = self._retired.pop(pid)
-            self._points[pid], self._point_desc[pid] = Xp, d_ref
-            self._anchored.add(pid)
-            kf.obs[pid] = kp_uv[j]
-            rows.append(j)
-            mps.append(pid)
-        n = len(rows)
+        pairs = lm.match_retired(pids, uv, kp_uv, desc)
+        n = len(pairs)
         if n == 0:
             return Tracks.empty()
         self.stats.revived_points += n
-        sel = np.array(rows, dtype=np.int64)
+        sel = np.array([j for j, _ in pairs], dtype=np.int64)
         tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
         self._next_track += n
-        return Tracks(raw[sel], kp_uv[sel], np.array(mps, dtype=np.int64),
-                      np.full(n, kf.id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
+        return Tracks(raw[sel], kp_uv[sel], np.array([p for _, p in pairs], dtype=np.int64),
+                      np.full(n, lm.kfs[-1].id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
 
     def _local_ba(self) -> None:
-        o = self.options
-        kfs = self._kfs
-        if len(kfs) < 3:
+        """Run the window's BA; drop the tracks of the points it rejected."""
+        bad_pts = self._map.bundle_adjust(self.camera.K)
+        if bad_pts is None:
             return
-        pids = sorted({p for k in kfs for p in k.obs if p in self._points})
-        count = dict.fromkeys(pids, 0)
-        for k in kfs:
-            for p in k.obs:
-                if p in count:
-                    count[p] += 1
-        # a point needs two views to be refined; an anchored (revived, held) one constrains the
-        # poses from one
-        pids = [p for p in pids if count[p] >= 2 or p in self._anchored]
-        for p in pids:
-            self._views[p] = max(self._views.get(p, 0), count[p])
-        if len(pids) < 10:
-            return
-        index = {p: i for i, p in enumerate(pids)}
-        obs_kf, obs_pt, obs_uv = [], [], []
-        for ki, k in enumerate(kfs):
-            for p, uv in k.obs.items():
-                if p in index:
-                    obs_kf.append(ki)
-                    obs_pt.append(index[p])
-                    obs_uv.append(uv)
-        fixed = np.zeros(len(kfs), dtype=bool)
-        fixed[:min(o.ba_fixed, len(kfs) - 1)] = True
-        problem = ba.BaProblem(
-            np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
-            np.array([self._points[p] for p in pids]), np.array(obs_kf, np.int64),
-            np.array(obs_pt, np.int64), np.array(obs_uv), self.camera.K,
-            np.array([p in self._anchored for p in pids], dtype=bool))
-        res = ba.solve(problem, o.ba_max_iterations)
         self.stats.ba_runs += 1
-        for ki, k in enumerate(kfs):
-            k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
-        for p, i in index.items():
-            self._points[p] = res.points[i]
-        bad = res.errors > o.max_reprojection_px * 2
-        for m in np.nonzero(bad)[0]:
-            p = pids[int(obs_pt[m])]
-            kfs[int(obs_kf[m])].obs.pop(p, None)
-        bad_pts = {pids[int(obs_pt[m])] for m in np.nonzero(bad)[0]}
         tr = self._tracks
         drop = np.isin(tr.mp, np.array(sorted(bad_pts), dtype=np.int64))
         self._tracks = tr.select(~drop)
-        for p in bad_pts:
-            self._views.pop(p, None)  # not to be found again either
-            for k in kfs:
-                k.obs.pop(p, None)
-        self._R_CV, self._t_CV = kfs[-1].R_CV.copy(), kfs[-1].t_CV.copy()
+        kf = self._map.kfs[-1]
+        self._R_CV, self._t_CV = kf.R_CV.copy(), kf.t_CV.copy()
 
     def _hold_unit_with_ground(self) -> None:
         """
@@ -721,13 +586,14 @@ class VisualOdometry:
         (``reuse_map_points``) keep their positions: the unit they were made in is the held one.
         """
         g = self._ground
-        if g is None or len(self._kfs) < 3:
+        lm = self._map
+        if g is None or len(lm.kfs) < 3:
             return
         o = self.options
-        kf = self._kfs[-1]
-        if len(self._points) < o.ground_min_points:
+        kf = lm.kfs[-1]
+        if len(lm.points) < o.ground_min_points:
             return
-        p_C = np.array(list(self._points.values())) @ kf.R_CV.T + kf.t_CV
+        p_C = np.array(list(lm.points.values())) @ kf.R_CV.T + kf.t_CV
         plane = ground.fit_ground_plane(p_C[p_C[:, 2] > 0], self._down_C, o.ground_max_tilt_deg,
                                         o.ground_inlier_ratio, o.ground_min_points,
                                         o.ground_max_depth_ratio, seed=kf.id)
@@ -737,12 +603,7 @@ class VisualOdometry:
         if f == 1.0:
             return
         self.stats.ground_log_correction += float(np.log(f))
-        p_VC = -kf.R_CV.T @ kf.t_CV  # the pivot: this keyframe's centre in V [VO units]
-        for pid, X_V in self._points.items():
-            self._points[pid] = p_VC + f * (X_V - p_VC)
-        for k in self._kfs:
-            p_VK = -k.R_CV.T @ k.t_CV
-            k.t_CV = -k.R_CV @ (p_VC + f * (p_VK - p_VC))
+        lm.rescale(f, -kf.R_CV.T @ kf.t_CV)  # the pivot: this keyframe's centre in V [VO units]
         self._R_CV, self._t_CV = kf.R_CV.copy(), kf.t_CV.copy()
         if self._vel is not None:
             self._vel = (self._vel[0], f * self._vel[1])
