@@ -271,7 +271,7 @@ def test_an_alignment_that_never_succeeds_keeps_memory_bounded() -> None:
     assert p.phase is Phase.ALIGNING
     horizon_s = p.options.init.align_max_window_s + p.options.filter.buffer_duration_s + 2.0
     assert len(p._imu) < 200 * horizon_s
-    assert len(p._att_at) <= len(p._window) + 1
+    assert len(p.still.att_at) <= len(p._window) + 1
 
 
 def test_out_of_order_and_duplicate_vo_poses_are_dropped_and_counted(

@@ -5,6 +5,8 @@ The node and the offline tools share this class. Feed IMU samples with :meth:`ad
 with :meth:`add_vo` (a pose may arrive after newer IMU samples: it is applied at its stamp). The
 pipeline detects standstill, initialises lambda (configured or by VO-IMU alignment), anchors the
 vision frame, runs the ESKF and re-anchors when the VO starts a new map or keeps being rejected.
+The phase before the filter proper (standstill, zero-velocity hold, dead reckoning) is
+:class:`vio_ros.core.standstill.Standstill`'s.
 """
 
 from __future__ import annotations
@@ -18,25 +20,20 @@ from enum import Enum
 import numpy as np
 
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
-from vio_ros.core.geometry import (
-    Array,
-    quat_to_rot,
-    rot_between,
-    rot_to_quat,
-    so3_exp,
-    so3_log,
-)
+from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
 from vio_ros.core.initialization import (
     AlignmentResult,
     PreintegrationCache,
     StaticInit,
     align,
     align_vo_observed,
-    detect_static,
     world_from_vision,
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
+from vio_ros.core.records import FusionRecord as FusionRecord
+from vio_ros.core.records import bound_records
+from vio_ros.core.standstill import Standstill
 from vio_ros.core.state import TH, NominalState
 
 
@@ -46,24 +43,6 @@ class Phase(Enum):
     WAITING = "waiting"  # no VO pose yet
     ALIGNING = "aligning"  # collecting the alignment window
     RUNNING = "running"  # filter initialised
-
-
-@dataclass
-class FusionRecord:
-    """Filter state right after a VO pose was processed (accepted or not)."""
-
-    t_ns: int
-    p_WI: Array  # (3,) [m]
-    q_WI: Array  # (4,) [w, x, y, z]
-    v_WI: Array  # (3,) [m/s]
-    b_a: Array  # (3,) [m/s^2]
-    b_g: Array  # (3,) [rad/s]
-    sigma: Array  # (28,) std devs of the error state
-    scale: float  # lambda [VO units / m]
-    scale_sigma: float  # std of lambda
-    nis: float
-    accepted: bool
-    replayed: bool  # produced while replaying the initialisation window (not causal output)
 
 
 @dataclass
@@ -135,7 +114,6 @@ class FusionPipeline:
         self.stats = PipelineStats()
         self.records: list[FusionRecord] = []
         self.alignment: AlignmentResult | None = None
-        self.static: StaticInit | None = None
         self.first_vo_ns: int | None = None
         self.init_ns: int | None = None  # when the filter became available (causal time)
         self._imu: deque[ImuSample] = deque()
@@ -147,21 +125,9 @@ class FusionPipeline:
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
         self._map_start_ns = 0
-        self._static_checked = False
-        self._static_vo: list[PoseMeasurement] = []  # VO poses inside the standstill window
-        self._static_vo_checked = False
-        self._R_att: Array | None = None  # R_WI gyro-propagated from the standstill
-        self._att_prev: ImuSample | None = None
-        self._att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
-        self._att_hist: deque[tuple[int, Array]] = deque()  # recent (t_ns, R_WI)
         self._cam_hist: deque[tuple[int, Array]] = deque()  # (t_ns, p_WC) while running
-        self.standstill_records: list[FusionRecord] = []  # zero-velocity phase before the VO
-        self._holding = False
-        self._hold_over = False
-        self._dead_reckoning = False  # after the standstill, IMU only until the filter starts
-        self.motion_ns: int | None = None  # when the IMU first showed motion (after a standstill,
-        # or its first sample when there was none)
-        self._next_zupt_ns = 0
+        # before the filter proper: standstill, its attitude, zero-velocity hold, dead reckoning
+        self.still = Standstill(options, self.q_IC, self.p_IC, self._count, keep_records)
         # configured lambda0: the data since the filter start, for the batch re-check
         self._check_imu: list[ImuSample] | None = None
         self._check_vo: list[PoseMeasurement] = []
@@ -192,16 +158,29 @@ class FusionPipeline:
         else:
             self._imu.append(sample)
             self._trim_pre_buffer()
-            self._check_static()
-            self._propagate_attitude(sample)
-            self._standstill(sample)
+            self.still.add_imu(sample, self._imu, self.filter, False)
         self._flush_pending()
         return True
 
     @property
+    def static(self) -> StaticInit | None:
+        """Return the standstill at the start (gravity, gyro bias), if any."""
+        return self.still.static
+
+    @property
+    def motion_ns(self) -> int | None:
+        """Return when the IMU first showed motion (None while still)."""
+        return self.still.motion_ns
+
+    @property
+    def standstill_records(self) -> list[FusionRecord]:
+        """Return the zero-velocity phase's records, before the filter proper."""
+        return self.still.records
+
+    @property
     def holding(self) -> bool:
         """Tell whether the filter runs on zero-velocity updates (standstill, before the start)."""
-        return self._holding and self.phase is not Phase.RUNNING
+        return self.still.holding and self.phase is not Phase.RUNNING
 
     @property
     def dead_reckoning(self) -> bool:
@@ -211,7 +190,7 @@ class FusionPipeline:
         That is: moving after a standstill, before the VO-IMU alignment starts the filter. Its
         covariance grows as the IMU noise and biases say.
         """
-        return self._dead_reckoning and self.phase is not Phase.RUNNING
+        return self.still.dead_reckoning and self.phase is not Phase.RUNNING
 
     def add_vo(self, pose: PoseMeasurement) -> None:
         """Add one VO camera pose (applied once the IMU has reached its stamp)."""
@@ -257,132 +236,8 @@ class FusionPipeline:
         if self.phase is Phase.WAITING and self._imu:
             keep = int((self.options.init.static_window_s + 1.0) * 1e9)
             while len(self._imu) > 2 and self._imu[-1].t_ns - self._imu[1].t_ns > keep \
-                    and self._static_checked:
+                    and self.still.checked:
                 self._imu.popleft()
-
-    def _check_static(self) -> None:
-        if self._static_checked or not self._imu:
-            return
-        span = self._imu[-1].t_ns - self._imu[0].t_ns
-        if span >= int(self.options.init.static_window_s * 1e9):
-            self.static = detect_static(list(self._imu), self.options.init,
-                                        self.options.filter.gravity)
-            self._static_checked = True
-
-    def _propagate_attitude(self, sample: ImuSample) -> None:
-        """Before the filter starts: carry the standstill attitude forward with the gyro."""
-        if self.static is None:
-            return
-        if self._R_att is None:
-            self._R_att = rot_between(self.static.accel_mean, np.array([0.0, 0.0, 1.0]))
-            self._att_prev = sample
-            return
-        prev = self._att_prev
-        assert prev is not None
-        dt = (sample.t_ns - prev.t_ns) * NS
-        self._R_att = self._R_att @ so3_exp((0.5 * (sample.w + prev.w)
-                                             - self.static.gyro_bias) * dt)
-        self._att_prev = sample
-        self._att_hist.append((sample.t_ns, self._R_att))
-        while self._att_hist and sample.t_ns - self._att_hist[0][0] > 2_000_000_000:
-            self._att_hist.popleft()
-
-    def _standstill(self, sample: ImuSample) -> None:
-        """
-        Before the filter starts: odometry from the IMU, at standstill or moving.
-
-        After a detected standstill the filter holds it with zero-velocity updates while the IMU
-        stays still (whether or not the VO has started), then dead-reckons on the IMU once it
-        moves. Without a standstill (moving from the first samples, or a "standstill" the VO
-        showed to be a constant-rate turn) it dead-reckons from :meth:`_start_moving`. Either
-        way the VO-IMU alignment starts the filter proper as usual.
-        """
-        init = self.options.init
-        if self._dead_reckoning:
-            if self.phase is Phase.RUNNING:
-                self._dead_reckoning = False  # the alignment started the filter
-            else:
-                self.filter.propagate(sample)
-            return
-        if self.phase is Phase.RUNNING or not init.standstill_updates:
-            self._holding = False
-            return
-        moving_start = init.moving_start_speed_sigma > 0.0
-        if not self._holding:
-            if self._hold_over or not self._static_checked:
-                return
-            if self.static is None:
-                if moving_start:
-                    self._start_moving(sample)
-                return
-            if self._R_att is None:
-                return
-            x = NominalState()
-            x.q_WI = rot_to_quat(self._R_att)
-            x.b_g = self.static.gyro_bias.copy()
-            x.q_IC, x.p_IC = self.q_IC.copy(), self.p_IC.copy()
-            if init.initial_scale > 0.0:
-                x.s = math.log(init.initial_scale)
-            f = self.filter
-            f.initialize(sample, x, f.default_sigmas(1.0, init.zupt_sigma))
-            self._holding = True
-            self._next_zupt_ns = sample.t_ns
-            return
-        if self.static is None:  # the VO saw the "standstill" turn: it was a steady cruise
-            self._holding = False
-            if moving_start:
-                self._start_moving(sample)
-            else:
-                self._hold_over = True
-            return
-        f = self.filter
-        f.propagate(sample)
-        if sample.t_ns < self._next_zupt_ns:
-            return
-        self._next_zupt_ns = sample.t_ns + int(init.zupt_interval_s * 1e9)
-        horizon = sample.t_ns - int(init.static_window_s * 1e9)
-        recent = [s for s in self._imu if s.t_ns >= horizon]
-        if detect_static(recent, init, self.options.filter.gravity) is None:
-            # moving: IMU only (growing covariance) until the VO-IMU alignment starts the filter
-            self._holding, self._hold_over, self._dead_reckoning = False, True, True
-            self.motion_ns = sample.t_ns
-            return
-        f.update_zero_velocity(init.zupt_sigma)
-        x, sigma = f.x, f.sigma()
-        self.standstill_records.append(FusionRecord(
-            sample.t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(),
-            x.b_g.copy(), sigma, math.nan, math.nan, math.nan, True, False))
-        self._bound(self.standstill_records)
-
-    def _start_moving(self, sample: ImuSample) -> None:
-        """
-        No standstill at the start: dead-reckon on the IMU until the alignment starts the filter.
-
-        Roll and pitch come from the mean accelerometer over the IMU buffer (static_window_s and
-        more), with a std that covers the unmodelled acceleration; the velocity is unknown (zero
-        with ``moving_start_speed_sigma``), the gyro bias zero with its configured std. The
-        heading defines the odometry frame. The covariance then grows as the IMU says.
-        """
-        init, g = self.options.init, self.options.filter.gravity
-        a = np.array([s.a for s in self._imu])
-        a_mean = a.mean(axis=0)
-        # what the mean cannot tell from gravity: a horizontal acceleration a_h adds to the norm
-        # only as |a|^2 = g^2 + a_h^2; plus the norm's departure from g and the spread around it
-        norm = float(np.linalg.norm(a_mean))
-        unknown = (math.sqrt(max(norm**2 - g**2, 0.0)) + abs(norm - g)
-                   + float(np.linalg.norm(a.std(axis=0))))
-        tilt_sigma = max(init.moving_start_tilt_sigma, math.atan2(unknown, g))
-        x = NominalState()
-        x.q_WI = rot_to_quat(rot_between(a_mean, np.array([0.0, 0.0, 1.0])))
-        x.q_IC, x.p_IC = self.q_IC.copy(), self.p_IC.copy()
-        if init.initial_scale > 0.0:
-            x.s = math.log(init.initial_scale)
-        f = self.filter
-        sig = f.default_sigmas(1.0, init.moving_start_speed_sigma)
-        sig[TH.start:TH.start + 2] = tilt_sigma  # roll, pitch
-        f.initialize(sample, x, sig)
-        self._hold_over, self._dead_reckoning = True, True
-        self.motion_ns = self._imu[0].t_ns  # moving since the first sample
 
     def _remember_camera(self, t_ns: int) -> None:
         """Keep the camera position p_WC [m] at IMU rate for the last buffer_duration_s + 5 s."""
@@ -429,7 +284,7 @@ class FusionPipeline:
         if self.phase is Phase.RUNNING:
             self._update(pose, replayed=False)
             return
-        self._check_static_against_vo(pose)
+        self.still.check_against_vo(pose)
         if self.phase is Phase.ALIGNING:
             self._trim_aligning(pose)
         if not self._imu or pose.t_ns < self._imu[0].t_ns:
@@ -450,9 +305,7 @@ class FusionPipeline:
         if (pose.t_ns - self._map_start_ns) * NS < settle:
             return  # the VO's start-up transient would bias the automatic lambda0
         self._window.append(pose)
-        if self._R_att is not None:  # the attitude at the pose's stamp (it may come late)
-            earlier = [R for t, R in self._att_hist if t <= pose.t_ns]
-            self._att_at[pose.t_ns] = (earlier[-1] if earlier else self._R_att).copy()
+        self.still.remember_attitude(pose.t_ns)  # the attitude at the pose's stamp
         self._try_initialize()
 
     def _trim_aligning(self, pose: PoseMeasurement) -> None:
@@ -467,63 +320,16 @@ class FusionPipeline:
         horizon = oldest - int((self.options.filter.buffer_duration_s + 1.0) * 1e9)
         while len(self._imu) > 2 and self._imu[1].t_ns < horizon:
             self._imu.popleft()
-        for t in [t for t in self._att_at if t < oldest]:
-            del self._att_at[t]
+        self.still.forget_attitudes_before(oldest)
 
     def _gravity_in_vision(self) -> Array | None:
         """Gravity in V at the first window pose from the standstill attitude, if any."""
-        R_WI = self._att_at.get(self._window[0].t_ns)
+        R_WI = self.still.att_at.get(self._window[0].t_ns)
         if self.static is None or R_WI is None:
             return None
         R_VI = quat_to_rot(self._window[0].q_VC) @ quat_to_rot(self.q_IC).T
         g_W = np.array([0.0, 0.0, -self.options.filter.gravity])
         return R_VI @ R_WI.T @ g_W
-
-    def _check_static_against_vo(self, pose: PoseMeasurement) -> None:
-        """
-        Drop a standstill during which the VO saw the camera rotate.
-
-        An IMU cannot tell standstill from constant velocity: a vehicle cruising at a constant
-        turn rate looks still, and the "gyro bias" would be its turn rate. The VO's rotation over
-        the standstill window (no scale needed) tells them apart.
-        """
-        if self._static_vo_checked:
-            return
-        st_ = self.static
-        if st_ is None or pose.t_ns < st_.t_ns:
-            if self._static_checked and st_ is None:
-                self._static_vo_checked = True  # no standstill to check
-                return
-            window = int(self.options.init.static_window_s * 1e9)
-            self._static_vo = [p for p in self._static_vo if pose.t_ns - p.t_ns <= window]
-            self._static_vo.append(pose)  # before the standstill test has its window
-            return
-        self._static_vo_checked = True
-        t1 = st_.t_ns
-        t0 = t1 - int(self.options.init.static_window_s * 1e9)
-        seen = [p for p in self._static_vo if t0 <= p.t_ns <= t1] + [pose]
-        self._static_vo = []
-        if len(seen) < 4 or seen[-1].t_ns - seen[0].t_ns < (t1 - t0) // 2:
-            return
-        # rate = slope of the rotation vectors (in I) against time; significant if it exceeds
-        # both the threshold and 5 sigma of its own fit (the VO's orientation noise; the norm of
-        # three axes, and a noise estimated from few poses)
-        R0, R_IC = quat_to_rot(seen[0].q_VC), quat_to_rot(self.q_IC)
-        t = np.array([(p.t_ns - seen[0].t_ns) * NS for p in seen])
-        phi = np.array([R_IC @ so3_log(R0.T @ quat_to_rot(p.q_VC)) for p in seen])
-        A = np.column_stack([t, np.ones_like(t)])
-        coef, *_ = np.linalg.lstsq(A, phi, rcond=None)
-        rate_I = coef[0]
-        dof = max(len(t) - 2, 1)
-        noise = float(np.sqrt(np.sum((phi - A @ coef) ** 2) / (3 * dof)))
-        rate_sigma = noise / float(np.sqrt(np.sum((t - t.mean()) ** 2)))
-        if float(np.linalg.norm(rate_I)) > max(self.options.init.static_max_vo_rate,
-                                               5.0 * rate_sigma):
-            self._count("standstill_rotating")  # moving: no standstill gravity or gyro bias
-            self.static = None
-            self._R_att = None
-            self._att_hist.clear()
-            self._att_at.clear()
 
     def _try_initialize(self, final: bool = False) -> None:
         """
@@ -743,7 +549,7 @@ class FusionPipeline:
         f.anchor(first)  # also makes this state the first snapshot for delayed updates
         # the standstill hold may have gone on while the VO window filled: the records from the
         # first window pose on come from the filter proper now
-        self.standstill_records = [r for r in self.standstill_records if r.t_ns < first.t_ns]
+        self.still.keep_records_before(first.t_ns)
         self.phase = Phase.RUNNING
         self.init_ns = self._window[-1].t_ns
         window = self._window[1:]
@@ -801,10 +607,4 @@ class FusionPipeline:
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
             sigma, x.scale, x.scale * float(sigma[15]), nis, accepted, replayed))
-        self._bound(self.records)
-
-    def _bound(self, records: list[FusionRecord]) -> None:
-        """Drop the oldest records beyond ``keep_records`` (in halves: amortised O(1))."""
-        k = self.keep_records
-        if k is not None and len(records) > 2 * k:
-            del records[:-k]
+        bound_records(self.records, self.keep_records)
