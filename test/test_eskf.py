@@ -115,8 +115,13 @@ def test_transition_matrix_matches_numerical() -> None:
     np.testing.assert_allclose(F, F_num, atol=5e-4)
     np.testing.assert_allclose(F[6:9, 12:15], F_num[6:9, 12:15], atol=5e-5)  # dth/dbg
     np.testing.assert_allclose(F[0:6, 0:6], F_num[0:6, 0:6], atol=1e-9)  # dp/dv, identities
+    # p and v against attitude and accelerometer bias: exact up to the differences' own error.
+    # dp/dtheta and dp/db_a are only ~|a| dt^2 / 2 (9e-5, 1e-5): the 5e-4 above would pass
+    # with them zeroed
+    np.testing.assert_allclose(F[0:6, 6:12], F_num[0:6, 6:12], rtol=0, atol=1e-8)
     # and the blocks that matter are far from zero, so the comparison is not vacuous
     assert np.abs(F[3:6, 6:9]).max() > 0.01 and np.abs(F[6:9, 12:15]).max() > 0.003
+    assert np.abs(F[0:3, 6:9]).max() > 5e-5 and np.abs(F[0:3, 9:12]).max() > 5e-6
 
 
 def test_propagation_reproduces_analytic_motion() -> None:

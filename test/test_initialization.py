@@ -40,6 +40,12 @@ def drive(noise_free: bool, vo_noise: float) -> tuple[ImuData, list[PoseMeasurem
     return imu, poses, T
 
 
+def drive_truth() -> Any:
+    """Return the body truth (at the IMU stamps) of :func:`drive`'s trajectory."""
+    body = builtin_drive(20.0, 200.0, seed=2, standstill_s=0.0)
+    return synthesize_imu(body, ImuNoise(), SynthOptions(rate_hz=200.0, noise_free=True))[1]
+
+
 SOLVERS = pytest.mark.parametrize("solve", [align, align_vo_observed],
                                   ids=["vo_regressor", "vo_observed"])
 
@@ -53,7 +59,17 @@ def test_alignment_recovers_scale_and_gravity_exactly_without_noise(solve: Any) 
               b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1)
     assert a is not None
     assert abs(a.scale - 2.0) < 1e-3
-    assert abs(np.linalg.norm(a.g_V) - 9.81) < 1e-9
+    # gravity's direction in V (its norm holds by construction): the VO's frame V is the
+    # camera's at the first simulated pose, so g_V = R_CW g_W there
+    from vio_ros.core.geometry import quat_to_rot
+
+    truth = drive_truth()
+    k = int(np.argmin(np.abs(truth.t_ns - poses[30].t_ns)))
+    R_VI = quat_to_rot(poses[30].q_VC) @ T[:3, :3].T  # V from the IMU at a pose
+    R_WI = quat_to_rot(truth.q[k])
+    g_true = R_VI @ R_WI.T @ np.array([0.0, 0.0, -9.81])
+    angle = np.degrees(np.arccos(np.clip(a.g_V @ g_true / 9.81**2, -1, 1)))
+    assert angle < 0.05, angle
     assert np.linalg.norm(a.b_a) < 1e-3
 
 
