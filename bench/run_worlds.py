@@ -144,6 +144,33 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def summarize(rows: list[dict[str, Any]], names: list[str],
+              starts: list[float]) -> dict[str, Any]:
+    """
+    Return worlds.json's content from the run rows (any order) of the cases ``names``.
+
+    Rows sorted by case then start; a case passes only if every one of its runs does; "worst"
+    over all runs: the largest start delay, final lambda error, VO ATE and t5 (and how many runs
+    never came within 5 %), the smallest tracked fraction.
+    """
+    order = {name: i for i, name in enumerate(names)}
+    rows = sorted(rows, key=lambda r: (order[r["case"]["name"]], r["start_s"]))
+
+    def largest(key: str) -> Any:
+        return max((r[key] for r in rows if r[key] is not None), default=None)
+
+    passed = {n: all(all(r["checks"].values()) for r in rows if r["case"]["name"] == n)
+              for n in names}
+    worst = {k: largest(k) for k in ("start_after_motion_s", "final_scale_error",
+                                     "vo_ate_sim3_pct_of_path", "t_within_5pct_s")}
+    worst["never_within_5pct"] = sum(r["t_within_5pct_s"] is None for r in rows)
+    worst["tracked_after_start"] = min((r["tracked_after_start"] for r in rows
+                                        if r["tracked_after_start"] is not None), default=None)
+    return {"cases": rows, "targets": TARGETS, "starts_s": starts,
+            "runs": len(rows),  # same worlds and IMU noise, different starts
+            "passed": sum(passed.values()), "total": len(names), "worst": worst}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Render and run every case (two at a time), write worlds.json, print the table."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -167,27 +194,12 @@ def main(argv: list[str] | None = None) -> int:
         more = [(w, s) for s in others for w in cases]
         rows += list(pool.map(run_case, [w for w, _ in more], [out] * len(more),
                               [True] * len(more), [s for _, s in more]))
-    rows.sort(key=lambda r: (CASES.index(next(w for w in CASES if w.name == r["case"]["name"])),
-                             r["start_s"]))
-    passed = {w.name: all(all(r["checks"].values()) for r in rows if r["case"]["name"] == w.name)
-              for w in cases}
-    summary = {"cases": rows, "targets": TARGETS, "starts_s": args.starts,
-               "runs": len(rows),  # same worlds and IMU noise, different starts
-               "passed": sum(passed.values()), "total": len(cases),
-               "worst": {k: max((r[k] for r in rows if r[k] is not None), default=None)
-                         for k in ("start_after_motion_s", "final_scale_error",
-                                   "vo_ate_sim3_pct_of_path")}
-               | {"t_within_5pct_s": max((r["t_within_5pct_s"] for r in rows
-                                         if r["t_within_5pct_s"] is not None), default=None),
-                  "never_within_5pct": sum(r["t_within_5pct_s"] is None for r in rows)}
-               | {"tracked_after_start": min((r["tracked_after_start"] for r in rows
-                                              if r["tracked_after_start"] is not None),
-                                             default=None)}}
+    summary = summarize(rows, [w.name for w in cases], args.starts)
     with atomic_write(out / "worlds.json") as fh:
         json.dump(jsonable(summary), fh, indent=2)
-    print(table(rows))
+    print(table(summary["cases"]))
     print(f"worlds: {summary['passed']}/{summary['total']} cases pass in every run; worst over "
-          f"{len(rows)} runs: " + json.dumps(jsonable(summary["worst"])))
+          f"{summary['runs']} runs: " + json.dumps(jsonable(summary["worst"])))
     sys.stdout.flush()
     return 0
 
