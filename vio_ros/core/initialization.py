@@ -10,7 +10,9 @@ is needed.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -143,6 +145,41 @@ def _tangent_basis(g_dir: Array) -> Array:
     return np.stack([b1, np.cross(g_dir, b1)], axis=1)
 
 
+_Out = TypeVar("_Out", bound=tuple[Any, ...])
+
+
+def _refine_gravity(solve: Callable[[Array], _Out | None], g_dir: Array,
+                    step: Callable[[_Out], Array]) -> tuple[Array, _Out | None] | None:
+    """
+    Refine gravity's direction on the sphere |g| = gravity (4 tangent-space steps).
+
+    ``solve(g_dir)``: the linear solve with g along ``g_dir`` (None: degenerate); ``step(out)``:
+    the tangent step (2,) [rad] its solution gives. Returns the direction and the final solve's
+    output, or None when an intermediate solve fails.
+    """
+    for _ in range(4):
+        out = solve(g_dir)
+        if out is None:
+            return None
+        g_new = g_dir + _tangent_basis(g_dir) @ step(out)
+        g_dir = g_new / np.linalg.norm(g_new)
+    return g_dir, solve(g_dir)
+
+
+def _scaled_covariance(A: Array, res: Array) -> Array | None:
+    """
+    Return the solution's covariance (A^T A)^-1, inflated by chi2/dof when above 1 (None: singular).
+
+    The residuals ``res`` are normalised by the noise model: chi2/dof ~ 1 when it holds.
+    """
+    dof = max(len(res) - A.shape[1], 1)
+    chi2_dof = float(res @ res) / dof
+    try:
+        return np.asarray(np.linalg.inv(A.T @ A) * max(chi2_dof, 1.0), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g: Array,
             keyframe_interval_s: float, cache: PreintegrationCache | None = None,
             ) -> tuple[list[PoseMeasurement], list[Preintegrated], list[Array], Array] | None:
@@ -255,23 +292,16 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
         g_est = out[0][out[3]:out[3] + 3]
         if np.linalg.norm(g_est) < 1e-3:
             return None
-        g_dir = g_est / np.linalg.norm(g_est)
-        for _ in range(4):  # refine on the sphere |g| = gravity
-            out = solve(g_dir)
-            if out is None:
-                return None
-            sol, _, _, c_g = out
-            g_new = g_dir + _tangent_basis(g_dir) @ sol[c_g:c_g + 2]
-            g_dir = g_new / np.linalg.norm(g_new)
-        out = solve(g_dir)
+        refined = _refine_gravity(solve, g_est / np.linalg.norm(g_est),
+                                  lambda o: o[0][o[3]:o[3] + 2])
+        if refined is None:
+            return None
+        g_dir, out = refined
     if out is None:
         return None
     sol, A, res, c_g = out
-    dof = max(len(res) - A.shape[1], 1)
-    chi2_dof = float(res @ res) / dof  # residuals are normalised: ~1 if the noise model holds
-    try:
-        cov = np.linalg.inv(A.T @ A) * max(chi2_dof, 1.0)
-    except np.linalg.LinAlgError:
+    cov = _scaled_covariance(A, res)
+    if cov is None:
         return None
     if fixed_scale is None:
         mu = float(sol[i_mu])
@@ -389,25 +419,17 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
         G = sol[c_g:c_g + 3]
         if np.linalg.norm(G) < 1e-9:
             return None
-        g_dir = G / np.linalg.norm(G)
-        for _ in range(4):  # refine on the sphere |g| = gravity
-            out = solve(g_dir)
-            if out is None:
-                return None
-            sol, _, _, c_g, _ = out
-            lam = float(sol[0]) if free_scale else lam_fixed
-            g_new = g_dir + _tangent_basis(g_dir) @ (sol[c_g:c_g + 2] / lam)
-            g_dir = g_new / np.linalg.norm(g_new)
-        out = solve(g_dir)
+        refined = _refine_gravity(solve, G / np.linalg.norm(G), lambda o: o[0][o[3]:o[3] + 2] / (
+            float(o[0][0]) if free_scale else lam_fixed))  # xi = lambda x the tangent step
+        if refined is None:
+            return None
+        g_dir, out = refined
     if out is None:
         return None
     sol, A, y, c_g, c_b = out
     res = A @ sol - y
-    dof = max(len(res) - A.shape[1], 1)
-    chi2_dof = float(res @ res) / dof
-    try:
-        cov = np.linalg.inv(A.T @ A) * max(chi2_dof, 1.0)
-    except np.linalg.LinAlgError:
+    cov = _scaled_covariance(A, res)
+    if cov is None:
         return None
     lam = float(sol[0]) if free_scale else lam_fixed
     scale_sigma = float(np.sqrt(max(cov[0, 0], 0.0))) if free_scale else 0.0

@@ -158,7 +158,7 @@ class FusionPipeline:
         else:
             self._imu.append(sample)
             self._trim_pre_buffer()
-            self.still.add_imu(sample, self._imu, self.filter, False)
+            self.still.add_imu(sample, self._imu, self.filter)  # only before the filter proper
         self._flush_pending()
         return True
 

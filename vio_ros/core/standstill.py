@@ -64,15 +64,11 @@ class Standstill:
         self._att_hist: deque[tuple[int, Array]] = deque()  # recent (t_ns, R_WI)
         self.att_at: dict[int, Array] = {}  # R_WI at each windowed VO pose stamp
 
-    def add_imu(self, sample: ImuSample, imu: deque[ImuSample], f: Eskf, running: bool) -> None:
-        """
-        Take one IMU sample (already in ``imu``, the pipeline's buffer) with the filter ``f``.
-
-        ``running``: the alignment has started the filter proper.
-        """
+    def add_imu(self, sample: ImuSample, imu: deque[ImuSample], f: Eskf) -> None:
+        """Take one IMU sample (already in ``imu``, the pipeline's buffer) with the filter ``f``."""
         self._check_static(imu)
         self._propagate_attitude(sample)
-        self._hold_or_reckon(sample, imu, f, running)
+        self._hold_or_reckon(sample, imu, f)
 
     def remember_attitude(self, t_ns: int) -> None:
         """Keep the attitude at a windowed VO pose's stamp (it may come late)."""
@@ -117,8 +113,7 @@ class Standstill:
         while self._att_hist and sample.t_ns - self._att_hist[0][0] > 2_000_000_000:
             self._att_hist.popleft()
 
-    def _hold_or_reckon(self, sample: ImuSample, imu: deque[ImuSample], f: Eskf,
-                        running: bool) -> None:
+    def _hold_or_reckon(self, sample: ImuSample, imu: deque[ImuSample], f: Eskf) -> None:
         """
         Odometry from the IMU, at standstill or moving.
 
@@ -130,12 +125,9 @@ class Standstill:
         """
         init = self.options.init
         if self.dead_reckoning:
-            if running:
-                self.dead_reckoning = False  # the alignment started the filter
-            else:
-                f.propagate(sample)
+            f.propagate(sample)
             return
-        if running or not init.standstill_updates:
+        if not init.standstill_updates:
             self.holding = False
             return
         moving_start = init.moving_start_speed_sigma > 0.0
