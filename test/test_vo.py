@@ -423,3 +423,64 @@ def test_local_map_retires_unseen_points_and_finds_them_again() -> None:
     assert set(lm.points) == {pids[0], pids[2], pids[4]} and lm.anchored == {pids[2], pids[4]}
     assert list(lm.retired) == [pids[3]]
     assert np.allclose(lm.kfs[-1].obs[pids[2]], uv[0] + 0.5)
+
+
+def test_retired_points_behave_as_an_ordered_dict() -> None:
+    """The column store keeps the dict it replaced: order, values, pops, caps, compaction."""
+    from vio_ros.core.vo.retired import RetiredPoints
+
+    rng = np.random.default_rng(11)
+    store = RetiredPoints()
+    ref: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+    next_id = 0
+    for step in range(3000):
+        op = rng.random()
+        if op < 0.55 or not ref:
+            X, d = rng.normal(size=3), rng.integers(0, 256, 32, dtype=np.uint8)
+            store[next_id] = (X, d, step)
+            ref[next_id] = (X, d, step)
+            next_id += 1
+        elif op < 0.8:
+            pid = list(ref)[int(rng.integers(len(ref)))]
+            got, want = store.pop(pid), ref.pop(pid)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+            assert got[2] == want[2]
+        else:
+            assert store.pop_oldest() == next(iter(ref))
+            del ref[next(iter(ref))]
+        assert len(store) == len(ref) and bool(store) == bool(ref)
+    assert list(store) == list(ref)
+    ids, X, kf = store.columns()
+    assert ids.tolist() == list(ref)
+    assert np.array_equal(X, np.array([v[0] for v in ref.values()]))
+    assert kf.tolist() == [v[2] for v in ref.values()]
+    pick = ids[::3]
+    assert np.array_equal(store.descriptors(pick), np.array([ref[int(p)][1] for p in pick]))
+    store.clear()
+    assert len(store) == 0 and list(store) == [] and len(store.columns()[0]) == 0
+
+
+def test_match_retired_takes_the_clearly_best_feature_only() -> None:
+    """Ratio test: a point with two near-equal candidates stays retired; a clear best wins."""
+    from vio_ros.core.vo.local_map import LocalMap
+    from vio_ros.core.vo.tracks import Keyframe
+
+    rng = np.random.default_rng(3)
+    lm = LocalMap(VoOptions(reuse_map_points=True, reuse_radius_px=5.0))
+    lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+    ref = rng.integers(0, 256, (2, 32), dtype=np.uint8)
+    lm.retired[7] = (np.array([0.0, 0, 5]), ref[0], 0)
+    lm.retired[9] = (np.array([1.0, 0, 5]), ref[1], 0)
+
+    def flip(d: np.ndarray, bits: int) -> np.ndarray:
+        out = np.unpackbits(d.copy())
+        out[:bits] ^= 1
+        return np.packbits(out)
+
+    uv = np.array([[100.0, 100.0], [300.0, 100.0]])
+    kp_uv = np.array([[101.0, 100.0], [99.0, 101.0], [301.0, 100.0], [300.0, 102.0]])
+    # point 7: candidates 10 and 11 bits away (ambiguous); point 9: 12 and 40 bits away
+    kp_desc = np.array([flip(ref[0], 10), flip(ref[0], 11), flip(ref[1], 40), flip(ref[1], 12)])
+    pairs = lm.match_retired(np.array([7, 9]), uv, kp_uv, kp_desc)
+    assert pairs == [(3, 9)]
+    assert list(lm.retired) == [7] and 9 in lm.points and lm.anchored == {9}

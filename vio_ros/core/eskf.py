@@ -15,6 +15,7 @@ the poses does not describe, and lambda's std must cover it.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from collections.abc import Callable
@@ -392,8 +393,9 @@ class Eskf:
             result = apply()
             self._snapshot_now()
             return result
-        snap = None
-        for entry in reversed(self._snapshots):
+        snap, k = None, len(self._snapshots)
+        for entry in reversed(self._snapshots):  # stamps ascend: the latest at or before t_ns
+            k -= 1
             if entry[0] <= t_ns:
                 snap = entry
                 break
@@ -408,7 +410,9 @@ class Eskf:
         t_now, last_now = self.t_ns, self._last
         self.x, self.P = snap[1].copy(), snap[2].copy()
         self.t_ns, self._last = snap[0], snap[3]
-        kept_snapshots = [e for e in self._snapshots if e[0] <= snap[0] and e[0] < t_ns]
+        kept_snapshots = list(itertools.islice(self._snapshots, k + 1))  # up to the one taken
+        while kept_snapshots and kept_snapshots[-1][0] >= t_ns:
+            kept_snapshots.pop()  # the one at t_ns itself is replaced by the result's
         replay: list[ImuSample] = []
         for s in later:
             if s.t_ns <= t_ns:

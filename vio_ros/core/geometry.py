@@ -8,6 +8,8 @@ Every function takes and returns plain float64 numpy arrays; batch variants take
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -112,7 +114,7 @@ def quat_log(q: Array) -> Array:
 def so3_exp(phi: Array) -> Array:
     """Rotation matrix ``Exp(phi)`` of a rotation vector (3,) [rad] (Rodrigues)."""
     phi = np.asarray(phi, dtype=np.float64)
-    angle = float(np.linalg.norm(phi))
+    angle = math.sqrt(float(phi.dot(phi)))  # what np.linalg.norm computes, without its checks
     K = skew(phi)
     if angle < 1e-8:
         return np.eye(3) + K + 0.5 * K @ K

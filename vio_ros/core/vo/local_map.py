@@ -27,9 +27,11 @@ from scipy.spatial import cKDTree
 from vio_ros.core.options import VoOptions
 from vio_ros.core.vo import ba
 from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.retired import RetiredPoints
 from vio_ros.core.vo.tracks import Keyframe
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)
 
 
 class LocalMap:
@@ -47,7 +49,7 @@ class LocalMap:
         # points that left the BA window (position in V, descriptor, keyframe id), oldest first,
         # and the revived ones, which the BA then holds fixed: the map's unit as it was when
         # they were made
-        self.retired: dict[int, tuple[Array, NDArray[np.uint8], int]] = {}
+        self.retired = RetiredPoints()
         self.views: dict[int, int] = {}  # most keyframes of one BA window that saw a point
         self.anchored: set[int] = set()
         self._next_point = 0
@@ -169,7 +171,7 @@ class LocalMap:
             del self.points[pid]
             del self.desc[pid]
         while len(self.retired) > o.reuse_max_points:
-            del self.retired[next(iter(self.retired))]
+            self.retired.pop_oldest()
 
     def retired_in_view(self, camera: CameraModel) -> tuple[NDArray[np.int64], Array]:
         """
@@ -179,11 +181,11 @@ class LocalMap:
         """
         o = self.options
         kf = self.kfs[-1]
-        pids = np.array([i for i, v in self.retired.items()
-                         if kf.id - v[2] >= o.reuse_min_keyframes], dtype=np.int64)
+        pids, X, kf_ids = self.retired.columns()
+        old = kf.id - kf_ids >= o.reuse_min_keyframes
+        pids, X = pids[old], X[old]
         if len(pids) == 0:
             return pids, np.zeros((0, 2))
-        X = np.array([self.retired[int(i)][0] for i in pids])
         p_C = X @ kf.R_CV.T + kf.t_CV
         front = p_C[:, 2] > 1e-6
         uv = np.full((len(pids), 2), -1e9)
@@ -207,20 +209,26 @@ class LocalMap:
         o = self.options
         kf = self.kfs[-1]
         near = cKDTree(kp_uv).query_ball_point(uv, r=o.reuse_radius_px)
-        found: list[tuple[int, int, int]] = []  # (distance, candidate, feature)
-        for c, js in enumerate(near):
-            if not js:
-                continue
-            ref = self.retired[int(pids[c])][1]
-            d = np.unpackbits(np.bitwise_xor(kp_desc[js], ref), axis=1).sum(axis=1)
-            order = np.argsort(d)
-            best = int(d[order[0]])
-            if best > o.reuse_max_distance or (len(d) > 1 and best > 0.8 * d[order[1]]):
-                continue
-            found.append((best, c, int(js[order[0]])))
+        counts = np.fromiter((len(js) for js in near), np.int64, len(near))
+        if not counts.sum():
+            return []
+        # every candidate pair's Hamming distance at once; per point, its pairs by distance
+        # (ties in the order the tree returned them)
+        cand = np.repeat(np.arange(len(near)), counts)
+        feat = np.fromiter((j for js in near for j in js), np.int64, int(counts.sum()))
+        dist = _POPCOUNT[np.bitwise_xor(kp_desc[feat],
+                                        self.retired.descriptors(pids[cand]))].sum(axis=1)
+        order = np.lexsort((dist, cand))
+        seen = np.nonzero(counts)[0]
+        first = (np.cumsum(counts) - counts)[seen]
+        best = dist[order[first]]
+        second = dist[order[np.minimum(first + 1, len(order) - 1)]]
+        ok = (best <= o.reuse_max_distance) & ~((counts[seen] > 1) & (best > 0.8 * second))
+        # (distance, candidate, feature)
+        found = sorted(zip(best[ok].tolist(), seen[ok].tolist(), feat[order[first[ok]]].tolist()))
         used: set[int] = set()
         pairs: list[tuple[int, int]] = []
-        for _, c, j in sorted(found):
+        for _, c, j in found:
             if j in used:
                 continue
             used.add(j)
