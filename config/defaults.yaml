@@ -26,6 +26,12 @@ filter:
   vo_sigma_p: 0.1
   vo_sigma_theta: 0.05
   use_vo_covariance: false
+  vo_relative: false
+  vo_increment_sigma_p: 0.02
+  vo_increment_sigma_theta: 0.005
+  vo_increment_bias_sigma: 0.0
+  vo_increment_bias_tau_s: 1.0
+  vo_relative_with_poses: false
   nis_gate_probability: 0.999
   update_iterations: 1
   max_consecutive_rejections: 5

@@ -23,12 +23,13 @@ from vio_ros.core.geometry import (
     quat_multiply,
     quat_normalize,
     quat_to_rot,
+    rot_to_quat,
     small_angle_error,
     so3_exp,
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise, OptionsError, PipelineOptions
-from vio_ros.core.state import NominalState
+from vio_ros.core.state import Clone, NominalState
 from vio_ros.tools.vio_demo import simulated_inputs
 
 RNG = np.random.default_rng(7)
@@ -533,3 +534,177 @@ def test_the_vo_unit_wander_is_measured_from_a_run_with_truth() -> None:
     assert est["vo_unit_wander_sigma"] == pytest.approx(0.02, rel=0.15)
     assert est["vo_unit_wander_tau_s"] == pytest.approx(15.0, rel=0.3)
     assert unit_wander(w[:10]) == {"vo_unit_wander_sigma": None, "vo_unit_wander_tau_s": None}
+
+
+# ---------------------------------------------------------------------- relative updates
+def _increment_of(x: NominalState, c: Clone, t_ns: int) -> PoseMeasurement:
+    """Return the VO pose at ``t_ns`` after clone ``c`` that ``x`` predicts exactly."""
+    R_IC = quat_to_rot(x.q_IC)
+    R_WC, R_WCc = quat_to_rot(x.q_WI) @ R_IC, quat_to_rot(c.q_WI) @ R_IC
+    d = (x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC) - (c.p_WI + quat_to_rot(c.q_WI) @ x.p_IC)
+    R_VCc = quat_to_rot(c.q_VC)
+    b_dt = x.b_vo * ((t_ns - c.t_ns) * 1e-9)
+    return PoseMeasurement(t_ns, c.p_VC + R_VCc @ (x.scale * (R_WCc.T @ d + b_dt)),
+                           rot_to_quat(R_VCc @ R_WCc.T @ R_WC))
+
+
+def test_relative_jacobians_match_numerical() -> None:
+    """The increment's Jacobians on the state (p, v, th, b_a, b_g, s, b_vo) and the clone."""
+    x = random_state()
+    x.b_vo = RNG.normal(size=3) * 0.2
+    c = Clone(RNG.normal(size=3) * 3, quat_normalize(RNG.normal(size=4)), RNG.normal(size=3),
+              quat_normalize(RNG.normal(size=4)), 1_000_000_000)
+    z = _increment_of(x, c, 1_100_000_000)  # 0.1 s later
+    assert np.abs(measurement.relative_residual(x, c, z)).max() < 1e-12
+    H, Hc = measurement.relative_jacobian(x, c, z.t_ns)
+    eps = 1e-6
+    for i in [*range(16), *range(st.B_VO.start, st.B_VO.stop)]:
+        dx = np.zeros(st.N_ERR)
+        dx[i] = eps
+        xp, xm = x.copy(), x.copy()
+        xp.inject(dx)
+        xm.inject(-dx)
+        num = -(measurement.relative_residual(xp, c, z)
+                - measurement.relative_residual(xm, c, z)) / (2 * eps)
+        np.testing.assert_allclose(H[:, i], num, atol=1e-6, rtol=1e-5, err_msg=f"column {i}")
+    assert np.all(H[:, 16:st.B_VO.start] == 0.0)  # the vision frame does not enter it
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = eps
+        num = -(measurement.relative_residual(x, c.injected(d), z)
+                - measurement.relative_residual(x, c.injected(-d), z)) / (2 * eps)
+        np.testing.assert_allclose(Hc[:, i], num, atol=1e-6, rtol=1e-5, err_msg=f"clone {i}")
+
+
+def _relative_filter() -> tuple[Eskf, list[ImuSample]]:
+    # poses with 0.02 noise each: increments with 0.028
+    f = Eskf(FilterOptions(vo_relative=True, vo_increment_sigma_p=0.04), ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([1.0, 0.0, 0.0])
+    samples = [ImuSample(k * 5_000_000, np.array([0.0, 0.0, 0.1]),
+                         np.array([0.2, 0.0, 9.81])) for k in range(200)]
+    f.initialize(samples[0], x, f.default_sigmas(0.2))
+    p, q = measurement.predict(f.x)
+    f.anchor(PoseMeasurement(samples[0].t_ns, p, q))  # the first clone
+    return f, samples
+
+
+def test_relative_now_and_delayed_updates_interleaved_equal_the_in_order_filter() -> None:
+    """With clones in the state, a rewind still finds the clone of the pose before it."""
+    f, samples = _relative_filter()
+    assert f.P.shape == (len(f.active) + 6,) * 2 and f.x.clone is not None
+    poses = _poses_along(f, samples, 4)
+    ref = copy.deepcopy(f)
+    rng = np.random.default_rng(3)
+    late = {k: int(rng.integers(0, 4)) for k in poses}
+    r_ref = _run(ref, samples, poses, {})
+    r_mix = _run(f, samples, poses, late)
+    assert sum(v == 0 for v in late.values()) >= 5 and sum(v > 0 for v in late.values()) >= 5
+    np.testing.assert_allclose(np.array(r_mix), np.array(r_ref), atol=1e-9)
+    np.testing.assert_allclose(f.x.p_WI, ref.x.p_WI, atol=1e-9)
+    np.testing.assert_allclose(f.P, ref.P, atol=1e-12)
+    assert f.updates == ref.updates == len(poses)
+
+
+def test_relative_updates_do_not_see_the_vo_frame_or_its_drift() -> None:
+    """
+    Increments are blind to where V is and to what the VO accumulated before the last pose.
+
+    The same poses moved by any rotation and offset of V give the same filter; a VO that
+    jumped (its map shifted by 0.5 units at one pose) costs one gated increment, and the next
+    ones are taken as if nothing had happened.
+    """
+    f, samples = _relative_filter()
+    poses = _poses_along(f, samples, 4)
+    Q, t = so3_exp(np.array([0.3, -1.2, 0.7])), np.array([4.0, -3.0, 2.0])
+    q_Q = rot_to_quat(Q)
+    moved = {k: PoseMeasurement(z.t_ns, Q @ z.p_VC + t, quat_multiply(q_Q, z.q_VC))
+             for k, z in poses.items()}
+    g = copy.deepcopy(f)
+    p0, q0 = measurement.predict(f.x)
+    g.anchor(PoseMeasurement(samples[0].t_ns, Q @ p0 + t, quat_multiply(q_Q, q0)))
+    _run(f, samples, poses, {})
+    _run(g, samples, moved, {})
+    np.testing.assert_allclose(g.x.p_WI, f.x.p_WI, atol=1e-9)
+    np.testing.assert_allclose(g.P, f.P, atol=1e-12)
+    h, _ = _relative_filter()
+    jump = min(k for k in poses if k > 100)
+    shifted = {k: PoseMeasurement(z.t_ns, z.p_VC + (0.5 if k >= jump else 0.0), z.q_VC)
+               for k, z in poses.items()}
+    for s in samples[1:]:
+        h.propagate(s)
+        k = samples.index(s)
+        if k in shifted:
+            r = h.update_pose(shifted[k])
+            assert r.accepted == (k != jump), (k, r.reason, r.nis)
+    assert abs(h.scale - f.scale) < 0.01 * f.scale
+
+
+def test_the_vo_velocity_error_is_gauss_markov_between_updates() -> None:
+    """b_vo decays as exp(-dt / tau) and its variance stays at sigma^2 once stationary."""
+    o = FilterOptions(vo_relative=True, vo_increment_bias_sigma=0.1, vo_increment_bias_tau_s=0.5)
+    f = Eskf(o, ImuNoise())
+    x = NominalState()
+    x.b_vo = np.array([0.2, -0.1, 0.05])
+    s0 = ImuSample(0, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+    f.initialize(s0, x, f.default_sigmas(0.1))
+    rows = [list(f.active).index(i) for i in range(st.B_VO.start, st.B_VO.stop)]
+    assert f.P[rows[0], rows[0]] == pytest.approx(0.1**2)  # starts stationary
+    for k in range(1, 201):  # 1 s
+        f.propagate(ImuSample(k * 5_000_000, s0.w, s0.a))
+    np.testing.assert_allclose(f.x.b_vo, x.b_vo * math.exp(-1.0 / 0.5), rtol=1e-9)
+    np.testing.assert_allclose(np.diag(f.P)[rows], 0.1**2, rtol=1e-2)
+    assert f.sigma()[st.B_VO] == pytest.approx([0.1] * 3, rel=1e-2)
+
+
+def test_poses_applied_with_lambda_held_move_the_position_not_lambda() -> None:
+    """With vo_relative_with_poses a pose's offset pulls p (and p_VW) but leaves s alone."""
+    o = FilterOptions(vo_relative=True, vo_relative_with_poses=True)
+    f = Eskf(o, ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([1.0, 0.0, 0.0])
+    s0 = ImuSample(0, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+    f.initialize(s0, x, f.default_sigmas(0.2))
+    assert st.P_VW.start in f.active  # the vision frame is estimated again
+    p, q = measurement.predict(f.x)
+    f.anchor(PoseMeasurement(0, p, q))
+    for k in range(1, 41):
+        f.propagate(ImuSample(k * 5_000_000, s0.w, s0.a))
+    p, q = measurement.predict(f.x)
+    s_before, p_before = f.x.s, f.x.p_WI.copy()
+    f._pose_holding_scale(PoseMeasurement(40 * 5_000_000, p + np.array([0.3, 0.0, 0.0]), q))
+    assert f.x.s == s_before
+    assert f.x.p_WI[0] - p_before[0] > 0.01  # pulled towards the pose
+
+
+def test_a_relative_filter_that_gates_every_increment_recovers_after_the_reanchor() -> None:
+    """
+    A wrong velocity gates every increment; after the re-anchor the next one is taken ungated.
+
+    (Re-cloning alone leaves the velocity wrong: EuRoC V1_02 from 5 s with 5 mm increments
+    took no update at all and ended 3.5 % off.) Emulates the pipeline's rule: five gated in a
+    row re-anchor the position.
+    """
+    o = FilterOptions(vo_relative=True, vo_increment_sigma_p=0.002, vo_increment_sigma_theta=1e-3)
+    f = Eskf(o, ImuNoise())
+    truth = NominalState()
+    truth.v_WI = np.array([2.0, 0.0, 0.0])
+    x = truth.copy()
+    x.v_WI = np.array([2.0, 1.0, 0.0])  # 1 m/s off sideways (lambda cannot explain it)
+    samples = [ImuSample(k * 5_000_000, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+               for k in range(401)]
+    f.initialize(samples[0], x, f.default_sigmas(0.05, 0.05))
+    f.anchor(PoseMeasurement(0, *measurement.predict(truth)))
+    g = Eskf(FilterOptions(), ImuNoise())  # the truth, propagated without updates
+    g.initialize(samples[0], truth, g.default_sigmas(0.05))
+    accepted = []
+    for k, s in enumerate(samples[1:], start=1):
+        f.propagate(s)
+        g.propagate(s)
+        if k % 10 == 0:  # 20 Hz poses
+            r = f.update_pose(PoseMeasurement(s.t_ns, *measurement.predict(g.x)))
+            accepted.append(r.accepted)
+            if f.consecutive_rejections >= o.max_consecutive_rejections:
+                f.reanchor(PoseMeasurement(s.t_ns, *measurement.predict(g.x)), new_map=False)
+    assert not any(accepted[:5]) and all(accepted[6:]), accepted
+    assert np.linalg.norm(f.x.v_WI - truth.v_WI) < 0.2  # from 1 m/s, and falling

@@ -36,7 +36,7 @@ from vio_ros.core.geometry import (
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise
-from vio_ros.core.state import NominalState
+from vio_ros.core.state import Clone, NominalState
 
 NS = 1e-9  # seconds per nanosecond: the one place int ns become float seconds in the filter
 
@@ -123,11 +123,15 @@ class Eskf:
         self._q_s = options.scale_random_walk**2
         self._q_vw = options.vision_rollpitch_random_walk**2
         active = list(range(16))
-        if options.estimate_vision_rollpitch:
+        self._rel = options.vo_relative  # increments
+        # ... and the poses too, lambda held (else the vision frame is not measured)
+        self._hyb = self._rel and options.vo_relative_with_poses
+        frame = not self._rel or self._hyb
+        if options.estimate_vision_rollpitch and frame:
             active += [st.TH_VW.start, st.TH_VW.start + 1]
-        if options.estimate_vision_yaw:
+        if options.estimate_vision_yaw and frame:
             active += [st.TH_VW.start + 2]
-        if options.estimate_vision_position:
+        if options.estimate_vision_position and frame:
             active += list(range(st.P_VW.start, st.P_VW.stop))
         if options.estimate_cam_rotation:
             active += list(range(st.TH_IC.start, st.TH_IC.stop))
@@ -136,6 +140,9 @@ class Eskf:
         self._wander = options.scale_wander_sigma > 0.0
         if self._wander:
             active += [st.M]
+        self._vo_bias = self._rel and options.vo_increment_bias_sigma > 0.0
+        if self._vo_bias:
+            active += list(range(st.B_VO.start, st.B_VO.stop))
         self.active = np.array(active, dtype=int)  # active error dims in the N_ERR layout
         self._im = len(active) - 1 if self._wander else -1  # row of m in P
         self._tau = options.scale_wander_tau_s
@@ -157,6 +164,15 @@ class Eskf:
             elif st.P_VW.start <= dim < st.P_VW.stop:
                 self._qdiag[i] = options.vision_position_random_walk**2  # x lambda^2 below
         self._pvw_rows = [i for i, d in enumerate(active) if st.P_VW.start <= d < st.P_VW.stop]
+        # b_vo: Gauss-Markov, driving density 2 sigma^2 / tau
+        self._bvo_rows = np.array([i for i, d in enumerate(active)
+                                   if st.B_VO.start <= d < st.B_VO.stop], dtype=int)
+        self._tau_b = options.vo_increment_bias_tau_s
+        self._qdiag[self._bvo_rows] = 2.0 * options.vo_increment_bias_sigma**2 / self._tau_b
+        self._n = n  # active error dims; with relative updates the clone's 6 follow in P
+        if self._rel:
+            self._qdiag = np.concatenate([self._qdiag, np.zeros(6)])  # the clone is constant
+            n += 6
         self._qdiag_eff = self._qdiag.copy()  # with p_VW's density scaled by lambda^2
         self._gate = (float(chi2.ppf(options.nis_gate_probability, 6))
                       if options.nis_gate_probability > 0.0 else math.inf)
@@ -169,6 +185,7 @@ class Eskf:
         self._since_snapshot = 0
         self.snapshot_every = 20  # IMU samples between buffered states
         self.consecutive_rejections = 0
+        self._ungate_next = False  # relative updates: the next increment is taken ungated
         self.last_pose_ns: int | None = None  # stamp of the newest VO pose used or anchored
         # (stamp, state, sigmas) right after the latest update, before any re-propagation
         self.state_at_update: tuple[int, NominalState, Array] | None = None
@@ -191,7 +208,10 @@ class Eskf:
         filter starts with that correlation (without it, it blames a wrong lambda0 on v).
         """
         self.x = x.copy()
+        self.x.clone = None
         self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
+        if self._rel:  # no clone yet (the first pose makes it)
+            self.P = np.pad(self.P, (0, 6))
         if velocity_from_vo:
             v0, var_s = self.x.v_WI, self.P[st.S, st.S]
             self.P[3:6, 3:6] += np.outer(v0, v0) * var_s
@@ -243,7 +263,7 @@ class Eskf:
             self._qdiag_eff[self._pvw_rows] *= self.x.scale**2
 
     def default_sigmas(self, sigma_s: float, sigma_v: float | None = None) -> Array:
-        """Return initial std devs (28,) from the options, ``sigma_s`` for s = ln(lambda)."""
+        """Return initial std devs (N_ERR,) from the options, ``sigma_s`` for s = ln(lambda)."""
         o = self.options
         sig = np.zeros(st.N_ERR)
         sig[st.P] = o.sigma_p0
@@ -256,6 +276,7 @@ class Eskf:
         sig[st.P_VW] = 1e-6
         sig[st.TH_IC] = o.sigma_cam_rotation0
         sig[st.P_IC] = o.sigma_cam_position0
+        sig[st.B_VO] = o.vo_increment_bias_sigma  # its stationary std
         return sig
 
     # ------------------------------------------------------------------ propagation
@@ -353,6 +374,12 @@ class Eskf:
             x.s = phi * x.s + (1.0 - phi) * x.m
             P[15, :] = phi * P[15, :] + (1.0 - phi) * P[im, :]
             P[:, 15] = phi * P[:, 15] + (1.0 - phi) * P[:, im]
+        if self._vo_bias:  # b_vo -> exp(-dt / tau) b_vo
+            phi_b = math.exp(-dt / self._tau_b)
+            b = self._bvo_rows
+            x.b_vo = phi_b * x.b_vo
+            P[b, :] *= phi_b
+            P[:, b] *= phi_b
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
         P.flat[:: P.shape[0] + 1] += self._qdiag_eff * dt
 
@@ -453,24 +480,43 @@ class Eskf:
         self.rejected += 1
         return UpdateResult(z.t_ns, np.zeros(6), np.eye(6), math.nan, False, reason)
 
-    def measurement_noise(self, z: PoseMeasurement) -> Array:
-        """Measurement covariance R (6x6): VO-supplied, or from vo_sigma_p [m] * lambda."""
-        if self.options.use_vo_covariance and z.R is not None:
+    def measurement_noise(self, z: PoseMeasurement, increment: bool | None = None) -> Array:
+        """
+        Measurement covariance R (6x6) of a pose, or of an increment (``vo_relative``).
+
+        VO-supplied (``use_vo_covariance``, poses only), or from ``vo_sigma_p`` [m] * lambda and
+        ``vo_sigma_theta`` (``vo_increment_sigma_*`` for increments). ``increment``: which of
+        the two (default: what ``vo_relative`` measures).
+        """
+        o = self.options
+        if self._rel if increment is None else increment:
+            sp, st_ = o.vo_increment_sigma_p * self.x.scale, o.vo_increment_sigma_theta
+        elif o.use_vo_covariance and z.R is not None:
             return np.asarray(z.R, dtype=np.float64)
-        sp = self.options.vo_sigma_p * self.x.scale
-        st_ = self.options.vo_sigma_theta
+        else:
+            sp, st_ = o.vo_sigma_p * self.x.scale, o.vo_sigma_theta
         return np.diag([sp * sp] * 3 + [st_ * st_] * 3)
 
     def _update_now(self, z: PoseMeasurement) -> UpdateResult:
         """Joseph-form update at the current time; NIS gate; inject and reset."""
         self.last_pose_ns = z.t_ns
-        H = measurement.jacobian(self.x)[:, self.active]
-        r = measurement.residual(self.x, z)  # y = z - h(x)
+        if self._rel and self.x.clone is None:
+            self._set_clone(z)
+            return self._reject(z, "no_clone")
+        if self._hyb:
+            self._pose_holding_scale(z)
+        H, r = self._model(self.x, z)  # r = z - h(x)
         R = self.measurement_noise(z)
+        # after a re-anchor in relative mode the filter, not the VO, is what was off (its
+        # velocity: re-cloning alone does not fix it), so the next increment is taken as it is
+        gate = math.inf if self._ungate_next else self._gate
+        self._ungate_next = False
         if self.options.update_iterations > 1:
-            S, nis, ok = self._iterated(z, H, r, R)
+            S, nis, ok = self._iterated(z, H, r, R, gate)
         else:
-            S, nis, ok = self._kalman(H, r, R, self._gate)
+            S, nis, ok = self._kalman(H, r, R, gate)
+        if self._rel:  # the next increment starts here, whether this one was taken or not
+            self._set_clone(z)
         if S is None:
             return self._reject(z, "singular")
         if not ok:
@@ -483,8 +529,59 @@ class Eskf:
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
         return UpdateResult(z.t_ns, r, S, nis, True)
 
-    def _iterated(self, z: PoseMeasurement, H: Array, r: Array,
-                  R: Array) -> tuple[Array | None, float, bool]:
+    def _model(self, x: NominalState, z: PoseMeasurement) -> tuple[Array, Array]:
+        """Return the measurement Jacobian on P's dims (6 x dim P) and the residual (6,)."""
+        if not self._rel:
+            return measurement.jacobian(x)[:, self.active], measurement.residual(x, z)
+        assert x.clone is not None
+        H, Hc = measurement.relative_jacobian(x, x.clone, z.t_ns)
+        return (np.hstack([H[:, self.active], Hc]),
+                measurement.relative_residual(x, x.clone, z))
+
+    def _pose_holding_scale(self, z: PoseMeasurement) -> None:
+        """
+        Apply the pose ``z`` in V with lambda held (``vo_relative_with_poses``).
+
+        A Schmidt (consider) update: the gain's rows of s (and m) are zero, so the VO's
+        accumulated drift, which a pose carries, keeps the position and heading on the VO's map
+        but cannot move lambda; S still holds lambda's uncertainty. Gated like a pose; its NIS
+        is not counted (the increment's is).
+        """
+        H = self._embed(measurement.jacobian(self.x))
+        r = measurement.residual(self.x, z)
+        hold = [st.S] + ([self._im] if self._wander else [])
+        self._kalman(H, r, self.measurement_noise(z, increment=False), self._gate, hold)
+
+    def _embed(self, H_full: Array) -> Array:
+        """Return a Jacobian on the N_ERR layout (k x N_ERR) on P's dims (no clone terms)."""
+        H = H_full[:, self.active]
+        return np.pad(H, ((0, 0), (0, 6))) if self._rel else H
+
+    def _inject(self, x: NominalState, dx_a: Array) -> None:
+        """Apply the correction ``dx_a`` on P's dims to ``x`` (the clone's part to its clone)."""
+        dx = np.zeros(st.N_ERR)
+        dx[self.active] = dx_a[:self._n]
+        x.inject(dx)
+        if self._rel and x.clone is not None:
+            x.clone = x.clone.injected(dx_a[self._n:])
+
+    def _set_clone(self, z: PoseMeasurement) -> None:
+        """
+        Clone the current position and attitude (and remember ``z``) for the next increment.
+
+        The clone's rows and columns of P become those of dp and dth: P <- T P T^T with T the
+        identity but for the clone's rows, which pick p and th.
+        """
+        x = self.x
+        x.clone = Clone(x.p_WI.copy(), x.q_WI.copy(), np.asarray(z.p_VC, float).copy(),
+                        np.asarray(z.q_VC, float).copy(), z.t_ns)
+        c = np.arange(self._n, self._n + 6)
+        src = np.r_[0:3, 6:9]  # dp, dth in the active layout (the first 16 are always active)
+        self.P[c, :] = self.P[src, :]
+        self.P[:, c] = self.P[:, src]
+
+    def _iterated(self, z: PoseMeasurement, H: Array, r: Array, R: Array,
+                  gate: float) -> tuple[Array | None, float, bool]:
         """
         Apply the iterated EKF update (Gauss-Newton on the posterior), gated on the first NIS.
 
@@ -504,7 +601,7 @@ class Eskf:
         except np.linalg.LinAlgError:
             return None, math.nan, False
         nis = float(r @ S_inv @ r)
-        if not np.isfinite(nis) or nis > self._gate:
+        if not np.isfinite(nis) or nis > gate:
             return S, nis, False
         x0 = self.x
         K = PHt @ S_inv
@@ -512,11 +609,8 @@ class Eskf:
         Hi = H
         for _ in range(self.options.update_iterations - 1):
             xi = x0.copy()
-            dx = np.zeros(st.N_ERR)
-            dx[self.active] = dx_a
-            xi.inject(dx)
-            Hi = measurement.jacobian(xi)[:, self.active]
-            ri = measurement.residual(xi, z)
+            self._inject(xi, dx_a)
+            Hi, ri = self._model(xi, z)
             PHt_i = P0 @ Hi.T
             S_i = Hi @ PHt_i + R
             try:
@@ -531,18 +625,18 @@ class Eskf:
         IKH = np.eye(P0.shape[0]) - K @ Hi
         P = IKH @ P0 @ IKH.T + K @ R @ K.T
         self.P = 0.5 * (P + P.T)
-        dx = np.zeros(st.N_ERR)
-        dx[self.active] = dx_a
-        self.x.inject(dx)
+        self._inject(self.x, dx_a)
         self._refresh_noise()
         return S, nis, True
 
-    def _kalman(self, H: Array, r: Array, R: Array,
-                gate: float) -> tuple[Array | None, float, bool]:
+    def _kalman(self, H: Array, r: Array, R: Array, gate: float,
+                hold: list[int] | None = None) -> tuple[Array | None, float, bool]:
         """
         Joseph-form update with residual ``r`` = z - h(x) on the active error states.
 
         Returns (S, NIS, applied); S is None when it is singular. Nothing changes unless applied.
+        ``hold``: rows of P whose states the update leaves as they are (their gain zeroed; the
+        Joseph form keeps P right for any gain).
         """
         PHt = self.P @ H.T
         S = H @ PHt + R  # S = H P H^T + R
@@ -555,13 +649,13 @@ class Eskf:
         if not np.isfinite(nis) or nis > gate:
             return S, nis, False
         K = PHt @ S_inv  # K = P H^T S^-1
+        if hold:
+            K[hold, :] = 0.0
         dx_a = K @ r
         IKH = np.eye(self.P.shape[0]) - K @ H
         P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
         self.P = 0.5 * (P + P.T)
-        dx = np.zeros(st.N_ERR)
-        dx[self.active] = dx_a
-        self.x.inject(dx)  # x <- x ⊞ dx, then dx = 0
+        self._inject(self.x, dx_a)  # x <- x ⊞ dx, then dx = 0
         self._refresh_noise()
         return S, nis, True
 
@@ -575,7 +669,7 @@ class Eskf:
             return False
         H_full = np.zeros((3, st.N_ERR))
         H_full[:, st.V] = np.eye(3)
-        _, _, ok = self._kalman(H_full[:, self.active], -self.x.v_WI.copy(),
+        _, _, ok = self._kalman(self._embed(H_full), -self.x.v_WI.copy(),
                                 np.eye(3) * sigma_mps**2, math.inf)
         if ok:
             self._snapshot_now()
@@ -594,6 +688,8 @@ class Eskf:
         (and orientation) exactly; keeps lambda.
         """
         self._set_anchor(z, rotation)
+        if self._rel:
+            self._set_clone(z)
         self.last_pose_ns = z.t_ns
         if self.t_ns is not None and self._last is not None:
             self.restart_history()
@@ -637,6 +733,9 @@ class Eskf:
         if scale is not None:
             self.x.s = math.log(scale)
         self._set_anchor(z, rotation=new_map)
+        if self._rel:  # an increment across a jump or into a new map means nothing
+            self._set_clone(z)
+            self._ungate_next = not new_map  # persistent rejections: see _update_now
         if new_map:
             # a new V: its frame errors restart as at the filter start (the anchor defines
             # it); the camera-IMU extrinsics and everything else keep their covariance
@@ -663,7 +762,7 @@ class Eskf:
     def sigma(self) -> Array:
         """Std devs (N_ERR,) of the error state (0 for fixed dims)."""
         out = np.zeros(st.N_ERR)
-        out[self.active] = np.sqrt(np.maximum(np.diag(self.P), 0.0))
+        out[self.active] = np.sqrt(np.maximum(np.diag(self.P)[:self._n], 0.0))
         return out
 
     @property

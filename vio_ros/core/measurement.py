@@ -26,8 +26,9 @@ from vio_ros.core.geometry import (
     quat_to_rot,
     skew,
     small_angle_error,
+    so3_log,
 )
-from vio_ros.core.state import NominalState
+from vio_ros.core.state import Clone, NominalState
 
 
 @dataclass
@@ -85,3 +86,58 @@ def jacobian(x: NominalState) -> Array:
     H[3:6, st.TH_VW] = R_VW  # dr_th/ddth_VW
     H[3:6, st.TH_IC] = R_VW @ R_WI @ R_IC  # dr_th/ddth_IC (local)
     return H
+
+
+# ---------------------------------------------------------------------- relative (increments)
+# With ``filter.vo_relative`` the filter measures the VO's motion between two poses instead of
+# each pose in V: the state at the previous pose is cloned (its p_WI and attitude, stochastic
+# cloning) and the increment
+#   z_p = R_VC'^T (p_VC - p_VC')          [VO units, in the previous camera frame]
+#   z_R = R_VC'^T R_VC
+# is predicted as h_p = lambda (R_WC'^T (p_WC - p_WC') + b_vo dt), h_R = R_WC'^T R_WC (b_vo: the
+# VO's velocity error, correlated over about a second, when modelled; dt the increment's
+# span). The VO's frame (q_VW, p_VW) drops out, and so does every error the VO accumulated
+# before the previous pose: what the filter sees is the VO's error over one increment, not its
+# drift.
+
+
+def relative_residual(x: NominalState, c: Clone, z: PoseMeasurement) -> Array:
+    """Residual (6,) of the increment from clone ``c`` to ``z``: [z_p - h_p, Log(h_R^T z_R)]."""
+    R_IC = quat_to_rot(x.q_IC)
+    R_WI, R_WIc = quat_to_rot(x.q_WI), quat_to_rot(c.q_WI)
+    R_WC, R_WCc = R_WI @ R_IC, R_WIc @ R_IC
+    d = (x.p_WI + R_WI @ x.p_IC) - (c.p_WI + R_WIc @ x.p_IC)
+    h_p = x.scale * (R_WCc.T @ d + x.b_vo * ((z.t_ns - c.t_ns) * 1e-9))
+    R_VCc = quat_to_rot(c.q_VC)
+    z_p = R_VCc.T @ (z.p_VC - c.p_VC)
+    z_R = R_VCc.T @ quat_to_rot(z.q_VC)
+    h_R = R_WCc.T @ R_WC
+    return np.concatenate([z_p - h_p, so3_log(h_R.T @ z_R)])
+
+
+def relative_jacobian(x: NominalState, c: Clone, t_ns: int) -> tuple[Array, Array]:
+    """
+    Jacobians of the increment's prediction: (6 x N_ERR) on the state, (6 x 6) on the clone.
+
+    ``t_ns``: the stamp of the increment's second pose. The clone's error is [dp (3) [m], dth
+    (3) [rad], global like the state's]; the rotation residual is expressed in the current
+    camera frame. The VO's velocity error ``b_vo`` adds ``lambda b_vo dt`` to the translation.
+    """
+    lam = x.scale
+    R_IC = quat_to_rot(x.q_IC)
+    R_WI, R_WIc = quat_to_rot(x.q_WI), quat_to_rot(c.q_WI)
+    R_WC, R_WCc = R_WI @ R_IC, R_WIc @ R_IC
+    a, a_c = R_WI @ x.p_IC, R_WIc @ x.p_IC
+    d = (x.p_WI + a) - (c.p_WI + a_c)
+    H = np.zeros((6, st.N_ERR))
+    H[0:3, st.P] = lam * R_WCc.T
+    H[0:3, st.TH] = -lam * R_WCc.T @ skew(a)
+    dt = (t_ns - c.t_ns) * 1e-9
+    H[0:3, st.S] = lam * (R_WCc.T @ d + x.b_vo * dt)
+    H[0:3, st.B_VO] = lam * dt * np.eye(3)
+    H[3:6, st.TH] = R_WC.T
+    Hc = np.zeros((6, 6))
+    Hc[0:3, 0:3] = -lam * R_WCc.T
+    Hc[0:3, 3:6] = lam * R_WCc.T @ (skew(d) + skew(a_c))
+    Hc[3:6, 3:6] = -R_WC.T
+    return H, Hc

@@ -68,6 +68,19 @@ class FilterOptions:
     vo_sigma_p: float = 0.1  # VO position noise [m], scaled by lambda into VO units
     vo_sigma_theta: float = 0.05  # VO orientation noise [rad] (covers slow VO heading drift)
     use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
+    vo_relative: bool = False  # measure the VO's motion between consecutive poses (the
+    # previous pose's state cloned) instead of each pose in V: the VO's accumulated drift and
+    # its frame (q_VW, p_VW: not estimated then) drop out of the measurement
+    vo_increment_sigma_p: float = 0.02  # ... noise of one increment's translation [m], scaled
+    # by lambda into VO units
+    vo_increment_sigma_theta: float = 0.005  # ... and of its rotation [rad]
+    vo_increment_bias_sigma: float = 0.0  # ... the VO's velocity error, correlated over
+    # vo_increment_bias_tau_s (a first-order Gauss-Markov state in the camera frame): its
+    # stationary std [m/s] (0 = off: the increments' errors are white)
+    vo_increment_bias_tau_s: float = 1.0  # ... and its correlation time [s]
+    vo_relative_with_poses: bool = False  # with vo_relative, also apply each pose in V (the
+    # vision frame estimated, vo_sigma_*) with lambda held: position and heading stay on the
+    # VO's map, lambda comes from the increments only
     nis_gate_probability: float = 0.999  # chi-square gate on the update NIS (0 disables) [-]
     update_iterations: int = 1  # VO pose update: 1 = EKF, more = iterated EKF (re-linearised
     # at each iterate; a precise VO with a wide prior on lambda needs it) [-]
@@ -80,12 +93,14 @@ class FilterOptions:
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
         for name in ("gravity", "imu_noise_inflation", "vo_sigma_p", "vo_sigma_theta",
+                     "vo_increment_sigma_p", "vo_increment_sigma_theta",
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
-                     "reanchor_metric_sigma_s"):
+                     "reanchor_metric_sigma_s", "vo_increment_bias_tau_s"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
-        for name in ("scale_random_walk", "scale_wander_sigma", "vision_rollpitch_random_walk",
+        for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
+                     "vision_rollpitch_random_walk",
                      "vision_yaw_random_walk", "vision_position_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,

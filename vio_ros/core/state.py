@@ -1,12 +1,14 @@
 """
 Nominal state and error-state layout of the ESKF.
 
-Error state (29): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
-dm.
+Error state (32): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
+dm, db_vo.
 
 ``s`` is the log of the VO's unit now (what a pose measures); ``m`` the slowly varying mean it
 wanders about (first-order Gauss-Markov: s - m decays with a time constant), estimated only when
-the unit-wander model is on.
+the unit-wander model is on. ``b_vo`` is the VO's velocity error in the camera frame of an
+increment's first pose (first-order Gauss-Markov), estimated only with relative updates and
+``vo_increment_bias_sigma`` > 0.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -32,7 +34,31 @@ P_VW = slice(19, 22)  # p_VW [VO units]
 TH_IC = slice(22, 25)  # attitude error of q_IC (local, C) [rad]
 P_IC = slice(25, 28)  # p_IC [m]
 M = 28  # m: the mean of s the VO's unit wanders about [-]
-N_ERR = 29
+B_VO = slice(29, 32)  # b_vo: the VO's velocity error over an increment (camera frame) [m/s]
+N_ERR = 32
+
+
+@dataclass(frozen=True)
+class Clone:
+    """
+    The state at the previous VO pose and that pose (``filter.vo_relative``; never mutated).
+
+    ``p_WI`` (3,) [m] and ``q_WI`` of the IMU then; ``p_VC`` (3,) [VO units] and ``q_VC`` of the
+    VO's camera pose then. Its error [dp, dth] (global, like the state's) sits after the active
+    error states in P.
+    """
+
+    p_WI: Array
+    q_WI: Array
+    p_VC: Array
+    q_VC: Array
+    t_ns: int = 0  # the pose's stamp [ns]
+
+    def injected(self, dx: Array) -> Clone:
+        """Return the clone corrected by ``dx`` (6,): [dp (3) m, dth (3) rad]."""
+        return Clone(self.p_WI + dx[0:3],
+                     quat_normalize(quat_multiply(quat_exp(dx[3:6]), self.q_WI)),
+                     self.p_VC, self.q_VC, self.t_ns)
 
 
 @dataclass
@@ -52,6 +78,8 @@ class NominalState:
     p_pivot: Array = field(default_factory=lambda: np.zeros(3))  # W point the scale pivots
     # about (a constant of the measurement model, not estimated) [m]
     m: float = 0.0  # the mean ln(lambda) the unit wanders about (Gauss-Markov model) [-]
+    clone: Clone | None = None  # the state at the previous VO pose (relative updates only)
+    b_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO velocity error, camera [m/s]
 
     @property
     def scale(self) -> float:
@@ -63,7 +91,7 @@ class NominalState:
         return NominalState(self.p_WI.copy(), self.v_WI.copy(), self.q_WI.copy(),
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
-                            self.p_pivot.copy(), self.m)
+                            self.p_pivot.copy(), self.m, self.clone, self.b_vo.copy())
 
     def inject(self, dx: Array) -> None:
         """Apply an error-state correction ``dx`` (28,) to the nominal state in place."""
@@ -78,6 +106,7 @@ class NominalState:
         self.q_IC = quat_normalize(quat_multiply(self.q_IC, quat_exp(dx[TH_IC])))
         self.p_IC = self.p_IC + dx[P_IC]
         self.m = self.m + float(dx[M])
+        self.b_vo = self.b_vo + dx[B_VO]
 
     @property
     def R_WI(self) -> Array:
