@@ -29,6 +29,7 @@ filter:
   vo_relative: false
   vo_increment_sigma_p: 0.02
   vo_increment_sigma_theta: 0.005
+  vo_increment_sigma_rel: 0.0
   vo_increment_bias_sigma: 0.0
   vo_increment_bias_tau_s: 1.0
   vo_relative_with_poses: false

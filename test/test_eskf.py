@@ -708,3 +708,18 @@ def test_a_relative_filter_that_gates_every_increment_recovers_after_the_reancho
                 f.reanchor(PoseMeasurement(s.t_ns, *measurement.predict(g.x)), new_map=False)
     assert not any(accepted[:5]) and all(accepted[6:]), accepted
     assert np.linalg.norm(f.x.v_WI - truth.v_WI) < 0.2  # from 1 m/s, and falling
+
+
+def test_an_increments_noise_grows_with_its_step() -> None:
+    """vo_increment_sigma_rel adds that share of the step (VO units) in quadrature."""
+    o = FilterOptions(vo_relative=True, vo_increment_sigma_p=0.003, vo_increment_sigma_rel=0.05)
+    f, _ = _relative_filter()
+    f.options = o
+    f.x.s = math.log(2.0)
+    assert f.x.clone is not None
+    step = np.array([0.6, 0.0, 0.8])  # 1 VO unit
+    R = f.measurement_noise(PoseMeasurement(0, f.x.clone.p_VC + step, f.x.clone.q_VC))
+    assert math.sqrt(R[0, 0]) == pytest.approx(math.hypot(0.003 * 2.0, 0.05 * 1.0))
+    assert math.sqrt(R[3, 3]) == pytest.approx(o.vo_increment_sigma_theta)
+    R_pose = f.measurement_noise(PoseMeasurement(0, step, f.x.clone.q_VC), increment=False)
+    assert math.sqrt(R_pose[0, 0]) == pytest.approx(o.vo_sigma_p * 2.0)  # poses: unchanged

@@ -485,12 +485,17 @@ class Eskf:
         Measurement covariance R (6x6) of a pose, or of an increment (``vo_relative``).
 
         VO-supplied (``use_vo_covariance``, poses only), or from ``vo_sigma_p`` [m] * lambda and
-        ``vo_sigma_theta`` (``vo_increment_sigma_*`` for increments). ``increment``: which of
-        the two (default: what ``vo_relative`` measures).
+        ``vo_sigma_theta`` (``vo_increment_sigma_*`` for increments, the translation's std
+        combined with ``vo_increment_sigma_rel`` times the step). ``increment``: which of the
+        two (default: what ``vo_relative`` measures).
         """
         o = self.options
         if self._rel if increment is None else increment:
             sp, st_ = o.vo_increment_sigma_p * self.x.scale, o.vo_increment_sigma_theta
+            c = self.x.clone
+            if o.vo_increment_sigma_rel > 0.0 and c is not None:  # and a share of the step
+                step = float(np.linalg.norm(np.asarray(z.p_VC) - c.p_VC))  # [VO units]
+                sp = math.hypot(sp, o.vo_increment_sigma_rel * step)
         elif o.use_vo_covariance and z.R is not None:
             return np.asarray(z.R, dtype=np.float64)
         else:

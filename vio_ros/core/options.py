@@ -74,6 +74,8 @@ class FilterOptions:
     vo_increment_sigma_p: float = 0.02  # ... noise of one increment's translation [m], scaled
     # by lambda into VO units
     vo_increment_sigma_theta: float = 0.005  # ... and of its rotation [rad]
+    vo_increment_sigma_rel: float = 0.0  # ... plus this share of the step's length (in
+    # quadrature with vo_increment_sigma_p): a VO's increment error grows with the motion [-]
     vo_increment_bias_sigma: float = 0.0  # ... the VO's velocity error, correlated over
     # vo_increment_bias_tau_s (a first-order Gauss-Markov state in the camera frame): its
     # stationary std [m/s] (0 = off: the increments' errors are white)
@@ -100,6 +102,7 @@ class FilterOptions:
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
+                     "vo_increment_sigma_rel",
                      "vision_rollpitch_random_walk",
                      "vision_yaw_random_walk", "vision_position_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
