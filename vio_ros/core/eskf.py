@@ -11,6 +11,12 @@ With ``scale_wander_sigma`` > 0 it is the sum of a slow mean ``m`` (random walk)
 first-order Gauss-Markov wander ``s - m`` (stationary std ``scale_wander_sigma``, correlation
 time ``scale_wander_tau_s``): a monocular VO's unit drifts slowly and back, which white noise on
 the poses does not describe, and lambda's std must cover it.
+
+Relative updates (``vo_relative``): the state at each pose is cloned (p_WI and the attitude: six
+rows after the active ones in ``P``, and ``NominalState.clone``, so the snapshots of delayed
+updates carry them) and the next pose is applied as the VO's increment from it
+(:func:`measurement.relative_residual`). Optionally with a Gauss-Markov VO velocity error
+(``b_vo``) and the poses themselves applied with lambda held (a Schmidt update).
 """
 
 from __future__ import annotations
