@@ -150,8 +150,8 @@ def test_propagation_reproduces_analytic_motion() -> None:
     assert np.linalg.norm(small_angle_error(f.x.q_WI, q_true)) < 1e-9
 
 
-def _filter_with_motion() -> tuple[Eskf, list[ImuSample]]:
-    f = Eskf(FilterOptions(), ImuNoise())
+def _filter_with_motion(options: FilterOptions | None = None) -> tuple[Eskf, list[ImuSample]]:
+    f = Eskf(options or FilterOptions(), ImuNoise())
     x = NominalState()
     x.v_WI = np.array([1.0, 0.0, 0.0])
     samples = [ImuSample(k * 5_000_000, np.array([0.0, 0.0, 0.1]),
@@ -352,14 +352,14 @@ def _run(f: Eskf, samples: list[ImuSample], poses: dict[int, PoseMeasurement],
     return res
 
 
-def test_now_and_delayed_updates_interleaved_equal_the_in_order_filter() -> None:
-    """A pose at the filter's time and a later, delayed one: neither update is lost."""
-    f, samples = _filter_with_motion()
+def _check_interleaved_equals_in_order(f: Eskf, samples: list[ImuSample], seed: int,
+                                       pinned: dict[int, int]) -> None:
+    """50 Hz poses, each 0 ("now") to 3 samples late (``pinned`` fixed): same as in order."""
     poses = _poses_along(f, samples, 4)  # 50 Hz poses on 200 Hz IMU
     ref = copy.deepcopy(f)
-    rng = np.random.default_rng(2)
-    late = {k: int(rng.integers(0, 4)) for k in poses}  # 0 ("now") to 3 samples late
-    late[100], late[104] = 0, 3  # the issue's minimal case: 100 now, 104 three samples late
+    rng = np.random.default_rng(seed)
+    late = {k: int(rng.integers(0, 4)) for k in poses}
+    late.update(pinned)
     r_ref = _run(ref, samples, poses, {})
     r_mix = _run(f, samples, poses, late)
     assert sum(v == 0 for v in late.values()) >= 5 and sum(v > 0 for v in late.values()) >= 5
@@ -367,6 +367,13 @@ def test_now_and_delayed_updates_interleaved_equal_the_in_order_filter() -> None
     np.testing.assert_allclose(f.x.p_WI, ref.x.p_WI, atol=1e-9)
     np.testing.assert_allclose(f.P, ref.P, atol=1e-12)
     assert f.updates == ref.updates == len(poses)
+
+
+def test_now_and_delayed_updates_interleaved_equal_the_in_order_filter() -> None:
+    """A pose at the filter's time and a later, delayed one: neither update is lost."""
+    f, samples = _filter_with_motion()
+    # the issue's minimal case: 100 now, 104 three samples late
+    _check_interleaved_equals_in_order(f, samples, 2, {100: 0, 104: 3})
 
 
 def test_out_of_order_and_duplicate_poses_are_rejected_and_counted() -> None:
@@ -578,12 +585,7 @@ def test_relative_jacobians_match_numerical() -> None:
 
 def _relative_filter() -> tuple[Eskf, list[ImuSample]]:
     # poses with 0.02 noise each: increments with 0.028
-    f = Eskf(FilterOptions(vo_relative=True, vo_increment_sigma_p=0.04), ImuNoise())
-    x = NominalState()
-    x.v_WI = np.array([1.0, 0.0, 0.0])
-    samples = [ImuSample(k * 5_000_000, np.array([0.0, 0.0, 0.1]),
-                         np.array([0.2, 0.0, 9.81])) for k in range(200)]
-    f.initialize(samples[0], x, f.default_sigmas(0.2))
+    f, samples = _filter_with_motion(FilterOptions(vo_relative=True, vo_increment_sigma_p=0.04))
     p, q = measurement.predict(f.x)
     f.anchor(PoseMeasurement(samples[0].t_ns, p, q))  # the first clone
     return f, samples
@@ -593,17 +595,7 @@ def test_relative_now_and_delayed_updates_interleaved_equal_the_in_order_filter(
     """With clones in the state, a rewind still finds the clone of the pose before it."""
     f, samples = _relative_filter()
     assert f.P.shape == (len(f.active) + 6,) * 2 and f.x.clone is not None
-    poses = _poses_along(f, samples, 4)
-    ref = copy.deepcopy(f)
-    rng = np.random.default_rng(3)
-    late = {k: int(rng.integers(0, 4)) for k in poses}
-    r_ref = _run(ref, samples, poses, {})
-    r_mix = _run(f, samples, poses, late)
-    assert sum(v == 0 for v in late.values()) >= 5 and sum(v > 0 for v in late.values()) >= 5
-    np.testing.assert_allclose(np.array(r_mix), np.array(r_ref), atol=1e-9)
-    np.testing.assert_allclose(f.x.p_WI, ref.x.p_WI, atol=1e-9)
-    np.testing.assert_allclose(f.P, ref.P, atol=1e-12)
-    assert f.updates == ref.updates == len(poses)
+    _check_interleaved_equals_in_order(f, samples, 3, {})
 
 
 def test_relative_updates_do_not_see_the_vo_frame_or_its_drift() -> None:

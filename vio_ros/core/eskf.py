@@ -177,8 +177,8 @@ class Eskf:
         self._qdiag[self._bvo_rows] = 2.0 * options.vo_increment_bias_sigma**2 / self._tau_b
         self._n = n  # active error dims; with relative updates the clone's 6 follow in P
         if self._rel:
-            self._qdiag = np.concatenate([self._qdiag, np.zeros(6)])  # the clone is constant
-            n += 6
+            self._qdiag = np.concatenate([self._qdiag, np.zeros(st.N_CLONE)])  # constant
+            n += st.N_CLONE
         self._qdiag_eff = self._qdiag.copy()  # with p_VW's density scaled by lambda^2
         self._gate = (float(chi2.ppf(options.nis_gate_probability, 6))
                       if options.nis_gate_probability > 0.0 else math.inf)
@@ -217,7 +217,7 @@ class Eskf:
         self.x.clone = None
         self.P = np.diag(np.asarray(sigmas, dtype=np.float64)[self.active] ** 2)
         if self._rel:  # no clone yet (the first pose makes it)
-            self.P = np.pad(self.P, (0, 6))
+            self.P = np.pad(self.P, (0, st.N_CLONE))
         if velocity_from_vo:
             v0, var_s = self.x.v_WI, self.P[st.S, st.S]
             self.P[3:6, 3:6] += np.outer(v0, v0) * var_s
@@ -566,7 +566,7 @@ class Eskf:
     def _embed(self, H_full: Array) -> Array:
         """Return a Jacobian on the N_ERR layout (k x N_ERR) on P's dims (no clone terms)."""
         H = H_full[:, self.active]
-        return np.pad(H, ((0, 0), (0, 6))) if self._rel else H
+        return np.pad(H, ((0, 0), (0, st.N_CLONE))) if self._rel else H
 
     def _inject(self, x: NominalState, dx_a: Array) -> None:
         """Apply the correction ``dx_a`` on P's dims to ``x`` (the clone's part to its clone)."""
@@ -586,7 +586,7 @@ class Eskf:
         x = self.x
         x.clone = Clone(x.p_WI.copy(), x.q_WI.copy(), np.asarray(z.p_VC, float).copy(),
                         np.asarray(z.q_VC, float).copy(), z.t_ns)
-        c = np.arange(self._n, self._n + 6)
+        c = np.arange(self._n, self._n + st.N_CLONE)
         src = np.r_[0:3, 6:9]  # dp, dth in the active layout (the first 16 are always active)
         self.P[c, :] = self.P[src, :]
         self.P[:, c] = self.P[:, src]

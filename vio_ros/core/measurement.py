@@ -101,12 +101,21 @@ def jacobian(x: NominalState) -> Array:
 # drift.
 
 
-def relative_residual(x: NominalState, c: Clone, z: PoseMeasurement) -> Array:
-    """Residual (6,) of the increment from clone ``c`` to ``z``: [z_p - h_p, Log(h_R^T z_R)]."""
+def _increment_geometry(x: NominalState, c: Clone) -> tuple[Array, Array, Array, Array, Array]:
+    """
+    Return the camera poses at the clone and now: R_WC, R_WC' (3x3), R_WI p_IC, R_WI' p_IC, d.
+
+    ``d = p_WC - p_WC'`` [m], the camera's displacement in W.
+    """
     R_IC = quat_to_rot(x.q_IC)
     R_WI, R_WIc = quat_to_rot(x.q_WI), quat_to_rot(c.q_WI)
-    R_WC, R_WCc = R_WI @ R_IC, R_WIc @ R_IC
-    d = (x.p_WI + R_WI @ x.p_IC) - (c.p_WI + R_WIc @ x.p_IC)
+    a, a_c = R_WI @ x.p_IC, R_WIc @ x.p_IC
+    return R_WI @ R_IC, R_WIc @ R_IC, a, a_c, (x.p_WI + a) - (c.p_WI + a_c)
+
+
+def relative_residual(x: NominalState, c: Clone, z: PoseMeasurement) -> Array:
+    """Residual (6,) of the increment from clone ``c`` to ``z``: [z_p - h_p, Log(h_R^T z_R)]."""
+    R_WC, R_WCc, _, _, d = _increment_geometry(x, c)
     h_p = x.scale * (R_WCc.T @ d + x.b_vo * ((z.t_ns - c.t_ns) * 1e-9))
     R_VCc = quat_to_rot(c.q_VC)
     z_p = R_VCc.T @ (z.p_VC - c.p_VC)
@@ -124,11 +133,7 @@ def relative_jacobian(x: NominalState, c: Clone, t_ns: int) -> tuple[Array, Arra
     camera frame. The VO's velocity error ``b_vo`` adds ``lambda b_vo dt`` to the translation.
     """
     lam = x.scale
-    R_IC = quat_to_rot(x.q_IC)
-    R_WI, R_WIc = quat_to_rot(x.q_WI), quat_to_rot(c.q_WI)
-    R_WC, R_WCc = R_WI @ R_IC, R_WIc @ R_IC
-    a, a_c = R_WI @ x.p_IC, R_WIc @ x.p_IC
-    d = (x.p_WI + a) - (c.p_WI + a_c)
+    R_WC, R_WCc, a, a_c, d = _increment_geometry(x, c)
     H = np.zeros((6, st.N_ERR))
     H[0:3, st.P] = lam * R_WCc.T
     H[0:3, st.TH] = -lam * R_WCc.T @ skew(a)

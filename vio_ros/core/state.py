@@ -36,6 +36,7 @@ P_IC = slice(25, 28)  # p_IC [m]
 M = 28  # m: the mean of s the VO's unit wanders about [-]
 B_VO = slice(29, 32)  # b_vo: the VO's velocity error over an increment (camera frame) [m/s]
 N_ERR = 32
+N_CLONE = 6  # the clone's error [dp, dth] after the active dims in P (relative updates)
 
 
 @dataclass(frozen=True)
