@@ -26,8 +26,8 @@ COLUMNS = ["vo_scale", "offset", "true_scale", "initial_scale", "final_scale",
            "final_scale_error", "scale_rms_error_abs", "t_within_5pct", "t_within_2pct",
            "sigma_coverage", "sigma_coverage_after_t5", "scale_nees_mean", "ate_se3_m",
            "ate_posyaw_m", "vo_ate_sim3_m", "updates", "rejected_updates", "reanchors",
-           "nis_mean", "init_delay_s", "scale_restarted",
-           "runtime_s"]
+           "nis_mean", "init_delay_s", "scale_restarted", "truth_speed_jumps",
+           "truth_first_speed_jump_s", "runtime_s"]
 
 
 def _floats(text: str, name: str) -> list[float]:

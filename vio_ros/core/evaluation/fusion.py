@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
+from vio_ros.core.evaluation.truth import speed_jumps
 from vio_ros.core.geometry import Array, quat_to_rot, quats_to_rots
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
@@ -206,7 +207,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         out.update(dict.fromkeys(("true_scale", "final_scale_error", "scale_rms_error_abs",
                                   "t_within_5pct", "t_within_2pct", "sigma_coverage",
                                   "sigma_coverage_after_t5", "scale_nees_mean",
-                                  "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m")))
+                                  "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m",
+                                  "truth_speed_jumps", "truth_first_speed_jump_s")))
         return out
     span = fused_span(inputs)
     lam = true_scale(result.vo, gt, inputs.camera, span)
@@ -242,7 +244,22 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "vo_ate_sim3_m": ate_rms(vo_c, gt_c, umeyama(vo_c, gt_c, with_scale=True)),
         "path_length_m": float(np.sum(np.linalg.norm(np.diff(g_body.p, axis=0), axis=1))),
     })
+    out.update(_truth_jumps(gt, span, t0))
     return out
+
+
+def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> dict[str, Any]:
+    """
+    Count the truth's speed jumps (:func:`truth.speed_jumps`) in the fused span.
+
+    ``truth_first_speed_jump_s``: the first one's time after ``t0_ns`` (the first VO pose) [s],
+    or None. With a synthesised IMU, the IMU has them too, and the images do not.
+    """
+    jumps = speed_jumps(gt)
+    if span is not None:
+        jumps = jumps[(jumps >= span[0]) & (jumps <= span[1])]
+    return {"truth_speed_jumps": len(jumps),
+            "truth_first_speed_jump_s": float((jumps[0] - t0_ns) * 1e-9) if len(jumps) else None}
 
 
 def _scale_check(pipe: FusionPipeline) -> dict[str, Any] | None:

@@ -124,6 +124,8 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
                if r.metrics.get("final_scale") is not None]
     t5 = [r.metrics.get("t_within_5pct") for r in results]
     t5_num = [math.inf if v is None else v for v in t5]
+    jumpy = {id(r) for r in results if r.metrics.get("truth_first_speed_jump_s") is not None
+             and r.metrics["truth_first_speed_jump_s"] <= 30.0}
     cov = [r.metrics.get("sigma_coverage") for r in results]
     cov_t5 = [r.metrics.get("sigma_coverage_after_t5") for r in results]
     nis, nees = vals("nis_mean"), vals("scale_nees_mean")
@@ -142,6 +144,11 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "max_t_within_5pct": _finite_or_none(float(np.max(t5_num))) if t5_num else None,
         "cases_never_within_5pct": sum(v is None for v in t5),
         "cases_restarted": sum(bool(r.metrics.get("scale_restarted")) for r in results),
+        # cases whose truth (and so a synthesised IMU) jumps in speed within the first 30 s,
+        # where convergence is judged, and the slowest convergence among the others
+        "cases_truth_jump_first_30s": len(jumpy),
+        "max_t_within_5pct_without_truth_jump": _finite_or_none(max(
+            (t for t, r in zip(t5_num, results) if id(r) not in jumpy), default=math.nan)),
         # from the filter start to the end (and, as before, from t_within_5pct on)
         "min_sigma_coverage": (min(0.0 if c is None else c for c in cov) if cov else None),
         "min_sigma_coverage_after_t5": (min(0.0 if c is None else c for c in cov_t5)

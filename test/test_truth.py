@@ -1,0 +1,86 @@
+"""The ground-truth plausibility check (speed jumps a synthesised IMU would inherit)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vio_ros.core.evaluation.fusion import segment
+from vio_ros.core.evaluation.sweep import SweepCase, run_case, summarize
+from vio_ros.core.evaluation.truth import SpeedJumpOptions, speed_jumps
+from vio_ros.core.options import PipelineOptions
+from vio_ros.core.trajectory import Trajectory
+from vio_ros.tools.datasets import euroc_v102, kitti00
+
+
+def _trajectory(t_s: np.ndarray, p: np.ndarray) -> Trajectory:
+    """Build a trajectory of positions (N, 3) [m] at ``t_s`` (N,) [s], identity rotations."""
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t_s), 1))
+    return Trajectory(np.round(t_s * 1e9).astype(np.int64), p, q)
+
+
+def _drive(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return a drive (t, p): 3 m/s^2 for 4 s, then a 15 m-radius turn at 12 m/s (9.6 m/s^2)."""
+    t = np.arange(0.0, 12.0, 1.0 / rate_hz)
+    p = np.zeros((len(t), 3))
+    a = t < 4.0
+    p[a, 0] = 1.5 * t[a] ** 2
+    tt = t[~a] - 4.0
+    ang = 12.0 * tt / 15.0
+    p[~a, 0] = 24.0 + 15.0 * np.sin(ang)
+    p[~a, 1] = 15.0 * (1.0 - np.cos(ang))
+    return t, p
+
+
+def test_smooth_drive_with_a_hard_turn_has_no_jump() -> None:
+    t, p = _drive(10.0)
+    assert len(speed_jumps(_trajectory(t, p))) == 0
+
+
+def test_position_noise_at_a_high_rate_is_not_a_jump() -> None:
+    """Vicon-like 1 mm noise at 200 Hz: 40 m/s^2 from raw second differences, none at 0.1 s."""
+    t, p = _drive(200.0)
+    p = p + np.random.default_rng(3).normal(0.0, 0.001, p.shape)
+    assert len(speed_jumps(_trajectory(t, p))) == 0
+    fine = speed_jumps(_trajectory(t, p), SpeedJumpOptions(step_s=0.0))
+    assert len(fine) > 100  # (why the truth is resampled)
+
+
+def test_a_zig_zag_like_kitti00_at_309_s_is_found_where_it_is() -> None:
+    """Steps of 0.72 m, then 0.78 / 0.50 / 0.63 / 0.52 m per 0.104 s, then 0.52 m."""
+    steps = [0.72] * 20 + [0.78, 0.50, 0.63, 0.52] + [0.52] * 20
+    t = np.arange(len(steps) + 1) * 0.104
+    p = np.zeros((len(t), 3))
+    p[1:, 0] = np.cumsum(steps)
+    jumps = speed_jumps(_trajectory(t, p))
+    found = np.round((jumps - round(t[0] * 1e9)) * 1e-9 / 0.104).astype(int)
+    # accelerations +0.6, -26, +12, -10, 0 m/s^2 about poses 20..24: all but the first and last
+    assert found.tolist() == [21, 22, 23]
+    # a threshold above the largest passes them all
+    assert len(speed_jumps(_trajectory(t, p), SpeedJumpOptions(max_accel=30.0))) == 0
+
+
+def test_kitti00_truth_jumps_where_its_sweep_converges_slowly(data_dir: Path) -> None:
+    """
+    KITTI 00's truth jumps at 307-310 s; EuRoC V1_02's (a MAV, up to 6 m/s^2) never.
+
+    The sweep metrics report them per case: the segment from 300 s has its first jump 7.2 s
+    after the first VO pose, the one from 0 s at 36 s.
+    """
+    k = kitti00(data_dir)
+    e = euroc_v102(data_dir)
+    assert k.gt is not None and e.gt is not None
+    t0 = k.gt.t_ns[0]
+    at = (speed_jumps(k.gt) - t0) * 1e-9
+    assert np.any((at > 307.0) & (at < 310.0))
+    assert not np.any(at < 35.0)
+    assert len(speed_jumps(e.gt)) == 0
+    results = [run_case(SweepCase(1.0, None), segment(k, start, 150.0), PipelineOptions())
+               for start in (0.0, 300.0)]
+    first = [r.metrics["truth_first_speed_jump_s"] for r in results]
+    assert first[0] is not None and 35.0 < first[0] < 37.0
+    assert first[1] is not None and 6.0 < first[1] < 9.0
+    s = summarize(results)
+    assert s["cases_truth_jump_first_30s"] == 1
+    assert s["max_t_within_5pct_without_truth_jump"] == results[0].metrics["t_within_5pct"]
