@@ -62,6 +62,9 @@ init:
   align_min_displacement_m: 0.2
   scale_check_s: 20.0
   scale_check_sigmas: 0.5
+  auto_check_s: 15.0
+  auto_check_gain: 2.0
+  auto_check_probability: 0.95
   standstill_updates: true
   zupt_sigma: 0.02
   zupt_interval_s: 0.1

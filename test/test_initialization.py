@@ -74,6 +74,34 @@ def test_alignment_recovers_scale_and_gravity_exactly_without_noise(solve: Any) 
 
 
 @SOLVERS
+def test_alignment_gives_the_velocity_at_its_first_and_last_pose(solve: Any) -> None:
+    """v0_V and v_last_V (metric, in V) are the body's velocities at the first and last pose."""
+    from vio_ros.core.geometry import quat_to_rot, rot_to_quat
+
+    imu, poses, T = drive(True, 0.0)
+    window = poses[30:71]
+    a = solve(list(imu.samples()), window, q_IC=rot_to_quat(T[:3, :3]), p_IC=T[:3, 3],
+              b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1, keyframe_interval_s=0.5)
+    assert a is not None and a.v_last_V is not None
+    # the solve keeps poses 0.5 s apart: its last one is the one it reports
+    assert window[0].t_ns < a.t_last_ns <= window[-1].t_ns
+    assert any(p.t_ns == a.t_last_ns for p in window)
+    truth = drive_truth()
+
+    def v_true_in_V(t_ns: int) -> np.ndarray:
+        pose = next(p for p in window if p.t_ns == t_ns)
+        k = int(np.argmin(np.abs(truth.t_ns - t_ns)))
+        v_W = (truth.p[k + 1] - truth.p[k - 1]) / ((truth.t_ns[k + 1] - truth.t_ns[k - 1]) * 1e-9)
+        R_VW = quat_to_rot(pose.q_VC) @ T[:3, :3].T @ quat_to_rot(truth.q[k]).T
+        return np.asarray(R_VW @ v_W)
+
+    for v, t in ((a.v0_V, window[0].t_ns), (a.v_last_V, a.t_last_ns)):
+        true = v_true_in_V(t)
+        assert np.linalg.norm(true) > 1.0  # moving
+        assert np.linalg.norm(v - true) < 0.02, (v, true)
+
+
+@SOLVERS
 def test_alignment_sigma_is_honest_with_noise(solve: Any) -> None:
     imu, poses, T = drive(False, 0.02)
     from vio_ros.core.geometry import rot_to_quat

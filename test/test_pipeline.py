@@ -240,8 +240,15 @@ def test_a_right_lambda0_passes_the_recheck_and_the_check_can_be_off(
     assert c is not None and not c.restarted and "scale_restart" not in r.pipeline.stats.reasons
     off = _with_lambda0(sim_drive, 0.5 * 2.5, check_s=0.0)
     assert off.pipeline.scale_check is None
+    # the automatic lambda0 is re-checked too, by the alignment over the grown window: a
+    # right start passes it; off, nothing is checked
     auto = run_fusion(sim_drive, PipelineOptions())
-    assert auto.pipeline.scale_check is None  # the automatic lambda0 needs no re-check
+    c = auto.pipeline.scale_check
+    assert c is not None and not c.restarted
+    assert c.alignment_scale == pytest.approx(2.5, rel=3 * c.alignment_sigma / c.alignment_scale)
+    o = PipelineOptions()
+    o.init.auto_check_s = 0.0
+    assert run_fusion(sim_drive, o).pipeline.scale_check is None
 
 
 def test_records_can_be_bounded_for_a_long_running_node(sim_drive: FusionInputs) -> None:

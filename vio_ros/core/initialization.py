@@ -61,6 +61,10 @@ class AlignmentResult:
     # std of the gravity direction [rad] (largest of its two tangent axes); 0 when gravity was
     # given (a standstill's)
     gravity_sigma: float = 0.0
+    # the body's velocity (3,) in V (metric) at the last pose the solve used, and that pose's
+    # stamp [ns] (None / 0 when not solved)
+    v_last_V: Array | None = None
+    t_last_ns: int = 0
 
     @property
     def rel_sigma(self) -> float:
@@ -320,7 +324,8 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
     if ng == 2:  # tangent-space gravity: its unknowns are angles [rad]
         g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0)))
     return AlignmentResult(scale, scale_sigma, v0, gravity * g_dir, b_a,
-                           float(np.sqrt(np.mean(pos_res**2))), n, g_sigma)
+                           float(np.sqrt(np.mean(pos_res**2))), n, g_sigma,
+                           sol[c_v + 3 * (n - 1):c_v + 3 * n].copy(), poses[-1].t_ns)
 
 
 def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array,
@@ -441,7 +446,7 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
         g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0))) / lam
     return AlignmentResult(lam, scale_sigma, sol[c_u:c_u + 3] / lam, gravity * g_dir,
                            sol[c_b:c_b + 3] / lam, float(np.sqrt(np.mean(pos_res**2))), n,
-                           g_sigma)
+                           g_sigma, sol[c_u + 3 * (n - 1):c_u + 3 * n] / lam, poses[-1].t_ns)
 
 
 def world_from_vision(g_V: Array, R_VI0: Array, yaw0: float = 0.0) -> Array:

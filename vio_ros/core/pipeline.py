@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+from scipy.stats import chi2
 
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
@@ -62,7 +63,7 @@ class PipelineStats:
 @dataclass
 class ScaleCheck:
     """
-    The batch re-check of a configured lambda0 (see ``InitOptions.scale_check_s``).
+    The batch re-check of lambda0 (``InitOptions.scale_check_s``; automatic: ``auto_check_s``).
 
     At ``t_ns`` the free-lambda VO-IMU alignment over the data since the filter start gave
     ``alignment_scale`` +- ``alignment_sigma``; the running filter had ``filter_scale`` +-
@@ -133,7 +134,8 @@ class FusionPipeline:
         self._check_vo: list[PoseMeasurement] = []
         self._check_g_V: Array | None = None
         self._check_last_ns = 0
-        self.scale_check: ScaleCheck | None = None  # the configured lambda0's re-check
+        self._check_auto_sigma: float | None = None  # automatic: the start's relative std
+        self.scale_check: ScaleCheck | None = None  # lambda0's re-check (configured or auto)
         self._replaying_after: int | None = None  # a restart replays: no records up to here
         self.started_at_end = False  # the filter was started by :meth:`finish`
 
@@ -381,12 +383,14 @@ class FusionPipeline:
                 if free is not None:
                     result.g_V = free.g_V
         self.alignment = result
-        if fixed is not None and init.scale_check_s > 0.0:  # keep the data for the re-check
+        if (init.scale_check_s if fixed is not None else init.auto_check_s) > 0.0:
+            # keep the data for the re-check
             self._check_imu = [s for s in self._imu if s.t_ns >= first.t_ns]
             earlier = [s for s in self._imu if s.t_ns < first.t_ns]
             self._check_imu[:0] = earlier[-1:]
             self._check_vo = list(self._window)
             self._check_g_V = g_V
+            self._check_auto_sigma = None if fixed is not None else result.rel_sigma
         self._start_filter(result, metric_v0=fixed is not None)
 
     def _body_velocity_from_vo(self, scale: float) -> Array:
@@ -407,11 +411,13 @@ class FusionPipeline:
         return np.asarray(v_C - R_VI @ np.cross(w_I, self.p_IC), dtype=np.float64)
 
     def _align(self, imu: list[ImuSample], poses: list[PoseMeasurement], fixed: float | None,
-               g_V: Array | None) -> AlignmentResult | None:
+               g_V: Array | None, vo_observed: bool | None = None) -> AlignmentResult | None:
         """Run the VO-IMU alignment with the configured noise model (lambda free if not fixed)."""
         init = self.options.init
         b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
-        solver = align_vo_observed if init.align_vo_observed else align
+        if vo_observed is None:
+            vo_observed = init.align_vo_observed
+        solver = align_vo_observed if vo_observed else align
         return solver(imu, poses, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
                       gravity=self.options.filter.gravity,
                       accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
@@ -451,8 +457,12 @@ class FusionPipeline:
         if pose.t_ns > self._check_vo[-1].t_ns:  # (the window's last poses come again)
             self._check_vo.append(pose)
         start = self._check_vo[0].t_ns
-        if (pose.t_ns - start) * NS > init.scale_check_s:
+        auto = self._check_auto_sigma is not None
+        if (pose.t_ns - start) * NS > (init.auto_check_s if auto else init.scale_check_s):
             self._stop_check()
+            return
+        if auto:
+            self._check_automatic(pose)
             return
         poses = self._settled(self._check_vo)  # as for the automatic lambda0
         if not poses or (pose.t_ns - poses[0].t_ns) * NS < init.align_min_window_s \
@@ -471,9 +481,64 @@ class FusionPipeline:
             self._restart(a, poses)
         self._stop_check()  # once: a restarted filter differs from the batch by its own model
 
+    def _check_automatic(self, pose: PoseMeasurement) -> None:
+        """
+        Re-check an automatic lambda0 with the alignment over the window grown since.
+
+        A short window's alignment can be far off where the motion carries little scale
+        information (a car cruising, then braking gently), and the filter started from it
+        follows its own linearisation through the window rather than the data: KITTI 00 from
+        150 s started 15 % off (relative std 9 %) and was 23 % off at 8.8 s, where the batch
+        over the same 8.8 s is 3 % off. So the alignment (errors-in-variables free,
+        :func:`align_vo_observed`) is run again over the whole window as it grows; once it is
+        ``auto_check_gain`` times more precise than the start's and fits, the running lambda
+        is tested against it, d^2 > chi2_1(p) (sigma_a^2 + sigma_f^2) in s = ln(lambda), and
+        when they differ the filter starts again from it at its last pose
+        (:meth:`_restart_at_last`). Once, as for a configured lambda0.
+        """
+        init = self.options.init
+        assert self._check_imu is not None and self._check_auto_sigma is not None
+        poses = self._check_vo  # as the start's alignment saw them (no settling again)
+        if pose.t_ns - self._check_last_ns < 250_000_000:
+            return
+        self._check_last_ns = pose.t_ns
+        # the errors-in-variables-free solver: over a long window at a low speed the default
+        # one's lambda grows too large (+20 % on the 5 m/s, 30 m street), not better
+        a = self._align(self._check_imu, poses, None, self._check_g_V, vo_observed=True)
+        if a is None or not self._confident(a, poses) \
+                or a.rel_sigma * init.auto_check_gain > self._check_auto_sigma:
+            return
+        f = self.filter
+        s_f, sigma_f = f.x.s, float(f.sigma()[15])
+        d2 = (s_f - math.log(a.scale)) ** 2
+        reset = d2 > float(chi2.ppf(init.auto_check_probability, 1)) * (
+            a.rel_sigma**2 + sigma_f**2)
+        self.scale_check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale,
+                                      a.scale_sigma, reset)
+        if reset:
+            self._restart_at_last(a, poses)
+        self._stop_check()
+
     def _stop_check(self) -> None:
         self._check_imu = None
         self._check_vo = []
+        self._check_auto_sigma = None
+
+    def _restart_at_last(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
+        """
+        Start the filter again from the alignment ``a`` over ``poses``, at its last pose.
+
+        With the alignment's velocity there (``a.v_last_V``); only the poses from there on are
+        replayed. Started at the window's first pose instead, the new filter would take the
+        old one's path through the window once more: on KITTI 00 from 150 s the old filter
+        went from 15 % to 23 % off over the 8 s the batch puts 2.5 % off, and the one
+        restarted at the first pose from the batch's 2.5 % went to 13 % again.
+        """
+        if a.v_last_V is None:  # (a solver that does not give it)
+            self._restart(a, poses)
+            return
+        a.v0_V = a.v_last_V
+        self._restart(a, [p for p in poses if p.t_ns >= a.t_last_ns])
 
     def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
         """
