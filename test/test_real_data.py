@@ -57,6 +57,26 @@ def test_kitti00_scale(kitti: FusionInputs, case: SweepCase) -> None:
     if case.offset is not None and abs(case.offset - 1.0) >= 0.2:
         # 20-30 % off: the re-check saw it and restarted the filter
         assert m["scale_check"] is not None and m["scale_check"]["restarted"]
+        assert m["scale_check"]["t_s"] > 0.0  # (KITTI's stamps start at 0: not "no stamp")
+
+
+def test_kitti00_from_150_s_a_restarted_configured_lambda0_is_rechecked_again(
+        data_dir: Path) -> None:
+    """
+    lambda0 0.8 x the truth: the configured re-check restarts the filter from a short window.
+
+    Then the automatic re-check follows (18.7 s to stay within 5 % without it).
+    """
+    seg = segment(kitti00(data_dir, seed=1), 150.0, 150.0)
+    m = run_case(SweepCase(1.0, 0.8), seg, PipelineOptions()).metrics
+    assert m["scale_check"]["restarted"]  # the configured check's restart, then the second's
+    assert m["scale_recheck"] is not None and m["scale_recheck"]["restarted"]
+    assert m["scale_recheck"]["t_s"] > m["scale_check"]["t_s"] > 0.0
+    assert m["t_within_5pct"] is not None and m["t_within_5pct"] <= 10.0
+    assert m["final_scale_error"] < 0.01 and m["sigma_coverage"] >= 0.95
+    off = PipelineOptions()
+    off.init.auto_check_s = 0.0
+    assert run_case(SweepCase(1.0, 0.8), seg, off).metrics["t_within_5pct"] > 15.0
 
 
 @pytest.mark.parametrize("seed", [0, 1])

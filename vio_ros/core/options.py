@@ -146,9 +146,10 @@ class InitOptions:
     # (as for the automatic lambda0); 0 = never [s]
     scale_check_sigmas: float = 0.5  # ... and the filter is started again from the alignment
     # when the running lambda is outside this many of the alignment's std [-]
-    auto_check_s: float = 15.0  # automatic lambda0: for this long after the first window
-    # pose the alignment over the growing window re-checks the running filter, once, when it
-    # is auto_check_gain times more precise than the one that started the filter; 0 = never [s]
+    auto_check_s: float = 15.0  # automatic lambda0 (and a configured one after its re-check
+    # restarted the filter): for this long after the first window pose the alignment over the
+    # growing window re-checks the running filter, once, when it is auto_check_gain times more
+    # precise than the one that started the filter; 0 = never [s]
     auto_check_gain: float = 2.0  # ... that many times smaller a relative std [-]
     auto_check_probability: float = 0.95  # ... and the filter starts again from it (at its
     # last pose) when the two lambdas differ beyond this chi-square(1) quantile of their

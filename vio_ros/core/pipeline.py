@@ -136,6 +136,8 @@ class FusionPipeline:
         self._check_last_ns = 0
         self._check_auto_sigma: float | None = None  # automatic: the start's relative std
         self.scale_check: ScaleCheck | None = None  # lambda0's re-check (configured or auto)
+        # the automatic re-check that follows a configured lambda0's restart
+        self.scale_recheck: ScaleCheck | None = None
         self._replaying_after: int | None = None  # a restart replays: no records up to here
         self.started_at_end = False  # the filter was started by :meth:`finish`
 
@@ -479,6 +481,12 @@ class FusionPipeline:
                                       a.scale_sigma, restart)
         if restart:
             self._restart(a, poses)
+            if init.auto_check_s > 0.0:
+                # the restarted filter started from a short window's alignment, as an
+                # automatic lambda0 does: the same re-check follows (KITTI 00 from 150 s,
+                # offsets 0.8 and 1.3: t5 18-20 s without it, 8.6 s with it)
+                self._check_auto_sigma = a.rel_sigma
+                return
         self._stop_check()  # once: a restarted filter differs from the batch by its own model
 
     def _check_automatic(self, pose: PoseMeasurement) -> None:
@@ -513,8 +521,12 @@ class FusionPipeline:
         d2 = (s_f - math.log(a.scale)) ** 2
         reset = d2 > float(chi2.ppf(init.auto_check_probability, 1)) * (
             a.rel_sigma**2 + sigma_f**2)
-        self.scale_check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale,
-                                      a.scale_sigma, reset)
+        check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale, a.scale_sigma,
+                           reset)
+        if self.scale_check is None:
+            self.scale_check = check
+        else:  # after a configured lambda0's restart
+            self.scale_recheck = check
         if reset:
             self._restart_at_last(a, poses)
         self._stop_check()

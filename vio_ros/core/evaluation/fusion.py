@@ -19,7 +19,7 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
-from vio_ros.core.pipeline import FusionPipeline, FusionRecord
+from vio_ros.core.pipeline import FusionPipeline, FusionRecord, ScaleCheck
 from vio_ros.core.trajectory import Trajectory
 
 
@@ -193,8 +193,10 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "initial_scale_rel_sigma": pipe.alignment.rel_sigma if pipe.alignment else None,
         "init_at_end_of_data": pipe.started_at_end,
         "rejection_reasons": dict(stats.reasons),
-        "scale_check": _scale_check(pipe),
-        "scale_restarted": pipe.scale_check.restarted if pipe.scale_check else None,
+        "scale_check": _scale_check(pipe, pipe.scale_check),
+        "scale_recheck": _scale_check(pipe, pipe.scale_recheck),
+        "scale_restarted": (pipe.scale_check.restarted or bool(
+            pipe.scale_recheck and pipe.scale_recheck.restarted)) if pipe.scale_check else None,
         "standstill_updates": len(pipe.standstill_records),
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
@@ -262,12 +264,12 @@ def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> di
             "truth_first_speed_jump_s": float((jumps[0] - t0_ns) * 1e-9) if len(jumps) else None}
 
 
-def _scale_check(pipe: FusionPipeline) -> dict[str, Any] | None:
-    """Describe the configured lambda0's re-check (stamps: seconds after the first VO pose)."""
-    c = pipe.scale_check
+def _scale_check(pipe: FusionPipeline, c: ScaleCheck | None) -> dict[str, Any] | None:
+    """Describe a lambda0 re-check ``c`` (stamps: seconds after the first VO pose)."""
     if c is None:
         return None
-    return {"t_s": (c.t_ns - (pipe.first_vo_ns or c.t_ns)) * 1e-9,
+    first = pipe.first_vo_ns if pipe.first_vo_ns is not None else c.t_ns  # (0 is a stamp)
+    return {"t_s": (c.t_ns - first) * 1e-9,
             "filter_scale": c.filter_scale, "filter_sigma": c.filter_sigma,
             "alignment_scale": c.alignment_scale, "alignment_sigma": c.alignment_sigma,
             "restarted": c.restarted}
