@@ -178,7 +178,7 @@ class VioNode(Node):
             raise OptionsError(f"parameter diagnostics_period_s = {period}: must be > 0")
         self.noise = noise
         # the node runs for hours: keep the last records only (the scale re-check looks back
-        # at most init.scale_check_s, 20 s = 400 VO poses at 20 Hz)
+        # at most init.scale_check_s or auto_check_s, 20 s = 400 VO poses at 20 Hz)
         self.pipeline = FusionPipeline(options, noise, q_IC=rot_to_quat(R), p_IC=T[:3, 3],
                                        keep_records=2000)
         self.frame_id = str(self.get_parameter("frame_id").value)
