@@ -115,6 +115,11 @@ def main() -> int:
     print()
     for name, (_s, ok) in table.items():
         print(f"{name:15s} " + "  ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in ok.items()))
+    print()
+    for name, (s, _ok) in table.items():  # which cases the truth itself makes slow
+        print(f"{name:15s} cases whose truth jumps in speed in the first 30 s: "
+              f"{s.get('cases_truth_jump_first_30s')}; slowest t5 among the others: "
+              f"{s.get('max_t_within_5pct_without_truth_jump')} s")
     return 0
 
 
