@@ -65,6 +65,7 @@ init:
   auto_check_s: 15.0
   auto_check_gain: 2.0
   auto_check_probability: 0.95
+  auto_check_restart_lag_s: 2.0
   standstill_updates: true
   zupt_sigma: 0.02
   zupt_interval_s: 0.1

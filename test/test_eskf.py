@@ -715,3 +715,32 @@ def test_an_increments_noise_grows_with_its_step() -> None:
     assert math.sqrt(R[3, 3]) == pytest.approx(o.vo_increment_sigma_theta)
     R_pose = f.measurement_noise(PoseMeasurement(0, step, f.x.clone.q_VC), increment=False)
     assert math.sqrt(R_pose[0, 0]) == pytest.approx(o.vo_sigma_p * 2.0)  # poses: unchanged
+
+
+@pytest.mark.parametrize("relative", [False, True])
+def test_moving_the_world_origin_changes_no_prediction(relative: bool) -> None:
+    """translate_world: positions (state, clone, snapshots) move; a delayed update is the same."""
+    f, samples = _filter_with_motion(FilterOptions(vo_relative=relative))
+    f.anchor(PoseMeasurement(samples[0].t_ns, np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])))
+    poses = {k: PoseMeasurement(samples[k].t_ns, np.array([0.05 * k / 10, 0.001 * k, 0.0]),
+                                np.array([1.0, 0.0, 0.0, 0.0])) for k in (20, 40, 60, 80)}
+    for k, s in enumerate(samples[1:100], start=1):
+        f.propagate(s)
+        if k in poses and k != 80:
+            f.update_pose(poses[k])
+    moved = copy.deepcopy(f)
+    d = np.array([120.0, -35.0, 4.0])
+    moved.translate_world(d)
+    assert np.allclose(moved.x.p_WI, f.x.p_WI + d) and np.allclose(moved.x.p_pivot,
+                                                                   f.x.p_pivot + d)
+    assert all(np.allclose(a[1].p_WI, b[1].p_WI + d)
+               for a, b in zip(moved._snapshots, f._snapshots))
+    if relative:
+        assert moved.x.clone is not None and f.x.clone is not None
+        assert np.allclose(moved.x.clone.p_WI, f.x.clone.p_WI + d)
+    # the pose at sample 80 arrives late (the filter is at 99): the same residual and update
+    ra, rb = f.update_pose(poses[80]), moved.update_pose(poses[80])
+    assert ra.accepted and rb.accepted
+    assert np.allclose(ra.r, rb.r, atol=1e-9)
+    assert np.allclose(moved.x.p_WI - d, f.x.p_WI, atol=1e-9)
+    assert moved.x.s == pytest.approx(f.x.s, abs=1e-12)

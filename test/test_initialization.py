@@ -74,18 +74,19 @@ def test_alignment_recovers_scale_and_gravity_exactly_without_noise(solve: Any) 
 
 
 @SOLVERS
-def test_alignment_gives_the_velocity_at_its_first_and_last_pose(solve: Any) -> None:
-    """v0_V and v_last_V (metric, in V) are the body's velocities at the first and last pose."""
+def test_alignment_gives_the_velocity_at_every_keyframe(solve: Any) -> None:
+    """keyframe_v_V (metric, in V) are the body's velocities at the poses the solve kept."""
     from vio_ros.core.geometry import quat_to_rot, rot_to_quat
 
     imu, poses, T = drive(True, 0.0)
     window = poses[30:71]
     a = solve(list(imu.samples()), window, q_IC=rot_to_quat(T[:3, :3]), p_IC=T[:3, 3],
               b_g=np.zeros(3), gravity=9.81, accel_bias_prior=0.1, keyframe_interval_s=0.5)
-    assert a is not None and a.v_last_V is not None
-    # the solve keeps poses 0.5 s apart: its last one is the one it reports
-    assert window[0].t_ns < a.t_last_ns <= window[-1].t_ns
-    assert any(p.t_ns == a.t_last_ns for p in window)
+    assert a is not None and a.keyframe_ns is not None and a.keyframe_v_V is not None
+    # the solve keeps poses 0.5 s apart, from the first; v0_V is the first keyframe's
+    assert a.keyframe_ns[0] == window[0].t_ns and len(a.keyframe_ns) == len(a.keyframe_v_V)
+    assert np.all(np.diff(a.keyframe_ns) >= 499_000_000) and len(a.keyframe_ns) >= 4
+    assert np.array_equal(a.v0_V, a.keyframe_v_V[0])
     truth = drive_truth()
 
     def v_true_in_V(t_ns: int) -> np.ndarray:
@@ -95,8 +96,8 @@ def test_alignment_gives_the_velocity_at_its_first_and_last_pose(solve: Any) -> 
         R_VW = quat_to_rot(pose.q_VC) @ T[:3, :3].T @ quat_to_rot(truth.q[k]).T
         return np.asarray(R_VW @ v_W)
 
-    for v, t in ((a.v0_V, window[0].t_ns), (a.v_last_V, a.t_last_ns)):
-        true = v_true_in_V(t)
+    for v, t in zip(a.keyframe_v_V, a.keyframe_ns):
+        true = v_true_in_V(int(t))
         assert np.linalg.norm(true) > 1.0  # moving
         assert np.linalg.norm(v - true) < 0.02, (v, true)
 

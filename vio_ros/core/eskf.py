@@ -21,6 +21,7 @@ updates carry them) and the next pose is applied as the VO's increment from it
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections import deque
@@ -687,6 +688,23 @@ class Eskf:
         return ok
 
     # ------------------------------------------------------------------ vision frame
+    def translate_world(self, d: Array) -> None:
+        """
+        Move the world frame's origin by -``d`` (3,) [m]: every position in W gains ``d``.
+
+        The state, its clone and every buffered snapshot, with the scale's pivot, so each
+        prediction of the VO stays as it was (the origin of W is arbitrary).
+        """
+        d = np.asarray(d, dtype=np.float64)
+        states = [self.x] + [snap[1] for snap in self._snapshots]
+        if self.state_at_update is not None:
+            states.append(self.state_at_update[1])
+        for x in states:
+            x.p_WI = x.p_WI + d
+            x.p_pivot = x.p_pivot + d
+            if x.clone is not None:
+                x.clone = dataclasses.replace(x.clone, p_WI=x.clone.p_WI + d)
+
     def anchor(self, z: PoseMeasurement) -> None:
         """Start measuring VO from ``z``: anchor the vision frame at it."""
         self.anchor_vision_frame(z)

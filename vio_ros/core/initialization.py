@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vio_ros.core.eskf import NS, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_between, so3_exp
@@ -61,10 +62,10 @@ class AlignmentResult:
     # std of the gravity direction [rad] (largest of its two tangent axes); 0 when gravity was
     # given (a standstill's)
     gravity_sigma: float = 0.0
-    # the body's velocity (3,) in V (metric) at the last pose the solve used, and that pose's
-    # stamp [ns] (None / 0 when not solved)
-    v_last_V: Array | None = None
-    t_last_ns: int = 0
+    # the poses the solve used (keyframe_interval_s apart): their stamps (k,) [ns] and the
+    # body's velocities there (k, 3) in V [m/s] (v0_V is the first); None when not solved
+    keyframe_ns: NDArray[np.int64] | None = None
+    keyframe_v_V: Array | None = None
 
     @property
     def rel_sigma(self) -> float:
@@ -325,7 +326,8 @@ def align(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array, p_
         g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0)))
     return AlignmentResult(scale, scale_sigma, v0, gravity * g_dir, b_a,
                            float(np.sqrt(np.mean(pos_res**2))), n, g_sigma,
-                           sol[c_v + 3 * (n - 1):c_v + 3 * n].copy(), poses[-1].t_ns)
+                           np.array([p.t_ns for p in poses], dtype=np.int64),
+                           sol[c_v:c_v + 3 * n].reshape(n, 3).copy())
 
 
 def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array,
@@ -446,7 +448,8 @@ def align_vo_observed(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_I
         g_sigma = float(np.sqrt(max(cov[c_g, c_g], cov[c_g + 1, c_g + 1], 0.0))) / lam
     return AlignmentResult(lam, scale_sigma, sol[c_u:c_u + 3] / lam, gravity * g_dir,
                            sol[c_b:c_b + 3] / lam, float(np.sqrt(np.mean(pos_res**2))), n,
-                           g_sigma, sol[c_u + 3 * (n - 1):c_u + 3 * n] / lam, poses[-1].t_ns)
+                           g_sigma, np.array([p.t_ns for p in poses], dtype=np.int64),
+                           sol[c_u:c_u + 3 * n].reshape(n, 3) / lam)
 
 
 def world_from_vision(g_V: Array, R_VI0: Array, yaw0: float = 0.0) -> Array:

@@ -151,9 +151,11 @@ class InitOptions:
     # growing window re-checks the running filter, once, when it is auto_check_gain times more
     # precise than the one that started the filter; 0 = never [s]
     auto_check_gain: float = 2.0  # ... that many times smaller a relative std [-]
-    auto_check_probability: float = 0.95  # ... and the filter starts again from it (at its
-    # last pose) when the two lambdas differ beyond this chi-square(1) quantile of their
+    auto_check_probability: float = 0.95  # ... and the filter starts again from it (late in
+    # its window) when the two lambdas differ beyond this chi-square(1) quantile of their
     # combined variance [-]
+    auto_check_restart_lag_s: float = 2.0  # ... at its last keyframe at least this long
+    # before the window's end (the very last keyframe's velocity is the least held) [s]
     standstill_updates: bool = True  # before the VO starts: run the filter from the standstill
     # with zero-velocity updates while the IMU stays still (a parked truck gets odometry)
     zupt_sigma: float = 0.02  # zero-velocity update noise [m/s]
@@ -187,6 +189,8 @@ class InitOptions:
         _require(self, "scale_check_sigmas", self.scale_check_sigmas > 0.0, "must be > 0")
         _require(self, "auto_check_s", self.auto_check_s >= 0.0, "must be >= 0 (0 = never)")
         _require(self, "auto_check_gain", self.auto_check_gain >= 1.0, "must be >= 1")
+        _require(self, "auto_check_restart_lag_s", self.auto_check_restart_lag_s >= 0.0,
+                 "must be >= 0")
         _require(self, "auto_check_probability", 0.0 < self.auto_check_probability < 1.0,
                  "must be in (0, 1)")
 

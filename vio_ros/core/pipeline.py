@@ -501,8 +501,8 @@ class FusionPipeline:
         :func:`align_vo_observed`) is run again over the whole window as it grows; once it is
         ``auto_check_gain`` times more precise than the start's and fits, the running lambda
         is tested against it, d^2 > chi2_1(p) (sigma_a^2 + sigma_f^2) in s = ln(lambda), and
-        when they differ the filter starts again from it at its last pose
-        (:meth:`_restart_at_last`). Once, as for a configured lambda0.
+        when they differ the filter starts again from it late in the window
+        (:meth:`_restart_late`). Once, as for a configured lambda0.
         """
         init = self.options.init
         assert self._check_imu is not None and self._check_auto_sigma is not None
@@ -528,7 +528,7 @@ class FusionPipeline:
         else:  # after a configured lambda0's restart
             self.scale_recheck = check
         if reset:
-            self._restart_at_last(a, poses)
+            self._restart_late(a, poses)
         self._stop_check()
 
     def _stop_check(self) -> None:
@@ -536,21 +536,27 @@ class FusionPipeline:
         self._check_vo = []
         self._check_auto_sigma = None
 
-    def _restart_at_last(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
+    def _restart_late(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
         """
-        Start the filter again from the alignment ``a`` over ``poses``, at its last pose.
+        Start the filter again from the alignment ``a`` over ``poses``, late in its window.
 
-        With the alignment's velocity there (``a.v_last_V``); only the poses from there on are
-        replayed. Started at the window's first pose instead, the new filter would take the
-        old one's path through the window once more: on KITTI 00 from 150 s the old filter
-        went from 15 % to 23 % off over the 8 s the batch puts 2.5 % off, and the one
-        restarted at the first pose from the batch's 2.5 % went to 13 % again.
+        At its last keyframe at least ``init.auto_check_restart_lag_s`` before its end, with
+        its velocity there; only the poses from there on are replayed. Started at the window's
+        first pose instead, the new filter takes the old one's path through the window once
+        more: on KITTI 00 from 150 s the old filter went from 15 % to 23 % off over the 8.8 s
+        the batch puts 3 % off, and the one restarted at the first pose from the batch went to
+        13 % again. Not at the very end: the last keyframe's velocity is the one the fewest
+        equations hold, and a start there from KITTI 00's truth jumps at 308 s diverged (83 %
+        off); 2 s earlier it did not.
         """
-        if a.v_last_V is None:  # (a solver that does not give it)
-            self._restart(a, poses)
+        if a.keyframe_ns is None or a.keyframe_v_V is None:
+            self._restart(a, poses)  # (a solver without the keyframes' velocities)
             return
-        a.v0_V = a.v_last_V
-        self._restart(a, [p for p in poses if p.t_ns >= a.t_last_ns])
+        late = a.keyframe_ns <= a.keyframe_ns[-1] - int(
+            self.options.init.auto_check_restart_lag_s * 1e9)
+        k = int(np.nonzero(late)[0][-1]) if np.any(late) else 0
+        a.v0_V = a.keyframe_v_V[k].copy()
+        self._restart(a, [p for p in poses if p.t_ns >= a.keyframe_ns[k]])
 
     def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
         """
@@ -562,6 +568,7 @@ class FusionPipeline:
         assert self._check_imu is not None
         self._count("scale_restart")
         at = next((r for r in self.records if r.t_ns == poses[0].t_ns), None)
+        out = self.records[-1] if self.records else None  # the newest output
         kept = dataclasses.replace(self.stats, reasons=dict(self.stats.reasons))
         self.filter = Eskf(self.options.filter, self.noise)
         self._cam_hist.clear()
@@ -578,6 +585,14 @@ class FusionPipeline:
         self._replaying_after = None
         self.init_ns = init_ns
         self.stats = kept
+        f = self.filter
+        if out is not None and f.state_at_update is not None \
+                and f.state_at_update[0] == out.t_ns:
+            # the output goes on from where it was: the new filter's world frame is moved so
+            # that its position at the newest output's stamp is that output's (what the old
+            # filter's lambda error put into the path since ``poses[0]`` stays behind, rather
+            # than coming out as a jump)
+            f.translate_world(out.p_WI - f.state_at_update[1].p_WI)
 
     def _start_filter(self, a: AlignmentResult, *, metric_v0: bool,
                       p_WI0: Array | None = None, yaw0: float = 0.0) -> None:
