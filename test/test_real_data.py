@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion, segment
+from vio_ros.core.evaluation.fusion import FusionInputs, metrics, run_fusion, segment
 from vio_ros.core.evaluation.sweep import SweepCase, run_case
 from vio_ros.core.options import PipelineOptions
 from vio_ros.tools.datasets import euroc_v102, kitti00
@@ -85,19 +85,18 @@ def test_kitti00_from_150_s_the_automatic_lambda0_is_rechecked(data_dir: Path, s
     KITTI 00 from 150 s (cruising, then braking): the start's alignment is ~15 % off.
 
     The filter started from it drifted to 23 % off and needed 18-20 s to stay within 5 %; the
-    re-check over the grown window restarts it at the alignment's last pose (seed 0 was
-    developed on, seed 1's IMU noise was not). Without the re-check the case is slow again.
+    re-check over the grown window restarts it late in that window (seed 0 was developed on,
+    seed 1's IMU noise was not). Without the re-check the case is slow again.
     """
     seg = segment(kitti00(data_dir, seed=seed), 150.0, 150.0)
-    r = run_case(SweepCase(1.0, None), seg, PipelineOptions())
-    m = r.metrics
+    fused = run_fusion(seg, PipelineOptions())  # the automatic lambda0: run_case's case
+    m = metrics(fused, seg)
     assert m["scale_check"] is not None and m["scale_check"]["restarted"]
     assert m["t_within_5pct"] is not None and m["t_within_5pct"] <= 12.5
     assert m["sigma_coverage"] >= 0.95
     assert m["final_scale_error"] < 0.01
     # the records stay in time order, and the trajectory continues across the restart (the
     # same world frame: one VO period's driving, not a jump)
-    fused = run_fusion(seg, PipelineOptions())
     check = fused.pipeline.scale_check
     assert check is not None
     t = np.array([x.t_ns for x in fused.records])

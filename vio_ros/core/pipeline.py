@@ -20,6 +20,7 @@ from enum import Enum
 import numpy as np
 from scipy.stats import chi2
 
+from vio_ros.core import state as st
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
 from vio_ros.core.initialization import (
@@ -475,7 +476,7 @@ class FusionPipeline:
         if a is None or not self._confident(a, poses):
             return
         f = self.filter
-        s_f, sigma_f = f.x.s, float(f.sigma()[15])
+        s_f, sigma_f = f.x.s, float(f.sigma()[st.S])
         restart = abs(s_f - math.log(a.scale)) > init.scale_check_sigmas * a.rel_sigma
         self.scale_check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale,
                                       a.scale_sigma, restart)
@@ -517,7 +518,7 @@ class FusionPipeline:
                 or a.rel_sigma * init.auto_check_gain > self._check_auto_sigma:
             return
         f = self.filter
-        s_f, sigma_f = f.x.s, float(f.sigma()[15])
+        s_f, sigma_f = f.x.s, float(f.sigma()[st.S])
         d2 = (s_f - math.log(a.scale)) ** 2
         reset = d2 > float(chi2.ppf(init.auto_check_probability, 1)) * (
             a.rel_sigma**2 + sigma_f**2)
@@ -555,8 +556,8 @@ class FusionPipeline:
         late = a.keyframe_ns <= a.keyframe_ns[-1] - int(
             self.options.init.auto_check_restart_lag_s * 1e9)
         k = int(np.nonzero(late)[0][-1]) if np.any(late) else 0
-        a.v0_V = a.keyframe_v_V[k].copy()
-        self._restart(a, [p for p in poses if p.t_ns >= a.keyframe_ns[k]])
+        self._restart(dataclasses.replace(a, v0_V=a.keyframe_v_V[k].copy()),
+                      [p for p in poses if p.t_ns >= a.keyframe_ns[k]])
 
     def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
         """
@@ -698,5 +699,5 @@ class FusionPipeline:
             x, sigma = f.x, f.sigma()
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
-            sigma, x.scale, x.scale * float(sigma[15]), nis, accepted, replayed))
+            sigma, x.scale, x.scale * float(sigma[st.S]), nis, accepted, replayed))
         bound_records(self.records, self.keep_records)

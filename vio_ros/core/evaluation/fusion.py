@@ -179,6 +179,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     recs = [r for r in result.records if (not r.replayed or pipe.started_at_end)
             and (scale_from_ns is None or r.t_ns >= scale_from_ns)]
     stats = pipe.stats
+    checks = [c for c in (pipe.scale_check, pipe.scale_recheck) if c is not None]
     out: dict[str, Any] = {
         "updates": stats.updates,
         "rejected_updates": stats.rejected_updates,
@@ -195,8 +196,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "rejection_reasons": dict(stats.reasons),
         "scale_check": _scale_check(pipe, pipe.scale_check),
         "scale_recheck": _scale_check(pipe, pipe.scale_recheck),
-        "scale_restarted": (pipe.scale_check.restarted or bool(
-            pipe.scale_recheck and pipe.scale_recheck.restarted)) if pipe.scale_check else None,
+        "scale_restarted": any(c.restarted for c in checks) if checks else None,
         "standstill_updates": len(pipe.standstill_records),
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
