@@ -259,6 +259,61 @@ def test_twenty_stops_at_random_moments_are_clean() -> None:
     assert not bad, "\n".join(bad)
 
 
+_SLOW_NODE_MODULE = """
+import sys, time
+from pathlib import Path
+print("import started", flush=True)
+time.sleep(1.5)  # stands in for numpy/OpenCV/rclpy loading (C extensions initialising)
+Path(sys.argv[1]).write_text("import finished")
+
+def main(argv=None):
+    print("node ran", flush=True)
+    return 3
+"""
+
+_SLOW_IMPORT_RUNNER = """
+import importlib.abc, importlib.util, sys
+
+class SlowNode(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "vio_ros.ros.vio_node":
+            return importlib.util.spec_from_file_location(name, sys.argv[2])
+        return None
+
+sys.meta_path.insert(0, SlowNode())
+from vio_ros.ros import node_main
+sys.exit(node_main.main([]))
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
+        tmp_path: Path, sig: signal.Signals) -> None:
+    """
+    A signal while the node's modules load is taken after they have loaded, not inside them.
+
+    An exception raised inside a C extension's initialisation became ``ImportError:
+    initialization failed`` with a traceback and exit 1 (about one in 200 random stops); here a
+    slow stand-in for vio_node shows the import is not interrupted and the node never starts.
+    """
+    module, marker = tmp_path / "slow_vio_node.py", tmp_path / "imported"
+    module.write_text(_SLOW_NODE_MODULE)
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT_RUNNER, str(marker), str(module)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "import started"
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert marker.read_text() == "import finished"  # the import was not cut short
+    assert "node ran" not in out  # ... and the stop was taken right after it
+
+
 def test_bad_parameter_exits_2_with_one_line() -> None:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     res = subprocess.run([sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "-p",
