@@ -314,6 +314,29 @@ def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
     assert "node ran" not in out  # ... and the stop was taken right after it
 
 
+_HANGING_STOP_RUNNER = """
+import sys, threading, rclpy
+from vio_ros.ros import vio_node
+
+def stuck_destroy(self):
+    threading.Event().wait()  # a teardown that never ends
+
+vio_node.VioNode.destroy_node = stuck_destroy
+rclpy.spin = lambda node: None  # the spin ends at once, as after a stop
+sys.exit(vio_node.main([], stop_grace_s=1.0))
+"""
+
+
+def test_a_stop_that_hangs_ends_the_process_with_every_threads_traceback() -> None:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    start = time.monotonic()
+    res = subprocess.run([sys.executable, "-c", _HANGING_STOP_RUNNER], env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 1
+    assert "stuck_destroy" in res.stderr  # where it hung, from faulthandler's dump
+    assert time.monotonic() - start < 15.0
+
+
 def test_bad_parameter_exits_2_with_one_line() -> None:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     res = subprocess.run([sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "-p",

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import faulthandler
 import sys
 import time
 from collections import deque
@@ -548,8 +549,17 @@ class VioNode(Node):
         self._publish_scale()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the node: init, spin, clean shutdown on Ctrl-C/SIGTERM; bad parameters exit 2."""
+STOP_GRACE_S = 10.0  # longest a stop may take, VO thread and ROS teardown included [s]
+
+
+def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_S) -> int:
+    """
+    Run the node: init, spin, clean shutdown on Ctrl-C/SIGTERM; bad parameters exit 2.
+
+    A process entry point: once the spin has ended, a stop still unfinished after
+    ``stop_grace_s`` ends the process (exit 1, every thread's traceback on stderr); None turns
+    that off (in-process callers).
+    """
     rclpy.init(args=argv if argv is not None else sys.argv)
     node: VioNode | None = None
     code = 0
@@ -568,6 +578,12 @@ def main(argv: list[str] | None = None) -> int:
         if rclpy.ok():
             raise
     finally:
+        if stop_grace_s is not None:
+            # a stop that cannot finish (the VO thread, DDS teardown, a lock a signal left
+            # held) must not leave the process hanging: faulthandler's own thread (no GIL
+            # needed) dumps every thread's traceback and exits 1, also from the interpreter's
+            # teardown after this function has returned
+            faulthandler.dump_traceback_later(stop_grace_s, exit=True)
         if node is not None:
             with contextlib.suppress(Exception):  # the context may be gone already
                 node.destroy_node()
