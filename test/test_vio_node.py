@@ -263,7 +263,10 @@ _SLOW_NODE_MODULE = """
 import sys, time
 from pathlib import Path
 print("import started", flush=True)
-time.sleep(1.5)  # stands in for numpy/OpenCV/rclpy loading (C extensions initialising)
+try:  # stands in for numpy/OpenCV/rclpy loading; OpenCV's loader has bare excepts like this
+    time.sleep(1.5)
+except:
+    pass
 Path(sys.argv[1]).write_text("import finished")
 
 def main(argv=None):
@@ -293,8 +296,10 @@ def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
     A signal while the node's modules load is taken after they have loaded, not inside them.
 
     An exception raised inside a C extension's initialisation became ``ImportError:
-    initialization failed`` with a traceback and exit 1 (about one in 200 random stops); here a
-    slow stand-in for vio_node shows the import is not interrupted and the node never starts.
+    initialization failed`` with a traceback and exit 1, and one raised inside a bare
+    ``except:`` (OpenCV's loader has two) was swallowed, so the node started and ran on. A
+    slow stand-in for vio_node with such a block: the import is not interrupted, and the stop
+    is taken right after it (the node never runs).
     """
     module, marker = tmp_path / "slow_vio_node.py", tmp_path / "imported"
     module.write_text(_SLOW_NODE_MODULE)
