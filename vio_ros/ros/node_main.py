@@ -2,11 +2,13 @@
 The ``vio_node`` entry point: stops cleanly from the first moment, imports included.
 
 Importing the node (numpy, scipy, OpenCV, rclpy) takes about a second. An exception raised by a
-signal handler inside that time lands inside some module's import; inside a C extension's
-initialisation it turns into ``ImportError: initialization failed`` with a traceback and exit 1
-(seen about once in 200 random stops). So SIGINT and SIGTERM are blocked while the node's
-modules load, and a stop that came in meanwhile is taken right after, as a quiet exit 0. From
-there on a signal raises ``SystemExit(0)`` until ``rclpy.init`` installs rclpy's own handlers.
+signal handler inside that time lands inside some module's import: inside a C extension's
+initialisation it turns into ``ImportError: initialization failed`` with a traceback and exit 1,
+and inside a bare ``except:`` (OpenCV's loader has two) it is swallowed, so the node starts and
+runs on. Under load, 13 and 5 of 1444 random stops went these ways. So SIGINT and SIGTERM are
+blocked while the node's modules load, and a stop that came in meanwhile is taken right after,
+as a quiet exit 0 (0 of 1048 such stops failed). From there on a signal raises
+``SystemExit(0)`` until ``rclpy.init`` installs rclpy's own handlers.
 """
 
 from __future__ import annotations
