@@ -109,3 +109,11 @@ def test_bad_input_is_one_line(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "not a rosbag2 directory" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_bad_ros_arguments_are_one_line(bag: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "vio_ros.ros.replay", str(bag), "--ros-args",
+                          "--no-such-flag"], env=ENV, capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2, res.stderr
+    assert "vio_replay: error: unknown ROS arguments ['--no-such-flag']" in res.stderr
+    assert "Traceback" not in res.stderr

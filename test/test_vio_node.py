@@ -342,6 +342,23 @@ def test_a_stop_that_hangs_ends_the_process_with_every_threads_traceback() -> No
     assert time.monotonic() - start < 15.0
 
 
+@pytest.mark.parametrize(("ros_args", "says"), [
+    (["--no-such-flag"], "unknown ROS arguments ['--no-such-flag']"),
+    (["-p"], "trailing -p flag"),
+    (["-p", "a:=[1,"], "'-p a:=[1,'"),
+    (["--params-file", "/no/such/params.yaml"], "/no/such/params.yaml"),
+])
+def test_bad_ros_arguments_exit_2_with_one_line(ros_args: list[str], says: str) -> None:
+    """Give rcl's argument errors in one line naming the argument, not rclpy's traceback."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    res = subprocess.run([sys.executable, "-m", "vio_ros.ros.node_main", "--ros-args", *ros_args],
+                         env=env, capture_output=True, text=True, timeout=20)
+    assert res.returncode == 2, res.stderr
+    line = next(x for x in res.stderr.splitlines() if x.startswith("vio_node: error:"))
+    assert says in line and " at /" not in line  # rcl's C source positions left out
+    assert "Traceback" not in res.stderr
+
+
 def test_bad_parameter_exits_2_with_one_line() -> None:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     res = subprocess.run([sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "-p",

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+import sys
 from typing import Any
 
 from rcl_interfaces.msg import ParameterDescriptor
@@ -104,3 +105,32 @@ def _parameter_names(message: str) -> str:
                          ("vo", "VoOptions")):
         message = message.replace(f"{cls}.", f"parameter {section}.")
     return message.replace("parameter.", "parameter ")
+
+
+_RCL_SOURCE = re.compile(r",? at /\S+:\d+")  # rcl's C source positions in its messages
+
+
+def init_ros(args: list[str], prog: str) -> int | None:
+    """
+    Run ``rclpy.init(args=args)``; on bad ROS arguments print one line and return an exit code.
+
+    rcl rejects unknown ROS arguments, a ``-p`` without a rule and a params file it cannot open
+    or parse; rclpy raises those with a traceback's worth of C source positions. Here they are
+    one line on stderr, ``<prog>: error: ...``, and exit code 2 (1 when rcl failed for another
+    reason than its arguments). None when ROS is up.
+    """
+    import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    try:
+        rclpy.init(args=args)
+    except _rclpy.UnknownROSArgsError as exc:
+        print(f"{prog}: error: unknown ROS arguments {exc}", file=sys.stderr)
+        return 2
+    except _rclpy.RCLError as exc:
+        text = _RCL_SOURCE.sub("", str(exc)).strip()
+        about_args = "argument" in str(exc) or "params file" in text or "parse" in text
+        print(f"{prog}: error: {'the ROS arguments: ' if about_args else ''}{text}",
+              file=sys.stderr)
+        return 2 if about_args else 1
+    return None

@@ -24,6 +24,7 @@ from rosgraph_msgs.msg import Clock
 
 from vio_ros.core.io.errors import DataError
 from vio_ros.ros.conversions import ns_to_stamp
+from vio_ros.ros.parameters import init_ros
 
 
 def message_class(msgtype: str) -> Any:
@@ -120,7 +121,9 @@ def play(args: argparse.Namespace) -> dict[str, int]:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: clean on Ctrl-C; bad input -> one line and exit 2."""
     args, ros_args = build_parser().parse_known_args(argv)
-    rclpy.init(args=[sys.argv[0], *ros_args])
+    failed = init_ros([sys.argv[0], *ros_args], "vio_replay")
+    if failed is not None:
+        return failed
     try:
         counts = play(args)
         print("vio_replay: " + ", ".join(f"{k} {v}" for k, v in counts.items()))

@@ -66,7 +66,12 @@ from vio_ros.ros.conversions import (
     pose_from_msg,
     vo_pose_msg,
 )
-from vio_ros.ros.parameters import declare_options, option_descriptions, read_options
+from vio_ros.ros.parameters import (
+    declare_options,
+    init_ros,
+    option_descriptions,
+    read_options,
+)
 from vio_ros.ros.tf import make_tf_sender, transform_from_odometry
 
 # best effort subscribers accept both reliable and best-effort publishers
@@ -560,7 +565,9 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
     ``stop_grace_s`` ends the process (exit 1, every thread's traceback on stderr); None turns
     that off (in-process callers).
     """
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    failed = init_ros(argv if argv is not None else sys.argv, "vio_node")
+    if failed is not None:
+        return failed
     node: VioNode | None = None
     code = 0
     try:
