@@ -15,7 +15,9 @@ import re
 import sys
 from typing import Any
 
+import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
 from vio_ros.core import options as core_options
@@ -119,9 +121,6 @@ def init_ros(args: list[str], prog: str) -> int | None:
     one line on stderr, ``<prog>: error: ...``, and exit code 2 (1 when rcl failed for another
     reason than its arguments). None when ROS is up.
     """
-    import rclpy
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
     try:
         rclpy.init(args=args)
     except _rclpy.UnknownROSArgsError as exc:
