@@ -19,9 +19,9 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rosbags.rosbag2 import Reader
 from rosgraph_msgs.msg import Clock
 
+from vio_ros.core.io.bag import open_bag
 from vio_ros.core.io.errors import DataError
 from vio_ros.ros.conversions import ns_to_stamp
 from vio_ros.ros.parameters import init_ros
@@ -86,7 +86,7 @@ def play(args: argparse.Namespace) -> dict[str, int]:
     if not (path / "metadata.yaml").exists():
         raise DataError(path, "not a rosbag2 directory (no metadata.yaml)")
     counts: dict[str, int] = {}
-    with Reader(path) as reader:
+    with open_bag(path) as reader:
         conns = [c for c in reader.connections
                  if args.topics is None or c.topic in args.topics]
         if not conns:
@@ -115,6 +115,13 @@ def play(args: argparse.Namespace) -> dict[str, int]:
             node.flush()
         finally:
             node.destroy_node()
+        if args.start == 0:  # the whole bag played: each topic as often as metadata.yaml lists
+            for topic in counts:
+                listed = sum(int(c.msgcount) for c in conns if c.topic == topic)
+                if counts[topic] < listed:
+                    print(f"vio_replay: warning: {path}: {topic}: {listed - counts[topic]} of "
+                          f"the {listed} messages metadata.yaml lists could not be read (the "
+                          "bag is damaged)", file=sys.stderr)
     return counts
 
 

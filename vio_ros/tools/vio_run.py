@@ -327,6 +327,16 @@ def camera_summary(cam: CameraConfig) -> dict[str, Any]:
             "p_IC_m": [float(v) for v in cam.T_BS[:3, 3]]}
 
 
+def warn_unreadable(ds: EurocDataset) -> dict[str, int]:
+    """Warn per topic of a damaged bag (messages listed but unreadable); return those counts."""
+    damaged: dict[str, int] = dict(getattr(ds, "unreadable", {}))
+    for topic, n in damaged.items():
+        print(f"vio_run: warning: {ds.root}: {topic}: {n} of the messages metadata.yaml lists "
+              "could not be read or decoded (the bag is damaged); running on the rest",
+              file=sys.stderr)
+    return damaged
+
+
 def open_dataset(args: argparse.Namespace) -> EurocDataset:
     """Open a EuRoC folder, or a rosbag2 directory with the sensors from the configs."""
     root = Path(args.dataset)
@@ -371,6 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.start < 0 or (args.duration is not None and args.duration <= 0):
         raise DataError("--start/--duration", "start must be >= 0 and duration > 0")
     ds = open_dataset(args).window(args.start, args.duration)
+    damaged = warn_unreadable(ds)
     if not ds.has_imu:
         return main_vo_only(ds, options, Path(args.out), not args.quiet)
     noise_check = check_noise(ds.imu, ds.noise, options.filter.imu_noise_inflation)
@@ -391,6 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     if orientation is not None:
         m["image_orientation"] = {"file": str(args.image_orientation),
                                   "samples": len(orientation)}
+    if damaged:
+        m["bag_unreadable_messages"] = damaged
     if noise_check is not None:
         m["imu_noise_from_data"] = dataclasses.asdict(noise_check) | {
             "adopted": adopted, "used": dataclasses.asdict(ds.noise)}

@@ -9,6 +9,7 @@ an optional ground truth from a nav_msgs/Odometry topic.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,36 @@ from vio_ros.core.trajectory import Trajectory
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
 
+def _decode(ts: Any, raw: Any, msgtype: str) -> Any:
+    """Deserialize one CDR message; None when its bytes do not decode (a damaged bag)."""
+    try:
+        return ts.deserialize_cdr(raw, msgtype)
+    except Exception:  # rosbags raises assorted types on garbage bytes
+        return None
+
+
+@contextlib.contextmanager
+def open_bag(root: Path) -> Iterator[Any]:
+    """
+    Open a rosbag2 directory with ``rosbags``' Reader; yield the open reader, close it after.
+
+    A bag it cannot open (no or broken metadata.yaml, a missing or corrupt storage file) is a
+    :class:`DataError` naming the directory: rosbags raises its own exception types, from the
+    constructor or from ``open``.
+    """
+    from rosbags.rosbag2 import Reader
+
+    try:
+        reader = Reader(root)
+        reader.open()
+    except Exception as exc:  # rosbags raises its own types for broken bags
+        raise DataError(root, f"cannot open the bag: {exc}") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
 @dataclass
 class BagTopics:
     """Which topics hold what (defaults: the names malaga_to_bag writes)."""
@@ -45,9 +76,15 @@ def _stamp(msg: Any) -> int:
 
 @dataclass
 class BagDataset(EurocDataset):
-    """A EurocDataset whose frames are read from a bag (sequentially)."""
+    """
+    A EurocDataset whose frames are read from a bag (sequentially).
+
+    ``unreadable``: per topic read, how many of the messages its metadata.yaml lists could not
+    be read or decoded (a damaged file: rosbags skips what it cannot parse); empty when whole.
+    """
 
     topics: BagTopics = field(default_factory=BagTopics)
+    unreadable: dict[str, int] = field(default_factory=dict)
 
     def image(self, k: int) -> NDArray[np.uint8]:
         """Read frame k (a scan through the bag: use :meth:`images` to go through them all)."""
@@ -58,15 +95,16 @@ class BagDataset(EurocDataset):
 
     def images(self, prefetch: int = 0) -> Iterator[NDArray[np.uint8]]:
         """Yield the frames in stamp order as grey (H, W) uint8 arrays."""
-        from rosbags.rosbag2 import Reader
         from rosbags.typesys import Stores, get_typestore
 
         ts = get_typestore(Stores.ROS2_JAZZY)
         wanted = set(self.frame_ns)
-        with Reader(self.root) as reader:
+        with open_bag(self.root) as reader:
             conns = [c for c in reader.connections if c.topic == self.topics.image]
             for conn, _, raw in reader.messages(connections=conns):
-                msg = ts.deserialize_cdr(raw, conn.msgtype)
+                msg = _decode(ts, raw, conn.msgtype)
+                if msg is None:
+                    continue  # counted in ``unreadable`` when the dataset was read
                 t = _stamp(msg)
                 if t not in wanted:
                     continue
@@ -76,7 +114,7 @@ class BagDataset(EurocDataset):
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
         cut = EurocDataset.window(self, start_s, duration_s)
         return BagDataset(self.root, cut.frame_ns, cut.frame_files, self.camera, cut.imu,
-                          self.noise, self.gt, topics=self.topics)
+                          self.noise, self.gt, topics=self.topics, unreadable=self.unreadable)
 
 
 def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int) -> NDArray[np.uint8]:
@@ -100,7 +138,6 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
 
     ``camera`` gives ``T_BS`` (and the intrinsics when the bag has no camera_info).
     """
-    from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     root = Path(path)
@@ -116,11 +153,7 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
     gt_p: list[list[float]] = []
     gt_q: list[list[float]] = []
     info: Any = None
-    try:
-        reader_cm = Reader(root)
-    except Exception as exc:  # rosbags raises its own types for broken bags
-        raise DataError(root, f"cannot open the bag: {exc}") from None
-    with reader_cm as reader:
+    with open_bag(root) as reader:
         by_topic = {c.topic: c for c in reader.connections}
         for name, want in ((tp.imu, ("sensor_msgs/msg/Imu",)), (tp.image, IMAGE_TYPES)):
             if name not in by_topic:
@@ -131,8 +164,12 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
                                       f"{' or '.join(want)}")
         conns = [c for c in reader.connections
                  if c.topic in (tp.imu, tp.camera_info, tp.ground_truth)]
+        read = {c.topic: 0 for c in conns + [by_topic[tp.image]]}
         for conn, _, raw in reader.messages(connections=conns):
-            msg: Any = ts.deserialize_cdr(raw, conn.msgtype)
+            msg: Any = _decode(ts, raw, conn.msgtype)
+            if msg is None:
+                continue
+            read[conn.topic] += 1
             t = _stamp(msg)
             if conn.topic == tp.imu:
                 w, a = msg.angular_velocity, msg.linear_acceleration
@@ -154,9 +191,17 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
         # frame stamps from the headers (a header-only pass would need the whole message)
         img_conns = [by_topic[tp.image]]
         for conn, _, raw in reader.messages(connections=img_conns):
-            t = _stamp(ts.deserialize_cdr(raw, conn.msgtype))
+            msg = _decode(ts, raw, conn.msgtype)
+            if msg is None:
+                continue
+            read[conn.topic] += 1
+            t = _stamp(msg)
             if not frames or t > frames[-1]:
                 frames.append(t)
+        listed = dict.fromkeys(read, 0)
+        for c in conns + img_conns:  # the connections read (a topic may have several)
+            listed[c.topic] += int(c.msgcount)
+    unreadable = {k: n - read[k] for k, n in listed.items() if n > read[k]}
     if len(imu_t) < 10 or len(frames) < 2:
         raise DataError(root, f"too little data: {len(imu_t)} IMU samples on {tp.imu}, "
                               f"{len(frames)} frames on {tp.image}")
@@ -181,4 +226,5 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
         gt = Trajectory(np.array(gt_t, dtype=np.int64), np.array(gt_p),
                         q / np.linalg.norm(q, axis=1, keepdims=True))
     imu = ImuData(np.array(imu_t, dtype=np.int64), np.array(imu_w), np.array(imu_a))
-    return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, topics=tp)
+    return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, topics=tp,
+                      unreadable=unreadable)
