@@ -359,6 +359,19 @@ def test_bad_ros_arguments_exit_2_with_one_line(ros_args: list[str], says: str) 
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.parametrize("override", ["use_camera_info:=maybe", "vo_source:=5",
+                                      "camera.T_BS:=abc", "camera.resolution:=abc"])
+def test_a_parameter_of_the_wrong_type_exits_2_with_one_line(override: str) -> None:
+    """Give rclpy's type check of a statically typed parameter as one line (it was a traceback)."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    res = subprocess.run([sys.executable, "-m", "vio_ros.ros.node_main", "--ros-args", "-p",
+                          override], env=env, capture_output=True, text=True, timeout=20)
+    assert res.returncode == 2, res.stderr
+    name = override.split(":=")[0]
+    assert f"vio_node: error: Trying to set parameter '{name}'" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
 def test_bad_parameter_exits_2_with_one_line() -> None:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     res = subprocess.run([sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "-p",

@@ -41,6 +41,7 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -574,6 +575,9 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
         node = VioNode()
         rclpy.spin(node)
     except OptionsError as exc:
+        print(f"vio_node: error: {exc}", file=sys.stderr)
+        code = 2
+    except ParameterException as exc:  # rclpy's own checks: a value of another type
         print(f"vio_node: error: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
