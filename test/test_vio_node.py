@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -370,6 +371,32 @@ def test_a_parameter_of_the_wrong_type_exits_2_with_one_line(override: str) -> N
     name = override.split(":=")[0]
     assert f"vio_node: error: Trying to set parameter '{name}'" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_a_misspelt_parameter_is_warned_of() -> None:
+    """Name the overrides no parameter is declared for (rclpy ignores them silently)."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "vio_ros.ros.node_main", "--ros-args", "-p",
+                             "filter.vo_sigmap:=0.2", "-p", "filter.vo_sigma_p:=0.2"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    out = proc.stdout
+    assert out is not None
+    reader = threading.Thread(target=lambda: lines.extend(iter(out.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while not any("not known" in x for x in lines) and time.monotonic() < deadline:
+            time.sleep(0.05)  # a separate process: its output is all there is to poll
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=20)
+        reader.join(timeout=5)
+    finally:
+        proc.kill()
+    warned = [x for x in lines if "not known to vio_node" in x]
+    assert len(warned) == 1 and "ignored: filter.vo_sigmap " in warned[0]
+    assert "vo_sigma_p" not in warned[0]  # the known one is not named
+    assert proc.returncode == 0
 
 
 def test_bad_parameter_exits_2_with_one_line() -> None:

@@ -148,6 +148,7 @@ class VioNode(Node):
             description="odometry publication rate [Hz]; 0 = every IMU sample",
             additional_constraints=">= 0"))
         self.declare_parameter("diagnostics_period_s", 1.0)
+        self._warn_unknown_overrides()
         options = read_options(self)
         noise = self._read_noise()
         self.vo_source = str(self.get_parameter("vo_source").value)
@@ -231,6 +232,20 @@ class VioNode(Node):
             self.create_subscription(CameraInfo, "camera_info", self._on_camera_info,
                                      qos_profile_sensor_data)
         self.create_timer(period, self.publish_diagnostics)
+
+    def _warn_unknown_overrides(self) -> None:
+        """
+        Warn once of parameter overrides (``-p``, a params file) no parameter is declared for.
+
+        rclpy ignores them silently, so a misspelt name (``filter.vo_sigmap``) would run with
+        the default; not an error, as a params file may hold other nodes' parameters (``/**``).
+        """
+        overrides = getattr(self, "_parameter_overrides", {})  # rclpy keeps them privately
+        unknown = sorted(n for n in overrides if not self.has_parameter(n))
+        if unknown:
+            self.get_logger().warning(
+                f"parameters set but not known to vio_node, ignored: {', '.join(unknown)} "
+                "(`ros2 param list` shows the known ones)")
 
     def _read_camera(self) -> CameraModel:
         intr = [float(v) for v in self.get_parameter("camera.intrinsics").value]
