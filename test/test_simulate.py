@@ -44,6 +44,17 @@ def test_bad_arguments_are_one_line(tmp_path: Path) -> None:
     assert res.returncode == 2 and "must be > 0" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_a_drive_beyond_the_memory_is_one_line(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "sim"  # 1e9 s at 100 Hz: numpy refuses the 745 GiB at once
+    res = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_simulate", "--duration", "1e9",
+                          "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1 and "error: out of memory: Unable to allocate" in res.stderr
+    assert "Traceback" not in res.stderr and not out.exists()
+
+
 def test_shuttle_drive_is_periodic_and_smooth() -> None:
     from vio_ros.core.sim.imu_synth import shuttle_drive, shuttle_road
 

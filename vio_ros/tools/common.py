@@ -31,7 +31,12 @@ from vio_ros.core.trajectory import Trajectory
 
 
 def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
-    """Turn input errors into one clear line on stderr and exit code 2 (no traceback)."""
+    """
+    Turn input errors into one clear line on stderr and exit code 2 (no traceback).
+
+    Ctrl-C exits 130 with one line, and running out of memory (a window or duration far
+    beyond the machine) exits 1 with numpy's account of the allocation.
+    """
 
     @functools.wraps(fn)
     def wrapper(argv: list[str] | None = None) -> int:
@@ -44,6 +49,10 @@ def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
         except KeyboardInterrupt:
             print(f"{prog}: interrupted", file=sys.stderr)
             return 130
+        except MemoryError as exc:  # an input far larger than the machine (numpy says how much)
+            print(f"{prog}: error: out of memory: {exc or 'an allocation failed'}",
+                  file=sys.stderr)
+            return 1
 
     return wrapper
 
