@@ -128,7 +128,7 @@ def init_ros(args: list[str], prog: str) -> int | None:
         return 2
     except _rclpy.RCLError as exc:
         text = _RCL_SOURCE.sub("", str(exc)).strip()
-        about_args = "argument" in str(exc) or "params file" in text or "parse" in text
+        about_args = "/rcl/arguments.c" in str(exc)  # where rcl parses its arguments
         print(f"{prog}: error: {'the ROS arguments: ' if about_args else ''}{text}",
               file=sys.stderr)
         return 2 if about_args else 1

@@ -21,7 +21,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 
-from vio_ros.core.io.bag import open_bag
+from vio_ros.core.io.bag import open_bag, unread_counts
 from vio_ros.core.io.errors import DataError
 from vio_ros.ros.conversions import ns_to_stamp
 from vio_ros.ros.parameters import init_ros
@@ -116,12 +116,10 @@ def play(args: argparse.Namespace) -> dict[str, int]:
         finally:
             node.destroy_node()
         if args.start == 0:  # the whole bag played: each topic as often as metadata.yaml lists
-            for topic in counts:
-                listed = sum(int(c.msgcount) for c in conns if c.topic == topic)
-                if counts[topic] < listed:
-                    print(f"vio_replay: warning: {path}: {topic}: {listed - counts[topic]} of "
-                          f"the {listed} messages metadata.yaml lists could not be read (the "
-                          "bag is damaged)", file=sys.stderr)
+            for topic, n in unread_counts(conns, counts).items():
+                print(f"vio_replay: warning: {path}: {topic}: {n} of the {counts[topic] + n} "
+                      "messages metadata.yaml lists could not be read (the bag is damaged)",
+                      file=sys.stderr)
     return counts
 
 

@@ -589,10 +589,7 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
     try:
         node = VioNode()
         rclpy.spin(node)
-    except OptionsError as exc:
-        print(f"vio_node: error: {exc}", file=sys.stderr)
-        code = 2
-    except ParameterException as exc:  # rclpy's own checks: a value of another type
+    except (OptionsError, ParameterException) as exc:  # ours, and rclpy's type checks
         print(f"vio_node: error: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -38,6 +38,18 @@ def _decode(ts: Any, raw: Any, msgtype: str) -> Any:
         return None
 
 
+def unread_counts(conns: list[Any], read: dict[str, int]) -> dict[str, int]:
+    """
+    Per topic, how many messages metadata.yaml lists on ``conns`` beyond ``read`` (topic -> n).
+
+    Only the topics that fell short; a topic may have several connections.
+    """
+    listed = dict.fromkeys(read, 0)
+    for c in conns:
+        listed[c.topic] = listed.get(c.topic, 0) + int(c.msgcount)
+    return {k: n - read.get(k, 0) for k, n in listed.items() if n > read.get(k, 0)}
+
+
 @contextlib.contextmanager
 def open_bag(root: Path) -> Iterator[Any]:
     """
@@ -164,7 +176,8 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
                                       f"{' or '.join(want)}")
         conns = [c for c in reader.connections
                  if c.topic in (tp.imu, tp.camera_info, tp.ground_truth)]
-        read = {c.topic: 0 for c in conns + [by_topic[tp.image]]}
+        img_conns = [by_topic[tp.image]]
+        read = {c.topic: 0 for c in conns + img_conns}
         for conn, _, raw in reader.messages(connections=conns):
             msg: Any = _decode(ts, raw, conn.msgtype)
             if msg is None:
@@ -189,7 +202,6 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
                 gt_p.append([p.x, p.y, p.z])
                 gt_q.append([o.w, o.x, o.y, o.z])
         # frame stamps from the headers (a header-only pass would need the whole message)
-        img_conns = [by_topic[tp.image]]
         for conn, _, raw in reader.messages(connections=img_conns):
             msg = _decode(ts, raw, conn.msgtype)
             if msg is None:
@@ -198,10 +210,7 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
             t = _stamp(msg)
             if not frames or t > frames[-1]:
                 frames.append(t)
-        listed = dict.fromkeys(read, 0)
-        for c in conns + img_conns:  # the connections read (a topic may have several)
-            listed[c.topic] += int(c.msgcount)
-    unreadable = {k: n - read[k] for k, n in listed.items() if n > read[k]}
+        unreadable = unread_counts(conns + img_conns, read)
     if len(imu_t) < 10 or len(frames) < 2:
         raise DataError(root, f"too little data: {len(imu_t)} IMU samples on {tp.imu}, "
                               f"{len(frames)} frames on {tp.image}")
