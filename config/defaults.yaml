@@ -37,6 +37,7 @@ filter:
   update_iterations: 1
   max_consecutive_rejections: 5
   reanchor_sigma_s: 0.5
+  diverged_window_s: 10.0
   reanchor_metric_sigma_s: 0.1
   buffer_duration_s: 5.0
 init:

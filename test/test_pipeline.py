@@ -439,3 +439,27 @@ def test_a_clip_shorter_than_the_longest_window_starts_at_the_end_of_the_data(
     n = len(r.pipeline.records)
     r.pipeline.finish()
     assert len(r.pipeline.records) == n
+
+
+def test_a_confidently_wrong_lambda_is_reopened_after_repeated_jumps(
+        sim_drive: FusionInputs) -> None:
+    """
+    lambda0 at 0.6 x the truth, believed to 0.5 %, no re-check: the updates are gated.
+
+    Each run of gated updates re-anchors the position; a second one within
+    ``diverged_window_s`` opens lambda's variance, and lambda moves to the truth. With the
+    window at 0 (each run taken for a VO jump) the filter re-anchors for ever and lambda stays.
+    """
+    def run(window_s: float) -> FusionResult:
+        o = PipelineOptions()
+        o.init.initial_scale, o.init.scale_check_s = 0.6 * 2.5, 0.0
+        o.filter.sigma_s0, o.filter.diverged_window_s = 0.005, window_s
+        return run_fusion(sim_drive, o)
+
+    stuck, fixed = run(0.0), run(10.0)
+    assert stuck.pipeline.stats.reanchors > 20
+    assert abs(stuck.records[-1].scale / 2.5 - 1.0) > 0.3
+    assert 2 <= fixed.pipeline.stats.reanchors <= 4
+    assert abs(fixed.records[-1].scale / 2.5 - 1.0) < 0.15
+    late = [r for r in fixed.records if r.t_ns > fixed.records[-1].t_ns - 20_000_000_000]
+    assert all(r.accepted for r in late)

@@ -741,8 +741,9 @@ class Eskf:
         ``new_map=False`` (persistent rejections: the VO jumped within its map): re-anchor the
         position only, so a VO glitch cannot rotate the rest of the trajectory.
         ``sigma_s``: std of s for the new map when its lambda was measured (else
-        ``reanchor_sigma_s``); ``scale``: that measured lambda [VO units / m] (else lambda keeps
-        its value). Applied at the pose's stamp, like a delayed update.
+        ``reanchor_sigma_s``); with ``new_map=False``, s's std is opened to at least it (the
+        filter, not the VO, judged wrong). ``scale``: that measured lambda [VO units / m] (else
+        lambda keeps its value). Applied at the pose's stamp, like a delayed update.
         """
         self.consecutive_rejections = 0
         if self.t_ns is None or self._last is None:
@@ -765,6 +766,10 @@ class Eskf:
         if self._rel:  # an increment across a jump or into a new map means nothing
             self._set_clone(z)
             self._ungate_next = not new_map  # persistent rejections: see _update_now
+        if not new_map and sigma_s is not None:
+            # the filter judged wrong (a wrong lambda gates every update): lambda's variance
+            # opened to sigma_s
+            self.P[st.S, st.S] = max(self.P[st.S, st.S], sigma_s**2)
         if new_map:
             # a new V: its frame errors restart as at the filter start (the anchor defines
             # it); the camera-IMU extrinsics and everything else keep their covariance

@@ -87,7 +87,9 @@ class FilterOptions:
     update_iterations: int = 1  # VO pose update: 1 = EKF, more = iterated EKF (re-linearised
     # at each iterate; a precise VO with a wide prior on lambda needs it) [-]
     max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
-    reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit) [-]
+    reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit), and
+    # after a second re-anchor for persistent rejections within diverged_window_s [-]
+    diverged_window_s: float = 10.0  # ... that window [s]
     reanchor_metric_sigma_s: float = 0.1  # ... when the new unit was measured from the
     # filter's own trajectory (the VO reports its initial frames) [-]
     buffer_duration_s: float = 5.0  # how far back a delayed VO pose may be applied [s]
@@ -102,6 +104,7 @@ class FilterOptions:
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
+                     "diverged_window_s",
                      "vo_increment_sigma_rel",
                      "vision_rollpitch_random_walk",
                      "vision_yaw_random_walk", "vision_position_random_walk"):

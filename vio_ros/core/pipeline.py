@@ -127,6 +127,7 @@ class FusionPipeline:
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
         self._map_start_ns = 0
+        self._last_jump_ns: int | None = None  # the last re-anchor for persistent rejections
         self._cam_hist: deque[tuple[int, Array]] = deque()  # (t_ns, p_WC) while running
         # before the filter proper: standstill, its attitude, zero-velocity hold, dead reckoning
         self.still = Standstill(options, self.q_IC, self.p_IC, self._count, keep_records)
@@ -683,7 +684,13 @@ class FusionPipeline:
             self.stats.rejected_updates += 1
             self._count(result.reason)
             if f.consecutive_rejections >= self.options.filter.max_consecutive_rejections:
-                f.reanchor(pose, new_map=False)
+                fo = self.options.filter
+                last, self._last_jump_ns = self._last_jump_ns, pose.t_ns
+                # a second jump soon after the first: the filter, not the VO, is off (a
+                # wrong lambda gates every update): lambda's variance is opened
+                diverged = last is not None and pose.t_ns - last <= fo.diverged_window_s * 1e9
+                f.reanchor(pose, new_map=False,
+                           sigma_s=fo.reanchor_sigma_s if diverged else None)
                 self.stats.reanchors += 1
         self._record(pose.t_ns, result.nis, result.accepted, replayed)
 
