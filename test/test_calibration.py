@@ -11,8 +11,18 @@ import pytest
 from conftest import real_folder
 from scipy.spatial.transform import Rotation
 
-from vio_ros.core.calibration import align_axis, axis_ratio, kabsch
-from vio_ros.core.io.formats import read_camera_yaml, read_tum, write_camera_yaml
+from vio_ros.core.calibration import align_axis, axis_ratio, kabsch, vo_clock
+from vio_ros.core.io.formats import CameraConfig, read_camera_yaml, read_tum, write_camera_yaml
+from vio_ros.core.options import ImuNoise
+from vio_ros.core.sim.imu_synth import (
+    SynthOptions,
+    VoSimOptions,
+    forward_camera_T_BS,
+    rotation_dance,
+    shuttle_drive,
+    simulate_vo,
+    synthesize_imu,
+)
 from vio_ros.tools import vio_calibrate, vio_run, vio_simulate
 
 
@@ -300,3 +310,27 @@ def test_pair_rotations_of_a_stabilised_video_are_turned_back_into_the_body_s() 
     np.testing.assert_allclose(pair.image_rotation(R_body), R_img, atol=1e-9)
     plain = PairTracks(0, 1, np.zeros((0, 2)), np.zeros((0, 2)))
     np.testing.assert_allclose(plain.body_rotation(R_img), R_img)
+
+
+@pytest.mark.parametrize("offset_s", [0.0, 0.08, -0.05])
+def test_vo_clock_recovers_a_vo_time_offset_from_its_rotation(offset_s: float) -> None:
+    """A VO stamped ``offset_s`` early (t_imu = t_vo + offset): found from rotation alone."""
+    imu, truth = synthesize_imu(rotation_dance(30.0, 200.0, 0), ImuNoise(),
+                                SynthOptions(rate_hz=200.0, seed=1))
+    T_BS = forward_camera_T_BS()
+    vo = simulate_vo(truth, T_BS, VoSimOptions(scale=2.0, seed=2))
+    r = vo_clock(vo.t_ns - round(offset_s * 1e9), vo.q, imu, CameraConfig(T_BS=T_BS))
+    assert r is not None and r.reliable
+    assert r.time_offset_s == pytest.approx(offset_s, abs=0.002)
+    assert 0.0 < r.sigma_s < 0.002
+
+
+def test_vo_clock_on_a_straight_drive_is_not_reliable() -> None:
+    """The shuttle (straight runs, little turning): an estimate, flagged, with a large std."""
+    imu, truth = synthesize_imu(shuttle_drive(60.0, 200.0), ImuNoise(),
+                                SynthOptions(rate_hz=200.0, seed=1))
+    T_BS = forward_camera_T_BS()
+    vo = simulate_vo(truth, T_BS, VoSimOptions(scale=2.0, seed=2))
+    r = vo_clock(vo.t_ns, vo.q, imu, CameraConfig(T_BS=T_BS))
+    assert r is not None and not r.reliable and r.sigma_s > 0.005
+    assert vo_clock(vo.t_ns[:10], vo.q[:10], imu, CameraConfig(T_BS=T_BS)) is None

@@ -11,7 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vio_ros.core.evaluation.fusion import FusionInputs, metrics, run_fusion, segment
+from vio_ros.core.evaluation.fusion import (
+    FusionInputs,
+    metrics,
+    run_fusion,
+    segment,
+    with_vo_clock,
+)
 from vio_ros.core.evaluation.sweep import SweepCase, run_case
 from vio_ros.core.options import PipelineOptions
 from vio_ros.tools.datasets import euroc_v102, kitti00
@@ -130,3 +136,24 @@ def test_real_static_euroc_frames_give_no_motion(data_dir: Path, tmp_path: Path)
         assert float(np.max(np.linalg.norm(vo.p - vo.p[0], axis=1))) < 0.02
     assert m["standstill_updates"] >= 40  # the filter held the standstill for 4+ s
     assert m["standstill_drift_m"] < 0.05
+
+
+@pytest.mark.parametrize("start_s", [0.0, 150.0, 300.0])
+def test_kitti00_s_ptam_poses_are_stamped_113_ms_early(kitti: FusionInputs,
+                                                        start_s: float) -> None:
+    """
+    S-PTAM's poses against the IMU (synthesised from the truth), from rotation alone.
+
+    Each 150 s segment on its own: t_imu = t_vo + 113 ms (a frame at KITTI's 9.65 Hz is
+    104 ms). The VO's own Sim(3) ATE against the truth agrees: 1.55 m as stamped, 1.40 m
+    with the stamps moved by +100 ms (from 0 s).
+    """
+    moved, est = with_vo_clock(segment(kitti, start_s, 150.0))
+    assert est is not None and est.reliable
+    assert est.time_offset_s == pytest.approx(0.113, abs=0.005)
+    assert moved.vo_time_offset_s == est.time_offset_s
+
+
+def test_euroc_v102_estimate_is_on_the_imu_clock(data_dir: Path) -> None:
+    _, est = with_vo_clock(euroc_inputs(data_dir))
+    assert est is not None and est.reliable and abs(est.time_offset_s) < 0.003

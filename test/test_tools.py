@@ -19,6 +19,7 @@ from vio_ros.core.eskf import Eskf, ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs
 from vio_ros.core.geometry import quat_to_rot, small_angle_error
 from vio_ros.core.io.formats import (
+    CameraConfig,
     read_camera_yaml,
     read_euroc_imu,
     read_tum,
@@ -27,10 +28,20 @@ from vio_ros.core.io.formats import (
     write_imu_yaml,
     write_tum,
 )
-from vio_ros.core.options import FilterOptions
-from vio_ros.core.sim.imu_synth import R_CB_KITTI, builtin_drive
+from vio_ros.core.options import FilterOptions, ImuNoise
+from vio_ros.core.sim.imu_synth import (
+    R_CB_KITTI,
+    SynthOptions,
+    VoSimOptions,
+    builtin_drive,
+    forward_camera_T_BS,
+    rotation_dance,
+    simulate_vo,
+    synthesize_imu,
+)
 from vio_ros.core.state import NominalState
 from vio_ros.tools import vio_fuse, vio_sweep, vio_synth_imu
+from vio_ros.tools.common import resolve_time_offset
 
 
 def write_inputs(inputs: FusionInputs, d: Path) -> dict[str, str]:
@@ -300,3 +311,42 @@ def test_segment_cuts_every_stream_to_the_window(sim_drive: FusionInputs) -> Non
     assert to_end.imu.t_ns[-1] == sim_drive.imu.t_ns[-1]
     with pytest.raises(DataError, match="segment from 100"):
         segment(sim_drive, 100.0, 5.0)
+
+
+def test_vio_fuse_time_offset_moves_the_vo_onto_the_imu_clock(
+        sim_drive: FusionInputs, tmp_path: Path) -> None:
+    """``--time-offset S``, the camera yaml's time_offset_s (was ignored), bad values, auto."""
+    f = write_inputs(sim_drive, tmp_path)
+    out = tmp_path / "o"
+    assert vio_fuse.main(fuse_args(f, out, "--time-offset", "0.05", "--no-plots")) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo_time_offset_s"] == pytest.approx(0.05)
+    t_vo = read_tum(f["vo"]).t_ns
+    t_out = read_tum(out / "trajectory.tum").t_ns
+    assert np.isin(t_vo[100:110] + 50_000_000, t_out).all()  # fused at the moved stamps
+    cam = read_camera_yaml(f["cam"])
+    cam.time_offset_s = -0.02
+    write_camera_yaml(f["cam"], cam)
+    assert vio_fuse.main(fuse_args(f, out, "--no-plots")) == 0
+    assert json.loads((out / "metrics.json").read_text())["vo_time_offset_s"] == -0.02
+    for bad, says in (("abc", "neither a number"), ("11", "not a camera-IMU offset")):
+        res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "x", "--time-offset",
+                                                             bad))
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+    # the simulated drive turns too little to tell its clock: said, and the yaml's kept
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, out, "--time-offset", "auto",
+                                                         "--no-plots"))
+    assert res.returncode == 0 and "not reliable; kept -0.0200 s" in res.stderr
+
+
+def test_the_automatic_time_offset_is_estimated_and_applied_when_reliable() -> None:
+    imu, truth = synthesize_imu(rotation_dance(30.0, 200.0, 0), ImuNoise(),
+                                SynthOptions(rate_hz=200.0, seed=1))
+    T_BS = forward_camera_T_BS()
+    vo = simulate_vo(truth, T_BS, VoSimOptions(scale=2.0, seed=2))
+    vo.t_ns = vo.t_ns - 70_000_000  # stamped 70 ms early
+    inputs = FusionInputs(imu, vo, CameraConfig(T_BS=T_BS), ImuNoise(), truth)
+    moved = resolve_time_offset(inputs, "auto")
+    assert moved.vo_time_offset_s == pytest.approx(0.07, abs=0.002)
+    assert np.abs(moved.vo.t_ns - (vo.t_ns + 70_000_000)).max() < 2_000_000

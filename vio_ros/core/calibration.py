@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vio_ros.core.geometry import so3_log
+from vio_ros.core.geometry import quat_to_rot, so3_log
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.vo import features, two_view
 from vio_ros.core.vo.camera import CameraModel
@@ -234,7 +234,7 @@ def align_axis(theta_C: Array, theta_I: Array, R_prior: Array) -> Array:
 
     That is all rotations about one axis can tell.
     """
-    _, _, Vt = np.linalg.svd(theta_I)
+    _, _, Vt = np.linalg.svd(theta_I, full_matrices=False)
     a_I = Vt[0]
     a_C = theta_C.T @ (theta_I @ a_I)  # the camera's rotation along the same motion
     a_C /= max(float(np.linalg.norm(a_C)), 1e-12)
@@ -368,3 +368,89 @@ def calibrate(pairs: list[PairTracks], imu: ImuData, camera: CameraConfig,
                              float(base.K[1, 1] * scale), used, rot_pairs, math.degrees(rms),
                              rel, used >= 10 and rel <= o.max_relative_residual, observable,
                              ratio, history)
+
+
+@dataclass
+class VoClockOptions:
+    """Options of :func:`vo_clock` (units in brackets)."""
+
+    max_offset_s: float = 0.3  # the offset is searched within +- this [s]
+    offset_step_s: float = 0.002  # grid step, refined by a parabola [s]
+    min_rotation_deg: float = 0.05  # pose pairs rotating less are left out [deg]
+    min_pairs: int = 20  # fewer pairs than this: no estimate [-]
+    min_total_rotation_deg: float = 30.0  # the pairs must turn this much in all: a straight
+    # drive carries no clock information [deg]
+    max_relative_residual: float = 0.5  # as CalibrationOptions' (a VO's rotation increments
+    # are noisier than KLT pure-rotation fits) [-]
+    min_axis_ratio: float = 0.2  # as CalibrationOptions' [-]
+    blocks: int = 5  # the std comes from the offsets of this many consecutive blocks [-]
+    max_sigma_s: float = 0.005  # a larger std than this: not reliable [s]
+
+
+@dataclass
+class VoClockResult:
+    """The VO's clock against the IMU's, from rotation: t_imu = t_vo + time_offset_s."""
+
+    time_offset_s: float  # [s]
+    sigma_s: float  # its std, from the spread of consecutive blocks' offsets [s]
+    R_IC: Array  # (3, 3) the camera rotation in the IMU frame that fits best
+    pairs: int  # consecutive pose pairs used
+    rotation_deg: float  # their total rotation [deg]
+    residual_deg: float  # RMS of |theta_C - R_CI theta_I| per pair [deg]
+    relative_residual: float  # residual / RMS rotation per pair [-]
+    reliable: bool  # enough pairs and rotation, a fit that describes them, a minimum inside
+    # the searched range
+
+
+def vo_clock(t_ns: NDArray[np.int64], q_VC: Array, imu: ImuData, camera: CameraConfig,
+             options: VoClockOptions | None = None) -> VoClockResult | None:
+    """
+    Estimate a VO's time offset to the IMU from its rotation increments and the gyro's.
+
+    The principle of :func:`calibrate` on poses instead of images: per pair of consecutive
+    poses (stamps ``t_ns`` (N,) [ns], orientations ``q_VC`` (N, 4) [w, x, y, z]) the camera's
+    rotation ``R_C0C1``; the offset is the shift of the gyro's intervals at which one rotation
+    ``R_CI`` maps the gyro's rotation vectors onto them best. A VO whose poses are stamped
+    with a frame's delay, or with its capture time on another clock, shows here; a loosely
+    coupled filter takes such an offset for a wrong lambda whenever the vehicle accelerates.
+    ``camera.T_BS``'s rotation is the prior about the axes one axis of rotation (a car) cannot
+    tell. None with fewer than ``min_pairs`` pairs inside the IMU's span.
+    """
+    o = options or VoClockOptions()
+    t = np.asarray(t_ns, dtype=np.float64) * 1e-9
+    q = np.asarray(q_VC, dtype=np.float64)
+    if len(t) < 2 or len(imu.t_ns) < 2:
+        return None
+    gyro = _GyroIntegral(imu)
+    lo, hi = gyro.t0 + o.max_offset_s, gyro.t0 + gyro.t[-1] - o.max_offset_s
+    rows = []
+    for k in range(len(t) - 1):
+        if t[k] < lo or t[k + 1] > hi or t[k + 1] <= t[k]:
+            continue
+        R0, R1 = quat_to_rot(q[k]), quat_to_rot(q[k + 1])
+        th = so3_log(R0.T @ R1)  # theta_C: frame k+1 in frame k
+        if np.degrees(np.linalg.norm(th)) >= o.min_rotation_deg:
+            rows.append((t[k], t[k + 1], th))
+    if len(rows) < o.min_pairs:
+        return None
+    t0 = np.array([r[0] for r in rows])
+    t1 = np.array([r[1] for r in rows])
+    theta_C = np.array([r[2] for r in rows])
+    ratio = axis_ratio(gyro.between(t0, t1))
+    R_prior = None if ratio >= o.min_axis_ratio else camera.T_BS[:3, :3].T
+    search = CalibrationOptions(max_offset_s=o.max_offset_s, offset_step_s=o.offset_step_s)
+    offset, R_CI, rms = _offset_search(gyro, t0, t1, theta_C, search, R_prior)
+    # the std from the spread of the offsets of consecutive blocks of the pairs (the pose
+    # pairs' errors are correlated: a residual-based std was 2-6 ms where repeats scatter by
+    # 10 ms and more on a simulated drive)
+    n = len(rows)
+    blocks = [b for b in np.array_split(np.arange(n), o.blocks) if len(b) >= o.min_pairs // 2]
+    d = np.array([_offset_search(gyro, t0[b], t1[b], theta_C[b], search, R_prior)[0]
+                  for b in blocks])
+    sigma = float(np.std(d, ddof=1) / math.sqrt(len(d))) if len(d) >= 3 else math.inf
+    total = float(np.degrees(np.sum(np.linalg.norm(theta_C, axis=1))))
+    rel = rms / max(float(np.sqrt(np.mean(np.sum(theta_C**2, axis=1)))), 1e-12)
+    inside = abs(offset) < o.max_offset_s - 2.0 * o.offset_step_s
+    reliable = (n >= o.min_pairs and total >= o.min_total_rotation_deg
+                and rel <= o.max_relative_residual and inside and sigma <= o.max_sigma_s)
+    return VoClockResult(offset, sigma, R_CI.T, n, total, math.degrees(rms), rel, reliable)

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -15,7 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.distortion import check_distortion, distortion_model
-from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, check_overlap
+from vio_ros.core.evaluation.fusion import (
+    FusionInputs,
+    FusionResult,
+    check_overlap,
+    on_imu_clock,
+    with_vo_clock,
+)
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import (
     CameraConfig,
@@ -67,6 +74,10 @@ def add_input_args(p: argparse.ArgumentParser) -> None:
                    help="VO rows with equal stamps: keep the last (default) or fail")
     p.add_argument("--imu-config", required=True, help="Kalibr-style imu.yaml (noise)")
     p.add_argument("--camera-config", help="camera yaml with T_BS (default: identity)")
+    p.add_argument("--time-offset", default=None, metavar="S|auto",
+                   help="the VO's clock: t_imu = t_vo + S seconds, or 'auto' to estimate it from "
+                        "the VO's rotation against the gyro (default: the camera yaml's "
+                        "time_offset_s, else 0)")
     p.add_argument("--gt", help="ground truth: body (IMU) pose")
     p.add_argument("--gt-format", choices=["tum", "kitti", "euroc"])
     p.add_argument("--gt-times", help="times file for --gt-format kitti")
@@ -186,10 +197,46 @@ def load_inputs(args: argparse.Namespace) -> FusionInputs:
         fmt = args.gt_format or ("euroc" if args.gt.endswith(".csv") else "tum")
         gt = read_trajectory(args.gt, fmt, args.gt_times)
     inputs = FusionInputs(imu, vo, camera, noise, gt, imu_name=args.imu, vo_name=args.vo)
+    inputs = resolve_time_offset(inputs, getattr(args, "time_offset", None))
     check_overlap(inputs)
     if gt is not None and int(np.sum((vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1]))) < 3:
         raise DataError(args.gt, "ground truth and VO overlap by fewer than 3 VO poses")
     return inputs
+
+
+def resolve_time_offset(inputs: FusionInputs, flag: str | None) -> FusionInputs:
+    """
+    Move the VO onto the IMU's clock as ``--time-offset`` says (see :func:`add_input_args`).
+
+    ``auto``: :func:`with_vo_clock`, reported on stderr in one line; an estimate that is not
+    reliable (a straight drive, too few poses) keeps the camera yaml's offset, with a warning.
+    """
+    if flag is None:
+        return on_imu_clock(inputs, inputs.camera.time_offset_s)
+    if flag != "auto":
+        try:
+            offset = float(flag)
+        except ValueError:
+            raise DataError("--time-offset", f"{flag!r} is neither a number of seconds nor "
+                                             "'auto'") from None
+        if not math.isfinite(offset) or abs(offset) > 10.0:
+            raise DataError("--time-offset", f"{flag} s is not a camera-IMU offset "
+                                             "(|offset| <= 10 s)")
+        return on_imu_clock(inputs, offset)
+    moved, est = with_vo_clock(inputs)
+    if est is None:
+        print("warning: --time-offset auto: too few rotating VO pose pairs inside the IMU's "
+              f"span; kept {inputs.camera.time_offset_s:+.4f} s", file=sys.stderr)
+        return on_imu_clock(inputs, inputs.camera.time_offset_s)
+    line = (f"VO clock: t_imu = t_vo {1e3 * est.time_offset_s:+.1f} ms "
+            f"(std {1e3 * est.sigma_s:.1f} ms; {est.pairs} pose pairs turning "
+            f"{est.rotation_deg:.0f} deg, residual {est.residual_deg:.3f} deg/pair)")
+    if not est.reliable:
+        print(f"warning: {line} is not reliable; kept {inputs.camera.time_offset_s:+.4f} s",
+              file=sys.stderr)
+        return on_imu_clock(inputs, inputs.camera.time_offset_s)
+    print(line, file=sys.stderr)
+    return moved
 
 
 def write_outputs(out: Path, result: FusionResult, metrics: dict[str, Any]) -> None:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.calibration import VoClockOptions, VoClockResult, vo_clock
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
 from vio_ros.core.evaluation.truth import speed_jumps
@@ -38,6 +39,7 @@ class FusionInputs:
     gt: Trajectory | None = None
     imu_name: str = "imu"
     vo_name: str = "vo"
+    vo_time_offset_s: float = 0.0  # what :func:`on_imu_clock` added to the VO's stamps [s]
 
 
 @dataclass
@@ -60,6 +62,35 @@ def check_overlap(inputs: FusionInputs) -> None:
                         f"VO ({vo.t_ns[0] * 1e-9:.3f}..{vo.t_ns[-1] * 1e-9:.3f} s) and IMU "
                         f"({imu.t_ns[0] * 1e-9:.3f}..{imu.t_ns[-1] * 1e-9:.3f} s, "
                         f"{inputs.imu_name}) overlap by less than 1 s")
+
+
+def on_imu_clock(inputs: FusionInputs, offset_s: float) -> FusionInputs:
+    """
+    Return ``inputs`` with the VO's stamps moved onto the IMU's clock: t_imu = t_vo + offset.
+
+    Every later use (the filter, the true scale, the metrics) then sees one VO; the offset is
+    kept in ``vo_time_offset_s`` (added to what was there).
+    """
+    if offset_s == 0.0:
+        return inputs
+    vo = inputs.vo
+    moved = Trajectory(vo.t_ns + round(offset_s * 1e9), vo.p.copy(), vo.q.copy())
+    return dataclasses.replace(inputs, vo=moved,
+                               vo_time_offset_s=inputs.vo_time_offset_s + offset_s)
+
+
+def with_vo_clock(inputs: FusionInputs, options: VoClockOptions | None = None
+                  ) -> tuple[FusionInputs, VoClockResult | None]:
+    """
+    Estimate the VO's time offset to the IMU (:func:`vo_clock`); apply it when reliable.
+
+    Returns the inputs (on the IMU's clock when the estimate is reliable, else unchanged) and
+    the estimate (None: too few rotating pose pairs inside the IMU's span).
+    """
+    est = vo_clock(inputs.vo.t_ns, inputs.vo.q, inputs.imu, inputs.camera, options)
+    if est is None or not est.reliable:
+        return inputs, est
+    return on_imu_clock(inputs, est.time_offset_s), est
 
 
 def scaled(vo: Trajectory, factor: float) -> Trajectory:
@@ -198,6 +229,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "scale_recheck": _scale_check(pipe, pipe.scale_recheck),
         "scale_restarted": any(c.restarted for c in checks) if checks else None,
         "standstill_updates": len(pipe.standstill_records),
+        "vo_time_offset_s": inputs.vo_time_offset_s,
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
             - pipe.standstill_records[0].p_WI, axis=1))) if pipe.standstill_records else None),
