@@ -7,6 +7,8 @@ scales give identical relative errors, so the 42 cases are 7 experiments (each s
 them: ``independent_experiments``). The ``*_variety`` sweeps hold independent experiments:
 segments that start at several times of each sequence (mid-drive, no standstill) and, for the
 synthesised KITTI IMU, several noise seeds; each with the 7 offsets and automatic lambda0.
+The ``*_imu_clock`` sweeps are the variety's seed-0 segments with the VO moved onto the IMU's
+clock by its own estimate (:func:`clock_inputs`: S-PTAM's poses are stamped 113 ms early).
 
 Writes build/sweeps/<name>/{summary.json,summary.csv,convergence.png} and prints a table of the
 acceptance criteria, every case: final error < 2 %, t_within_5pct <= 10 s, 3 sigma coverage from
@@ -21,7 +23,7 @@ import os
 import time
 from pathlib import Path
 
-from vio_ros.core.evaluation.fusion import FusionInputs, segment
+from vio_ros.core.evaluation.fusion import FusionInputs, segment, with_vo_clock
 from vio_ros.core.evaluation.plots import sweep_plot
 from vio_ros.core.evaluation.sweep import (
     DEFAULT_OFFSETS,
@@ -66,6 +68,26 @@ def variety_inputs(dataset: str, inputs: FusionInputs) -> list[tuple[str, Fusion
     return out
 
 
+def clock_inputs(dataset: str, inputs: FusionInputs
+                 ) -> tuple[list[tuple[str, FusionInputs]], dict[str, float | None]]:
+    """
+    The variety's segments (seed 0) moved onto the IMU's clock by their own VO-clock estimate.
+
+    KITTI 00's S-PTAM poses are stamped 113 ms early against the IMU synthesised from the
+    truth (:func:`vio_ros.core.calibration.vo_clock`); the other sweeps take the stamps as
+    given. Returns the segments and each one's estimated offset [s] (None: not reliable, the
+    segment kept as it is).
+    """
+    out, offsets = [], {}
+    for label, seg in variety_inputs(dataset, inputs):
+        if not label.startswith(("seed 0", "from")):
+            continue
+        moved, est = with_vo_clock(seg)
+        offsets[label] = est.time_offset_s if est is not None and est.reliable else None
+        out.append((label, moved))
+    return out, offsets
+
+
 def main() -> int:
     """Run the sweeps."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -82,9 +104,11 @@ def main() -> int:
         if args.only and args.only != dataset:
             continue
         inputs = loader()
+        clocked, clock_offsets = clock_inputs(dataset, inputs)
         sweeps: list[tuple[str, list[tuple[str, FusionInputs]], list[SweepCase]]] = [
             ("offsets", [("all", inputs)], offsets), ("auto", [("all", inputs)], auto),
-            ("variety", list(variety_inputs(dataset, inputs)), variety)]
+            ("variety", list(variety_inputs(dataset, inputs)), variety),
+            ("imu_clock", clocked, variety)]
         for mode, segments, cases in sweeps:
             name = f"{dataset}_{mode}"
             t = time.perf_counter()
@@ -96,6 +120,8 @@ def main() -> int:
             wall = time.perf_counter() - t
             s = summarize(results)
             s["segments"] = [label for label, _ in segments]
+            if mode == "imu_clock":  # t_imu = t_vo + offset, per segment
+                s["vo_time_offset_s"] = clock_offsets
             s["wall_s"] = wall
             d = out / name
             d.mkdir(parents=True, exist_ok=True)
