@@ -71,7 +71,7 @@ def variety_inputs(dataset: str, inputs: FusionInputs) -> list[tuple[str, Fusion
 def clock_inputs(dataset: str, inputs: FusionInputs
                  ) -> tuple[list[tuple[str, FusionInputs]], dict[str, float | None]]:
     """
-    The variety's segments (seed 0) moved onto the IMU's clock by their own VO-clock estimate.
+    Return the variety's segments (seed 0) on the IMU's clock, each by its own VO-clock estimate.
 
     KITTI 00's S-PTAM poses are stamped 113 ms early against the IMU synthesised from the
     truth (:func:`vio_ros.core.calibration.vo_clock`); the other sweeps take the stamps as

@@ -463,3 +463,37 @@ def test_a_confidently_wrong_lambda_is_reopened_after_repeated_jumps(
     assert abs(fixed.records[-1].scale / 2.5 - 1.0) < 0.15
     late = [r for r in fixed.records if r.t_ns > fixed.records[-1].t_ns - 20_000_000_000]
     assert all(r.accepted for r in late)
+
+
+def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
+        sim_drive: FusionInputs) -> None:
+    """
+    A VO whose unit wanders +-3 % (15 s period) about the true 2.5: lambda follows the unit.
+
+    Held against the truth (one scale over the run), lambda's 3 sigma misses it for 9 % of
+    the run without the wander model; with it, the mean unit exp(m) and its std cover it
+    throughout (NEES near 1). A VO with a constant unit: the mean ends within 0.5 %.
+    """
+    import dataclasses
+
+    from vio_ros.core.evaluation.fusion import metrics
+    from vio_ros.core.trajectory import Trajectory
+
+    vo = sim_drive.vo
+    t = (vo.t_ns - vo.t_ns[0]) * 1e-9
+    f = 1.0 + 0.03 * np.sin(2.0 * np.pi * t / 15.0)
+    p = np.vstack([vo.p[:1], vo.p[0] + np.cumsum(np.diff(vo.p, axis=0) * f[1:, None], axis=0)])
+    wandering = dataclasses.replace(sim_drive, vo=Trajectory(vo.t_ns, p, vo.q))
+
+    def run(inputs: FusionInputs, sigma_w: float) -> dict[str, float]:
+        o = PipelineOptions()
+        o.filter.scale_wander_sigma, o.filter.scale_wander_tau_s = sigma_w, 10.0
+        return metrics(run_fusion(inputs, o), inputs)
+
+    plain, model = run(wandering, 0.0), run(wandering, 0.02)
+    assert plain["sigma_coverage"] < 0.95 and plain["mean_scale_sigma_coverage"] is None
+    assert model["mean_scale_sigma_coverage"] >= 0.99
+    assert 0.3 < model["mean_scale_nees_mean"] < 3.0
+    const = run(sim_drive, 0.02)
+    assert const["mean_scale_final_error"] < 0.005
+    assert const["mean_scale_t_within_5pct"] is not None

@@ -139,8 +139,8 @@ def test_real_static_euroc_frames_give_no_motion(data_dir: Path, tmp_path: Path)
 
 
 @pytest.mark.parametrize("start_s", [0.0, 150.0, 300.0])
-def test_kitti00_s_ptam_poses_are_stamped_113_ms_early(kitti: FusionInputs,
-                                                        start_s: float) -> None:
+def test_kitti00_s_ptam_poses_are_stamped_113_ms_early(
+        kitti: FusionInputs, start_s: float) -> None:
     """
     S-PTAM's poses against the IMU (synthesised from the truth), from rotation alone.
 

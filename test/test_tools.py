@@ -330,13 +330,13 @@ def test_vio_fuse_time_offset_moves_the_vo_onto_the_imu_clock(
     assert vio_fuse.main(fuse_args(f, out, "--no-plots")) == 0
     assert json.loads((out / "metrics.json").read_text())["vo_time_offset_s"] == -0.02
     for bad, says in (("abc", "neither a number"), ("11", "not a camera-IMU offset")):
-        res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "x", "--time-offset",
-                                                             bad))
+        args = fuse_args(f, tmp_path / "x", "--time-offset", bad)
+        res = run_cli("vio_ros.tools.vio_fuse", *args)
         assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
     # the simulated drive turns too little to tell its clock: said, and the yaml's kept
-    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, out, "--time-offset", "auto",
-                                                         "--no-plots"))
+    res = run_cli("vio_ros.tools.vio_fuse",
+                  *fuse_args(f, out, "--time-offset", "auto", "--no-plots"))
     assert res.returncode == 0 and "not reliable; kept -0.0200 s" in res.stderr
 
 

@@ -704,7 +704,12 @@ class FusionPipeline:
             x, sigma = at[1], at[2]
         else:
             x, sigma = f.x, f.sigma()
+        mean = mean_sigma = None
+        if self.options.filter.scale_wander_sigma > 0.0:
+            mean = math.exp(x.m)
+            mean_sigma = mean * float(sigma[st.M])
         self.records.append(FusionRecord(
             t_ns, x.p_WI.copy(), x.q_WI.copy(), x.v_WI.copy(), x.b_a.copy(), x.b_g.copy(),
-            sigma, x.scale, x.scale * float(sigma[st.S]), nis, accepted, replayed))
+            sigma, x.scale, x.scale * float(sigma[st.S]), nis, accepted, replayed, mean,
+            mean_sigma))
         bound_records(self.records, self.keep_records)

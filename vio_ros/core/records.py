@@ -23,6 +23,10 @@ class FusionRecord:
     nis: float
     accepted: bool
     replayed: bool  # produced while replaying the initialisation window (not causal output)
+    # with the unit-wander model (filter.scale_wander_sigma > 0): the mean unit exp(m) that
+    # lambda wanders about, and its std [VO units / m]; else None
+    mean_scale: float | None = None
+    mean_scale_sigma: float | None = None
 
 
 def bound_records(records: list[FusionRecord], keep: int | None) -> None:

@@ -27,7 +27,9 @@ COLUMNS = ["vo_scale", "offset", "true_scale", "initial_scale", "final_scale",
            "sigma_coverage", "sigma_coverage_after_t5", "scale_nees_mean", "ate_se3_m",
            "ate_posyaw_m", "vo_ate_sim3_m", "updates", "rejected_updates", "reanchors",
            "nis_mean", "init_delay_s", "scale_restarted", "truth_speed_jumps",
-           "truth_first_speed_jump_s", "runtime_s"]
+           "truth_first_speed_jump_s", "mean_scale_final_error", "mean_scale_t_within_5pct",
+           "mean_scale_sigma_coverage", "mean_scale_nees_mean", "vo_time_offset_s",
+           "runtime_s"]
 
 
 def _floats(text: str, name: str) -> list[float]:

@@ -279,7 +279,30 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "path_length_m": float(np.sum(np.linalg.norm(np.diff(g_body.p, axis=0), axis=1))),
     })
     out.update(_truth_jumps(gt, span, t0))
+    out.update(_mean_unit_metrics(recs, t, lam))
     return out
+
+
+def _mean_unit_metrics(recs: list[FusionRecord], t: Array, lam: float) -> dict[str, Any]:
+    """
+    Hold the unit-wander model's mean exp(m) against the truth (one scale over the run).
+
+    With ``filter.scale_wander_sigma`` > 0 lambda = exp(s) is the VO's unit now, which wanders
+    about exp(m); the truth is the unit over the whole run, so m and its std are what to hold
+    against it. ``mean_scale_*``: its final error, t_within_5pct, 3 sigma coverage from the
+    filter start and NEES (1 dof); None without the model. ``t`` (N,) [s] per record.
+    """
+    keys = ("mean_scale_final_error", "mean_scale_t_within_5pct", "mean_scale_sigma_coverage",
+            "mean_scale_nees_mean")
+    if not recs or recs[-1].mean_scale is None:
+        return dict.fromkeys(keys)
+    m = np.array([math.nan if r.mean_scale is None else r.mean_scale for r in recs])
+    sig = np.array([math.nan if r.mean_scale_sigma is None else r.mean_scale_sigma
+                    for r in recs])
+    err = np.abs(m - lam) / lam
+    z = (m - lam) / np.maximum(sig, 1e-12)
+    return dict(zip(keys, (float(err[-1]), _t_within(t, err, 0.05),
+                           float(np.mean(np.abs(z) <= 3.0)), float(np.mean(z * z))), strict=True))
 
 
 def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> dict[str, Any]:

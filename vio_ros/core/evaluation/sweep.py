@@ -161,6 +161,23 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
         "max_ate_se3_m": max(vals("ate_se3_m")) if vals("ate_se3_m") else None,
         "vo_ate_sim3_m": vals("vo_ate_sim3_m")[0] if vals("vo_ate_sim3_m") else None,
+    } | _mean_unit_summary(results)
+
+
+def _mean_unit_summary(results: Sequence[CaseResult]) -> dict[str, Any]:
+    """Summarise the unit-wander model's mean against the truth (None without the model)."""
+    fe = [r.metrics.get("mean_scale_final_error") for r in results]
+    if not results or any(v is None for v in fe):
+        return dict.fromkeys(("max_mean_scale_final_error", "max_mean_scale_t_within_5pct",
+                              "min_mean_scale_sigma_coverage", "max_mean_scale_nees_mean"))
+    t5 = [r.metrics.get("mean_scale_t_within_5pct") for r in results]
+    return {
+        "max_mean_scale_final_error": max(v for v in fe if v is not None),
+        "max_mean_scale_t_within_5pct": _finite_or_none(max(
+            math.inf if v is None else v for v in t5)),
+        "min_mean_scale_sigma_coverage": min(r.metrics["mean_scale_sigma_coverage"]
+                                             for r in results),
+        "max_mean_scale_nees_mean": max(r.metrics["mean_scale_nees_mean"] for r in results),
     }
 
 
