@@ -33,8 +33,7 @@ from vio_ros.core.evaluation.sweep import (
     summarize,
 )
 from vio_ros.core.io.formats import atomic_write
-from vio_ros.core.options import PipelineOptions
-from vio_ros.tools.common import jsonable
+from vio_ros.tools.common import jsonable, load_options
 from vio_ros.tools.datasets import euroc_v102, kitti00
 from vio_ros.tools.vio_sweep import COLUMNS
 
@@ -45,7 +44,13 @@ def check(s: dict[str, object]) -> dict[str, bool]:
         v = s.get(k)
         return float("inf") if v is None else float(v)  # type: ignore[arg-type]
 
-    return {
+    mean = {} if s.get("max_mean_scale_final_error") is None else {
+        # with the unit-wander model: its mean unit against the one-scale truth
+        "mean_final<2%": num("max_mean_scale_final_error") < 0.02,
+        "mean_max_t5<=10s": num("max_mean_scale_t_within_5pct") <= 10.0,
+        "mean_coverage>=0.95": -num("min_mean_scale_sigma_coverage") <= -0.95,
+    }
+    return mean | {
         "final<2%": num("max_final_scale_error") < 0.02,
         # every case (issue 13), not the median
         "max_t5<=10s": num("max_t_within_5pct") <= 10.0,
@@ -94,7 +99,9 @@ def main() -> int:
     ap.add_argument("--out", default="build/sweeps")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--only", choices=["euroc", "kitti"])
+    ap.add_argument("--config", help="options YAML (as vio_fuse's --config; default: defaults)")
     args = ap.parse_args()
+    options = load_options(args.config)
     out = Path(args.out)
     offsets = [SweepCase(s, o) for s in DEFAULT_TRUE_SCALES for o in DEFAULT_OFFSETS]
     auto = [SweepCase(s, None) for s in DEFAULT_TRUE_SCALES]
@@ -114,7 +121,7 @@ def main() -> int:
             t = time.perf_counter()
             results = []
             for label, seg in segments:
-                for r in run_sweep(seg, PipelineOptions(), cases, args.jobs):
+                for r in run_sweep(seg, options, cases, args.jobs):
                     r.metrics["segment"] = label
                     results.append(r)
             wall = time.perf_counter() - t
