@@ -514,6 +514,9 @@ def test_the_unit_wander_model_is_gauss_markov_between_updates() -> None:
     var_w = float(d @ f.P @ d)  # var(s - m): from 0.02^2 towards 0.02^2 (stationary)
     assert var_w == pytest.approx(0.02**2, rel=1e-2)
     assert f.P[im, im] == pytest.approx(0.05**2)  # m does not walk (random walk 0 here)
+    mean, sigma = f.mean_scale() or (0.0, 0.0)  # what the node's diagnostics report
+    assert mean == pytest.approx(math.exp(0.1)) and sigma == pytest.approx(mean * 0.05)
+    assert Eskf(FilterOptions(), ImuNoise()).mean_scale() is None  # the model off
 
 
 def test_the_vo_unit_wander_is_measured_from_a_run_with_truth() -> None:

@@ -566,6 +566,7 @@ def test_internal_vo_gives_metric_odometry_from_images(context: Context,
         lat = [float(values[f"image_to_odometry_latency_ms_{k}"]) for k in ("p50", "p95", "p99")]
         assert 0.0 < lat[0] <= lat[1] <= lat[2] < 1000.0
         assert float(values["sigma_lambda"]) < 0.1 * float(values["lambda"])
+        assert values["mean_lambda"] == values["sigma_mean_lambda"] == "nan"  # no wander model
     finally:
         rig.close()
 

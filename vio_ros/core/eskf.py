@@ -807,3 +807,14 @@ class Eskf:
     def scale_sigma(self) -> float:
         """Std of lambda [VO units per metre] (first order: lambda * std(s))."""
         return self.x.scale * math.sqrt(max(self.P[st.S, st.S], 0.0))
+
+    def mean_scale(self) -> tuple[float, float] | None:
+        """
+        Return the unit-wander model's mean unit exp(m) and its std [VO units per metre].
+
+        None with the model off (``scale_wander_sigma`` 0): lambda is then the only unit.
+        """
+        if not self._wander:
+            return None
+        mean = math.exp(self.x.m)
+        return mean, mean * math.sqrt(max(self.P[self._im, self._im], 0.0))

@@ -519,9 +519,13 @@ class VioNode(Node):
         else:
             status.level, status.message = DiagnosticStatus.OK, "scale converged"
         vo_stats = self.worker.vo.stats if self.worker is not None else None
+        mean = f.mean_scale() if running else None
         values = {
             "lambda": f"{f.scale:.6f}" if running else "nan",
             "sigma_lambda": f"{f.scale_sigma():.6f}" if running else "nan",
+            # the unit-wander model's mean unit (filter.scale_wander_sigma > 0), else nan
+            "mean_lambda": f"{mean[0]:.6f}" if mean else "nan",
+            "sigma_mean_lambda": f"{mean[1]:.6f}" if mean else "nan",
             "converged": str(self._converged()).lower(),
             "filter_state": ("holding" if self.pipeline.holding else "dead_reckoning"
                              if self.pipeline.dead_reckoning else self.pipeline.phase.value),
