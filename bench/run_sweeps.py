@@ -61,12 +61,13 @@ def check(s: dict[str, object]) -> dict[str, bool]:
     }
 
 
-def variety_inputs(dataset: str, inputs: FusionInputs) -> list[tuple[str, FusionInputs]]:
-    """Independent experiments: segments from several start times; KITTI also IMU seeds."""
+def variety_inputs(dataset: str, inputs: FusionInputs,
+                   seeds: tuple[int, ...] = (0, 1, 2)) -> list[tuple[str, FusionInputs]]:
+    """Independent experiments: segments from several start times; KITTI also IMU ``seeds``."""
     if dataset == "euroc":  # 35 s of IMU with the estimator's poses: 3 starts, to the end
         return [(f"from {t:g} s", segment(inputs, t, None)) for t in (0.0, 5.0, 10.0)]
     out = []
-    for seed in (0, 1, 2):
+    for seed in seeds:
         full = inputs if seed == 0 else kitti00(seed=seed)
         for t in (0.0, 150.0, 300.0):
             out.append((f"seed {seed} from {t:g} s", segment(full, t, 150.0)))
@@ -84,9 +85,7 @@ def clock_inputs(dataset: str, inputs: FusionInputs
     segment kept as it is).
     """
     out, offsets = [], {}
-    for label, seg in variety_inputs(dataset, inputs):
-        if not label.startswith(("seed 0", "from")):
-            continue
+    for label, seg in variety_inputs(dataset, inputs, seeds=(0,)):
         moved, est = with_vo_clock(seg)
         offsets[label] = est.time_offset_s if est is not None and est.reliable else None
         out.append((label, moved))

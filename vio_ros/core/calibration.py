@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vio_ros.core.geometry import quat_to_rot, so3_log
+from vio_ros.core.geometry import quats_to_rots, so3_log
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.vo import features, two_view
 from vio_ros.core.vo.camera import CameraModel
@@ -423,12 +423,12 @@ def vo_clock(t_ns: NDArray[np.int64], q_VC: Array, imu: ImuData, camera: CameraC
         return None
     gyro = _GyroIntegral(imu)
     lo, hi = gyro.t0 + o.max_offset_s, gyro.t0 + gyro.t[-1] - o.max_offset_s
+    R = quats_to_rots(q)
     rows = []
     for k in range(len(t) - 1):
         if t[k] < lo or t[k + 1] > hi or t[k + 1] <= t[k]:
             continue
-        R0, R1 = quat_to_rot(q[k]), quat_to_rot(q[k + 1])
-        th = so3_log(R0.T @ R1)  # theta_C: frame k+1 in frame k
+        th = so3_log(R[k].T @ R[k + 1])  # theta_C: frame k+1 in frame k
         if np.degrees(np.linalg.norm(th)) >= o.min_rotation_deg:
             rows.append((t[k], t[k + 1], th))
     if len(rows) < o.min_pairs:

@@ -50,6 +50,7 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from vio_ros.core.distortion import distortion_model
 from vio_ros.core.geometry import quat_normalize, rot_to_quat, so3_log
 from vio_ros.core.io.errors import DataError
+from vio_ros.core.io.formats import MAX_TIME_OFFSET_S
 from vio_ros.core.latency import LatencyHistogram
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
@@ -158,9 +159,9 @@ class VioNode(Node):
         self.options = options
         self.camera = self._read_camera()
         offset = float(self.get_parameter("time_offset_s").value)
-        if not (np.isfinite(offset) and abs(offset) <= 10.0):
+        if not (np.isfinite(offset) and abs(offset) <= MAX_TIME_OFFSET_S):
             raise OptionsError(f"parameter time_offset_s = {offset}: a finite offset within "
-                               "+-10 s")
+                               f"+-{MAX_TIME_OFFSET_S:g} s")
         self._offset_ns = round(offset * 1e9)
         self._vo_init_warn_s = float(self.get_parameter("vo_init_warn_s").value)
         if not self._vo_init_warn_s > 0.0:

@@ -25,6 +25,7 @@ from vio_ros.core.evaluation.fusion import (
 )
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import (
+    MAX_TIME_OFFSET_S,
     CameraConfig,
     atomic_write,
     read_camera_yaml,
@@ -219,24 +220,24 @@ def resolve_time_offset(inputs: FusionInputs, flag: str | None) -> FusionInputs:
         except ValueError:
             raise DataError("--time-offset", f"{flag!r} is neither a number of seconds nor "
                                              "'auto'") from None
-        if not math.isfinite(offset) or abs(offset) > 10.0:
+        if not math.isfinite(offset) or abs(offset) > MAX_TIME_OFFSET_S:
             raise DataError("--time-offset", f"{flag} s is not a camera-IMU offset "
-                                             "(|offset| <= 10 s)")
+                                             f"(|offset| <= {MAX_TIME_OFFSET_S:g} s)")
         return on_imu_clock(inputs, offset)
     moved, est = with_vo_clock(inputs)
     if est is None:
-        print("warning: --time-offset auto: too few rotating VO pose pairs inside the IMU's "
-              f"span; kept {inputs.camera.time_offset_s:+.4f} s", file=sys.stderr)
-        return on_imu_clock(inputs, inputs.camera.time_offset_s)
-    line = (f"VO clock: t_imu = t_vo {1e3 * est.time_offset_s:+.1f} ms "
-            f"(std {1e3 * est.sigma_s:.1f} ms; {est.pairs} pose pairs turning "
-            f"{est.rotation_deg:.0f} deg, residual {est.residual_deg:.3f} deg/pair)")
-    if not est.reliable:
-        print(f"warning: {line} is not reliable; kept {inputs.camera.time_offset_s:+.4f} s",
-              file=sys.stderr)
-        return on_imu_clock(inputs, inputs.camera.time_offset_s)
-    print(line, file=sys.stderr)
-    return moved
+        why = "too few rotating VO pose pairs inside the IMU's span"
+    else:
+        why = (f"VO clock: t_imu = t_vo {1e3 * est.time_offset_s:+.1f} ms "
+               f"(std {1e3 * est.sigma_s:.1f} ms; {est.pairs} pose pairs turning "
+               f"{est.rotation_deg:.0f} deg, residual {est.residual_deg:.3f} deg/pair)")
+        if est.reliable:
+            print(why, file=sys.stderr)
+            return moved
+        why += " is not reliable"
+    print(f"warning: --time-offset auto: {why}; kept {inputs.camera.time_offset_s:+.4f} s",
+          file=sys.stderr)
+    return resolve_time_offset(inputs, None)
 
 
 def write_outputs(out: Path, result: FusionResult, metrics: dict[str, Any]) -> None:

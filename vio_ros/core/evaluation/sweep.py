@@ -172,7 +172,7 @@ def _mean_unit_summary(results: Sequence[CaseResult]) -> dict[str, Any]:
                               "min_mean_scale_sigma_coverage", "max_mean_scale_nees_mean"))
     t5 = [r.metrics.get("mean_scale_t_within_5pct") for r in results]
     return {
-        "max_mean_scale_final_error": max(v for v in fe if v is not None),
+        "max_mean_scale_final_error": max(r.metrics["mean_scale_final_error"] for r in results),
         "max_mean_scale_t_within_5pct": _finite_or_none(max(
             math.inf if v is None else v for v in t5)),
         "min_mean_scale_sigma_coverage": min(r.metrics["mean_scale_sigma_coverage"]

@@ -49,6 +49,9 @@ class ImuData:
             yield ImuSample(int(t), w, a)
 
 
+MAX_TIME_OFFSET_S = 10.0  # a larger camera-IMU time offset is a unit or clock error [s]
+
+
 @dataclass
 class CameraConfig:
     """Camera yaml (EuRoC/Kalibr style). ``T_BS`` (4x4): camera (sensor) pose in the body/IMU."""
@@ -380,9 +383,9 @@ def read_camera_yaml(path: str | Path) -> CameraConfig:
         cfg.rate_hz = _number(path, data, "rate_hz")
     if "time_offset_s" in data:
         cfg.time_offset_s = _number(path, data, "time_offset_s", positive=False)
-        if abs(cfg.time_offset_s) > 10.0:
+        if abs(cfg.time_offset_s) > MAX_TIME_OFFSET_S:
             raise DataError(path, f"'time_offset_s' = {cfg.time_offset_s} s is not a camera-IMU "
-                                  "offset (|offset| <= 10 s)")
+                                  f"offset (|offset| <= {MAX_TIME_OFFSET_S:g} s)")
     return cfg
 
 
