@@ -60,20 +60,21 @@ def fit_ground_plane(p_C: Array, down_C: Array, max_tilt_deg: float, inlier_rati
         return None
     cos_tilt = math.cos(math.radians(max_tilt_deg))
     rng = np.random.default_rng(seed)
+    # every candidate at once: the same draws, in the same order, as one plane per iteration
+    idx = np.array([rng.choice(len(pts), 3, replace=False) for _ in range(iterations)])
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.sqrt(np.einsum("ij,ij->i", n, n))
+    ok = norm >= 1e-12
+    n = n[ok] / norm[ok, None]
+    n[n @ down < 0] *= -1.0  # towards the road
+    h = np.einsum("ij,ij->i", n, a[ok])
+    good = (n @ down >= cos_tilt) & (h > 0)
+    n, h = n[good], h[good]
     best: Array | None = None
-    for _ in range(iterations):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = float(np.linalg.norm(n))
-        if norm < 1e-12:
-            continue
-        n = _towards(n / norm, down)
-        h = float(n @ a)
-        if n @ down < cos_tilt or h <= 0:
-            continue
-        inl = (np.abs(pts @ n - h) < inlier_ratio * h) & (pts[:, 2] < max_depth_ratio * h)
-        if best is None or inl.sum() > best.sum():
-            best = inl
+    if len(n):
+        inl = (np.abs(pts @ n.T - h) < inlier_ratio * h) & (pts[:, 2:3] < max_depth_ratio * h)
+        best = inl[:, int(np.argmax(inl.sum(axis=0)))]  # the first of the most supported
     if best is None or best.sum() < min_points:
         return None
     q = pts[best]
