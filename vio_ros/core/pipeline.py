@@ -6,7 +6,8 @@ with :meth:`add_vo` (a pose may arrive after newer IMU samples: it is applied at
 pipeline detects standstill, initialises lambda (configured or by VO-IMU alignment), anchors the
 vision frame, runs the ESKF and re-anchors when the VO starts a new map or keeps being rejected.
 The phase before the filter proper (standstill, zero-velocity hold, dead reckoning) is
-:class:`vio_ros.core.standstill.Standstill`'s.
+:class:`vio_ros.core.standstill.Standstill`'s; the alignment as run and lambda0's re-check are
+:mod:`vio_ros.core.scale_check`'s (this class carries out the restarts the re-check asks for).
 """
 
 from __future__ import annotations
@@ -18,23 +19,16 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-from scipy.stats import chi2
 
 from vio_ros.core import state as st
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
-from vio_ros.core.initialization import (
-    AlignmentResult,
-    PreintegrationCache,
-    StaticInit,
-    align,
-    align_vo_observed,
-    world_from_vision,
-)
+from vio_ros.core.initialization import AlignmentResult, StaticInit, world_from_vision
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.records import FusionRecord as FusionRecord
 from vio_ros.core.records import bound_records
+from vio_ros.core.scale_check import Aligner, Restart, ScaleCheck, ScaleRecheck
 from vio_ros.core.standstill import Standstill
 from vio_ros.core.state import TH, NominalState
 
@@ -59,24 +53,6 @@ class PipelineStats:
     reanchors: int = 0
     nis_sum: float = 0.0
     reasons: dict[str, int] = field(default_factory=dict)
-
-
-@dataclass
-class ScaleCheck:
-    """
-    The batch re-check of lambda0 (``InitOptions.scale_check_s``; automatic: ``auto_check_s``).
-
-    At ``t_ns`` the free-lambda VO-IMU alignment over the data since the filter start gave
-    ``alignment_scale`` +- ``alignment_sigma``; the running filter had ``filter_scale`` +-
-    ``filter_sigma``. ``restarted``: the filter was re-solved from the alignment.
-    """
-
-    t_ns: int
-    filter_scale: float
-    filter_sigma: float
-    alignment_scale: float
-    alignment_sigma: float
-    restarted: bool
 
 
 def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:
@@ -122,7 +98,6 @@ class FusionPipeline:
         self._pending: list[PoseMeasurement] = []  # VO poses newer than the newest IMU sample
         self._last_vo_ns: int | None = None  # newest VO pose taken (older ones are out of order)
         self._window: list[PoseMeasurement] = []
-        self._preintegrated: PreintegrationCache = {}  # the last alignment's IMU pairs
         self._last_imu_ns: int | None = None
         self._last_attempt_ns: int | None = None
         self._map_id: int | None = None
@@ -131,15 +106,9 @@ class FusionPipeline:
         self._cam_hist: deque[tuple[int, Array]] = deque()  # (t_ns, p_WC) while running
         # before the filter proper: standstill, its attitude, zero-velocity hold, dead reckoning
         self.still = Standstill(options, self.q_IC, self.p_IC, self._count, keep_records)
-        # configured lambda0: the data since the filter start, for the batch re-check
-        self._check_imu: list[ImuSample] | None = None
-        self._check_vo: list[PoseMeasurement] = []
-        self._check_g_V: Array | None = None
-        self._check_last_ns = 0
-        self._check_auto_sigma: float | None = None  # automatic: the start's relative std
-        self.scale_check: ScaleCheck | None = None  # lambda0's re-check (configured or auto)
-        # the automatic re-check that follows a configured lambda0's restart
-        self.scale_recheck: ScaleCheck | None = None
+        # the VO-IMU alignment (lambda0) and its re-check over the data since the filter start
+        self.aligner = Aligner(options, self.q_IC, self.p_IC, self._gyro_bias)
+        self.recheck = ScaleRecheck(self.aligner)
         self._replaying_after: int | None = None  # a restart replays: no records up to here
         self.started_at_end = False  # the filter was started by :meth:`finish`
 
@@ -159,8 +128,7 @@ class FusionPipeline:
         if self.phase is Phase.RUNNING:
             self.filter.propagate(sample)
             self._remember_camera(sample.t_ns)
-            if self._check_imu is not None:
-                self._check_imu.append(sample)
+            self.recheck.add_imu(sample)
         else:
             self._imu.append(sample)
             self._trim_pre_buffer()
@@ -172,6 +140,20 @@ class FusionPipeline:
     def static(self) -> StaticInit | None:
         """Return the standstill at the start (gravity, gyro bias), if any."""
         return self.still.static
+
+    @property
+    def scale_check(self) -> ScaleCheck | None:
+        """Return lambda0's re-check (configured or automatic), once it has run."""
+        return self.recheck.scale_check
+
+    @property
+    def scale_recheck(self) -> ScaleCheck | None:
+        """Return the automatic re-check that followed a configured lambda0's restart."""
+        return self.recheck.scale_recheck
+
+    def _gyro_bias(self) -> Array:
+        """Return the standstill's gyro bias [rad/s] (3,), zeros without one."""
+        return self.static.gyro_bias if self.static is not None else np.zeros(3)
 
     @property
     def motion_ns(self) -> int | None:
@@ -356,14 +338,14 @@ class FusionPipeline:
             return
         self._last_attempt_ns = last.t_ns
         g_V = self._gravity_in_vision()  # from the standstill, if any
-        result = self._align(list(self._imu), self._window, fixed, g_V)
+        result = self.aligner.align(list(self._imu), self._window, fixed, g_V)
         if result is None:
             if span_s >= longest:  # give up on this window, slide it
                 self._window = self._window[len(self._window) // 2:]
             return
         disp_m = float(np.linalg.norm(last.p_VC - first.p_VC)) / result.scale
         fits = result.residual_rms_m < init.align_max_residual
-        good = self._confident(result, self._window) if fixed is None \
+        good = self.aligner.confident(result, self._window) if fixed is None \
             else disp_m >= init.align_min_displacement_m
         if not good and span_s < longest:
             return
@@ -381,20 +363,19 @@ class FusionPipeline:
                 # no standstill: gravity from the alignment with lambda free, which does not
                 # tilt g to explain the lambda0 error, and without the VO's start-up transient
                 # (g_V is constant in V, so a later stretch of the window gives it as well)
-                poses = self._settled(self._window)
-                free = self._align(list(self._imu), poses if len(poses) >= 3 else self._window,
-                                   None, None)
+                poses = self.aligner.settled(self._window)
+                free = self.aligner.align(list(self._imu),
+                                          poses if len(poses) >= 3 else self._window, None, None)
                 if free is not None:
                     result.g_V = free.g_V
         self.alignment = result
         if (init.scale_check_s if fixed is not None else init.auto_check_s) > 0.0:
             # keep the data for the re-check
-            self._check_imu = [s for s in self._imu if s.t_ns >= first.t_ns]
+            imu = [s for s in self._imu if s.t_ns >= first.t_ns]
             earlier = [s for s in self._imu if s.t_ns < first.t_ns]
-            self._check_imu[:0] = earlier[-1:]
-            self._check_vo = list(self._window)
-            self._check_g_V = g_V
-            self._check_auto_sigma = None if fixed is not None else result.rel_sigma
+            imu[:0] = earlier[-1:]
+            self.recheck.start(imu, self._window, g_V,
+                               None if fixed is not None else result.rel_sigma)
         self._start_filter(result, metric_v0=fixed is not None)
 
     def _body_velocity_from_vo(self, scale: float) -> Array:
@@ -414,133 +395,9 @@ class FusionPipeline:
         R_VI = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
         return np.asarray(v_C - R_VI @ np.cross(w_I, self.p_IC), dtype=np.float64)
 
-    def _align(self, imu: list[ImuSample], poses: list[PoseMeasurement], fixed: float | None,
-               g_V: Array | None, vo_observed: bool | None = None) -> AlignmentResult | None:
-        """Run the VO-IMU alignment with the configured noise model (lambda free if not fixed)."""
-        init = self.options.init
-        b_g = self.static.gyro_bias if self.static is not None else np.zeros(3)
-        if vo_observed is None:
-            vo_observed = init.align_vo_observed
-        solver = align_vo_observed if vo_observed else align
-        return solver(imu, poses, q_IC=self.q_IC, p_IC=self.p_IC, b_g=b_g,
-                      gravity=self.options.filter.gravity,
-                      accel_bias_prior=init.align_accel_bias_prior, fixed_scale=fixed,
-                      g_V_fixed=g_V, position_sigma_floor=init.align_position_sigma,
-                      velocity_sigma=init.align_velocity_sigma,
-                      keyframe_interval_s=init.align_keyframe_interval_s,
-                      preintegration_cache=self._preintegrated)
-
-    def _settled(self, poses: list[PoseMeasurement]) -> list[PoseMeasurement]:
-        """Return the poses from ``vo_settle_s`` after the first on (no VO start-up transient)."""
-        settled = poses[0].t_ns + int(self.options.init.vo_settle_s * 1e9)
-        return [p for p in poses if p.t_ns >= settled]
-
-    def _confident(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> bool:
-        """Tell whether a free-lambda alignment can start the filter: precise, fitting, moving."""
-        init = self.options.init
-        disp_m = float(np.linalg.norm(poses[-1].p_VC - poses[0].p_VC)) / a.scale
-        return a.rel_sigma < init.align_target_rel_sigma \
-            and a.residual_rms_m < init.align_max_residual \
-            and disp_m >= init.align_min_displacement_m
-
-    def _check_scale(self, pose: PoseMeasurement) -> None:
+    def _restart_late(self, r: Restart) -> None:
         """
-        Re-check a configured lambda0 with the free-lambda alignment over the data since the start.
-
-        A filter started from a wrong lambda0 converges slowly where the motion carries little
-        scale information (a car at constant speed): its linearised lambda-v coupling bends away
-        from the true v = v_VO / lambda. Once the batch alignment over the same data is confident,
-        and the running lambda lies outside ``scale_check_sigmas`` of it, the filter is started
-        again from the alignment (as the automatic mode does) and the data are replayed.
-        """
-        init = self.options.init
-        assert self._check_imu is not None
-        if pose.map_id != self._check_vo[0].map_id:
-            self._stop_check()
-            return
-        if pose.t_ns > self._check_vo[-1].t_ns:  # (the window's last poses come again)
-            self._check_vo.append(pose)
-        start = self._check_vo[0].t_ns
-        auto = self._check_auto_sigma is not None
-        if (pose.t_ns - start) * NS > (init.auto_check_s if auto else init.scale_check_s):
-            self._stop_check()
-            return
-        if auto:
-            self._check_automatic(pose)
-            return
-        poses = self._settled(self._check_vo)  # as for the automatic lambda0
-        if not poses or (pose.t_ns - poses[0].t_ns) * NS < init.align_min_window_s \
-                or pose.t_ns - self._check_last_ns < 250_000_000:
-            return
-        self._check_last_ns = pose.t_ns
-        a = self._align(self._check_imu, poses, None, self._check_g_V)  # g_V: V is fixed
-        if a is None or not self._confident(a, poses):
-            return
-        f = self.filter
-        s_f, sigma_f = f.x.s, float(f.sigma()[st.S])
-        restart = abs(s_f - math.log(a.scale)) > init.scale_check_sigmas * a.rel_sigma
-        self.scale_check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale,
-                                      a.scale_sigma, restart)
-        if restart:
-            self._restart(a, poses)
-            if init.auto_check_s > 0.0:
-                # the restarted filter started from a short window's alignment, as an
-                # automatic lambda0 does: the same re-check follows (KITTI 00 from 150 s,
-                # offsets 0.8 and 1.3: t5 18-20 s without it, 8.6 s with it)
-                self._check_auto_sigma = a.rel_sigma
-                return
-        self._stop_check()  # once: a restarted filter differs from the batch by its own model
-
-    def _check_automatic(self, pose: PoseMeasurement) -> None:
-        """
-        Re-check an automatic lambda0 with the alignment over the window grown since.
-
-        A short window's alignment can be far off where the motion carries little scale
-        information (a car cruising, then braking gently), and the filter started from it
-        follows its own linearisation through the window rather than the data: KITTI 00 from
-        150 s started 15 % off (relative std 9 %) and was 23 % off at 8.8 s, where the batch
-        over the same 8.8 s is 3 % off. So the alignment (errors-in-variables free,
-        :func:`align_vo_observed`) is run again over the whole window as it grows; once it is
-        ``auto_check_gain`` times more precise than the start's and fits, the running lambda
-        is tested against it, d^2 > chi2_1(p) (sigma_a^2 + sigma_f^2) in s = ln(lambda), and
-        when they differ the filter starts again from it late in the window
-        (:meth:`_restart_late`). Once, as for a configured lambda0.
-        """
-        init = self.options.init
-        assert self._check_imu is not None and self._check_auto_sigma is not None
-        poses = self._check_vo  # as the start's alignment saw them (no settling again)
-        if pose.t_ns - self._check_last_ns < 250_000_000:
-            return
-        self._check_last_ns = pose.t_ns
-        # the errors-in-variables-free solver: over a long window at a low speed the default
-        # one's lambda grows too large (+20 % on the 5 m/s, 30 m street), not better
-        a = self._align(self._check_imu, poses, None, self._check_g_V, vo_observed=True)
-        if a is None or not self._confident(a, poses) \
-                or a.rel_sigma * init.auto_check_gain > self._check_auto_sigma:
-            return
-        f = self.filter
-        s_f, sigma_f = f.x.s, float(f.sigma()[st.S])
-        d2 = (s_f - math.log(a.scale)) ** 2
-        reset = d2 > float(chi2.ppf(init.auto_check_probability, 1)) * (
-            a.rel_sigma**2 + sigma_f**2)
-        check = ScaleCheck(pose.t_ns, f.x.scale, f.x.scale * sigma_f, a.scale, a.scale_sigma,
-                           reset)
-        if self.scale_check is None:
-            self.scale_check = check
-        else:  # after a configured lambda0's restart
-            self.scale_recheck = check
-        if reset:
-            self._restart_late(a, poses)
-        self._stop_check()
-
-    def _stop_check(self) -> None:
-        self._check_imu = None
-        self._check_vo = []
-        self._check_auto_sigma = None
-
-    def _restart_late(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
-        """
-        Start the filter again from the alignment ``a`` over ``poses``, late in its window.
+        Start the filter again from the alignment ``r.alignment`` over ``r.poses``, late in it.
 
         At its last keyframe at least ``init.auto_check_restart_lag_s`` before its end, with
         its velocity there; only the poses from there on are replayed. Started at the window's
@@ -551,23 +408,24 @@ class FusionPipeline:
         equations hold, and a start there from KITTI 00's truth jumps at 308 s diverged (83 %
         off); 2 s earlier it did not.
         """
+        a = r.alignment
         if a.keyframe_ns is None or a.keyframe_v_V is None:
-            self._restart(a, poses)  # (a solver without the keyframes' velocities)
+            self._restart(a, r.poses, r.imu)  # (a solver without the keyframes' velocities)
             return
         late = a.keyframe_ns <= a.keyframe_ns[-1] - int(
             self.options.init.auto_check_restart_lag_s * 1e9)
         k = int(np.nonzero(late)[0][-1]) if np.any(late) else 0
         self._restart(dataclasses.replace(a, v0_V=a.keyframe_v_V[k].copy()),
-                      [p for p in poses if p.t_ns >= a.keyframe_ns[k]])
+                      [p for p in r.poses if p.t_ns >= a.keyframe_ns[k]], r.imu)
 
-    def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement]) -> None:
+    def _restart(self, a: AlignmentResult, poses: list[PoseMeasurement],
+                 imu: list[ImuSample]) -> None:
         """
-        Start the filter again from ``a`` at ``poses[0]`` and replay ``poses``.
+        Start the filter again from ``a`` at ``poses[0]`` and replay ``poses`` with ``imu``.
 
         The world frame stays: the new filter starts at the old one's position and heading at
         that pose, so only what the old filter got wrong since then moves.
         """
-        assert self._check_imu is not None
         self._count("scale_restart")
         at = next((r for r in self.records if r.t_ns == poses[0].t_ns), None)
         out = self.records[-1] if self.records else None  # the newest output
@@ -575,7 +433,7 @@ class FusionPipeline:
         self.filter = Eskf(self.options.filter, self.noise)
         self._cam_hist.clear()
         self._window = list(poses)
-        self._imu = deque(self._check_imu)
+        self._imu = deque(imu)
         init_ns = self.init_ns
         self._replaying_after = self.records[-1].t_ns if self.records else None
         if at is None:
@@ -662,8 +520,12 @@ class FusionPipeline:
 
     def _update(self, pose: PoseMeasurement, *, replayed: bool) -> None:
         self._apply(pose, replayed=replayed)
-        if self._check_imu is not None and not replayed:
-            self._check_scale(pose)
+        if self.recheck.active and not replayed:
+            r = self.recheck.observe(pose, self.filter)
+            if r is not None and r.late:
+                self._restart_late(r)
+            elif r is not None:
+                self._restart(r.alignment, r.poses, r.imu)
 
     def _apply(self, pose: PoseMeasurement, *, replayed: bool) -> None:
         f = self.filter

@@ -20,7 +20,8 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
-from vio_ros.core.pipeline import FusionPipeline, FusionRecord, ScaleCheck
+from vio_ros.core.pipeline import FusionPipeline, FusionRecord
+from vio_ros.core.scale_check import ScaleCheck
 from vio_ros.core.trajectory import Trajectory
 
 
