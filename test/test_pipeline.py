@@ -251,6 +251,48 @@ def test_a_right_lambda0_passes_the_recheck_and_the_check_can_be_off(
     assert run_fusion(sim_drive, o).pipeline.scale_check is None
 
 
+def test_the_recheck_stops_on_a_new_map_and_after_its_time_and_returns_a_late_restart(
+        sim_drive: FusionInputs) -> None:
+    """The re-check alone: what stops it, and the restart it hands the pipeline."""
+    from vio_ros.core.eskf import Eskf
+    from vio_ros.core.options import ImuNoise
+    from vio_ros.core.scale_check import Aligner, ScaleRecheck
+
+    o = PipelineOptions()
+    aligner = Aligner(o, sim_drive.camera.q_IC, sim_drive.camera.p_IC, lambda: np.zeros(3))
+    vo, imu = sim_drive.vo, sim_drive.imu
+    poses = [PoseMeasurement(int(vo.t_ns[j]), vo.p[j], vo.q[j]) for j in range(len(vo))]
+    samples = [ImuSample(int(imu.t_ns[k]), imu.w[k], imu.a[k]) for k in range(len(imu))]
+    f = Eskf(o.filter, ImuNoise())
+    f.x.s = float(np.log(2.5 * 1.4))  # a running filter 40 % off, believed to 1 %
+    f.P[:] = np.eye(len(f.P)) * 1e-4
+    rc = ScaleRecheck(aligner)
+    assert not rc.active
+    rc.start(samples[:1], poses[:40], None, auto_sigma=0.1)
+    assert rc.active
+    rc.observe(PoseMeasurement(poses[40].t_ns, poses[40].p_VC, poses[40].q_VC, map_id=1), f)
+    assert not rc.active and rc.scale_check is None  # a new map: no more re-checks
+    rc.start(samples[:1], poses[:40], None, auto_sigma=0.1)
+    late = [p for p in poses if p.t_ns > poses[0].t_ns + int((o.init.auto_check_s + 1) * 1e9)]
+    assert rc.observe(late[0], f) is None and not rc.active  # after auto_check_s: done
+    # with the data since the start it sees the filter's 40 %, and asks for a late restart
+    k = int(np.searchsorted(imu.t_ns, poses[40].t_ns, side="right"))
+    rc.start([s for s in samples[:k] if s.t_ns >= poses[0].t_ns - 10_000_000], poses[:40], None,
+             auto_sigma=0.5)
+    restart = None
+    for p in poses[40:]:
+        while k < len(samples) and samples[k].t_ns <= p.t_ns:
+            rc.add_imu(samples[k])
+            k += 1
+        restart = rc.observe(p, f)
+        if restart is not None or not rc.active:
+            break
+    assert restart is not None and restart.late and not rc.active
+    assert rc.scale_check is not None and rc.scale_check.restarted
+    assert restart.alignment.scale == pytest.approx(2.5, rel=0.1)
+    assert restart.imu[0].t_ns <= restart.poses[0].t_ns
+
+
 def test_records_can_be_bounded_for_a_long_running_node(sim_drive: FusionInputs) -> None:
     full = run_fusion(sim_drive, PipelineOptions())
     p = run_fusion(sim_drive, PipelineOptions(), keep_records=50).pipeline
