@@ -61,11 +61,11 @@ sweeps: $(STAMP)
 	$(PY) -m bench.run_sweeps --out build/sweeps
 
 # the VO issue's acceptance runs: KITTI 00 and EuRoC V1_01 rendered, then vio_run, then the
-# worlds matrix (~25-30 min)
+# worlds matrix, each case from four starts (~20 min)
 renders: $(STAMP)
 	$(PY) -m bench.run_renders --out build/renders
 
-# the worlds matrix alone (8 rendered streets, ~8 min)
+# the worlds matrix alone (8 rendered streets, 4 starts each, ~12 min)
 worlds: $(STAMP)
 	$(PY) -m bench.run_worlds --out build/renders/worlds
 

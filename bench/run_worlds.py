@@ -17,12 +17,13 @@ One row per case and run: the VO's start after the motion starts, its tracked fr
 that, re-initialisations, Sim(3) ATE and the final lambda error. Targets (issue 11): start <= 2 s
 after the motion, tracked >= 95 % from there on, final lambda error <= 3 %.
 
-Each case runs from several start times inside its standstill (``--starts``, default 0 and
-0.5 s): the same world and motion, but every frame, IMU sample and decision the VO and the filter
-make shifts, which is enough to move single results (a rounding-level change in the BA moved
-final lambda errors by up to 3.7 points). A case passes only if every run does; the summary's
-"worst" is over all runs, and "runs" says how many it rests on (not independent experiments:
-the same world and IMU noise).
+Each case runs from several start times inside its standstill (``--starts``, default 0, 0.25,
+0.5 and 0.75 s): the same world and motion, but every frame, IMU sample and decision the VO and
+the filter make shifts, which is enough to move single results (a rounding-level change in the
+BA moved final lambda errors by up to 3.7 points). A case passes only if every run does; the
+summary's "worst" is over all runs, and "runs" says how many it rests on (not independent
+experiments: the same world and IMU noise). With two starts the matrix passed where four show
+the slow, wide VGA street failing from 0.75 s (3.44 %).
 """
 
 from __future__ import annotations
@@ -178,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", action="store_true", help="reuse renders already in --out")
     ap.add_argument("--only", nargs="*", help="case names (default: all)")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--starts", type=float, nargs="+", default=[0.0, 0.5],
+    ap.add_argument("--starts", type=float, nargs="+", default=[0.0, 0.25, 0.5, 0.75],
                     help="start times inside the standstill, one run each [s]")
     args = ap.parse_args(argv)
     if any(not 0.0 <= s < STANDSTILL_S - 1.0 for s in args.starts):
