@@ -66,6 +66,35 @@ def test_essential_gives_none_when_every_estimator_fails(monkeypatch: pytest.Mon
     assert two_view.find_essential(uv0[:5], uv1[:5], K, 1.5) is None  # too few pairs
 
 
+def test_once_every_point_fits_the_other_estimators_are_not_run(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A still camera (every pair fits any model): one estimator each, the same answer."""
+    calls: list[int] = []
+    real_e, real_h = cv2.findEssentialMat, cv2.findHomography
+
+    def count_e(*args: Any, **kw: Any) -> Any:
+        calls.append(kw["method"])
+        return real_e(*args, **kw)
+
+    def count_h(*args: Any, **kw: Any) -> Any:
+        calls.append(args[2])
+        return real_h(*args, **kw)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", count_e)
+    monkeypatch.setattr(cv2, "findHomography", count_h)
+    rng = np.random.default_rng(6)
+    uv = rng.uniform([0, 0], [640, 480], (150, 2))
+    still = uv + rng.normal(0.0, 0.05, uv.shape)
+    ess = two_view.find_essential(uv, still, K, 1.5)
+    hom = two_view.find_homography(uv, still, 1.5)
+    assert ess is not None and ess.count == 150 and hom is not None and hom.count == 150
+    assert len(calls) == 2  # the first essential and the first homography estimator only
+    calls.clear()
+    a, b, _ = _forward_pair(7)  # outliers: every estimator has its say
+    two_view.find_essential(a, b, K, 1.5)
+    assert len(calls) == 3
+
+
 def test_homography_explains_a_rotation_better_than_a_translation() -> None:
     rng = np.random.default_rng(3)
     uv0 = rng.uniform([0, 0], [640, 480], (200, 2))

@@ -112,6 +112,8 @@ def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
             inl = sampson_px(m, n0, n1, f) < threshold_px
             if inl.sum() >= 5 and (best is None or inl.sum() > best.count):
                 best = TwoViewModel(m, inl, name)
+        if best is not None and best.count == len(uv0):
+            break  # every point fits: no later estimator can have more (a still camera)
     return best
 
 
@@ -130,6 +132,8 @@ def find_homography(uv0: Array, uv1: Array, threshold_px: float) -> TwoViewModel
             inl = homography_error_px(m, uv0, uv1) < threshold_px
             if best is None or inl.sum() > best.count:
                 best = TwoViewModel(m, inl, name)
+        if best is not None and best.count == len(uv0):
+            break  # as for the essential matrix
     return best
 
 
