@@ -76,6 +76,16 @@ def test_a_whole_bag_reports_nothing_unreadable(tmp_path: Path, camera: CameraCo
     assert sum(1 for _ in ds.images()) == CAM_HZ
 
 
+def test_a_frame_of_another_size_is_named_by_topic_and_stamp(tmp_path: Path) -> None:
+    """The bag's frames are 64x48; a camera of 640x480 makes the first one an error naming it."""
+    write_bag(tmp_path / "bag", 0.5, {})
+    big = CameraConfig(intrinsics=np.array([500.0, 500.0, 320.0, 240.0]), resolution=(640, 480))
+    ds = read_bag_dataset(tmp_path / "bag", big, ImuNoise())
+    msg = r"/camera/image_raw at 1000000000 ns: size 64x48 differs from the camera's 640x480"
+    with pytest.raises(DataError, match=msg):
+        next(iter(ds.images()))
+
+
 def test_messages_that_do_not_decode_are_skipped_and_counted(
         tmp_path: Path, camera: CameraConfig) -> None:
     write_bag(tmp_path / "bag", 1.0, {"/camera/image_raw": [3, 4], "/imu/data": [10]})

@@ -136,6 +136,24 @@ def test_kitti_errors(tmp_path: Path) -> None:
         read_kitti(tmp_path / "p.txt", tmp_path / "t.txt")
 
 
+def test_a_frame_of_another_size_is_named_by_its_file(tmp_path: Path) -> None:
+    """A KITTI folder whose third image is smaller: the error names that file, not 'image'."""
+    import cv2
+
+    from vio_ros.core.io.kitti import read_kitti_dataset
+
+    (tmp_path / "image_0").mkdir()
+    for k, size in enumerate([(370, 1226), (370, 1226), (100, 100)]):
+        cv2.imwrite(str(tmp_path / "image_0" / f"{k:06d}.png"), np.zeros(size, np.uint8))
+    (tmp_path / "times.txt").write_text("0.0\n0.1\n0.2\n")
+    (tmp_path / "calib.txt").write_text("P0: 700 0 613 0 0 700 185 0 0 0 1 0\n")
+    ds = read_kitti_dataset(tmp_path)
+    assert ds.image(1).shape == (370, 1226)
+    msg = r"000002.png: size 100x100 differs from the camera's 1226x370"
+    with pytest.raises(DataError, match=msg):
+        list(ds.images())
+
+
 def test_yaml_errors(tmp_path: Path) -> None:
     y = tmp_path / "imu.yaml"
     y.write_text("gyroscope_noise_density: 1e-4\n")

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.distortion import check_distortion, distortion_model
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.euroc import EurocDataset
+from vio_ros.core.io.euroc import EurocDataset, check_image_size
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.io.images import ImageError, decode_grey
 from vio_ros.core.options import ImuNoise
@@ -120,7 +120,8 @@ class BagDataset(EurocDataset):
                 t = _stamp(msg)
                 if t not in wanted:
                     continue
-                yield _grey(msg, conn.msgtype, self.root, self.topics.image, t)
+                yield check_image_size(_grey(msg, conn.msgtype, self.root, self.topics.image, t),
+                                       self.camera, f"{self.root}: {self.topics.image} at {t} ns")
 
     def window(self, start_s: float, duration_s: float | None) -> BagDataset:
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""

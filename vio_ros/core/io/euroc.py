@@ -74,12 +74,16 @@ class EurocDataset:
         return len(self.imu) > 0
 
     def image(self, k: int) -> NDArray[np.uint8]:
-        """Read frame k as a grey (H, W) uint8 array; DataError names an unreadable file."""
+        """
+        Read frame k as a grey (H, W) uint8 array.
+
+        DataError names an unreadable file, or one whose size is not the camera's.
+        """
         path = self.frame_files[k]
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise DataError(path, "missing or not a readable image")
-        return np.asarray(img, dtype=np.uint8)
+        return check_image_size(np.asarray(img, dtype=np.uint8), self.camera, path)
 
     def images(self, prefetch: int = 4) -> Iterator[NDArray[np.uint8]]:
         """
@@ -136,6 +140,20 @@ class EurocDataset:
         return EurocDataset(self.root, [self.frame_ns[k] for k in keep],
                             [self.frame_files[k] for k in keep], self.camera, imu, self.noise,
                             self.gt, self.speed)
+
+
+def check_image_size(img: NDArray[np.uint8], camera: CameraConfig,
+                     where: str | Path) -> NDArray[np.uint8]:
+    """
+    Return the grey image ``img`` (H, W) if its size is the camera's (or the camera has none).
+
+    Else raise DataError at ``where`` (the file, or a bag's topic and stamp).
+    """
+    w, h = camera.resolution
+    if w > 0 and h > 0 and img.shape[:2] != (h, w):
+        raise DataError(where, f"size {img.shape[1]}x{img.shape[0]} differs from the camera's "
+                               f"{w}x{h}")
+    return img
 
 
 def read_frame_list(path: Path) -> tuple[list[int], list[Path]]:
