@@ -391,7 +391,7 @@ class FusionPipeline:
         near = min(self._imu, key=lambda s: abs(s.t_ns - first.t_ns), default=None)
         if near is None:
             return v_C
-        w_I = near.w - (self.static.gyro_bias if self.static is not None else 0.0)
+        w_I = near.w - self._gyro_bias()
         R_VI = quat_to_rot(first.q_VC) @ quat_to_rot(self.q_IC).T
         return np.asarray(v_C - R_VI @ np.cross(w_I, self.p_IC), dtype=np.float64)
 
@@ -473,7 +473,7 @@ class FusionPipeline:
         x.p_WI = np.zeros(3) if p_WI0 is None else np.array(p_WI0, dtype=np.float64)
         x.v_WI = R_WV @ a.v0_V
         x.b_a = a.b_a.copy()
-        x.b_g = self.static.gyro_bias.copy() if self.static is not None else np.zeros(3)
+        x.b_g = self._gyro_bias().copy()
         x.s = math.log(a.scale)
         x.q_VW = rot_to_quat(R_WV.T)
         x.q_IC = self.q_IC.copy()

@@ -120,8 +120,7 @@ class BagDataset(EurocDataset):
                 t = _stamp(msg)
                 if t not in wanted:
                     continue
-                yield check_image_size(_grey(msg, conn.msgtype, self.root, self.topics.image, t),
-                                       self.camera, f"{self.root}: {self.topics.image} at {t} ns")
+                yield _grey(msg, conn.msgtype, self.root, self.topics.image, t, self.camera)
 
     def window(self, start_s: float, duration_s: float | None) -> BagDataset:
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
@@ -130,18 +129,21 @@ class BagDataset(EurocDataset):
                           self.noise, self.gt, topics=self.topics, unreadable=self.unreadable)
 
 
-def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int) -> NDArray[np.uint8]:
+def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int,
+          camera: CameraConfig) -> NDArray[np.uint8]:
+    """Decode an image message to grey (H, W) uint8; DataError names the topic and stamp."""
     where = f"{root}: {topic} at {t} ns"
     if msgtype.endswith("CompressedImage"):
         img = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise DataError(where, "data: not a decodable compressed image")
-        return np.asarray(img, dtype=np.uint8)
+        return check_image_size(np.asarray(img, dtype=np.uint8), camera, where)
     try:
-        return decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
+        grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
                            bool(msg.is_bigendian))
     except ImageError as exc:
         raise DataError(where, str(exc)) from None
+    return check_image_size(grey, camera, where)
 
 
 def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
