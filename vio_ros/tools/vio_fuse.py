@@ -9,6 +9,7 @@ from typing import Any
 
 from vio_ros.core.evaluation.fusion import fused_span, metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.evaluation.vo import drift_rates
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.tools.common import add_input_args, cli, load_inputs, load_options, write_outputs
@@ -78,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     options.init.initial_scale = resolve_initial_scale(args, lam_true)
     result = run_fusion(inputs, options, args.vo_scale)
     m = metrics(result, inputs)
+    if inputs.gt is not None:  # the VO's drift, for filter.vision_rollpitch/scale_random_walk
+        m.update(drift_rates(inputs.vo, inputs.gt, inputs.camera))
     out = Path(args.out)
     write_outputs(out, result, m)
     if not args.no_plots:

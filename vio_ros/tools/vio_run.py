@@ -30,7 +30,7 @@ from vio_ros.core.evaluation.fusion import (
     true_scale,
 )
 from vio_ros.core.evaluation.plots import fusion_plots
-from vio_ros.core.evaluation.vo import sim3_ate, unit_stability
+from vio_ros.core.evaluation.vo import drift_rates, sim3_ate, unit_stability
 from vio_ros.core.geometry import rot_to_quat, so3_log
 from vio_ros.core.imu_noise import check_noise
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
@@ -215,6 +215,8 @@ def vo_only_metrics(vo: VisualOdometry, results: list[VoResult], frame_s: list[f
     m["realtime_factor"] = duration / total if total > 0 else None
     if ds.gt is not None:
         m.update(sim3_ate(maps, ds.gt, ds.camera))
+        if maps:  # the last map's (the one a filter would be fusing)
+            m.update(drift_rates(maps[-1], ds.gt, ds.camera))
     if ds.speed is not None:
         m["vo"]["unit_vs_speed"] = unit_stability(maps, ds.speed)
         t0, t1 = ds.frame_ns[0], ds.frame_ns[-1]
@@ -311,6 +313,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         pipe = vio.pipeline
         start = max(pipe.init_ns or 0, int(vo.t_ns[0]))
         m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
+        m.update(drift_rates(vo, gt, ds.camera))
         m.update(scale_error_all_maps(vio, ds, pipe.init_ns or start))
     return m, result, inputs, lam
 

@@ -82,3 +82,86 @@ def unit_stability(maps: list[Trajectory], speed: SpeedReference,
                 "unit_window_s": window_s, "units": []}
     return {"unit_mean": float(np.mean(units)), "unit_max_deviation": float(np.max(devs)),
             "unit_windows": len(units), "unit_window_s": window_s, "units": units}
+
+
+def drift_rates(vo: Trajectory, gt: Trajectory, camera: CameraConfig, tilt_lag_s: float = 10.0,
+                unit_lag_s: float = 20.0, window_s: float = 10.0) -> dict[str, Any]:
+    """
+    How fast a VO's frame tilts and its unit drifts, as random-walk rates against the truth.
+
+    ``vo``: camera poses of one VO map (VO frame and units); ``gt``: the body truth. The VO's
+    frame is put onto the truth's by the Sim(3) of the camera positions (whole map), so a
+    constant offset does not count; what is left drifts.
+
+    - ``vo_tilt_random_walk`` [rad/sqrt(s)]: per horizontal axis, sqrt(E|de|^2 / (2 L)) over
+      lags L = ``tilt_lag_s``, where e (N, 3) = down x R_WC R_VC^T R_VW down is each pose's
+      small-angle tilt error in the world frame (the VO's down through the true camera
+      orientation; R_VW from the Sim(3)). The
+      filter's ``vision_rollpitch_random_walk`` is the same quantity (the VO frame's roll and
+      pitch against gravity). ``vo_tilt_max_deg``: the largest tilt error.
+    - ``vo_unit_random_walk`` [1/sqrt(s)]: sqrt(E[d ln u]^2 / L) over L = ``unit_lag_s``, u the
+      VO's local unit (the Sim(3) scale over +-``window_s`` every 1 s; on a short run a
+      quarter of its span, and the lag at most half the span of the local units, as
+      ``unit_lag_s`` reports); the filter's ``scale_random_walk``. A window's unit is taken as
+      the random walk's mean over the window, so the variance is divided by the lag that two
+      such means see (:func:`_box_lag`), not by L. A unit that drifts back (a road-held one)
+      shows a rate that falls with the lag.
+
+    None where the span is too short: under twice ``tilt_lag_s`` for the tilt, a lag under 2 s
+    for the unit.
+    """
+    from vio_ros.core.geometry import quats_to_rots
+
+    out: dict[str, Any] = {"vo_tilt_random_walk": None, "vo_tilt_max_deg": None,
+                           "vo_unit_random_walk": None, "tilt_lag_s": tilt_lag_s,
+                           "unit_lag_s": unit_lag_s}
+    mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
+    if int(mask.sum()) < 12:
+        return out
+    vo_c, gt_c = common_camera_positions(vo, gt, camera)
+    t_ns = vo.t_ns[mask]
+    t = (t_ns - t_ns[0]) * 1e-9
+    R_VW = umeyama(gt_c, vo_c, with_scale=True).R
+    R_WC = quats_to_rots(gt.interpolate(t_ns).q) @ camera.T_BS[:3, :3]
+    R_VC = quats_to_rots(vo.q[mask])
+    down = np.array([0.0, 0.0, -1.0])
+    # the VO's "down" (its orientation's, in V put onto W) seen in W through the true camera
+    # orientation: a world-fixed error, as the filter's q_VW (in the camera frame the heading
+    # changes would turn an accumulated tilt and read as drift)
+    g_vo = np.einsum("nij,njk,k->ni", R_WC, np.transpose(R_VC, (0, 2, 1)), R_VW @ down)
+    e = np.cross(down, g_vo)
+    out["vo_tilt_max_deg"] = float(np.degrees(np.max(np.linalg.norm(e, axis=1))))
+    if t[-1] >= 2.0 * tilt_lag_s:
+        k = np.searchsorted(t, t + tilt_lag_s)
+        ok = k < len(t)
+        d = e[k[ok]] - e[ok]
+        lags = t[k[ok]] - t[ok]
+        out["vo_tilt_random_walk"] = float(np.sqrt(np.mean(np.sum(d * d, axis=1) / (2.0 * lags))))
+    w = int(min(window_s, t[-1] / 4.0) * 1e9)  # a short run: 4 windows
+    log_units, centres = [], []
+    for tc in range(int(t_ns[0]) + w, int(t_ns[-1]) - w + 1, 1_000_000_000):
+        sel = np.abs(t_ns - tc) <= w
+        if sel.sum() >= 10:
+            log_units.append(np.log(umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale))
+            centres.append(tc * 1e-9)
+    lag = min(unit_lag_s, (centres[-1] - centres[0]) / 2.0) if centres else 0.0
+    if lag >= 2.0:
+        out["unit_lag_s"] = lag
+        c, lu = np.array(centres), np.array(log_units)
+        k = np.searchsorted(c, c + lag - 0.5)  # the local units are 1 s apart
+        ok = k < len(c)
+        du = lu[k[ok]] - lu[ok]
+        width = 2.0 * w * 1e-9
+        out["vo_unit_random_walk"] = float(np.sqrt(np.mean(du * du) / _box_lag(lag, width)))
+    return out
+
+
+def _box_lag(lag_s: float, width_s: float) -> float:
+    """
+    Var(A(t + L) - A(t)) / q^2 for A the mean of a random walk (rate q) over a window ``width_s``.
+
+    L - W/3 for L >= W; L^2 / W * (1 - L / (3 W)) for L < W [s].
+    """
+    if lag_s >= width_s:
+        return lag_s - width_s / 3.0
+    return lag_s * lag_s / width_s * (1.0 - lag_s / (3.0 * width_s))
