@@ -14,7 +14,9 @@ whole range and in combinations no parameter was tuned on:
 - exposure changes (a per-frame gain random walk) or none.
 
 One row per case and run: the VO's start after the motion starts, its tracked fraction after
-that, re-initialisations, Sim(3) ATE and the final lambda error. Targets (issue 11): start <= 2 s
+that, re-initialisations, Sim(3) ATE, the final lambda error, and the VO's drift against the
+truth: its frame's tilt and its unit as random-walk rates (``tilt rw`` / ``unit rw``, 1e-3 per
+sqrt(s); the filter assumes 0.1 and 2 by default). Targets (issue 11): start <= 2 s
 after the motion, tracked >= 95 % from there on, final lambda error <= 3 %.
 
 Each case runs from several start times inside its standstill (``--starts``, default 0, 0.25,
@@ -114,7 +116,11 @@ def run_case(world: World, out: Path, keep: bool = False,
            "final_scale_error": m.get("final_scale_error"),
            "t_within_5pct_s": m.get("t_within_5pct"), "ate_se3_m": m.get("ate_se3_m"),
            "path_length_m": m.get("path_length_m"), "realtime_factor": m.get("realtime_factor"),
-           "vo_ms_per_frame_mean": vo.get("ms_per_frame_mean")}
+           "vo_ms_per_frame_mean": vo.get("ms_per_frame_mean"),
+           # the VO's drift against the truth (evaluation.vo.drift_rates), what the filter's
+           # vision_rollpitch_random_walk and scale_random_walk assume
+           "vo_tilt_random_walk": m.get("vo_tilt_random_walk"),
+           "vo_unit_random_walk": m.get("vo_unit_random_walk")}
     row["checks"] = {
         "start<=2s": start is not None and start <= TARGETS["start_after_motion_s"],
         "tracked>=95%": (row["tracked_after_start"] or 0.0) >= TARGETS["tracked_after_start"],
@@ -128,10 +134,15 @@ def _fmt(v: Any, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
+def _milli(v: float | None) -> float | None:
+    return None if v is None else 1e3 * v
+
+
 def table(rows: list[dict[str, Any]]) -> str:
-    """One line per case (the issue's table)."""
+    """One line per case (the issue's table); the drift rates in 1e-3 per sqrt(s)."""
     head = (f"{'case':40s} {'start s':>7s} {'tracked':>7s} {'reinit':>6s} {'VO ATE m':>8s} "
-            f"{'ATE %':>6s} {'lambda err':>10s} {'t5 s':>6s}  result")
+            f"{'ATE %':>6s} {'lambda err':>10s} {'t5 s':>6s} {'tilt rw':>7s} {'unit rw':>7s}  "
+            "result")
     lines = [head]
     for r in rows:
         ok = all(r["checks"].values())
@@ -140,7 +151,9 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{name:40s} {_fmt(r['start_after_motion_s'], '7.2f')} "
             f"{_fmt(r['tracked_after_start'], '7.1%')} {_fmt(r['reinitializations'], '6d')} "
             f"{_fmt(r['vo_ate_sim3_m'], '8.3f')} {_fmt(r['vo_ate_sim3_pct_of_path'], '6.2f')} "
-            f"{_fmt(r['final_scale_error'], '10.2%')} {_fmt(r['t_within_5pct_s'], '6.1f')}  "
+            f"{_fmt(r['final_scale_error'], '10.2%')} {_fmt(r['t_within_5pct_s'], '6.1f')} "
+            f"{_fmt(_milli(r.get('vo_tilt_random_walk')), '7.2f')} "
+            f"{_fmt(_milli(r.get('vo_unit_random_walk')), '7.2f')}  "
             + ("PASS" if ok else "FAIL " + ",".join(c for c, v in r["checks"].items() if not v)))
     return "\n".join(lines)
 

@@ -77,6 +77,9 @@ def test_vio_fuse_writes_every_output_with_sane_metrics(
     for key in ("final_scale", "t_within_2pct", "sigma_coverage", "ate_posyaw_m",
                 "vo_ate_sim3_m", "updates", "rejected_updates", "nis_mean", "runtime_s"):
         assert key in m
+    # the simulated VO's pose noise is white: it neither tilts nor walks in unit
+    assert m["vo_tilt_random_walk"] < 5e-4 and m["vo_unit_random_walk"] < 1e-3
+    assert m["tilt_lag_s"] == 10.0 and m["vo_tilt_max_deg"] < 2.0
     rows = (out / "scale.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,lambda,sigma_lambda") and len(rows) > 100
     assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]

@@ -28,6 +28,9 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
     assert m["standstill_updates"] > 5 and m["standstill_drift_m"] < 0.05
     assert m["vo_mean_unit"] > 0 and m["final_scale_error_vs_mean_unit"] < 0.05
     assert m["local_scale_error_median"] is not None and m["local_scale_error_median"] < 0.05
+    # the VO's drift: a 10 s drive is too short for the tilt's 10 s lags, not for the unit's
+    assert m["vo_tilt_random_walk"] is None and m["vo_tilt_max_deg"] < 3.0
+    assert m["vo_unit_random_walk"] is not None and m["vo_unit_random_walk"] < 0.05
     vo = read_tum(out / "vo.tum")
     assert len(vo) == v["tracked_frames"]
     fused = read_tum(out / "trajectory.tum")

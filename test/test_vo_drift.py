@@ -29,7 +29,7 @@ def _drive(duration_s: float = 400.0) -> tuple[Trajectory, np.ndarray, np.ndarra
 
 
 def _vo(R_WC: np.ndarray, p_WC: np.ndarray, tilt_rate: float, unit_rate: float,
-        seed: int) -> Trajectory:
+        seed: int, white_rad: float = 0.0) -> Trajectory:
     """Make a VO whose frame tilts (random walk about the horizontal axes) and unit walks."""
     rng = np.random.default_rng(seed)
     dt = 1.0 / RATE_HZ
@@ -40,7 +40,8 @@ def _vo(R_WC: np.ndarray, p_WC: np.ndarray, tilt_rate: float, unit_rate: float,
     steps = np.einsum("nij,nj->ni", R_tilt[:-1], np.diff(p_WC, axis=0))
     steps *= 2.5 * np.exp(log_unit[:-1])[:, None]  # 2.5 VO units per metre
     p_V = np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
-    q = np.array([rot_to_quat(Rt @ R) for Rt, R in zip(R_tilt, R_WC)])
+    jitter = rng.normal(0.0, white_rad, (n, 3))  # white orientation noise per pose
+    q = np.array([rot_to_quat(Rt @ R @ so3_exp(j)) for Rt, R, j in zip(R_tilt, R_WC, jitter)])
     return Trajectory((np.arange(n) * dt * 1e9).astype(np.int64), p_V, q)
 
 
@@ -57,6 +58,12 @@ def test_a_tilting_vo_frame_and_a_walking_unit_are_measured(seed: int) -> None:
     tilt_only = drift_rates(_vo(R_WC, p_WC, 3e-3, 0.0, seed), gt, cam)
     assert tilt_only["vo_tilt_random_walk"] == pytest.approx(3e-3, rel=0.3)
     assert tilt_only["vo_unit_random_walk"] < 1e-3
+    # white orientation noise of 0.003 rad per pose is not a drift (read at one lag it would
+    # add 1.3e-3), with the drift or without it
+    noisy = drift_rates(_vo(R_WC, p_WC, 3e-3, 4e-3, seed, white_rad=3e-3), gt, cam)
+    assert noisy["vo_tilt_random_walk"] == pytest.approx(3e-3, rel=0.3)
+    still = drift_rates(_vo(R_WC, p_WC, 0.0, 0.0, seed, white_rad=3e-3), gt, cam)
+    assert still["vo_tilt_random_walk"] < 3e-4
 
 
 def test_a_vo_without_drift_has_zero_rates_and_a_short_one_none() -> None:

@@ -8,12 +8,14 @@ VO's unknown frame and unit; what is left is its shape error.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 from vio_ros.core.evaluation.alignment import umeyama
 from vio_ros.core.evaluation.fusion import common_camera_positions
+from vio_ros.core.geometry import Array
 from vio_ros.core.io.euroc import SpeedReference
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.trajectory import Trajectory
@@ -93,10 +95,11 @@ def drift_rates(vo: Trajectory, gt: Trajectory, camera: CameraConfig, tilt_lag_s
     frame is put onto the truth's by the Sim(3) of the camera positions (whole map), so a
     constant offset does not count; what is left drifts.
 
-    - ``vo_tilt_random_walk`` [rad/sqrt(s)]: per horizontal axis, sqrt(E|de|^2 / (2 L)) over
-      lags L = ``tilt_lag_s``, where e (N, 3) = down x R_WC R_VC^T R_VW down is each pose's
-      small-angle tilt error in the world frame (the VO's down through the true camera
-      orientation; R_VW from the Sim(3)). The
+    - ``vo_tilt_random_walk`` [rad/sqrt(s)]: per horizontal axis, from the mean square
+      increments D(L) = E|e(t + L) - e(t)|^2 at L = ``tilt_lag_s`` and at 1 s:
+      sqrt((D(L) - D(1 s)) / (2 (L - 1 s))), which white pose noise does not enter. e (N, 3)
+      = down x R_WC R_VC^T R_VW down is each pose's small-angle tilt error in the world frame
+      (the VO's down seen through the true camera orientation; R_VW from the Sim(3)). The
       filter's ``vision_rollpitch_random_walk`` is the same quantity (the VO frame's roll and
       pitch against gravity). ``vo_tilt_max_deg``: the largest tilt error.
     - ``vo_unit_random_walk`` [1/sqrt(s)]: sqrt(E[d ln u]^2 / L) over L = ``unit_lag_s``, u the
@@ -132,11 +135,12 @@ def drift_rates(vo: Trajectory, gt: Trajectory, camera: CameraConfig, tilt_lag_s
     e = np.cross(down, g_vo)
     out["vo_tilt_max_deg"] = float(np.degrees(np.max(np.linalg.norm(e, axis=1))))
     if t[-1] >= 2.0 * tilt_lag_s:
-        k = np.searchsorted(t, t + tilt_lag_s)
-        ok = k < len(t)
-        d = e[k[ok]] - e[ok]
-        lags = t[k[ok]] - t[ok]
-        out["vo_tilt_random_walk"] = float(np.sqrt(np.mean(np.sum(d * d, axis=1) / (2.0 * lags))))
+        # D(L) = E|e(t + L) - e(t)|^2 = 2 q^2 L + 4 s^2 for a walk q plus white noise s per
+        # axis: the difference of two lags leaves the walk alone
+        d_long, lag_long = _mean_sq_increment(t, e, tilt_lag_s)
+        d_short, lag_short = _mean_sq_increment(t, e, 1.0)
+        q2 = (d_long - d_short) / (2.0 * (lag_long - lag_short))
+        out["vo_tilt_random_walk"] = math.sqrt(max(q2, 0.0))
     w = int(min(window_s, t[-1] / 4.0) * 1e9)  # a short run: 4 windows
     log_units, centres = [], []
     for tc in range(int(t_ns[0]) + w, int(t_ns[-1]) - w + 1, 1_000_000_000):
@@ -165,3 +169,11 @@ def _box_lag(lag_s: float, width_s: float) -> float:
     if lag_s >= width_s:
         return lag_s - width_s / 3.0
     return lag_s * lag_s / width_s * (1.0 - lag_s / (3.0 * width_s))
+
+
+def _mean_sq_increment(t: Array, e: Array, lag_s: float) -> tuple[float, float]:
+    """Mean |e(t + lag) - e(t)|^2 over (N, k) samples at stamps ``t`` (N,) [s], and the mean lag."""
+    k = np.searchsorted(t, t + lag_s - 1e-6)
+    ok = k < len(t)
+    d = e[k[ok]] - e[ok]
+    return float(np.mean(np.sum(d * d, axis=1))), float(np.mean(t[k[ok]] - t[ok]))
