@@ -62,7 +62,7 @@ def fuse_args(f: dict[str, str], out: Path, *extra: str) -> list[str]:
 
 
 def test_vio_fuse_writes_every_output_with_sane_metrics(
-        sim_drive: FusionInputs, tmp_path: Path) -> None:
+        sim_drive: FusionInputs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     f = write_inputs(sim_drive, tmp_path)
     out = tmp_path / "out"
     assert vio_fuse.main(fuse_args(f, out, "--initial-scale-offset", "0.8")) == 0
@@ -80,6 +80,7 @@ def test_vio_fuse_writes_every_output_with_sane_metrics(
     # the simulated VO's pose noise is white: it neither tilts nor walks in unit
     assert m["vo_tilt_random_walk"] < 5e-4 and m["vo_unit_random_walk"] < 1e-3
     assert m["tilt_lag_s"] == 10.0 and m["vo_tilt_max_deg"] < 2.0
+    assert "drifts faster" not in capsys.readouterr().err
     rows = (out / "scale.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,lambda,sigma_lambda") and len(rows) > 100
     assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]

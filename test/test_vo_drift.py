@@ -8,7 +8,9 @@ import pytest
 from vio_ros.core.evaluation.vo import drift_rates
 from vio_ros.core.geometry import rot_to_quat, so3_exp
 from vio_ros.core.io.formats import CameraConfig
+from vio_ros.core.options import FilterOptions
 from vio_ros.core.trajectory import Trajectory
+from vio_ros.tools.common import drift_note
 
 RATE_HZ = 10.0
 # a forward camera (optical z = body x), as config/malaga.yaml
@@ -78,3 +80,17 @@ def test_a_vo_without_drift_has_zero_rates_and_a_short_one_none() -> None:
     short = drift_rates(_vo(R_s, p_s, 3e-3, 4e-3, 0), gt_short, cam)
     assert short["vo_tilt_random_walk"] is None  # under twice the 10 s lag
     assert short["vo_unit_random_walk"] is None  # 1.5 s windows: a lag under 2 s
+
+
+def test_the_tools_say_when_the_vo_drifts_faster_than_the_filter_assumes() -> None:
+    """vio_run / vio_fuse print one line naming each rate above 2x its filter option."""
+    o = FilterOptions()  # tilt 1e-4 rad/sqrt(s), unit 2e-3 /sqrt(s)
+    tilt = drift_note("vio_run", {"vo_tilt_random_walk": 3e-3, "vo_unit_random_walk": 3e-3}, o)
+    assert tilt is not None and tilt.startswith("vio_run: the VO drifts faster")
+    assert "its frame tilts 3.00e-03 rad/sqrt(s) (filter.vision_rollpitch_random_walk 1.00e-04)" \
+        in tilt and "unit" not in tilt  # 3e-3 is under 2x the unit's 2e-3
+    both = drift_note("vio_fuse", {"vo_tilt_random_walk": 3e-3, "vo_unit_random_walk": 5e-3}, o)
+    assert both is not None and "its unit walks 5.00e-03 /sqrt(s) (filter.scale_random_walk" in both
+    assert drift_note("vio_run", {"vo_tilt_random_walk": 1.5e-4, "vo_unit_random_walk": None},
+                      o) is None
+    assert drift_note("vio_run", {}, o) is None

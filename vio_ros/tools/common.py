@@ -34,7 +34,7 @@ from vio_ros.core.io.formats import (
     read_trajectory,
     write_tum,
 )
-from vio_ros.core.options import OptionsError, PipelineOptions, apply_overrides
+from vio_ros.core.options import FilterOptions, OptionsError, PipelineOptions, apply_overrides
 from vio_ros.core.trajectory import Trajectory
 
 
@@ -303,3 +303,28 @@ def read_covering_orientation(path: str, frame_ns: list[int] | NDArray[np.int64]
         print(f"{prog}: warning: {path} has no sample within 20 ms of {missing} of "
               f"{len(frame_ns)} frames: those are taken as unstabilised", file=sys.stderr)
     return orientation
+
+
+def drift_note(prog: str, m: dict[str, Any], options: FilterOptions,
+               factor: float = 2.0) -> str | None:
+    """
+    Say when the VO drifts faster than the filter assumes (metrics from a run with a truth).
+
+    Compares ``m``'s ``vo_tilt_random_walk`` / ``vo_unit_random_walk``
+    (:func:`vio_ros.core.evaluation.vo.drift_rates`) with ``options``'
+    ``vision_rollpitch_random_walk`` / ``scale_random_walk``; None when neither measured rate
+    is above ``factor`` x its configured one (or none was measured).
+    """
+    parts = []
+    for key, name, configured, unit in (
+            ("vo_tilt_random_walk", "vision_rollpitch_random_walk",
+             options.vision_rollpitch_random_walk, "rad/sqrt(s)"),
+            ("vo_unit_random_walk", "scale_random_walk", options.scale_random_walk, "/sqrt(s)")):
+        rate = m.get(key)
+        if rate is not None and rate > factor * configured:
+            what = "its frame tilts" if key.startswith("vo_tilt") else "its unit walks"
+            parts.append(f"{what} {rate:.2e} {unit} (filter.{name} {configured:.2e})")
+    if not parts:
+        return None
+    return (f"{prog}: the VO drifts faster than the filter assumes (measured against the "
+            f"truth): " + ", ".join(parts))

@@ -12,7 +12,14 @@ from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import drift_rates
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.pipeline import FusionPipeline, Phase
-from vio_ros.tools.common import add_input_args, cli, load_inputs, load_options, write_outputs
+from vio_ros.tools.common import (
+    add_input_args,
+    cli,
+    drift_note,
+    load_inputs,
+    load_options,
+    write_outputs,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
     print(summary_line(m, lam_true) + f" -> {out}")
+    note = drift_note("vio_fuse", m, options.filter)
+    if note:
+        print(note, file=sys.stderr)
     warn_started_at_end("vio_fuse", result.pipeline)
     if result.pipeline.phase is not Phase.RUNNING:
         print(f"vio_fuse: warning: the filter never initialised ({result.pipeline.phase.value}): "

@@ -53,6 +53,7 @@ from vio_ros.tools.common import (
     PrintOptions,
     camera_from_parameters,
     cli,
+    drift_note,
     load_options,
     node_parameters,
     read_covering_orientation,
@@ -421,6 +422,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
+    note = drift_note("vio_run", m, options.filter)
+    if note:
+        print(note, file=sys.stderr)
     warn_started_at_end("vio_run", vio.pipeline)
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)
