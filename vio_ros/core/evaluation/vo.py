@@ -15,7 +15,7 @@ import numpy as np
 
 from vio_ros.core.evaluation.alignment import umeyama
 from vio_ros.core.evaluation.fusion import common_camera_positions
-from vio_ros.core.geometry import Array
+from vio_ros.core.geometry import Array, quats_to_rots
 from vio_ros.core.io.euroc import SpeedReference
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.trajectory import Trajectory
@@ -113,8 +113,6 @@ def drift_rates(vo: Trajectory, gt: Trajectory, camera: CameraConfig, tilt_lag_s
     None where the span is too short: under twice ``tilt_lag_s`` for the tilt, a lag under 2 s
     for the unit.
     """
-    from vio_ros.core.geometry import quats_to_rots
-
     out: dict[str, Any] = {"vo_tilt_random_walk": None, "vo_tilt_max_deg": None,
                            "vo_unit_random_walk": None, "tilt_lag_s": tilt_lag_s,
                            "unit_lag_s": unit_lag_s}
