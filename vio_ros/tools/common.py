@@ -316,13 +316,13 @@ def drift_note(prog: str, m: dict[str, Any], options: FilterOptions,
     is above ``factor`` x its configured one (or none was measured).
     """
     parts = []
-    for key, name, configured, unit in (
-            ("vo_tilt_random_walk", "vision_rollpitch_random_walk",
+    for key, what, name, configured, unit in (
+            ("vo_tilt_random_walk", "its frame tilts", "vision_rollpitch_random_walk",
              options.vision_rollpitch_random_walk, "rad/sqrt(s)"),
-            ("vo_unit_random_walk", "scale_random_walk", options.scale_random_walk, "/sqrt(s)")):
+            ("vo_unit_random_walk", "its unit walks", "scale_random_walk",
+             options.scale_random_walk, "/sqrt(s)")):
         rate = m.get(key)
         if rate is not None and rate > factor * configured:
-            what = "its frame tilts" if key.startswith("vo_tilt") else "its unit walks"
             parts.append(f"{what} {rate:.2e} {unit} (filter.{name} {configured:.2e})")
     if not parts:
         return None

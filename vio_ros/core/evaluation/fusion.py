@@ -404,6 +404,27 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     return out
 
 
+def local_units(t_vo: Array, vo_c: Array, gt_c: Array, w: int,
+                from_ns: int | None = None) -> tuple[Array, Array]:
+    """
+    Fit the VO's local unit every 1 s: the Sim(3) scale of its positions over +-``w`` ns.
+
+    ``t_vo`` (N,) [ns] with the VO's and the truth's camera positions ``vo_c`` / ``gt_c``
+    (N, 3); centres from ``from_ns`` (default: the first stamp + ``w``) to the last stamp - ``w``,
+    each with at least 10 poses. Returns the centres (K,) [ns] and the units (K,) [VO units / m].
+    """
+    from vio_ros.core.evaluation.alignment import umeyama
+
+    start = int(t_vo[0]) + w if from_ns is None else from_ns
+    centres, units = [], []
+    for tc in range(start, int(t_vo[-1]) - w + 1, 1_000_000_000):
+        sel = np.abs(t_vo - tc) <= w
+        if sel.sum() >= 10:
+            centres.append(tc)
+            units.append(umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale)
+    return np.array(centres, dtype=np.int64), np.array(units)
+
+
 def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Array,
                     w: int) -> dict[str, Any]:
     """
@@ -413,16 +434,13 @@ def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Ar
     sigma of lambda; ``local_scale_nees_mean``: lambda's NEES (1 dof) against it. A VO whose
     unit wanders needs a sigma that covers the wander, not only the whole-run scale.
     """
-    from vio_ros.core.evaluation.alignment import umeyama
-
     t_rec = np.array([r.t_ns for r in recs])
     inside, nees, units = [], [], []
-    for tc in range(int(max(t_vo[0] + w, t_rec[0])), int(t_vo[-1]) - w + 1, 1_000_000_000):
-        sel = np.abs(t_vo - tc) <= w
+    centres, locals_ = local_units(t_vo, vo_c, gt_c, w, int(max(t_vo[0] + w, t_rec[0])))
+    for tc, local in zip(centres, locals_):
         i = int(np.searchsorted(t_rec, tc))
-        if sel.sum() < 10 or i >= len(recs):
+        if i >= len(recs):
             continue
-        local = umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale
         z = (recs[i].scale - local) / max(recs[i].scale_sigma, 1e-12)
         inside.append(abs(z) <= 3.0)
         nees.append(z * z)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from vio_ros.core.evaluation.alignment import umeyama
-from vio_ros.core.evaluation.fusion import common_camera_positions
+from vio_ros.core.evaluation.fusion import common_camera_positions, local_units
 from vio_ros.core.geometry import Array, quats_to_rots
 from vio_ros.core.io.euroc import SpeedReference
 from vio_ros.core.io.formats import CameraConfig
@@ -140,16 +140,12 @@ def drift_rates(vo: Trajectory, gt: Trajectory, camera: CameraConfig, tilt_lag_s
         q2 = (d_long - d_short) / (2.0 * (lag_long - lag_short))
         out["vo_tilt_random_walk"] = math.sqrt(max(q2, 0.0))
     w = int(min(window_s, t[-1] / 4.0) * 1e9)  # a short run: 4 windows
-    log_units, centres = [], []
-    for tc in range(int(t_ns[0]) + w, int(t_ns[-1]) - w + 1, 1_000_000_000):
-        sel = np.abs(t_ns - tc) <= w
-        if sel.sum() >= 10:
-            log_units.append(np.log(umeyama(gt_c[sel], vo_c[sel], with_scale=True).scale))
-            centres.append(tc * 1e-9)
-    lag = min(unit_lag_s, (centres[-1] - centres[0]) / 2.0) if centres else 0.0
+    c_ns, units = local_units(t_ns, vo_c, gt_c, w)
+    c = c_ns * 1e-9
+    lag = min(unit_lag_s, float(c[-1] - c[0]) / 2.0) if len(c) else 0.0
     if lag >= 2.0:
         out["unit_lag_s"] = lag
-        c, lu = np.array(centres), np.array(log_units)
+        lu = np.log(units)
         k = np.searchsorted(c, c + lag - 0.5)  # the local units are 1 s apart
         ok = k < len(c)
         du = lu[k[ok]] - lu[ok]
