@@ -25,6 +25,7 @@ from vio_ros.core.evaluation.sweep import (
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise, PipelineOptions
 from vio_ros.core.state import NominalState
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.tools.datasets import data_dir, euroc_v102
 from vio_ros.tools.vio_demo import simulated_inputs
 
@@ -82,7 +83,8 @@ def bench_malaga_to_bag() -> float:
 
 
 def main() -> int:
-    """Run the benchmarks and write the JSON."""
+    """Run the benchmarks and write the JSON (BLAS on one thread, as the tools and the node)."""
+    limit_blas_threads()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="build/bench.json")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)

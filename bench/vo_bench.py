@@ -27,6 +27,7 @@ import numpy as np
 
 from vio_ros.core.io.euroc import read_euroc_dataset
 from vio_ros.core.options import PipelineOptions
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry
 from vio_ros.tools import vio_run, vio_simulate
@@ -35,7 +36,8 @@ from vio_ros.tools.datasets import REPO
 
 
 def run(duration_s: float = 30.0) -> dict[str, float]:
-    """Render the drive, time the VO, ORB and the whole pipeline."""
+    """Render the drive, time the VO, ORB and the pipeline (BLAS on one thread, as the tools)."""
+    limit_blas_threads()
     with tempfile.TemporaryDirectory() as d:
         vio_simulate.main(["--duration", str(duration_s), "--imu-rate", "100", "--noise", "1.0",
                            "--seed", "7", "--out", d])
@@ -95,6 +97,7 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
     KITTI-layout folders (KITTI 06, EISATS) and EuRoC-layout ones (the GoPro clips, with their
     equidistant camera); the VO alone, no gyro prior.
     """
+    limit_blas_threads()
     from vio_ros.core.io.euroc import read_euroc_dataset
     from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
     from vio_ros.core.vo.odometry import VoState

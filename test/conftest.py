@@ -9,10 +9,16 @@ import numpy as np
 import pytest
 
 from vio_ros.core.evaluation.fusion import FusionInputs
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.tools import datasets
 from vio_ros.tools.vio_demo import simulated_inputs
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """BLAS on one thread, as in the tools and the node: the same results in every test order."""
+    limit_blas_threads()
 
 
 @pytest.fixture(scope="session")

@@ -55,6 +55,7 @@ from vio_ros.core.latency import LatencyHistogram
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.core.sim.renderer import MALAGA_K
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoState
@@ -589,10 +590,12 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
     failed = init_ros(argv if argv is not None else sys.argv, "vio_node")
     if failed is not None:
         return failed
+    blas = limit_blas_threads()  # the VO thread and the filter share two cores
     node: VioNode | None = None
     code = 0
     try:
         node = VioNode()
+        node.get_logger().info(f"BLAS: {blas}")
         rclpy.spin(node)
     except (OptionsError, ParameterException) as exc:  # ours, and rclpy's type checks
         print(f"vio_node: error: {exc}", file=sys.stderr)

@@ -35,6 +35,7 @@ from vio_ros.core.io.formats import (
     write_tum,
 )
 from vio_ros.core.options import FilterOptions, OptionsError, PipelineOptions, apply_overrides
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.trajectory import Trajectory
 
 
@@ -43,12 +44,14 @@ def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
     Turn input errors into one clear line on stderr and exit code 2 (no traceback).
 
     Ctrl-C exits 130 with one line, and running out of memory (a window or duration far
-    beyond the machine) exits 1 with numpy's account of the allocation.
+    beyond the machine) exits 1 with numpy's account of the allocation. BLAS runs on one thread
+    (:func:`vio_ros.core.threads.limit_blas_threads`).
     """
 
     @functools.wraps(fn)
     def wrapper(argv: list[str] | None = None) -> int:
         prog = fn.__module__.rsplit(".", 1)[-1]
+        limit_blas_threads()
         try:
             return fn(argv)
         except (DataError, OptionsError) as exc:

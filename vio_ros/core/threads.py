@@ -1,0 +1,55 @@
+"""
+One BLAS thread per process: the VO and the filter run their own threads on two cores.
+
+numpy/scipy and OpenCV each load an OpenBLAS that starts one worker thread per core. On a busy
+machine those workers spin while they wait for a core, and a matrix product large enough to be
+split (the local BA's reduced camera system, 30x1200 by 1200x30) runs far slower than on one
+thread: measured on this 2-core machine with another job running, 0.84 ms on one thread against
+7.3 ms on two, and a whole local BA 15 ms against 31 ms. Inside ``vio_node`` the VO thread,
+the filter and DDS are that other job. A split product also sums in another order, so the VO's
+results depended on the machine's core count (one rendered drive's final lambda error 1.74 %
+on one thread, 2.13 % on two).
+
+:func:`limit_blas_threads` caps every loaded BLAS at one thread (threadpoolctl), unless the
+user chose a count through ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` or ``MKL_NUM_THREADS``
+(theirs is kept). The tools and the node call it at start; it imports OpenCV first, so OpenCV's
+own OpenBLAS is loaded and capped too.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+_limits: list[Any] = []  # the threadpoolctl handles, kept so the limit is never undone
+
+
+def limit_blas_threads(threads: int = 1) -> str:
+    """
+    Cap the BLAS libraries loaded in this process at ``threads`` threads.
+
+    Returns what was done, for a log line: ``"1 thread"``, ``"kept OPENBLAS_NUM_THREADS=4"``
+    (the user's choice), or ``"threadpoolctl missing"`` (then nothing is capped).
+    """
+    for name in _ENV:
+        if os.environ.get(name):
+            return f"kept {name}={os.environ[name]}"
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return "threadpoolctl missing"
+    import cv2  # noqa: F401  (loads OpenCV's own OpenBLAS, so that it is capped too)
+    import numpy  # noqa: F401
+
+    _limits.append(threadpool_limits(limits=threads, user_api="blas"))
+    return f"{threads} thread" + ("s" if threads != 1 else "")
+
+
+def blas_threads() -> list[int]:
+    """Return the thread count of every loaded BLAS library (empty without threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return []
+    return [int(i["num_threads"]) for i in threadpool_info() if i.get("user_api") == "blas"]
