@@ -165,7 +165,12 @@ def summarize(rows: list[dict[str, Any]], names: list[str],
 
     Rows sorted by case then start; a case passes only if every one of its runs does; "worst"
     over all runs: the largest start delay, final lambda error, VO ATE and t5 (and how many runs
-    never came within 5 %), the smallest tracked fraction.
+    never came within 5 %), the smallest tracked fraction. "mean" over all runs: final lambda
+    error, VO ATE [% of path] and t5 (of the runs that reached it), and "failed_runs" (any check
+    missed): the figures to compare two versions of the code by, since a single run moves with
+    any rounding-level change (limiting BLAS to one thread moved the 32 runs' final lambda
+    errors by 0.54 points on average, by up to 2.1, and their VO ATE by 0.48-2.0x, while the
+    mean error went 1.18 -> 1.28 % and the summed VO ATE 8.09 -> 8.11 %).
     """
     order = {name: i for i, name in enumerate(names)}
     rows = sorted(rows, key=lambda r: (order[r["case"]["name"]], r["start_s"]))
@@ -180,9 +185,18 @@ def summarize(rows: list[dict[str, Any]], names: list[str],
     worst["never_within_5pct"] = sum(r["t_within_5pct_s"] is None for r in rows)
     worst["tracked_after_start"] = min((r["tracked_after_start"] for r in rows
                                         if r["tracked_after_start"] is not None), default=None)
+
+    def mean(key: str) -> float | None:
+        vals = [float(r[key]) for r in rows if r[key] is not None]
+        return sum(vals) / len(vals) if vals else None
+
+    means = {k: mean(k) for k in ("final_scale_error", "vo_ate_sim3_pct_of_path",
+                                  "t_within_5pct_s")}
+    failed = sum(not all(r["checks"].values()) for r in rows)
     return {"cases": rows, "targets": TARGETS, "starts_s": starts,
             "runs": len(rows),  # same worlds and IMU noise, different starts
-            "passed": sum(passed.values()), "total": len(names), "worst": worst}
+            "passed": sum(passed.values()), "total": len(names), "worst": worst,
+            "mean": means, "failed_runs": failed}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(summary["cases"]))
     print(f"worlds: {summary['passed']}/{summary['total']} cases pass in every run; worst over "
           f"{summary['runs']} runs: " + json.dumps(jsonable(summary["worst"])))
+    print(f"worlds: {summary['failed_runs']} of {summary['runs']} runs fail; mean over them: "
+          + json.dumps(jsonable(summary["mean"])))
     sys.stdout.flush()
     return 0
 

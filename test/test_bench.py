@@ -29,6 +29,12 @@ def test_worlds_summary_fails_a_case_on_any_run_and_takes_the_worst_over_runs() 
     assert w["final_scale_error"] == 0.045 and w["start_after_motion_s"] == 1.6
     assert w["t_within_5pct_s"] == 12.0 and w["never_within_5pct"] == 1
     assert w["tracked_after_start"] == 0.97
+    # the means over every run (t5 over those that reached it) and the runs that failed
+    m = s["mean"]
+    assert abs(m["final_scale_error"] - 0.02) < 1e-12
+    assert abs(m["vo_ate_sim3_pct_of_path"] - 0.12) < 1e-12
+    assert abs(m["t_within_5pct_s"] - 19.0 / 3.0) < 1e-12
+    assert s["failed_runs"] == 1
     # every run passing: the case passes
     assert summarize([r for r in rows if r["final_scale_error"] < 0.03], ["a", "b"],
                      [0.0, 0.5])["passed"] == 2
