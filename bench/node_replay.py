@@ -33,6 +33,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from vio_ros.core.io.formats import ImuData
 from vio_ros.core.options import ImuNoise
+from vio_ros.core.threads import limit_blas_threads
 from vio_ros.ros.conversions import stamp_to_ns
 from vio_ros.ros.vio_node import VioNode
 
@@ -109,9 +110,10 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
     sample (wall [s], RSS [MB], IMU and images received, odometry count) is taken and passed to
     ``on_sample``. ``marks_ns``: stamps [ns] at which to keep the odometry position (the first
     message at or after each). Returns the measurements (see the module docstring) with the
-    samples and the marked positions.
+    samples and the marked positions. BLAS runs on one thread, as in ``vio_node``'s main.
     """
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    limit_blas_threads()
     ctx = Context()
     rclpy.init(context=ctx)
     node = VioNode(context=ctx, parameter_overrides=params)
