@@ -22,7 +22,7 @@ import os
 from typing import Any
 
 _ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-_limits: list[Any] = []  # the threadpoolctl handles, kept so the limit is never undone
+_applied: dict[int, Any] = {}  # thread count -> its threadpoolctl handle (kept: never undone)
 
 
 def limit_blas_threads(threads: int = 1) -> str:
@@ -30,11 +30,15 @@ def limit_blas_threads(threads: int = 1) -> str:
     Cap the BLAS libraries loaded in this process at ``threads`` threads.
 
     Returns what was done, for a log line: ``"1 thread"``, ``"kept OPENBLAS_NUM_THREADS=4"``
-    (the user's choice), or ``"threadpoolctl missing"`` (then nothing is capped).
+    (the user's choice), or ``"threadpoolctl missing"`` (then nothing is capped). Only the
+    first call with a given count does the work: every tool main calls it, a bench many times.
     """
     for name in _ENV:
         if os.environ.get(name):
             return f"kept {name}={os.environ[name]}"
+    done = f"{threads} thread" + ("s" if threads != 1 else "")
+    if threads in _applied:
+        return done
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:
@@ -42,8 +46,9 @@ def limit_blas_threads(threads: int = 1) -> str:
     import cv2  # noqa: F401  (loads OpenCV's own OpenBLAS, so that it is capped too)
     import numpy  # noqa: F401
 
-    _limits.append(threadpool_limits(limits=threads, user_api="blas"))
-    return f"{threads} thread" + ("s" if threads != 1 else "")
+    _applied.clear()  # a new count replaces the last one
+    _applied[threads] = threadpool_limits(limits=threads, user_api="blas")
+    return done
 
 
 def blas_threads() -> list[int]:
