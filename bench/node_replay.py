@@ -161,6 +161,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
         wall = time.monotonic() - wall0
         child_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
         worker = node.worker
+        vo_cpu = node._vo_process.cpu_s if node._vo_process is not None else 0.0
         st = node.pipeline.stats
         last = odom["last"]
         res: dict[str, Any] = {
@@ -173,7 +174,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             "imu_gaps": c.imu_gaps,
             "frames_dropped_by_vo_queue": worker.dropped if worker is not None else None,
             "vo_errors": worker.errors if worker is not None else None,
-            "vo_keyframes": worker.vo.stats.keyframes if worker is not None else None,
+            "vo_keyframes": worker.stats.keyframes if worker is not None else None,
             "vo_updates": st.updates,
             "vo_rejected_updates": st.rejected_updates,
             "reanchors": st.reanchors,
@@ -184,7 +185,9 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             "latency_ms_p99": node.latency.percentile(99),
             "latency_ms_max": node.latency.max_ms,
             "latency_samples": node.latency.count,
-            "node_process_cpu_percent": (time.process_time() - cpu0) / wall * 100.0,
+            # the node's process and its VO process (vo_process), together and the VO's alone
+            "node_process_cpu_percent": (time.process_time() - cpu0 + vo_cpu) / wall * 100.0,
+            "vo_process_cpu_percent": vo_cpu / wall * 100.0,
             "replay_process_cpu_percent": (child_cpu.ru_utime + child_cpu.ru_stime) / wall
             * 100.0,
             "phase": node.pipeline.phase.value,

@@ -35,7 +35,7 @@ from vio_ros.core.evaluation.fusion import FusionInputs
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.options import OptionsError
 from vio_ros.core.pipeline import Phase
-from vio_ros.core.vo.odometry import VoResult, VoState
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
 from vio_ros.ros.conversions import ns_to_stamp, stamp_to_ns
 from vio_ros.ros.vio_node import VioNode
 
@@ -630,9 +630,33 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
         assert rig.node.counters.images == 1
         worker = rig.node.worker
         assert worker is not None
+        proc = rig.node._vo_process  # the default: the VO in a child process of its own
+        assert proc is not None and worker.vo is proc and proc.alive()
+        assert rig.wait(lambda: worker.processed + worker.errors >= 1, 10.0)
+        assert worker.errors == 0 and proc.stats.frames == 1 and proc.cpu_s > 0.0
+        assert proc.camera.width == 800 and proc.camera.K[0, 0] == fx  # camera_info's camera
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert values["vo_process"].startswith("running, 0 restarts")
     finally:
         rig.close()
-    assert not worker._thread.is_alive()  # destroy_node stopped and joined the VO thread
+    assert not worker.alive()  # destroy_node stopped and joined the VO thread
+    assert not proc.alive()  # ... and ended the VO's process
+
+
+def test_vo_process_false_runs_the_vo_on_a_thread_of_the_node(
+        context: Context, rendered_drive: Path) -> None:
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds, [Parameter("vo_process", value=False)])
+    try:
+        rig.play_images(until_s=3.0)
+        worker = rig.node.worker
+        assert rig.node._vo_process is None and worker is not None
+        assert isinstance(worker.vo, VisualOdometry) and worker.stats.frames > 50
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert values["vo_process"] == "off"
+    finally:
+        rig.close()
+    assert not worker.alive()
 
 
 def test_equidistant_camera_info_and_the_time_offset(

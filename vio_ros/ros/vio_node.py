@@ -1,12 +1,13 @@
 """
 The ROS 2 node: IMU + camera in, metric odometry and a scale diagnostic out.
 
-With ``vo_source: internal`` (default) the node runs the in-process monocular VO
-(:class:`VisualOdometry`) on its own thread (:class:`VoWorker`: a bounded queue that drops the
-oldest frame and counts it) and fuses its camera poses with the IMU through the core
-:class:`FusionPipeline`, each at its image stamp (a delayed update). With ``vo_source: external``
-an outside VO's poses come on ``vo_pose`` instead. The callbacks only convert messages and hand
-them on; bad messages are counted, never fatal. Topics (all remappable):
+With ``vo_source: internal`` (default) the node runs the monocular VO (:class:`VisualOdometry`)
+in a child process of its own (:class:`VoProcess`, parameter ``vo_process``; on a thread of the
+node with ``vo_process: false``), fed by a thread (:class:`VoWorker`: a bounded queue that drops
+the oldest frame and counts it), and fuses its camera poses with the IMU through the core
+:class:`FusionPipeline`, each at its image stamp (a delayed update). With
+``vo_source: external`` an outside VO's poses come on ``vo_pose`` instead. The callbacks only
+convert messages and hand them on; bad messages are counted, never fatal. Topics (all remappable):
 
 - in: ``imu`` (sensor_msgs/Imu), ``image`` (sensor_msgs/Image, mono8/mono16/rgb8/bgr8/rgba8/
   bgra8), optional ``camera_info`` (sensor_msgs/CameraInfo, else the ``camera.*`` parameters),
@@ -59,7 +60,8 @@ from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoState
-from vio_ros.core.vo.worker import VoWorker, WorkerOutput
+from vio_ros.core.vo.process import VoProcess
+from vio_ros.core.vo.worker import VoBackend, VoWorker, WorkerOutput
 from vio_ros.ros.conversions import (
     MessageError,
     image_from_msg,
@@ -139,6 +141,9 @@ class VioNode(Node):
                         "[s]; image stamps are moved onto the IMU clock"))
         self.declare_parameter("use_gyro_prior", True, ParameterDescriptor(
             description="give the VO the integrated gyro rotation between frames"))
+        self.declare_parameter("vo_process", True, ParameterDescriptor(
+            description="run the internal VO in a child process (its own interpreter lock, the "
+                        "second core); false: on a thread of the node's process"))
         self.declare_parameter("image_queue_size", 2, ParameterDescriptor(
             description="frames waiting for the VO thread; the oldest is dropped beyond [-]"))
         self.declare_parameter("frame_id", "odom")
@@ -216,6 +221,10 @@ class VioNode(Node):
         self._R_IC = R.copy()
         self.use_gyro_prior = bool(self.get_parameter("use_gyro_prior").value)
         self.worker: VoWorker | None = None
+        # started now: the child needs 1-2 s to import OpenCV before the first image
+        self._vo_process: VoProcess | None = (
+            VoProcess() if self.vo_source == "internal"
+            and self.get_parameter("vo_process").value else None)
         self.vo_state = "waiting for images" if self.vo_source == "internal" else "external"
         self._last_image_ns: int | None = None
         # image arrival -> the first odometry message that includes its VO update, for every
@@ -317,7 +326,7 @@ class VioNode(Node):
         self._vo_warned = True
         seen = "no images yet"
         if self.worker is not None:
-            a = self.worker.vo.init_attempt  # replaced whole per attempt: a consistent read
+            a = self.worker.init_attempt  # replaced whole per attempt: a consistent read
             seen = (f"VO {self.vo_state}: {a.tracks} tracks, median flow {a.flow_px:.1f} px, "
                     f"{a.essential_inliers} essential-matrix inliers, homography ratio "
                     f"{a.homography_ratio:.2f}, {a.points} points at median "
@@ -360,8 +369,9 @@ class VioNode(Node):
             self._bad("image", f"image: header.stamp: {t_ns} ns does not increase")
             return
         if self.worker is None:
-            self.worker = VoWorker(VisualOdometry(cam, self.options.vo), self.queue_size,
-                                   self._wake.trigger)
+            vo: VoBackend = (VisualOdometry(cam, self.options.vo) if self._vo_process is None
+                             else self._vo_process.configure(cam, self.options.vo))
+            self.worker = VoWorker(vo, self.queue_size, self._wake.trigger)
         prior = None
         if self.use_gyro_prior and self._last_image_ns is not None:
             R_II = self.gyro.rotation(self._last_image_ns, t_ns)
@@ -424,9 +434,11 @@ class VioNode(Node):
             self.fused_images.append((t_ns, now))
 
     def destroy_node(self) -> None:
-        """Stop and join the VO thread, then destroy the node."""
+        """Stop and join the VO thread (and end the VO process), then destroy the node."""
         if self.worker is not None:
             self.worker.stop()
+        if self._vo_process is not None:
+            self._vo_process.close()
         super().destroy_node()
 
     def _on_vo(self, msg: PoseWithCovarianceStamped) -> None:
@@ -520,7 +532,7 @@ class VioNode(Node):
             status.level, status.message = DiagnosticStatus.WARN, "scale not converged"
         else:
             status.level, status.message = DiagnosticStatus.OK, "scale converged"
-        vo_stats = self.worker.vo.stats if self.worker is not None else None
+        vo_stats = self.worker.stats if self.worker is not None else None
         mean = f.mean_scale() if running else None
         values = {
             "lambda": f"{f.scale:.6f}" if running else "nan",
@@ -536,6 +548,12 @@ class VioNode(Node):
             "bad_images": str(c.bad_images),
             "dropped_frames": str(self.worker.dropped if self.worker is not None else 0),
             "vo_errors": str(self.worker.errors if self.worker is not None else 0),
+            "vo_last_error": self.worker.last_error if self.worker is not None else "",
+            # the VO's own process (parameter vo_process) and how often it had to be restarted
+            "vo_process": ("off" if self._vo_process is None else
+                           f"{'running' if self._vo_process.alive() else 'ended'}, "
+                           f"{self._vo_process.restarts} restarts, "
+                           f"{self._vo_process.cpu_s:.1f} s CPU"),
             "vo_ms_median": f"{np.median(self._vo_ms):.2f}" if self._vo_ms else "nan",
             # the VO thread's counters (plain ints, read without a lock)
             "vo_keyframes": str(vo_stats.keyframes if vo_stats else 0),

@@ -7,6 +7,12 @@ Results come back through :meth:`VoWorker.poll` in order; ``notify`` (e.g. a ROS
 condition's ``trigger``) is called after each result so the consumer can pick it up at once. A
 keyframe's mapping work (triangulation, detection, local BA) runs after its pose went out, so
 the pose's latency is the tracking time only.
+
+The VO itself is either a :class:`VisualOdometry` (run on the worker's thread) or a
+:class:`~vio_ros.core.vo.process.VoProcess` (run in a child process, the worker's thread only
+waiting for it). A frame the VO refuses (:class:`DataError`) or fails on is counted in
+``errors`` with its text in ``last_error``; after a failure the VO starts a new map, and the
+worker goes on with the next frame.
 """
 
 from __future__ import annotations
@@ -16,13 +22,32 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.vo.odometry import VisualOdometry, VoResult
+from vio_ros.core.vo.initializer import InitAttempt
+from vio_ros.core.vo.odometry import VoResult, VoStats
+
+
+class VoBackend(Protocol):
+    """What the worker needs of a VO (:class:`VisualOdometry` or ``VoProcess``)."""
+
+    @property
+    def stats(self) -> VoStats: ...
+
+    @property
+    def init_attempt(self) -> InitAttempt: ...
+
+    def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
+                defer_mapping: bool = False) -> VoResult: ...
+
+    def flush(self) -> None: ...
+
+    def reset(self) -> None: ...
 
 
 @dataclass
@@ -46,9 +71,9 @@ class WorkerOutput:
 
 
 class VoWorker:
-    """Run :class:`VisualOdometry` on a thread; ``queue_size`` frames wait at most."""
+    """Run a VO (see :class:`VoBackend`) from a thread; ``queue_size`` frames wait at most."""
 
-    def __init__(self, vo: VisualOdometry, queue_size: int = 2,
+    def __init__(self, vo: VoBackend, queue_size: int = 2,
                  notify: Callable[[], None] | None = None) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
@@ -93,18 +118,49 @@ class VoWorker:
                 out.append(self._out.popleft())
         return out
 
+    @property
+    def stats(self) -> VoStats:
+        """The VO's counters (for a ``VoProcess``: as of its last reply)."""
+        return self.vo.stats
+
+    @property
+    def init_attempt(self) -> InitAttempt:
+        """What the VO's last initialisation attempt saw."""
+        return self.vo.init_attempt
+
+    def alive(self) -> bool:
+        """True while the worker's thread runs."""
+        return self._thread.is_alive()
+
     def pending(self) -> int:
         """Frames waiting for the VO."""
         with self._cv:
             return len(self._in)
 
     def stop(self, timeout_s: float = 5.0) -> bool:
-        """Stop the thread after the frame in progress; True if it ended in time."""
+        """
+        Stop the thread after the frame in progress, then close the VO if it has ``close``
+        (a ``VoProcess``: its child ends); True if the thread ended in time.
+        """
         with self._cv:
             self._stop = True
             self._cv.notify()
         self._thread.join(timeout_s)
+        close = getattr(self.vo, "close", None)
+        if close is not None:
+            close()
         return not self._thread.is_alive()
+
+    def _failed(self, exc: Exception) -> None:
+        """Count a frame the VO refused or failed on; after a failure it starts a new map."""
+        self.errors += 1
+        self.last_error = str(exc) or type(exc).__name__
+        if isinstance(exc, DataError):
+            return  # the frame was refused before it changed anything
+        try:
+            self.vo.reset()
+        except Exception as again:  # e.g. a VO process that ended for good
+            self.last_error += f"; reset failed: {again}"
 
     def _run(self) -> None:
         while True:
@@ -118,9 +174,8 @@ class VoWorker:
             try:
                 result = self.vo.process(frame.image, frame.t_ns, frame.R_prev_cur,
                                          defer_mapping=True)
-            except DataError as exc:
-                self.errors += 1
-                self.last_error = str(exc)
+            except Exception as exc:  # counted; the thread must go on
+                self._failed(exc)
                 continue
             done = time.monotonic()
             with self._cv:
@@ -128,4 +183,7 @@ class VoWorker:
                 self.processed += 1
             if self._notify is not None:
                 self._notify()
-            self.vo.flush()  # the keyframe's mapping, after the pose went out
+            try:
+                self.vo.flush()  # the keyframe's mapping, after the pose went out
+            except Exception as exc:  # counted; the thread must go on
+                self._failed(exc)

@@ -1,0 +1,237 @@
+"""
+The VO in a child process, behind the same calls as :class:`VisualOdometry` (no ROS here).
+
+Python runs one thread at a time. In the node, the executor thread (IMU propagation, odometry at
+IMU rate) and a VO thread share that lock; on a 2-core machine the VO thread then waits for it
+after every OpenCV or numpy call, the VO falls behind and the node drops frames. In a child
+process the VO has an interpreter of its own and runs on the other core.
+
+:class:`VoProcess` starts the child at once (importing OpenCV and numpy there takes 1-2 s, so a
+node starts it before the first image arrives); :meth:`VoProcess.configure` then gives it the
+camera and the options. :class:`~vio_ros.core.vo.worker.VoWorker` drives it exactly as it drives
+an in-process :class:`VisualOdometry`: ``process`` sends one frame and waits for its result
+(the waiting thread holds no lock), ``flush`` runs the keyframe's deferred mapping, ``reset``
+starts a new map. Errors in the child come back as exceptions of the same kind
+(:class:`DataError` for a bad frame, :class:`VoProcessError` for anything else); if the child
+dies it is started again with a new map, and the call raises :class:`VoProcessError`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio_ros.core.geometry import Array
+from vio_ros.core.io.errors import DataError
+from vio_ros.core.options import VoOptions
+from vio_ros.core.vo.camera import CameraModel
+from vio_ros.core.vo.initializer import InitAttempt
+from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoStats
+
+# The child is a fresh interpreter (``python -m vio_ros.core.vo.process FD``), not a fork (forking
+# a process that runs ROS threads is unsafe) nor a multiprocessing spawn (which would import the
+# parent's main script again in the child). Requests and replies are pickled over a socket pair.
+
+
+class VoProcessError(RuntimeError):
+    """The VO failed in the child process (its text says how), or the child ended."""
+
+
+def _child_main(conn: Connection) -> None:
+    """The child's loop: one request in, one reply out, until "stop" or the parent is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    from vio_ros.core.threads import limit_blas_threads
+
+    limit_blas_threads()
+    vo: VisualOdometry | None = None
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = msg[0]
+        if kind == "stop":
+            return
+        reply: tuple[Any, ...]
+        try:
+            if kind == "configure":
+                vo = VisualOdometry(msg[1], msg[2])
+                reply = ("ok", None)
+            elif vo is None:
+                reply = ("error", "the VO process has no camera yet (configure first)")
+            elif kind == "frame":
+                reply = ("ok", vo.process(msg[1], msg[2], msg[3], defer_mapping=msg[4]))
+            elif kind == "flush":
+                vo.flush()
+                reply = ("ok", None)
+            elif kind == "reset":
+                vo.reset()
+                reply = ("ok", None)
+            else:
+                reply = ("error", f"unknown request {kind!r}")
+        except DataError as exc:
+            reply = ("data_error", exc.path, exc.detail, exc.line)
+        except Exception:  # reported to the parent, the child goes on
+            if vo is not None:
+                vo.reset()
+            reply = ("error", "the VO failed (a new map follows): "
+                     + traceback.format_exc(limit=-3).strip().replace("\n", " | "))
+        stats = vo.stats if vo is not None else VoStats()
+        attempt = vo.init_attempt if vo is not None else InitAttempt()
+        try:
+            conn.send((*reply, stats, attempt, time.process_time()))
+        except (EOFError, OSError):
+            return
+
+
+class VoProcess:
+    """
+    :class:`VisualOdometry` run in a child process; the calls block until the child answers.
+
+    ``stats`` and ``init_attempt`` are the child's, as of its last reply; ``cpu_s`` is the
+    child's CPU time [s] as of its last reply (plus that of children it replaced);
+    ``restarts`` counts the times the child died and was started again.
+    """
+
+    def __init__(self) -> None:
+        self.stats = VoStats()
+        self.init_attempt = InitAttempt()
+        self.restarts = 0
+        self._config: tuple[CameraModel, VoOptions] | None = None
+        self._cpu_done_s = 0.0  # children that ended
+        self._cpu_s = 0.0
+        self._closed = False
+        self._reply_due = False  # configure's reply, read before the next call
+        self._start()
+
+    @property
+    def camera(self) -> CameraModel:
+        """The camera the child was configured with."""
+        if self._config is None:
+            raise VoProcessError("the VO process has no camera yet (configure first)")
+        return self._config[0]
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU time [s] the child (and any it replaced) used, as of its last reply."""
+        return self._cpu_done_s + self._cpu_s
+
+    def alive(self) -> bool:
+        """True while the child process runs."""
+        return self._proc.poll() is None
+
+    def configure(self, camera: CameraModel, options: VoOptions | None = None) -> VoProcess:
+        """
+        Give the child its camera and options (a new :class:`VisualOdometry`); returns self.
+
+        Does not wait for the child (it may still be starting): its answer is read by the next
+        call, which raises if the child could not build the VO.
+        """
+        opts = options or VoOptions()
+        opts.validate()  # a bad option is the caller's error, raised here, not in the child
+        self._config = (camera, opts)
+        try:
+            self._conn.send(("configure", camera, opts))
+            self._reply_due = True
+        except (EOFError, OSError):
+            self._reply_due = False  # the next call finds the child gone and restarts it
+        return self
+
+    def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
+                defer_mapping: bool = False) -> VoResult:
+        """Process one frame in the child (see :meth:`VisualOdometry.process`)."""
+        out = self._call(("frame", image, int(t_ns), R_prev_cur, bool(defer_mapping)))
+        assert isinstance(out, VoResult)
+        return out
+
+    def flush(self) -> None:
+        """Run the keyframe work a deferred frame left, in the child."""
+        self._call(("flush",))
+
+    def reset(self) -> None:
+        """Drop the child's map; initialisation starts again with the next frame."""
+        self._call(("reset",))
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the child (terminated if it does not end within ``timeout_s``)."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(EOFError, OSError):
+            self._conn.send(("stop",))
+        self._conn.close()
+        try:
+            self._proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(timeout_s)
+
+    # ------------------------------------------------------------------ internals
+    def _start(self) -> None:
+        parent, child = socket.socketpair()
+        fd = child.fileno()
+        env = os.environ.copy()  # the child finds this very package, however it was found here
+        root = str(Path(__file__).resolve().parents[3])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        # a session of its own: a terminal's Ctrl-C goes to the parent, which ends the child
+        self._proc = subprocess.Popen([sys.executable, "-m", "vio_ros.core.vo.process", str(fd)],
+                                      pass_fds=(fd,), stdin=subprocess.DEVNULL, env=env,
+                                      start_new_session=True)
+        child.close()
+        self._conn = Connection(parent.detach())
+        self._cpu_s = 0.0
+
+    def _restart(self) -> str:
+        self._conn.close()
+        try:
+            code: int | None = self._proc.wait(1.0)
+        except subprocess.TimeoutExpired:  # it answers no more but runs: end it
+            self._proc.kill()
+            code = self._proc.wait(1.0)
+        self._cpu_done_s += self._cpu_s
+        self.restarts += 1
+        self._start()
+        self._reply_due = False
+        if self._config is not None:
+            self._call(("configure", *self._config))
+        return f"the VO process ended (exit code {code}); started again with a new map"
+
+    def _call(self, msg: tuple[Any, ...]) -> object:
+        if self._closed:
+            raise VoProcessError("the VO process was closed")
+        if self._reply_due:
+            self._reply_due = False
+            self._receive()  # configure's answer
+        try:
+            self._conn.send(msg)
+        except (EOFError, OSError) as exc:
+            raise VoProcessError(self._restart()) from exc
+        return self._receive()
+
+    def _receive(self) -> object:
+        try:
+            reply = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise VoProcessError(self._restart()) from exc
+        *head, self.stats, self.init_attempt, self._cpu_s = reply
+        if head[0] == "data_error":
+            raise DataError(head[1], head[2], head[3])
+        if head[0] == "error":
+            raise VoProcessError(head[1])
+        return head[1]
+
+
+if __name__ == "__main__":
+    _child_main(Connection(int(sys.argv[1])))
