@@ -10,8 +10,12 @@ Reports (``node_*`` keys of ``build/bench.json``):
   the first odometry message that includes its update (on arrival or delayed until the IMU
   reaches its stamp);
 - ``node_dropped_frames``: frames the VO thread's queue dropped;
-- ``node_cpu_percent`` / ``node_replay_cpu_percent``: CPU time over wall time of the node's
-  process (node and VO thread; 200 % = both cores) and of the replay process.
+- ``node_cpu_percent`` / ``node_replay_cpu_percent``: CPU time over wall time of the node (its
+  process and its VO process; 200 % = both cores) and of the replay process.
+
+The node runs as shipped (the VO in a process of its own, ``vo_process: true``); the same bag is
+then played into a node with ``vo_process: false`` (the VO on a thread of the node), and those
+figures come under ``node_thread_*`` keys.
 """
 
 from __future__ import annotations
@@ -26,8 +30,11 @@ from vio_ros.core.io.euroc import read_euroc_dataset
 from vio_ros.tools import vio_simulate
 
 
-def run(duration_s: float = 20.0) -> dict[str, Any]:
-    """Play a rendered drive in real time through the node; return the measurements."""
+def run(duration_s: float = 20.0, thread_too: bool = True) -> dict[str, Any]:
+    """
+    Play a rendered drive in real time through the node (and, with ``thread_too``, through a
+    node with the VO on a thread); return the measurements.
+    """
     from bench.node_replay import replay_into_node, write_bag
 
     with tempfile.TemporaryDirectory() as d:
@@ -43,7 +50,16 @@ def run(duration_s: float = 20.0) -> dict[str, Any]:
                   Parameter("camera.resolution", value=list(cam.resolution)),
                   Parameter("imu.rate_hz", value=200.0)]
         res = replay_into_node(bag, params, 1.0)
-    return {
+        out = _keys("node", counts, res)
+        if thread_too:
+            thread = replay_into_node(bag, [*params, Parameter("vo_process", value=False)], 1.0)
+            out.update(_keys("node_thread", counts, thread))
+    return out
+
+
+def _keys(prefix: str, counts: dict[str, int], res: dict[str, Any]) -> dict[str, Any]:
+    """The bench's keys (``prefix`` + ``_imu_sent`` ...) from one ``replay_into_node`` result."""
+    out = {
         "node_imu_sent": counts["/imu"],
         "node_imu_drop_count": counts["/imu"] - res["imu_received"],
         "node_images_sent": counts["/image"],
@@ -55,11 +71,13 @@ def run(duration_s: float = 20.0) -> dict[str, Any]:
         "node_latency_ms_max": res["latency_ms_max"],
         "node_latency_samples": res["latency_samples"],
         "node_cpu_percent": res["node_process_cpu_percent"],
+        "node_vo_process_cpu_percent": res["vo_process_cpu_percent"],
         "node_replay_cpu_percent": res["replay_process_cpu_percent"],
         "node_vo_updates": res["vo_updates"],
         "node_odometry_max_gap_s": res["odometry_max_gap_s"],
         "node_replay_exit": res["replay_exit"],
     }
+    return {prefix + k[len("node"):]: v for k, v in out.items()}
 
 
 if __name__ == "__main__":

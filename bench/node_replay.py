@@ -41,14 +41,19 @@ TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
 
 
-def rss_mb() -> float:
-    """Return this process's resident set size [MB] (from /proc, else the peak)."""
+def rss_mb(pid: int | None = None) -> float:
+    """
+    Return a process's resident set size [MB] (this one's by default; from /proc, else this
+    process's peak; 0 for a process that has ended).
+    """
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
+        status = Path(f"/proc/{pid if pid is not None else 'self'}/status").read_text()
+        for line in status.splitlines():
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     except OSError:
-        pass
+        if pid is not None:
+            return 0.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -107,7 +112,8 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
     Play ``bag`` with vio_replay (child process, ``--rate rate``) into an in-process vio_node.
 
     ``params``: the node's parameter overrides. Every ``sample_every_s`` [s] of wall time a
-    sample (wall [s], RSS [MB], IMU and images received, odometry count) is taken and passed to
+    sample (wall [s], RSS [MB] of the node and its VO process together and of the VO process
+    alone, IMU and images received, odometry count) is taken and passed to
     ``on_sample``. ``marks_ns``: stamps [ns] at which to keep the odometry position (the first
     message at or after each). Returns the measurements (see the module docstring) with the
     samples and the marked positions. BLAS runs on one thread, as in ``vio_node``'s main.
@@ -140,6 +146,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
     samples: list[dict[str, float]] = []
     c = node.counters
     cpu0, wall0 = time.process_time(), time.monotonic()
+    kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # children waited for before this run
     child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env=os.environ.copy())
     next_sample = wall0
@@ -148,7 +155,11 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             ex.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if now >= next_sample:
-                s = {"wall_s": now - wall0, "rss_mb": rss_mb(), "imu": float(c.imu),
+                proc = node._vo_process
+                vo_rss = rss_mb(proc.pid) if proc is not None else 0.0
+                # the node's memory: its process and its VO's
+                s = {"wall_s": now - wall0, "rss_mb": rss_mb() + vo_rss, "vo_rss_mb": vo_rss,
+                     "imu": float(c.imu),
                      "images": float(c.images), "odometry": float(c.odometry)}
                 samples.append(s)
                 if on_sample is not None:
@@ -159,7 +170,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             ex.spin_once(timeout_sec=0.02)
         out, err = child.communicate()
         wall = time.monotonic() - wall0
-        child_cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)
         worker = node.worker
         vo_cpu = node._vo_process.cpu_s if node._vo_process is not None else 0.0
         st = node.pipeline.stats
@@ -188,8 +199,8 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             # the node's process and its VO process (vo_process), together and the VO's alone
             "node_process_cpu_percent": (time.process_time() - cpu0 + vo_cpu) / wall * 100.0,
             "vo_process_cpu_percent": vo_cpu / wall * 100.0,
-            "replay_process_cpu_percent": (child_cpu.ru_utime + child_cpu.ru_stime) / wall
-            * 100.0,
+            "replay_process_cpu_percent": (kids.ru_utime + kids.ru_stime - kids0.ru_utime
+                                           - kids0.ru_stime) / wall * 100.0,
             "phase": node.pipeline.phase.value,
             "lambda": node.pipeline.filter.scale if node.pipeline.filter.t_ns else None,
             "final_position": None if last is None else [

@@ -128,6 +128,11 @@ class VoProcess:
         """CPU time [s] the child (and any it replaced) used, as of its last reply."""
         return self._cpu_done_s + self._cpu_s
 
+    @property
+    def pid(self) -> int:
+        """The child's process id."""
+        return self._proc.pid
+
     def alive(self) -> bool:
         """True while the child process runs."""
         return self._proc.poll() is None
