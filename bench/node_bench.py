@@ -30,10 +30,10 @@ from vio_ros.core.io.euroc import read_euroc_dataset
 from vio_ros.tools import vio_simulate
 
 
-def run(duration_s: float = 20.0, thread_too: bool = True) -> dict[str, Any]:
+def run(duration_s: float = 20.0, thread_too: bool = True, rate: float = 1.0) -> dict[str, Any]:
     """
-    Play a rendered drive in real time through the node (and, with ``thread_too``, through a
-    node with the VO on a thread); return the measurements.
+    Play a rendered drive at ``rate`` times real time through the node (and, with
+    ``thread_too``, through a node with the VO on a thread); return the measurements.
     """
     from bench.node_replay import replay_into_node, write_bag
 
@@ -49,10 +49,10 @@ def run(duration_s: float = 20.0, thread_too: bool = True) -> dict[str, Any]:
                   Parameter("camera.intrinsics", value=[float(v) for v in cam.intrinsics]),
                   Parameter("camera.resolution", value=list(cam.resolution)),
                   Parameter("imu.rate_hz", value=200.0)]
-        res = replay_into_node(bag, params, 1.0)
+        res = replay_into_node(bag, params, rate)
         out = _keys("node", counts, res)
         if thread_too:
-            thread = replay_into_node(bag, [*params, Parameter("vo_process", value=False)], 1.0)
+            thread = replay_into_node(bag, [*params, Parameter("vo_process", value=False)], rate)
             out.update(_keys("node_thread", counts, thread))
     return out
 
@@ -81,5 +81,11 @@ def _keys(prefix: str, counts: dict[str, int], res: dict[str, Any]) -> dict[str,
 
 
 if __name__ == "__main__":
-    for k, v in run().items():
-        print(f"{k:32s} {v}")
+    import argparse
+
+    ap = argparse.ArgumentParser(description="the node fed in real time (or faster) by a bag")
+    ap.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    ap.add_argument("--process-only", action="store_true", help="no vo_process false run")
+    a = ap.parse_args()
+    for k, v in run(thread_too=not a.process_only, rate=a.rate).items():
+        print(f"{k:36s} {v}")

@@ -643,6 +643,18 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
     assert not proc.alive()  # ... and ended the VO's process
 
 
+def test_a_vo_process_that_cannot_start_leaves_the_vo_on_a_thread(
+        context: Context, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "executable", "/bin/false")  # the child ends at once
+    node = VioNode(context=context)
+    try:
+        assert node._vo_process is None  # said at ERROR, and the node runs on
+        values = {kv.key: kv.value for kv in node.diagnostic_status().values}
+        assert values["vo_process"] == "off"
+    finally:
+        node.destroy_node()
+
+
 def test_vo_process_false_runs_the_vo_on_a_thread_of_the_node(
         context: Context, rendered_drive: Path) -> None:
     ds = read_euroc_dataset(rendered_drive)

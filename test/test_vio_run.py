@@ -147,16 +147,18 @@ def test_vio_run_reads_a_rosbag2_from_malaga_to_bag(tmp_path: Path) -> None:
     assert m["ate_se3_m"] < 0.05 * m["path_length_m"]
     # config/malaga.yaml's VO holds its unit with the road: the plane is found at most keyframes
     assert m["vo"]["ground_fits"] > 0.5 * m["vo"]["keyframes"]
-    # the JPEG passthrough bag gives the same run through CompressedImage
+    # the JPEG passthrough bag gives the same run through CompressedImage: the same pixels, so
+    # the same VO poses (its first 7 s, past the VO's start)
     cbag = tmp_path / "cbag"
     assert malaga_to_bag.main([str(root), "-o", str(cbag), "--compressed"]) == 0
     out2 = tmp_path / "run_compressed"
     assert vio_run.main(["--dataset", str(cbag), "--image-topic", "/camera/image_raw/compressed",
                          "--config", str(REPO / "config" / "malaga.yaml"), "--out", str(out2),
-                         "--quiet", "--no-plots"]) == 0
-    m2 = json.loads((out2 / "metrics.json").read_text())
-    assert m2["vo"]["frames"] == m["vo"]["frames"]
-    assert abs(m2["vo"]["tracked_fraction"] - m["vo"]["tracked_fraction"]) < 0.05
+                         "--duration", "7", "--quiet", "--no-plots"]) == 0
+    vo, vo2 = read_tum(out / "vo.tum"), read_tum(out2 / "vo.tum")
+    assert len(vo2) > 40
+    np.testing.assert_array_equal(vo2.t_ns, vo.t_ns[:len(vo2)])
+    np.testing.assert_allclose(vo2.p, vo.p[:len(vo2)], atol=1e-9)
     r = subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_run", "--dataset", str(bag),
                         "--image-topic", "/nope", "--config", str(REPO / "config" / "malaga.yaml"),
                         "--out", str(tmp_path / "o2"), "--quiet"], capture_output=True,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,10 @@ from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState, VoStats
 from vio_ros.core.vo.process import VoProcess, VoProcessError
-from vio_ros.core.vo.worker import VoWorker
+from vio_ros.core.vo.worker import VoProcessWorker, VoWorker
+
+# an exception on a worker's thread fails the test (it would otherwise be a warning)
+pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")
 
 
 def _kitti06(data_dir: Path, n: int) -> tuple[CameraModel, list[tuple[int, np.ndarray]]]:
@@ -50,6 +54,8 @@ def test_vo_process_gives_the_in_process_vo_results_on_real_frames(data_dir: Pat
                 np.testing.assert_array_equal(b.T_VC, a.T_VC)
                 tracked += 1
         assert tracked >= 15  # the comparison covered a tracked stretch, not only the start
+        assert 0.0 < proc.last_vo_s < 5.0
+        proc.sync()  # the last keyframe's mapping, run by the child after its answer
         assert proc.stats.frames == 20 and proc.stats.keyframes == local.stats.keyframes > 1
         assert proc.init_attempt.reason == local.init_attempt.reason
         assert proc.cpu_s > 0.0
@@ -120,3 +126,57 @@ def test_the_worker_goes_on_after_a_vo_failure() -> None:
     assert w.stop()
     assert vo.seen == [0, 2] and w.errors == 1 and "boom" in w.last_error and vo.resets == 1
     assert [o.result.t_ns for o in w.poll()] == [0, 2]
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
+def test_the_pipelined_worker_gives_every_result_in_order_and_survives_a_death(
+        data_dir: Path) -> None:
+    cam, frames = _kitti06(data_dir, 24)
+    local = VisualOdometry(cam)
+    expected = []
+    for t_ns, img in frames[:16]:
+        expected.append(local.process(img, t_ns, defer_mapping=True))
+        local.flush()
+    w = VoProcessWorker(VoProcess().configure(cam), queue_size=32, depth=2)
+    try:
+        for t_ns, img in frames[:16]:  # all at once: the child always has the next frame
+            w.submit(img, t_ns)
+        assert _wait(lambda: w.processed == 16)
+        out = w.poll()
+        assert [o.result.t_ns for o in out] == [r.t_ns for r in expected]
+        for o, r in zip(out, expected, strict=True):
+            assert o.result.state is r.state
+            if r.T_VC is not None:
+                assert o.result.T_VC is not None
+                np.testing.assert_array_equal(o.result.T_VC, r.T_VC)
+            assert o.done_s >= o.received_s and o.vo_s > 0.0
+        assert w.dropped == 0 and w.errors == 0 and w.in_flight() == 0
+        # the child dies: what was in flight is counted, a new child takes the next frames
+        os.kill(w.proc.pid, signal.SIGKILL)
+        for t_ns, img in frames[16:]:
+            w.submit(img, t_ns)
+        assert _wait(lambda: w.processed + w.errors + w.dropped >= 24 and w.in_flight() == 0)
+        assert w.errors >= 1 and w.proc.restarts == 1 and "ended" in w.last_error
+        assert w.processed >= 16 + 8 - w.errors and w.alive()
+    finally:
+        assert w.stop()
+    assert not w.alive() and not w.proc.alive()
+
+
+def test_the_pipelined_worker_drops_the_oldest_waiting_frame(data_dir: Path) -> None:
+    cam, frames = _kitti06(data_dir, 12)
+    w = VoProcessWorker(VoProcess().configure(cam), queue_size=1, depth=1)
+    try:
+        for t_ns, img in frames:
+            w.submit(img, t_ns)
+        assert _wait(lambda: w.processed + w.dropped == 12)
+        stamps = [o.result.t_ns for o in w.poll()]
+        assert w.dropped >= 5 and stamps == sorted(stamps) and stamps[-1] == frames[-1][0]
+    finally:
+        assert w.stop()

@@ -60,8 +60,8 @@ from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoState
-from vio_ros.core.vo.process import VoProcess
-from vio_ros.core.vo.worker import VoBackend, VoWorker, WorkerOutput
+from vio_ros.core.vo.process import VoProcess, VoProcessError
+from vio_ros.core.vo.worker import VoProcessWorker, VoWorker, WorkerOutput
 from vio_ros.ros.conversions import (
     MessageError,
     image_from_msg,
@@ -221,10 +221,18 @@ class VioNode(Node):
         self._R_IC = R.copy()
         self.use_gyro_prior = bool(self.get_parameter("use_gyro_prior").value)
         self.worker: VoWorker | None = None
-        # started now: the child needs 1-2 s to import OpenCV before the first image
-        self._vo_process: VoProcess | None = (
-            VoProcess() if self.vo_source == "internal"
-            and self.get_parameter("vo_process").value else None)
+        # started now, and waited for (1-2 s to import OpenCV), so that the first images do not
+        # wait in the bounded queue for a VO that is not there yet
+        self._vo_process: VoProcess | None = None
+        if self.vo_source == "internal" and self.get_parameter("vo_process").value:
+            self._vo_process = VoProcess()
+            try:
+                self._vo_process.sync()
+            except VoProcessError as exc:  # e.g. the child cannot import the VO here
+                self._vo_process.close()
+                self._vo_process = None
+                self.get_logger().error(f"vo_process: the VO process did not start ({exc}); "
+                                        "the VO runs on a thread of the node instead")
         self.vo_state = "waiting for images" if self.vo_source == "internal" else "external"
         self._last_image_ns: int | None = None
         # image arrival -> the first odometry message that includes its VO update, for every
@@ -369,9 +377,12 @@ class VioNode(Node):
             self._bad("image", f"image: header.stamp: {t_ns} ns does not increase")
             return
         if self.worker is None:
-            vo: VoBackend = (VisualOdometry(cam, self.options.vo) if self._vo_process is None
-                             else self._vo_process.configure(cam, self.options.vo))
-            self.worker = VoWorker(vo, self.queue_size, self._wake.trigger)
+            if self._vo_process is None:
+                self.worker = VoWorker(VisualOdometry(cam, self.options.vo), self.queue_size,
+                                       self._wake.trigger)
+            else:
+                self.worker = VoProcessWorker(self._vo_process.configure(cam, self.options.vo),
+                                              self.queue_size, self._wake.trigger)
         prior = None
         if self.use_gyro_prior and self._last_image_ns is not None:
             R_II = self.gyro.rotation(self._last_image_ns, t_ns)

@@ -31,6 +31,7 @@ from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VoResult, VoStats
+from vio_ros.core.vo.process import VoProcess, VoProcessError
 
 
 class VoBackend(Protocol):
@@ -89,6 +90,9 @@ class VoWorker:
         self.errors = 0
         self.last_error = ""
         self._thread = threading.Thread(target=self._run, name="vio_ros_vo", daemon=True)
+        self._start_threads()
+
+    def _start_threads(self) -> None:
         self._thread.start()
 
     def submit(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None) -> bool:
@@ -155,8 +159,8 @@ class VoWorker:
         """Count a frame the VO refused or failed on; after a failure it starts a new map."""
         self.errors += 1
         self.last_error = str(exc) or type(exc).__name__
-        if isinstance(exc, DataError):
-            return  # the frame was refused before it changed anything
+        if isinstance(exc, DataError) or getattr(exc, "vo_reset", False):
+            return  # refused before it changed anything, or the VO has started a new map
         try:
             self.vo.reset()
         except Exception as again:  # e.g. a VO process that ended for good
@@ -187,3 +191,134 @@ class VoWorker:
                 self.vo.flush()  # the keyframe's mapping, after the pose went out
             except Exception as exc:  # counted; the thread must go on
                 self._failed(exc)
+
+
+class VoProcessWorker(VoWorker):
+    """
+    :class:`VoWorker` for a ``VoProcess``, pipelined: up to ``depth`` frames are in the child
+    at once (one being processed, the next already sent), so the child never waits for this
+    process to hand it the next frame. A sender thread sends frames, a receiver thread takes the
+    results in order (both wait with the interpreter lock released). Frames beyond those wait
+    in the bounded queue as with :class:`VoWorker` (the oldest dropped, its rotation kept).
+
+    If the child dies, the frames in flight are counted in ``errors`` and the new child starts
+    a new map. :meth:`stop` waits for the frames in flight, then closes the process.
+    """
+
+    def __init__(self, vo: VoProcess, queue_size: int = 2,
+                 notify: Callable[[], None] | None = None, depth: int = 2) -> None:
+        if depth < 1:
+            raise ValueError("depth must be >= 1")
+        self.proc = vo
+        self._depth = depth
+        self._flight: deque[_InFlight] = deque()  # sent, result not yet back (oldest first)
+        self._receiver = threading.Thread(target=self._receive_loop, name="vio_ros_vo_results",
+                                          daemon=True)
+        super().__init__(vo, queue_size, notify)
+
+    def _start_threads(self) -> None:
+        self._receiver.start()
+        self._thread.start()
+
+    def alive(self) -> bool:
+        """True while both threads run."""
+        return self._thread.is_alive() and self._receiver.is_alive()
+
+    def in_flight(self) -> int:
+        """Frames sent to the child whose results are not back."""
+        with self._cv:
+            return len(self._flight)
+
+    def stop(self, timeout_s: float = 5.0) -> bool:
+        """Stop sending, wait for the frames in flight, close the process; True if in time."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(timeout_s)
+        with self._cv:
+            while self._flight and time.monotonic() < deadline:
+                self._cv.wait(max(0.0, deadline - time.monotonic()))
+        self.proc.close()
+        self._receiver.join(max(0.1, deadline - time.monotonic()))
+        return not self._thread.is_alive() and not self._receiver.is_alive()
+
+    def _run(self) -> None:  # the sender
+        while True:
+            with self._cv:
+                while not self._stop and not (self._in and len(self._flight) < self._depth):
+                    self._cv.wait()
+                if self._stop:
+                    return
+                frame = self._in.popleft()
+                entry = _InFlight(frame)
+                self._flight.append(entry)  # counted now, so the depth holds while it is sent
+            try:
+                with self.proc.sending() as generation:
+                    entry.generation = generation
+                    self.proc.send_frame(frame.image, frame.t_ns, frame.R_prev_cur)
+            except VoProcessError as exc:  # the child is gone: the receiver starts a new one
+                with self._cv:
+                    if self._forget(entry):
+                        self.errors += 1
+                        self.last_error = str(exc)
+                    self._cv.notify_all()
+                time.sleep(0.01)
+
+    def _forget(self, entry: _InFlight) -> bool:
+        """Remove ``entry`` from the frames in flight (caller holds the lock); False if gone."""
+        for k, e in enumerate(self._flight):
+            if e is entry:
+                del self._flight[k]
+                return True
+        return False
+
+    def _receive_loop(self) -> None:
+        while True:
+            try:
+                result = self.proc.receive_result()
+            except VoProcessError as exc:
+                with self._cv:
+                    if exc.ended:  # the frames sent to the child that ended are lost
+                        lost = [e for e in self._flight if e.generation == exc.generation]
+                        for e in lost:
+                            self._forget(e)
+                        self.errors += max(1, len(lost))
+                    elif self._flight:
+                        self._flight.popleft()
+                        self.errors += 1
+                    self.last_error = str(exc)
+                    self._cv.notify_all()
+                if exc.ended and self.proc.closed:
+                    return
+                continue
+            except DataError as exc:
+                with self._cv:
+                    if self._flight:
+                        self._flight.popleft()
+                    self.errors += 1
+                    self.last_error = str(exc)
+                    self._cv.notify_all()
+                continue
+            done = time.monotonic()
+            with self._cv:
+                frame = self._flight.popleft().frame
+                self._out.append(WorkerOutput(result, frame.received_s, done, self.proc.last_vo_s))
+                self.processed += 1
+                self._cv.notify_all()
+            if self._notify is not None:
+                self._notify()
+            try:
+                self.proc.flush()  # raises if the previous keyframe's mapping failed
+            except VoProcessError as exc:
+                with self._cv:
+                    self.errors += 1
+                    self.last_error = str(exc)
+
+
+@dataclass
+class _InFlight:
+    """A frame sent to the VO process, and to which child (its ``restarts`` count)."""
+
+    frame: Frame
+    generation: int = -1
