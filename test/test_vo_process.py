@@ -164,9 +164,11 @@ def test_the_pipelined_worker_gives_every_result_in_order_and_survives_a_death(
         assert _wait(lambda: w.processed + w.errors + w.dropped >= 24 and w.in_flight() == 0)
         assert w.errors >= 1 and w.proc.restarts == 1 and "ended" in w.last_error
         assert w.processed >= 16 + 8 - w.errors and w.alive()
+        errors = w.errors
     finally:
         assert w.stop()
     assert not w.alive() and not w.proc.alive()
+    assert w.errors == errors  # a clean stop is not an error
 
 
 def test_the_pipelined_worker_drops_the_oldest_waiting_frame(data_dir: Path) -> None:

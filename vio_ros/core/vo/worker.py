@@ -283,7 +283,8 @@ class VoProcessWorker(VoWorker):
                         lost = [e for e in self._flight if e.generation == exc.generation]
                         for e in lost:
                             self._forget(e)
-                        self.errors += max(1, len(lost))
+                        # a death counts once even with nothing in flight; a close does not
+                        self.errors += len(lost) if self.proc.closed else max(1, len(lost))
                     elif self._flight:
                         self._flight.popleft()
                         self.errors += 1
