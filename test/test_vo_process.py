@@ -23,7 +23,7 @@ from vio_ros.core.io.kitti import read_kitti_dataset
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState, VoStats
-from vio_ros.core.vo.process import VoProcess, VoProcessError
+from vio_ros.core.vo.process import CHILD_NICE, VoProcess, VoProcessError
 from vio_ros.core.vo.worker import VoProcessWorker, VoWorker
 
 # an exception on a worker's thread fails the test (it would otherwise be a warning)
@@ -59,6 +59,9 @@ def test_vo_process_gives_the_in_process_vo_results_on_real_frames(data_dir: Pat
         assert proc.stats.frames == 20 and proc.stats.keyframes == local.stats.keyframes > 1
         assert proc.init_attempt.reason == local.init_attempt.reason
         assert proc.cpu_s > 0.0
+        # below the parent's priority: on full cores the node's IMU goes first
+        assert os.getpriority(os.PRIO_PROCESS, proc.pid) == \
+            min(19, os.getpriority(os.PRIO_PROCESS, 0) + CHILD_NICE)
     finally:
         proc.close()
     assert not proc.alive()

@@ -48,6 +48,13 @@ from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoStats
 # parent's main script again in the child). Requests and replies are pickled over a socket pair.
 
 
+# The child's scheduling priority below the node's (nice +5). Only matters when both cores are
+# full: then the node's executor (IMU propagation, odometry) goes first, and the VO falls behind
+# and drops frames, instead of the node losing IMU messages (measured at 2x, `make soak`: 129 of
+# 360 201 IMU messages lost and an odometry gap of 90 ms at equal priority).
+CHILD_NICE = 5
+
+
 class VoProcessError(RuntimeError):
     """
     The VO failed in the child process (its text says how), or the child ended (``ended``: then
@@ -76,6 +83,8 @@ def _child_main(conn: Connection) -> None:
     resets the VO, and its text comes with the next reply (``note``).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    with contextlib.suppress(OSError):
+        os.nice(CHILD_NICE)
     from vio_ros.core.threads import limit_blas_threads
 
     limit_blas_threads()
