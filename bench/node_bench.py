@@ -32,8 +32,10 @@ from vio_ros.tools import vio_simulate
 
 def run(duration_s: float = 20.0, thread_too: bool = True, rate: float = 1.0) -> dict[str, Any]:
     """
-    Play a rendered drive at ``rate`` times real time through the node (and, with
-    ``thread_too``, through a node with the VO on a thread); return the measurements.
+    Play a rendered drive through the node; return the measurements.
+
+    The drive is played at ``rate`` times real time, and with ``thread_too`` also through a
+    node with the VO on a thread.
     """
     from bench.node_replay import replay_into_node, write_bag
 
@@ -58,7 +60,7 @@ def run(duration_s: float = 20.0, thread_too: bool = True, rate: float = 1.0) ->
 
 
 def _keys(prefix: str, counts: dict[str, int], res: dict[str, Any]) -> dict[str, Any]:
-    """The bench's keys (``prefix`` + ``_imu_sent`` ...) from one ``replay_into_node`` result."""
+    """Return the bench's keys (``prefix`` + ``_imu_sent`` ...) of one replay's result."""
     out = {
         "node_imu_sent": counts["/imu"],
         "node_imu_drop_count": counts["/imu"] - res["imu_received"],

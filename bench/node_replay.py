@@ -43,8 +43,10 @@ T = TS.types
 
 def rss_mb(pid: int | None = None) -> float:
     """
-    Return a process's resident set size [MB] (this one's by default; from /proc, else this
-    process's peak; 0 for a process that has ended).
+    Return a process's resident set size [MB].
+
+    This process's by default; from /proc, else this process's peak; 0 for a process that has
+    ended.
     """
     try:
         status = Path(f"/proc/{pid if pid is not None else 'self'}/status").read_text()

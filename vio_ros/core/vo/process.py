@@ -57,8 +57,10 @@ CHILD_NICE = 5
 
 class VoProcessError(RuntimeError):
     """
-    The VO failed in the child process (its text says how), or the child ended (``ended``: then
-    every request in flight is lost, and a new child was started unless the process was closed).
+    The VO failed in the child process (its text says how), or the child ended.
+
+    With ``ended`` every request in flight is lost, and a new child was started unless the
+    process was closed.
     """
 
     vo_reset = True  # the child has started a new map (or a new child did): no reset needed
@@ -76,7 +78,7 @@ def _failure_text() -> str:
 
 def _child_main(conn: Connection) -> None:
     """
-    The child's loop: one request in, one reply out, until "stop" or the parent is gone.
+    Run the child's loop: one request in, one reply out, until "stop" or the parent is gone.
 
     A frame processed with ``defer_mapping`` is answered first; its keyframe mapping then runs
     at once, before the next request is read (the parent need not ask for it). A failure there
@@ -166,7 +168,7 @@ class VoProcess:
 
     @property
     def camera(self) -> CameraModel:
-        """The camera the child was configured with."""
+        """Return the camera the child was configured with."""
         if self._config is None:
             raise VoProcessError("the VO process has no camera yet (configure first)")
         return self._config[0]
@@ -178,16 +180,16 @@ class VoProcess:
 
     @property
     def closed(self) -> bool:
-        """True once :meth:`close` was called."""
+        """Return True once :meth:`close` was called."""
         return self._closed
 
     @property
     def pid(self) -> int:
-        """The child's process id."""
+        """Return the child's process id."""
         return self._proc.pid
 
     def alive(self) -> bool:
-        """True while the child process runs."""
+        """Return True while the child process runs."""
         return self._proc.poll() is None
 
     def configure(self, camera: CameraModel, options: VoOptions | None = None) -> VoProcess:
@@ -218,8 +220,10 @@ class VoProcess:
     @contextlib.contextmanager
     def sending(self) -> Iterator[int]:
         """
-        Hold the sending side; yields the child's generation (``restarts``) that what is sent
-        inside goes to (no restart can come between). For a caller that records what it sent.
+        Hold the sending side; yield the child's generation (``restarts``).
+
+        What is sent inside goes to that child (no restart can come between), for a caller that
+        records what it sent.
         """
         with self._lock:
             yield self.restarts
@@ -227,9 +231,11 @@ class VoProcess:
     def send_frame(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
                    defer_mapping: bool = True) -> None:
         """
-        Send one frame without waiting for its result (:meth:`receive_result` reads the results
-        in order, on another thread). Raises :class:`VoProcessError` (``ended``) if the child
-        is gone; the receiving side then finds it gone too and starts a new one.
+        Send one frame without waiting for its result.
+
+        :meth:`receive_result` reads the results in order, on another thread. Raises
+        :class:`VoProcessError` (``ended``) if the child is gone; the receiving side then finds
+        it gone too and starts a new one.
         """
         with self._lock:
             if self._closed:
@@ -242,9 +248,10 @@ class VoProcess:
 
     def receive_result(self) -> VoResult:
         """
-        The next frame's result (blocks). Raises what the child raised for that frame, or
-        :class:`VoProcessError` with ``ended`` when the child died (a new one is started) or the
-        process was closed.
+        Return the next frame's result (blocks).
+
+        Raises what the child raised for that frame, or :class:`VoProcessError` with ``ended``
+        when the child died (a new one is started) or the process was closed.
         """
         if self._reply_due:
             self._reply_due = False
@@ -256,9 +263,10 @@ class VoProcess:
 
     def flush(self) -> None:
         """
-        The keyframe work a deferred frame left: the child runs it by itself right after its
-        answer, so this only raises :class:`VoProcessError` if an earlier mapping failed (the
-        child then started a new map). It does not wait; see :meth:`sync`.
+        Raise :class:`VoProcessError` if an earlier keyframe's deferred mapping failed.
+
+        The child runs a deferred frame's keyframe work by itself right after its answer (and
+        starts a new map if it fails). This does not wait; see :meth:`sync`.
         """
         if self._mapping_error:
             text, self._mapping_error = self._mapping_error, ""
@@ -266,8 +274,9 @@ class VoProcess:
 
     def sync(self) -> None:
         """
-        Wait until the child has done all earlier work; ``stats`` are then current. Right
-        after the start: wait until the child has imported the VO and answers.
+        Wait until the child has done all earlier work; ``stats`` are then current.
+
+        Right after the start: wait until the child has imported the VO and answers.
         """
         self._call(("sync",))
 

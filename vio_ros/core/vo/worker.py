@@ -124,16 +124,16 @@ class VoWorker:
 
     @property
     def stats(self) -> VoStats:
-        """The VO's counters (for a ``VoProcess``: as of its last reply)."""
+        """Return the VO's counters (for a ``VoProcess``: as of its last reply)."""
         return self.vo.stats
 
     @property
     def init_attempt(self) -> InitAttempt:
-        """What the VO's last initialisation attempt saw."""
+        """Return what the VO's last initialisation attempt saw."""
         return self.vo.init_attempt
 
     def alive(self) -> bool:
-        """True while the worker's thread runs."""
+        """Return True while the worker's thread runs."""
         return self._thread.is_alive()
 
     def pending(self) -> int:
@@ -143,8 +143,9 @@ class VoWorker:
 
     def stop(self, timeout_s: float = 5.0) -> bool:
         """
-        Stop the thread after the frame in progress, then close the VO if it has ``close``
-        (a ``VoProcess``: its child ends); True if the thread ended in time.
+        Stop the thread after the frame in progress; True if it ended in time.
+
+        Then the VO is closed if it has ``close`` (a ``VoProcess``: its child ends).
         """
         with self._cv:
             self._stop = True
@@ -195,11 +196,13 @@ class VoWorker:
 
 class VoProcessWorker(VoWorker):
     """
-    :class:`VoWorker` for a ``VoProcess``, pipelined: up to ``depth`` frames are in the child
-    at once (one being processed, the next already sent), so the child never waits for this
-    process to hand it the next frame. A sender thread sends frames, a receiver thread takes the
-    results in order (both wait with the interpreter lock released). Frames beyond those wait
-    in the bounded queue as with :class:`VoWorker` (the oldest dropped, its rotation kept).
+    Run a ``VoProcess`` as :class:`VoWorker` runs a VO, pipelined.
+
+    Up to ``depth`` frames are in the child at once (one being processed, the next already
+    sent), so the child never waits for this process to hand it the next frame. A sender thread
+    sends frames, a receiver thread takes the results in order (both wait with the interpreter
+    lock released). Frames beyond those wait in the bounded queue as with :class:`VoWorker`
+    (the oldest dropped, its rotation kept).
 
     If the child dies, the frames in flight are counted in ``errors`` and the new child starts
     a new map. :meth:`stop` waits for the frames in flight, then closes the process.
@@ -221,7 +224,7 @@ class VoProcessWorker(VoWorker):
         self._thread.start()
 
     def alive(self) -> bool:
-        """True while both threads run."""
+        """Return True while both threads run."""
         return self._thread.is_alive() and self._receiver.is_alive()
 
     def in_flight(self) -> int:
