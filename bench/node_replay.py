@@ -157,7 +157,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
             ex.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if now >= next_sample:
-                proc = node._vo_process
+                proc = node.vo_process
                 vo_rss = rss_mb(proc.pid) if proc is not None else 0.0
                 # the node's memory: its process and its VO's
                 s = {"wall_s": now - wall0, "rss_mb": rss_mb() + vo_rss, "vo_rss_mb": vo_rss,
@@ -174,7 +174,7 @@ def replay_into_node(bag: Path, params: list[Parameter], rate: float, *,
         wall = time.monotonic() - wall0
         kids = resource.getrusage(resource.RUSAGE_CHILDREN)
         worker = node.worker
-        vo_cpu = node._vo_process.cpu_s if node._vo_process is not None else 0.0
+        vo_cpu = node.vo_process.cpu_s if node.vo_process is not None else 0.0
         st = node.pipeline.stats
         last = odom["last"]
         res: dict[str, Any] = {

@@ -630,7 +630,7 @@ def test_camera_info_sets_the_intrinsics(context: Context, rendered_drive: Path)
         assert rig.node.counters.images == 1
         worker = rig.node.worker
         assert worker is not None
-        proc = rig.node._vo_process  # the default: the VO in a child process of its own
+        proc = rig.node.vo_process  # the default: the VO in a child process of its own
         assert proc is not None and worker.vo is proc and proc.alive()
         assert rig.wait(lambda: worker.processed + worker.errors >= 1, 10.0)
         assert worker.errors == 0 and proc.stats.frames == 1 and proc.cpu_s > 0.0
@@ -648,7 +648,7 @@ def test_a_vo_process_that_cannot_start_leaves_the_vo_on_a_thread(
     monkeypatch.setattr(sys, "executable", "/bin/false")  # the child ends at once
     node = VioNode(context=context)
     try:
-        assert node._vo_process is None  # said at ERROR, and the node runs on
+        assert node.vo_process is None  # said at ERROR, and the node runs on
         values = {kv.key: kv.value for kv in node.diagnostic_status().values}
         assert values["vo_process"] == "off"
     finally:
@@ -662,7 +662,7 @@ def test_vo_process_false_runs_the_vo_on_a_thread_of_the_node(
     try:
         rig.play_images(until_s=3.0)
         worker = rig.node.worker
-        assert rig.node._vo_process is None and worker is not None
+        assert rig.node.vo_process is None and worker is not None
         assert isinstance(worker.vo, VisualOdometry) and worker.stats.frames > 50
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["vo_process"] == "off"

@@ -444,6 +444,11 @@ class VioNode(Node):
             self.latency.add((now - arrival) * 1e3)
             self.fused_images.append((t_ns, now))
 
+    @property
+    def vo_process(self) -> VoProcess | None:
+        """Return the VO's child process, or None when the VO runs on a thread of the node."""
+        return self._vo_process
+
     def destroy_node(self) -> None:
         """Stop and join the VO thread (and end the VO process), then destroy the node."""
         if self.worker is not None:

@@ -15,6 +15,11 @@ its answer, without a request of its own; ``reset`` starts a new map. Errors in 
 back as exceptions of the same kind (:class:`DataError` for a bad frame,
 :class:`VoProcessError` for anything else); if the child dies it is started again with a new
 map, and the call raises :class:`VoProcessError`.
+
+Two ways to drive it: the node's :class:`~vio_ros.core.vo.worker.VoProcessWorker` keeps two
+frames in the child at once with :meth:`VoProcess.send_frame` / :meth:`VoProcess.receive_result`;
+the blocking ``process`` / ``reset`` calls make it a drop-in for an in-process VO anywhere else
+(``VoWorker``, a script), and the tests compare the two paths.
 """
 
 from __future__ import annotations

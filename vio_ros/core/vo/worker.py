@@ -156,10 +156,15 @@ class VoWorker:
             close()
         return not self._thread.is_alive()
 
+    def _count(self, exc: Exception, frames: int = 1) -> None:
+        """Count ``frames`` frames lost to ``exc`` and keep its text (callers hold the lock)."""
+        self.errors += frames
+        self.last_error = str(exc) or type(exc).__name__
+
     def _failed(self, exc: Exception) -> None:
         """Count a frame the VO refused or failed on; after a failure it starts a new map."""
-        self.errors += 1
-        self.last_error = str(exc) or type(exc).__name__
+        with self._cv:
+            self._count(exc)
         if isinstance(exc, DataError) or getattr(exc, "vo_reset", False):
             return  # refused before it changed anything, or the VO has started a new map
         try:
@@ -263,8 +268,7 @@ class VoProcessWorker(VoWorker):
             except VoProcessError as exc:  # the child is gone: the receiver starts a new one
                 with self._cv:
                     if self._forget(entry):
-                        self.errors += 1
-                        self.last_error = str(exc)
+                        self._count(exc)
                     self._cv.notify_all()
                 time.sleep(0.01)
 
@@ -287,11 +291,11 @@ class VoProcessWorker(VoWorker):
                         for e in lost:
                             self._forget(e)
                         # a death counts once even with nothing in flight; a close does not
-                        self.errors += len(lost) if self.proc.closed else max(1, len(lost))
-                    elif self._flight:
-                        self._flight.popleft()
-                        self.errors += 1
-                    self.last_error = str(exc)
+                        self._count(exc, len(lost) if self.proc.closed else max(1, len(lost)))
+                    else:
+                        if self._flight:
+                            self._flight.popleft()
+                        self._count(exc)
                     self._cv.notify_all()
                 if exc.ended and self.proc.closed:
                     return
@@ -300,8 +304,7 @@ class VoProcessWorker(VoWorker):
                 with self._cv:
                     if self._flight:
                         self._flight.popleft()
-                    self.errors += 1
-                    self.last_error = str(exc)
+                    self._count(exc)
                     self._cv.notify_all()
                 continue
             done = time.monotonic()
@@ -316,8 +319,7 @@ class VoProcessWorker(VoWorker):
                 self.proc.flush()  # raises if the previous keyframe's mapping failed
             except VoProcessError as exc:
                 with self._cv:
-                    self.errors += 1
-                    self.last_error = str(exc)
+                    self._count(exc)
 
 
 @dataclass
