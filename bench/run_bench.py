@@ -82,6 +82,35 @@ def bench_malaga_to_bag() -> float:
         return counts["/camera/image_raw"] / (time.perf_counter() - t)
 
 
+def bench_render(frames: int = 120) -> dict[str, float]:
+    """
+    Time the simulator's street renders (frames per second, one thread; the tests' fixtures).
+
+    The Málaga camera (800x600, photo textures) and a GoPro-like fisheye (854x480, rendered
+    wider as a pinhole, then distorted), along the first 12 s of the built-in drive.
+    """
+    from vio_ros.core.io.formats import CameraConfig
+    from vio_ros.core.sim.imu_synth import builtin_drive
+    from vio_ros.tools import vio_simulate
+
+    body = builtin_drive(12.0, 200.0, seed=1)
+    t_ns = np.linspace(body.t_ns[0], body.t_ns[-1], frames).astype(np.int64)
+    fish = CameraConfig(T_BS=vio_simulate.default_camera(20.0).T_BS,
+                        intrinsics=np.array([390.3, 390.0, 428.4, 242.6]),
+                        distortion=np.array([0.0426, 0.0362, -0.0338, 0.0125]),
+                        resolution=(854, 480), rate_hz=20.0, distortion_model="equidistant")
+    out: dict[str, float] = {}
+    for name, cam, texture in (("malaga_photo", vio_simulate.default_camera(20.0), "photo"),
+                               ("fisheye_procedural", fish, "procedural")):
+        render = vio_simulate.frame_renderer(body, cam, "street",
+                                             vio_simulate.load_photos(texture))
+        t = time.perf_counter()
+        for k in t_ns:
+            render(int(k))
+        out[f"render_{name}_frames_per_s"] = frames / (time.perf_counter() - t)
+    return out
+
+
 def main() -> int:
     """Run the benchmarks and write the JSON (BLAS on one thread, as the tools and the node)."""
     limit_blas_threads()
@@ -111,6 +140,7 @@ def main() -> int:
         res["sweep_euroc_v102_42_cases_wall_s"] = None
         print(f"bench: no real data in {data_dir()}: sweep not timed", file=sys.stderr)
     res["malaga_to_bag_images_per_s"] = bench_malaga_to_bag()
+    res.update(bench_render())
     from bench import vo_bench
 
     res.update(vo_bench.run())

@@ -52,10 +52,58 @@ class Plane:
     size: tuple[float, float]
     texture: Image
     tile_m: float = 4.0  # tile edge [m]
+    _tiles: _Tiles | None = field(default=None, init=False, repr=False, compare=False)
 
     def point(self, a: float, b: float) -> Array:
         """Return the world point at plane coordinates (a, b) [m]."""
         return self.origin + a * self.u + b * self.v
+
+    def tiles(self) -> _Tiles:
+        """Return this plane cut into tiles, computed once (do not change the plane after)."""
+        if self._tiles is None:
+            self._tiles = _Tiles.of(self)
+        return self._tiles
+
+
+@dataclass(frozen=True)
+class _Tiles:
+    """
+    A plane's tiles, in the order the renderer draws ties (a-major, as the loops ran before).
+
+    ``corners_W`` (T, 4, 3) [m]; ``crop`` (T, 4) int texel box (x0, y0, x1, y1) of each tile
+    with a one-texel margin; ``src`` (T, 4, 2) float32 the tile's texel corners in its crop.
+    """
+
+    corners_W: Array
+    crop: NDArray[np.int64]
+    src: NDArray[np.float32]
+
+    @staticmethod
+    def of(pl: Plane) -> _Tiles:
+        """Cut ``pl`` into its tiles."""
+        th, tw = pl.texture.shape[:2]
+        na = max(1, int(np.ceil(pl.size[0] / pl.tile_m)))
+        nb = max(1, int(np.ceil(pl.size[1] / pl.tile_m)))
+        da, db = pl.size[0] / na, pl.size[1] / nb
+        corners, crops, srcs = [], [], []
+        for i in range(na):
+            for j in range(nb):
+                a0, b0 = i * da, j * db
+                corners.append([pl.point(a0, b0), pl.point(a0 + da, b0),
+                                pl.point(a0 + da, b0 + db), pl.point(a0, b0 + db)])
+                # texel rectangle of this tile
+                x0, x1 = a0 / pl.size[0] * tw, (a0 + da) / pl.size[0] * tw
+                y0, y1 = b0 / pl.size[1] * th, (b0 + db) / pl.size[1] * th
+                # this tile's texels plus a one-texel margin (no seams between tiles)
+                ix0, iy0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
+                ix1, iy1 = min(int(np.ceil(x1)) + 1, tw), min(int(np.ceil(y1)) + 1, th)
+                crops.append((ix0, iy0, ix1, iy1))
+                # texel centres: texel k covers [k, k+1) in plane units, its sample is k + 0.5
+                srcs.append(np.array([[x0 - ix0, y0 - iy0], [x1 - ix0, y0 - iy0],
+                                      [x1 - ix0, y1 - iy0], [x0 - ix0, y1 - iy0]],
+                                     dtype=np.float32) - 0.5)
+        return _Tiles(np.array(corners, dtype=np.float64), np.array(crops, dtype=np.int64),
+                      np.array(srcs, dtype=np.float32))
 
 
 def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
@@ -63,56 +111,51 @@ def render(planes: list[Plane], R_WC: Array, p_WC: Array, camera: PinholeCamera,
     """
     Render the planes seen by a camera at pose (R_WC, p_WC).
 
-    The camera frame is optical: x right, y down, z forward.
+    The camera frame is optical: x right, y down, z forward. The tiles of all planes are culled
+    at once (in front of the near plane, overlapping the image); only the visible ones are
+    warped, far tiles first.
     """
     R_CW = R_WC.T
     out = np.full((camera.height, camera.width), background, dtype=np.uint8)
-    tiles: list[tuple[float, Array, Image, tuple[int, int, int, int]]] = []
+    depth: list[Array] = []
+    # texture, crop (x0, y0, x1, y1), tile corners in the texture, their pixels, image box
+    drawn: list[tuple[Image, list[int], NDArray[np.float32], Array, list[int]]] = []
     for pl in planes:
-        th, tw = pl.texture.shape[:2]
-        na = max(1, int(np.ceil(pl.size[0] / pl.tile_m)))
-        nb = max(1, int(np.ceil(pl.size[1] / pl.tile_m)))
-        da, db = pl.size[0] / na, pl.size[1] / nb
-        for i in range(na):
-            for j in range(nb):
-                a0, b0 = i * da, j * db
-                corners = np.array([pl.point(a0, b0), pl.point(a0 + da, b0),
-                                    pl.point(a0 + da, b0 + db), pl.point(a0, b0 + db)])
-                c_C = (corners - p_WC) @ R_CW.T
-                if np.any(c_C[:, 2] < camera.near_m):
-                    continue
-                uv = camera.project(c_C)
-                if (uv[:, 0].max() < 0 or uv[:, 0].min() > camera.width
-                        or uv[:, 1].max() < 0 or uv[:, 1].min() > camera.height):
-                    continue
-                # texel rectangle of this tile
-                x0, x1 = a0 / pl.size[0] * tw, (a0 + da) / pl.size[0] * tw
-                y0, y1 = b0 / pl.size[1] * th, (b0 + db) / pl.size[1] * th
-                # this tile's texels plus a one-texel margin (no seams between tiles)
-                ix0, iy0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
-                ix1, iy1 = min(int(np.ceil(x1)) + 1, tw), min(int(np.ceil(y1)) + 1, th)
-                crop = pl.texture[iy0:iy1, ix0:ix1]
-                # texel centres: texel k covers [k, k+1) in plane units, its sample is k + 0.5
-                src = np.array([[x0 - ix0, y0 - iy0], [x1 - ix0, y0 - iy0],
-                                [x1 - ix0, y1 - iy0], [x0 - ix0, y1 - iy0]],
-                               dtype=np.float32) - 0.5
-                H = np.asarray(cv2.getPerspectiveTransform(src, uv.astype(np.float32) - 0.5),
-                               dtype=np.float64)
-                # warp into the tile's bounding box only (a full-image warp per tile is slow)
-                bx0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
-                by0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
-                bx1 = min(int(np.ceil(uv[:, 0].max())) + 2, camera.width)
-                by1 = min(int(np.ceil(uv[:, 1].max())) + 2, camera.height)
-                if bx1 <= bx0 or by1 <= by0:
-                    continue
-                shift = np.array([[1.0, 0.0, -bx0], [0.0, 1.0, -by0], [0.0, 0.0, 1.0]])
-                tiles.append((float(np.mean(c_C[:, 2])), shift @ H, crop,
-                              (bx0, by0, bx1, by1)))
-    for _, H, tex, (bx0, by0, bx1, by1) in sorted(tiles, key=lambda t: -t[0]):
-        roi = out[by0:by1, bx0:bx1].copy()
-        cv2.warpPerspective(tex, H, (bx1 - bx0, by1 - by0), dst=roi,
-                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
-        out[by0:by1, bx0:bx1] = roi
+        t = pl.tiles()
+        n = len(t.corners_W)
+        c_C = ((t.corners_W.reshape(-1, 3) - p_WC) @ R_CW.T).reshape(n, 4, 3)
+        front = np.all(c_C[:, :, 2] >= camera.near_m, axis=1)
+        idx = np.nonzero(front)[0]
+        if len(idx) == 0:
+            continue
+        uv = camera.project(c_C[idx].reshape(-1, 3)).reshape(-1, 4, 2)
+        lo, hi = uv.min(axis=1), uv.max(axis=1)
+        seen = ((hi[:, 0] >= 0) & (lo[:, 0] <= camera.width)
+                & (hi[:, 1] >= 0) & (lo[:, 1] <= camera.height))
+        # the tile's bounding box in the image (a full-image warp per tile is slow)
+        bx0 = np.maximum(np.floor(lo[:, 0]).astype(np.int64) - 1, 0)
+        by0 = np.maximum(np.floor(lo[:, 1]).astype(np.int64) - 1, 0)
+        bx1 = np.minimum(np.ceil(hi[:, 0]).astype(np.int64) + 2, camera.width)
+        by1 = np.minimum(np.ceil(hi[:, 1]).astype(np.int64) + 2, camera.height)
+        seen &= (bx1 > bx0) & (by1 > by0)
+        ks = np.nonzero(seen)[0]
+        boxes = np.column_stack([bx0[ks], by0[ks], bx1[ks], by1[ks]]).tolist()
+        crops = t.crop[idx[ks]].tolist()
+        dst = uv[ks].astype(np.float32) - 0.5
+        for m, k in enumerate(ks):
+            drawn.append((pl.texture, crops[m], t.src[idx[k]], dst[m], boxes[m]))
+        depth.append(c_C[idx[ks], :, 2].mean(axis=1))
+    if not drawn:
+        return out
+    order = np.argsort(-np.concatenate(depth), kind="stable")  # far first, ties as listed
+    for m in order.tolist():
+        tex, (ix0, iy0, ix1, iy1), src, dst_k, (bx0_, by0_, bx1_, by1_) = drawn[m]
+        H = np.asarray(cv2.getPerspectiveTransform(src, dst_k), dtype=np.float64)
+        shift = np.array([[1.0, 0.0, -bx0_], [0.0, 1.0, -by0_], [0.0, 0.0, 1.0]])
+        roi = out[by0_:by1_, bx0_:bx1_].copy()
+        cv2.warpPerspective(tex[iy0:iy1, ix0:ix1], shift @ H, (bx1_ - bx0_, by1_ - by0_),
+                            dst=roi, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT)
+        out[by0_:by1_, bx0_:bx1_] = roi
     return out
 
 
