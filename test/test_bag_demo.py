@@ -19,10 +19,14 @@ def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
     assert "true lambda" in r.stdout and "ATE" in r.stdout
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
     assert m["odometry_messages"] > 500 and m["vo_poses"] > 100
-    # the VO thread keeps up: on a loaded 2-core machine a few frames may be dropped (the bounded
-    # queue drops the oldest by design), never a systematic share
+    # the VO keeps up: a few frames may be dropped (the bounded queue drops the oldest by
+    # design), never a systematic share. 0-1 of 278 on a quiet 2-core machine; 14 (5 %) with a
+    # second test suite running beside it (the VO process runs at nice +5, so under load it
+    # yields to the node's IMU callbacks); with the VO on a thread of the node the node bench
+    # drops 3-22 % at 1x. `make bench` measures the drop rate; this bound only catches a VO
+    # that does not keep up at all.
     d = m["diagnostics"]
-    assert int(d["dropped_frames"]) <= 0.02 * int(d["images"]), d
+    assert int(d["dropped_frames"]) <= 0.06 * int(d["images"]), d
     # config/malaga.yaml: the node's VO holds its unit with the road at most keyframes
     assert int(d["vo_ground_fits"]) > 0.5 * int(d["vo_keyframes"]) > 0, d
     # lambda and ATE (two runs here: final error 0.8 % and 3.0 %, within 5 % after 4.5-5.8 s,
