@@ -95,3 +95,28 @@ def test_shuttle_motion_renders(tmp_path: Path) -> None:
                           "shuttle", "--standstill", "29.5", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "--standstill" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_a_png_that_cannot_be_written_is_named(tmp_path: Path) -> None:
+    """The PNGs go out on a writer thread; its failure comes back as OSError with the file."""
+    import pytest
+
+    from vio_ros.core.options import ImuNoise
+    from vio_ros.core.sim.euroc_writer import write_euroc_folder
+    from vio_ros.core.sim.imu_synth import SynthOptions, builtin_drive, synthesize_imu
+
+    noise = ImuNoise()
+    imu, truth = synthesize_imu(builtin_drive(2.0, 200.0), noise, SynthOptions(rate_hz=200.0))
+    camera = vio_simulate.default_camera(20.0)
+    stamps = [int(truth.t_ns[0]) + k * 50_000_000 for k in range(1, 30)]
+    grey = np.full((60, 80), 128, dtype=np.uint8)
+    ok = write_euroc_folder(tmp_path / "ok", imu=imu, noise=noise, truth=truth, camera=camera,
+                            frames=stamps, render_frame=lambda t: grey + np.uint8(t % 7))
+    for t in stamps:  # every frame written, each its own image
+        img = cv2.imread(str(ok / "cam0" / "data" / f"{t}.png"), cv2.IMREAD_GRAYSCALE)
+        assert img is not None and int(img[0, 0]) == 128 + t % 7
+    bad = tmp_path / "bad" / "mav0" / "cam0" / "data" / f"{stamps[3]}.png"
+    bad.mkdir(parents=True)  # a directory where the PNG should go
+    with pytest.raises(OSError, match=f"cannot write .*{stamps[3]}.png"):
+        write_euroc_folder(tmp_path / "bad", imu=imu, noise=noise, truth=truth, camera=camera,
+                           frames=stamps, render_frame=lambda t: grey)

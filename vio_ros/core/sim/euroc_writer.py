@@ -7,6 +7,8 @@ Layout: ``mav0/cam0/data/<t_ns>.png``, ``cam0/data.csv``, ``cam0/sensor.yaml``,
 
 from __future__ import annotations
 
+import queue
+import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -26,22 +28,60 @@ from vio_ros.core.options import ImuNoise
 from vio_ros.core.trajectory import Trajectory
 
 
+class _PngWriter:
+    """Write images on a background thread, at most ``depth`` waiting; errors come back."""
+
+    def __init__(self, depth: int = 4) -> None:
+        self._q: queue.Queue[tuple[Path, NDArray[np.uint8]] | None] = queue.Queue(depth)
+        self._error: OSError | None = None
+        self._thread = threading.Thread(target=self._run, name="vio_ros_png_writer",
+                                        daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (item := self._q.get()) is not None:
+            path, img = item
+            if self._error is None and not cv2.imwrite(str(path), img):
+                self._error = OSError(f"cannot write {path}")
+
+    def put(self, path: Path, img: NDArray[np.uint8]) -> None:
+        """Queue ``img`` for ``path``; raise the first failed write's error."""
+        if self._error is not None:
+            raise self._error
+        self._q.put((path, img))
+
+    def __enter__(self) -> _PngWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._q.put(None)
+        self._thread.join()
+        if self._error is not None and exc[0] is None:
+            raise self._error
+
+
 def write_euroc_folder(out: Path, *, imu: ImuData, noise: ImuNoise, truth: Trajectory,
                        camera: CameraConfig, frames: Iterable[int],
                        render_frame: Callable[[int], NDArray[np.uint8]],
                        progress: Callable[[int], None] | None = None) -> Path:
-    """Write ``out/mav0`` from an IMU, the body truth and a renderer called per frame stamp."""
+    """
+    Write ``out/mav0`` from an IMU, the body truth and a renderer called per frame stamp.
+
+    The PNGs are encoded and written on a thread of their own (OpenCV releases the interpreter
+    lock), so the next frame renders meanwhile; a write that fails raises ``OSError`` naming
+    the file.
+    """
     mav = out / "mav0"
     cam_dir = mav / "cam0" / "data"
     cam_dir.mkdir(parents=True, exist_ok=True)
     stamps = []
-    for t in frames:
-        img = render_frame(int(t))
-        if not cv2.imwrite(str(cam_dir / f"{int(t)}.png"), img):
-            raise OSError(f"cannot write {cam_dir / f'{int(t)}.png'}")
-        stamps.append(int(t))
-        if progress is not None:
-            progress(1)
+    with _PngWriter() as writer:
+        for t in frames:
+            img = render_frame(int(t))
+            writer.put(cam_dir / f"{int(t)}.png", img)
+            stamps.append(int(t))
+            if progress is not None:
+                progress(1)
     with atomic_write(mav / "cam0" / "data.csv") as fh:
         fh.write("#timestamp [ns],filename\n")
         for t in stamps:
