@@ -120,3 +120,10 @@ def test_a_png_that_cannot_be_written_is_named(tmp_path: Path) -> None:
     with pytest.raises(OSError, match=f"cannot write .*{stamps[3]}.png"):
         write_euroc_folder(tmp_path / "bad", imu=imu, noise=noise, truth=truth, camera=camera,
                            frames=stamps, render_frame=lambda t: grey)
+    from vio_ros.core.io.image_writer import ImageWriter
+
+    # cv2 raises here instead of returning False: the writer must not die and leave put() blocked
+    with pytest.raises(OSError, match=r"cannot write .*frame\.xyz"), \
+            ImageWriter(depth=1) as writer:
+        for _ in range(5):
+            writer.put(tmp_path / "frame.xyz", grey)

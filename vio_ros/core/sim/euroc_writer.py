@@ -7,12 +7,9 @@ Layout: ``mav0/cam0/data/<t_ns>.png``, ``cam0/data.csv``, ``cam0/sensor.yaml``,
 
 from __future__ import annotations
 
-import queue
-import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -24,40 +21,9 @@ from vio_ros.core.io.formats import (
     write_euroc_imu,
     write_imu_yaml,
 )
+from vio_ros.core.io.image_writer import ImageWriter
 from vio_ros.core.options import ImuNoise
 from vio_ros.core.trajectory import Trajectory
-
-
-class _PngWriter:
-    """Write images on a background thread, at most ``depth`` waiting; errors come back."""
-
-    def __init__(self, depth: int = 4) -> None:
-        self._q: queue.Queue[tuple[Path, NDArray[np.uint8]] | None] = queue.Queue(depth)
-        self._error: OSError | None = None
-        self._thread = threading.Thread(target=self._run, name="vio_ros_png_writer",
-                                        daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while (item := self._q.get()) is not None:
-            path, img = item
-            if self._error is None and not cv2.imwrite(str(path), img):
-                self._error = OSError(f"cannot write {path}")
-
-    def put(self, path: Path, img: NDArray[np.uint8]) -> None:
-        """Queue ``img`` for ``path``; raise the first failed write's error."""
-        if self._error is not None:
-            raise self._error
-        self._q.put((path, img))
-
-    def __enter__(self) -> _PngWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._q.put(None)
-        self._thread.join()
-        if self._error is not None and exc[0] is None:
-            raise self._error
 
 
 def write_euroc_folder(out: Path, *, imu: ImuData, noise: ImuNoise, truth: Trajectory,
@@ -75,7 +41,7 @@ def write_euroc_folder(out: Path, *, imu: ImuData, noise: ImuNoise, truth: Traje
     cam_dir = mav / "cam0" / "data"
     cam_dir.mkdir(parents=True, exist_ok=True)
     stamps = []
-    with _PngWriter() as writer:
+    with ImageWriter() as writer:
         for t in frames:
             img = render_frame(int(t))
             writer.put(cam_dir / f"{int(t)}.png", img)

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from vio_ros.core.io.formats import ImuData
+from vio_ros.core.io.image_writer import ImageWriter
 from vio_ros.core.trajectory import Trajectory
 
 EARTH_RADIUS_M = 6_378_137.0
@@ -44,12 +45,13 @@ def write_malaga_extract(out: Path, name: str, body: Trajectory, imu: ImuData, *
     images.mkdir(parents=True, exist_ok=True)
     t0, t1 = int(imu.t_ns[0]), int(imu.t_ns[-1])
     names = []
-    for t in np.arange(t0 + 50_000_000, t1 - 50_000_000, int(1e9 / image_rate_hz)):
-        img = image_fn(int(t))
-        for side in ("left", "right") if stereo else ("left",):
-            fname = f"img_CAMERA1_{_stamp(int(t))}_{side}.jpg"
-            cv2.imwrite(str(images / fname), img if side == "left" else np.roll(img, -8, 1))
-            names.append(fname)
+    with ImageWriter() as writer:
+        for t in np.arange(t0 + 50_000_000, t1 - 50_000_000, int(1e9 / image_rate_hz)):
+            img = image_fn(int(t))
+            for side in ("left", "right") if stereo else ("left",):
+                fname = f"img_CAMERA1_{_stamp(int(t))}_{side}.jpg"
+                writer.put(images / fname, img if side == "left" else np.roll(img, -8, 1))
+                names.append(fname)
     (root / f"{name}_IMAGES.txt").write_text("\n".join(names) + "\n")
     truth = body.interpolate(imu.t_ns)
     ypr = Rotation.from_quat(np.column_stack([truth.q[:, 1:], truth.q[:, 0]])).as_euler("ZYX")
