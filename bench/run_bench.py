@@ -89,19 +89,15 @@ def bench_render(frames: int = 120) -> dict[str, float]:
     The Málaga camera (800x600, photo textures) and a GoPro-like fisheye (854x480, rendered
     wider as a pinhole, then distorted), along the first 12 s of the built-in drive.
     """
-    from vio_ros.core.io.formats import CameraConfig
+    from bench.calibration_bench import FISHEYE
     from vio_ros.core.sim.imu_synth import builtin_drive
     from vio_ros.tools import vio_simulate
 
     body = builtin_drive(12.0, 200.0, seed=1)
     t_ns = np.linspace(body.t_ns[0], body.t_ns[-1], frames).astype(np.int64)
-    fish = CameraConfig(T_BS=vio_simulate.default_camera(20.0).T_BS,
-                        intrinsics=np.array([390.3, 390.0, 428.4, 242.6]),
-                        distortion=np.array([0.0426, 0.0362, -0.0338, 0.0125]),
-                        resolution=(854, 480), rate_hz=20.0, distortion_model="equidistant")
     out: dict[str, float] = {}
     for name, cam, texture in (("malaga_photo", vio_simulate.default_camera(20.0), "photo"),
-                               ("fisheye_procedural", fish, "procedural")):
+                               ("fisheye_procedural", FISHEYE, "procedural")):
         render = vio_simulate.frame_renderer(body, cam, "street",
                                              vio_simulate.load_photos(texture))
         t = time.perf_counter()
