@@ -88,6 +88,8 @@ vo:
   init_max_frames: 40
   ransac_threshold_px: 1.5
   min_tracked_points: 25
+  relocalize_max_s: 1.0
+  relocalize_min_inliers: 50
   keyframe_min_tracked_ratio: 0.7
   keyframe_parallax_px: 25.0
   keyframe_max_frames: 15

@@ -81,23 +81,52 @@ def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> 
     assert m["init_delay_s"] is None and m["final_scale_error"] is None
 
 
-def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
-                                                           tmp_path: Path) -> None:
-    """Black frames make the VO lose track; its new map's unit is measured by the filter."""
+def _occluded_copy(rendered_drive: Path, tmp_path: Path, frames: int) -> tuple[Path, int]:
+    """Copy the rendered drive with ``frames`` black frames from 72 % of it: (folder, cut)."""
     import cv2
-
-    from vio_ros.core.evaluation.fusion import true_scale
-    from vio_ros.core.io.euroc import read_euroc_dataset
-    from vio_ros.core.trajectory import Trajectory
 
     gap = tmp_path / "gap"
     shutil.copytree(rendered_drive, gap)
     files = sorted((gap / "mav0" / "cam0" / "data").glob("*.png"))
     cut = int(len(files) * 0.72)
-    for f in files[cut:cut + 8]:
+    for f in files[cut:cut + frames]:
         cv2.imwrite(str(f), np.zeros((600, 800), np.uint8))
+    return gap, cut
+
+
+def test_vio_run_through_an_occlusion_keeps_its_map_and_lambda(rendered_drive: Path,
+                                                               tmp_path: Path) -> None:
+    """
+    Three black frames lose the VO's map; it is found again, so the filter keeps its lambda.
+
+    (After 8 black frames there, in a turn, too few of the map's points are still in view: the
+    VO starts a new map, tested below.)
+    """
+    gap, _ = _occluded_copy(rendered_drive, tmp_path, 3)
     out = tmp_path / "run"
     assert vio_run.main(["--dataset", str(gap), "--out", str(out), "--quiet", "--no-plots"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["vo"]["relocalizations"] == 1 and m["vo"]["reinitializations"] == 0
+    assert m["vo"]["maps"] == 1 and m["reanchors"] == 0
+    assert m["rejected_updates"] <= 0.05 * m["updates"]
+    assert m["ate_se3_m"] < 0.03 * m["path_length_m"]
+    # one unit over the whole drive, the gap included
+    assert m["final_scale_error"] < 0.05
+
+
+def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
+                                                           tmp_path: Path) -> None:
+    """Without relocalisation the VO starts a new map; its unit is measured by the filter."""
+    from vio_ros.core.evaluation.fusion import true_scale
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.trajectory import Trajectory
+
+    gap, cut = _occluded_copy(rendered_drive, tmp_path, 8)
+    cfg = tmp_path / "no_reloc.yaml"
+    cfg.write_text("vo:\n  relocalize_max_s: 0.0\n")
+    out = tmp_path / "run"
+    assert vio_run.main(["--dataset", str(gap), "--out", str(out), "--quiet", "--no-plots",
+                         "--config", str(cfg)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["vo"]["reinitializations"] == 1 and m["reanchors"] >= 1
     assert m["rejected_updates"] <= 0.05 * m["updates"]
@@ -110,7 +139,7 @@ def test_vio_run_through_an_occlusion_rescales_the_new_map(rendered_drive: Path,
     lam2 = true_scale(Trajectory(vo.t_ns[after], vo.p[after], vo.q[after]), ds.gt, ds.camera)
     assert abs(m["final_scale"] / lam2 - 1.0) < 0.1
     # the per-map evaluation sees both maps, each against its own unit
-    vio, _ = vio_run.run(ds, vio_run.PipelineOptions(), progress=False)
+    vio, _ = vio_run.run(ds, vio_run.load_options(str(cfg)), progress=False)
     assert vio.pipeline.init_ns is not None
     both = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=0.0)
     too_late = vio_run.scale_error_all_maps(vio, ds, vio.pipeline.init_ns, after_s=1e3)

@@ -19,8 +19,9 @@ from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
 
 
 def run_vo(ds: EurocDataset, frames: list[int] | None = None,
-           blank: set[int] | None = None, defer: bool = False) -> list[VoResult]:
-    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+           blank: set[int] | None = None, defer: bool = False,
+           vo: VisualOdometry | None = None) -> list[VoResult]:
+    vo = vo or VisualOdometry(CameraModel.from_config(ds.camera))
     out = []
     for k in frames if frames is not None else range(len(ds.frame_ns)):
         img = ds.image(k)
@@ -77,10 +78,42 @@ def test_vo_tracks_a_rendered_drive_with_small_error(drive: EurocDataset, defer:
     assert np.mean([r.inliers for r in res[first:]]) > 60
 
 
+@pytest.mark.parametrize("defer", [False, True])
+def test_vo_finds_its_map_again_after_an_occlusion(drive: EurocDataset, defer: bool) -> None:
+    """0.4 s of black frames: the lost map is found again, in the same unit and place."""
+    n = len(drive.frame_ns)
+    gap = set(range(n // 2, n // 2 + 8))
+    vo = VisualOdometry(CameraModel.from_config(drive.camera))
+    res = run_vo(drive, blank=gap, defer=defer, vo=vo)
+    states = [r.state for r in res]
+    assert states[min(gap)] is VoState.LOST
+    assert all(states[k] is not VoState.TRACKING for k in sorted(gap))
+    back = max(gap) + 1
+    assert all(r.state is VoState.TRACKING for r in res[back:])  # on the first frame after it
+    assert {r.map_id for r in res if r.state is VoState.TRACKING} == {0}
+    assert vo.stats.relocalizations == 1 and vo.stats.reinitializations == 0
+    # one Sim(3) from before the gap holds after it: the same map, its unit and its frame
+    first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
+    before = res[first:min(gap)]
+    after = res[back:]
+    p_b = np.array([r.T_VC[:3, 3] for r in before])  # type: ignore[index]
+    p_a = np.array([r.T_VC[:3, 3] for r in after])  # type: ignore[index]
+    g_b = camera_truth(drive, np.array([r.t_ns for r in before]))
+    g_a = camera_truth(drive, np.array([r.t_ns for r in after]))
+    al = umeyama(p_b, g_b, with_scale=True)
+    moved = al.apply(p_a[:20]) - g_a[:20]  # the first second after the gap
+    path = float(np.sum(np.linalg.norm(np.diff(g_b, axis=0), axis=1)))
+    assert float(np.max(np.linalg.norm(moved, axis=1))) < 0.01 * path
+    s_a = umeyama(p_a, g_a, with_scale=True).scale
+    assert abs(s_a / al.scale - 1.0) < 0.02
+
+
 def test_vo_reinitialises_with_a_new_map_after_an_occlusion(drive: EurocDataset) -> None:
+    """Without relocalisation the same gap starts a new map."""
     n = len(drive.frame_ns)
     gap = set(range(n // 2, n // 2 + 8))  # 0.4 s of black frames
-    res = run_vo(drive, blank=gap)
+    vo = VisualOdometry(CameraModel.from_config(drive.camera), VoOptions(relocalize_max_s=0.0))
+    res = run_vo(drive, blank=gap, vo=vo)
     states = [r.state for r in res]
     assert VoState.LOST in [states[k] for k in sorted(gap)]
     assert all(states[k] is not VoState.TRACKING for k in sorted(gap)[1:])
@@ -89,6 +122,7 @@ def test_vo_reinitialises_with_a_new_map_after_an_occlusion(drive: EurocDataset)
     assert len(tracked) > 0.6 * len(after)
     before_ids = {r.map_id for r in res[:min(gap)] if r.state is VoState.TRACKING}
     assert before_ids == {0} and {r.map_id for r in tracked} == {1}
+    assert vo.stats.relocalizations == 0
 
 
 def test_static_camera_never_initialises(drive: EurocDataset) -> None:

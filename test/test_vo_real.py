@@ -124,25 +124,41 @@ def test_speed_reference_integrates_the_trapezoid(tmp_path: Path) -> None:
     assert sp.distance(50_000_000, 100_000_000) == pytest.approx(0.05 * 11.5)
 
 
-def test_vo_reinitialises_within_a_second_of_a_blackout(rendered_drive: Path) -> None:
-    """Two black frames mid-drive lose the map; a new one starts well within 1 s."""
+@pytest.mark.parametrize("relocalize_s", [1.0, 0.0], ids=["relocalised", "new_map"])
+def test_vo_tracks_again_within_a_second_of_a_blackout(rendered_drive: Path,
+                                                       relocalize_s: float) -> None:
+    """
+    Two black frames mid-drive lose the map; tracking is back well within 1 s.
+
+    By default the lost map is found again (same map id, no new initialisation); without
+    relocalisation a new map starts.
+    """
     from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.options import VoOptions
     from vio_ros.core.vo.camera import CameraModel
     from vio_ros.core.vo.odometry import VisualOdometry, VoState
 
     ds = read_euroc_dataset(rendered_drive)
-    vo = VisualOdometry(CameraModel.from_config(ds.camera))
+    vo = VisualOdometry(CameraModel.from_config(ds.camera),
+                        VoOptions(relocalize_max_s=relocalize_s))
     k_dark = int(0.75 * len(ds.frame_ns))  # 9 s: the car drives
     states = []
     for k, (t, img) in enumerate(zip(ds.frame_ns, ds.images())):
         if k_dark <= k < k_dark + 2:
             img = np.zeros_like(img)
-        states.append((t, vo.process(img, t).state))
-    lost = [t for t, s in states if s is VoState.LOST]
+        r = vo.process(img, t)
+        states.append((t, r.state, r.map_id))
+    lost = [t for t, s, _ in states if s is VoState.LOST]
     assert lost, "the blackout must lose the map"
-    back = [t for t, s in states if s is VoState.TRACKING and t > lost[0]]
-    assert back and (back[0] - lost[0]) * 1e-9 <= 1.0
-    assert vo.stats.reinitializations == 1
+    back = [(t, m) for t, s, m in states if s is VoState.TRACKING and t > lost[0]]
+    assert back and (back[0][0] - lost[0]) * 1e-9 <= 1.0
+    if relocalize_s > 0:
+        assert back[0][0] == ds.frame_ns[k_dark + 2]  # the first frame after the blackout
+        assert {m for _, m in back} == {0}
+        assert vo.stats.relocalizations == 1 and vo.stats.reinitializations == 0
+    else:
+        assert {m for _, m in back} == {1}
+        assert vo.stats.relocalizations == 0 and vo.stats.reinitializations == 1
 
 
 @pytest.mark.parametrize("name", ["gopro_karma", "gopro_max"])

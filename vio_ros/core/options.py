@@ -225,6 +225,13 @@ class VoOptions:
     init_max_frames: int = 40  # restart the reference frame after this many frames [-]
     ransac_threshold_px: float = 1.5  # essential/PnP RANSAC inlier threshold [px]
     min_tracked_points: int = 25  # fewer PnP inliers than this -> lost [-]
+    relocalize_max_s: float = 1.0  # after a loss the VO keeps the lost map this long and tries,
+    # on every frame, to find it again (its points projected from the dead-reckoned pose, matched
+    # by ORB descriptor, PnP): found, it goes on in the same map and unit. A new map's
+    # initialisation runs meanwhile; whichever succeeds first wins (0: a new map only) [s]
+    relocalize_min_inliers: int = 50  # PnP inliers a map found again needs (above
+    # min_tracked_points: on a rendered street after 0.4 s of black frames it was found with 34
+    # and lost again on the next frame) [-]
     keyframe_min_tracked_ratio: float = 0.7  # keyframe when mapped tracks fall below this
     # fraction of those at the last keyframe [-]
     keyframe_parallax_px: float = 25.0  # ... or the median flow since it exceeds this [px]
@@ -274,7 +281,8 @@ class VoOptions:
         """Raise OptionsError naming the first invalid field."""
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name in ("reuse_min_keyframes", "klt_max_fb_error_px", "klt_back_levels"):
+            if f.name in ("reuse_min_keyframes", "klt_max_fb_error_px", "klt_back_levels",
+                          "relocalize_max_s"):
                 _require(self, f.name, value >= 0, "must be >= 0")
             elif f.name == "ground_camera_pitch_deg":
                 _require(self, f.name, abs(value) < 80.0, "must be within (-80, 80)")

@@ -65,6 +65,17 @@ class LocalMap:
         self.views.clear()
         self.kfs.clear()
 
+    def successor(self) -> LocalMap:
+        """Return an empty map with these options whose point and keyframe ids go on from here."""
+        new = LocalMap(self.options)
+        new._next_point, new._next_kf = self._next_point, self._next_kf
+        return new
+
+    def continue_ids(self, other: LocalMap) -> None:
+        """Go on with ids past those ``other`` gave out (this map is in use again after it)."""
+        self._next_point = max(self._next_point, other._next_point)
+        self._next_kf = max(self._next_kf, other._next_kf)
+
     def new_keyframe_id(self) -> int:
         """Return a fresh keyframe id."""
         self._next_kf += 1

@@ -17,8 +17,10 @@ Pipeline per frame (all in the caller's thread; no threads inside):
    keyframe are triangulated into new points; new ORB features fill the empty image regions; a local
    bundle adjustment (a bounded number of least-squares evaluations, so tracking never stalls)
    refines the window; points with large reprojection errors or no observer are culled.
-5. Lost (too few PnP inliers): the map is dropped and initialisation starts again; the next map gets
-   a new ``map_id`` (the fusion re-anchors the vision frame on a change).
+5. Lost (too few PnP inliers): initialisation starts again; the next map gets a new ``map_id``
+   (the fusion re-anchors the vision frame on a change). Meanwhile, for ``relocalize_max_s``, the
+   lost map is kept and looked for in every frame (:mod:`.relocalizer`); found, the VO goes on in
+   it with the same ``map_id`` and unit.
 
 Frames: V is the camera frame of the first initialisation frame of the current map; poses are
 ``T_VC`` (camera in V) with positions in VO units.
@@ -47,6 +49,7 @@ from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
 from vio_ros.core.vo.local_map import LocalMap
+from vio_ros.core.vo.relocalizer import LostMap, relocalize
 from vio_ros.core.vo.tracker import KltTracker
 from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
 
@@ -99,6 +102,7 @@ class VoStats:
     keyframes: int = 0
     reinitializations: int = 0  # maps started after the first
     lost: int = 0
+    relocalizations: int = 0  # lost maps found again (no new map)
     inliers_sum: int = 0
     ba_runs: int = 0
     revived_points: int = 0  # retired map points found again at keyframes
@@ -144,6 +148,10 @@ class VisualOdometry:
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
         self._next_track = 0
+        self._lost: LostMap | None = None  # the map last lost, while it may be found again
+        # the last frame tracked: image, raw pixels (N, 2) and map points (N,) of its mapped tracks
+        self._last_good: tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int64]] | None \
+            = None
         p = np.radians(o.ground_camera_pitch_deg)
         self._down_C = np.array([0.0, np.cos(p), np.sin(p)])  # the road's normal, camera frame
         self._ground = self._new_ground()
@@ -158,6 +166,8 @@ class VisualOdometry:
         self._ref = None
         self._vel = None
         self._ground = self._new_ground()  # a new map has a new unit
+        self._lost = None
+        self._last_good = None
         self.state = VoState.INITIALIZING
 
     def _new_ground(self) -> ground.GroundScale | None:
@@ -183,6 +193,9 @@ class VisualOdometry:
         self._defer = defer_mapping
         self.stats.frames += 1
         R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
+        if self.state is VoState.TRACKING and self._prev_img is not None:
+            tr, m = self._tracks, self._tracks.mp >= 0  # kept, should this frame lose the map
+            self._last_good = (self._prev_img, tr.raw[m].copy(), tr.mp[m].copy())
         if self._prev_img is not None and len(self._tracks):
             self._track_klt(image, R_cur_prev)
         self._prev_img = image
@@ -190,7 +203,8 @@ class VisualOdometry:
         if self.state is VoState.TRACKING:
             result = self._track_frame(image, t_ns, R_cur_prev)
         else:
-            result = self._initialize(image, t_ns, R_cur_prev)
+            found = self._relocalize(image, t_ns, R_cur_prev) if self._lost is not None else None
+            result = found or self._initialize(image, t_ns, R_cur_prev)
         if result.state is VoState.TRACKING:
             self.stats.tracked_frames += 1
             self.stats.inliers_sum += result.inliers
@@ -263,7 +277,7 @@ class VisualOdometry:
         tr = self._tracks
         mapped = np.nonzero(tr.mp >= 0)[0]
         if len(mapped) < o.min_tracked_points:
-            return self._lose(image, t_ns, len(tr))
+            return self._lose(image, t_ns, len(tr), R_cur_prev)
         X = self._map.positions(tr.mp[mapped])
         uv = tr.uv[mapped]
         R_p, t_p = self._predict(R_cur_prev)
@@ -273,7 +287,7 @@ class VisualOdometry:
             reprojectionError=o.ransac_threshold_px * 2, confidence=0.999,
             flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok or inl is None or len(inl) < o.min_tracked_points:
-            return self._lose(image, t_ns, len(tr))
+            return self._lose(image, t_ns, len(tr), R_cur_prev)
         inl = inl.ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], cam.K, None, rvec, tvec)
         R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
@@ -282,7 +296,7 @@ class VisualOdometry:
                                      np.arange(len(X)), uv, cam.K)
         good = err < o.ransac_threshold_px * 2
         if good.sum() < o.min_tracked_points:
-            return self._lose(image, t_ns, len(tr))
+            return self._lose(image, t_ns, len(tr), R_cur_prev)
         keep = np.ones(len(tr), dtype=bool)
         keep[mapped[~good]] = False
         self._tracks = tr.select(keep)
@@ -319,11 +333,61 @@ class VisualOdometry:
                 return True
         return False
 
-    def _lose(self, image: NDArray[np.uint8], t_ns: int, tracked: int) -> VoResult:
+    def _lose(self, image: NDArray[np.uint8], t_ns: int, tracked: int,
+              R_cur_prev: Array | None) -> VoResult:
         self.stats.lost += 1
+        lost = None
+        if self.options.relocalize_max_s > 0 and self._map.kfs and self._last_good is not None:
+            lost = LostMap(self._map, self.map_id, self._R_CV.copy(), self._t_CV.copy(),
+                           self._vel, t_ns, self._ground, self._unit_ns, *self._last_good)
+            self._map = self._map.successor()  # the new map's ids go on from the lost one's
         self.reset()
         self._start_reference(image, t_ns)
+        self._lost = lost
+        if lost is not None:  # this very frame may show it again (its tracks were what failed)
+            found = self._relocalize(image, t_ns, R_cur_prev)
+            if found is not None:
+                return found
         return VoResult(t_ns, VoState.LOST, self.map_id, tracked=tracked)
+
+    def _relocalize(self, image: NDArray[np.uint8], t_ns: int,
+                    R_cur_prev: Array | None) -> VoResult | None:
+        """Look for the lost map in this frame; found, go on in it (see :mod:`.relocalizer`)."""
+        lost = self._lost
+        assert lost is not None
+        o = self.options
+        if (t_ns - lost.t_ns) * 1e-9 > o.relocalize_max_s:
+            self._lost = None  # too long: only the new map's initialisation goes on
+            return None
+        lost.advance(R_cur_prev)
+        found = relocalize(lost, image, self.camera, self._klt, o)
+        if found is None:
+            return None
+        # the lost map is the map again; the new one's reference frame is dropped
+        lost.map.continue_ids(self._map)
+        self._map = lost.map
+        self.map_id, self._ground, self._unit_ns = lost.map_id, lost.ground, lost.unit_ns
+        self._lost, self._ref = None, None
+        n = len(found.pids)
+        tid = np.arange(self._next_track, self._next_track + n, dtype=np.int64)
+        self._next_track += n
+        desc = np.array([self._map.desc[int(i)] for i in found.pids], dtype=np.uint8)
+        self._tracks = Tracks(found.raw, found.uv, found.pids.copy(),
+                              np.full(n, self._map.kfs[-1].id, np.int64), found.uv.copy(),
+                              desc, tid)
+        self._R_CV, self._t_CV, self._vel = found.R_CV, found.t_CV, lost.vel
+        self.state = VoState.TRACKING
+        self.stats.relocalizations += 1
+        cov = self._pose_covariance(found.X, found.uv)
+        if self._defer:  # a keyframe here: new features, the BA with the pose found
+            self._deferred = image
+        else:
+            self._make_keyframe(image)
+        R_VC, p_VC = invert(self._R_CV, self._t_CV)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_VC, p_VC
+        return VoResult(t_ns, VoState.TRACKING, self.map_id, T, cov, n, len(self._tracks),
+                        len(self._map.points), True, self._unit_ns)
 
     def _pose_covariance(self, X: Array, uv: Array) -> Array:
         """6x6 covariance of (p_VC, theta in V) from the reprojection information."""
@@ -416,6 +480,7 @@ class VisualOdometry:
         R, t = found.R, found.t
         # the new map
         self.map_id += 1
+        self._lost = None  # a new map: the lost one is not looked for any more
         if self.map_id > 0:
             self.stats.reinitializations += 1
         kf0 = Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
