@@ -29,6 +29,8 @@ def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
     assert int(d["dropped_frames"]) <= 0.06 * int(d["images"]), d
     # config/malaga.yaml: the node's VO holds its unit with the road at most keyframes
     assert int(d["vo_ground_fits"]) > 0.5 * int(d["vo_keyframes"]) > 0, d
+    # every tracking failure ends in a map found again or a new one (or the end of the bag)
+    assert int(d["vo_relocalizations"]) + int(d["vo_reinitializations"]) <= int(d["vo_lost"]), d
     # lambda and ATE (two runs here: final error 0.8 % and 3.0 %, within 5 % after 4.5-5.8 s,
     # ATE 1.2-1.6 % of the 63 m path; the bounds leave room for a loaded CI machine)
     assert m["final_scale_error"] is not None and m["final_scale_error"] < 0.06

@@ -574,6 +574,10 @@ class VioNode(Node):
             # the VO thread's counters (plain ints, read without a lock)
             "vo_keyframes": str(vo_stats.keyframes if vo_stats else 0),
             "vo_ground_fits": str(vo_stats.ground_fits if vo_stats else 0),  # vo.ground_scale
+            # tracking failures, and how they ended: the map found again, or a new map (unit)
+            "vo_lost": str(vo_stats.lost if vo_stats else 0),
+            "vo_relocalizations": str(vo_stats.relocalizations if vo_stats else 0),
+            "vo_reinitializations": str(vo_stats.reinitializations if vo_stats else 0),
             "image_to_odometry_latency_ms_p50": f"{self.latency_ms(50):.2f}",
             "image_to_odometry_latency_ms_p95": f"{self.latency_ms(95):.2f}",
             "image_to_odometry_latency_ms_p99": f"{self.latency_ms(99):.2f}",
