@@ -160,7 +160,7 @@ def scale_error_all_maps(vio: VisualInertialOdometry, ds: EurocDataset, start_ns
 
 def vo_statistics(vo: VisualOdometry, results: list[VoResult],
                   frame_s: list[float]) -> dict[str, Any]:
-    """Tracked fraction, re-initialisations, mean inliers, keyframes and timing of the VO."""
+    """Tracked fraction, re-initialisations, maps found again, inliers, keyframes, timing."""
     st = vo.stats
     res = results
     first = next((k for k, r in enumerate(res) if r.state is VoState.TRACKING), None)
@@ -419,7 +419,8 @@ def main(argv: list[str] | None = None) -> int:
         fusion_plots(result, inputs, out, lam)
     v = m["vo"]
     print(f"vio_run: {v['frames']} frames, VO tracked {100 * v['tracked_fraction']:.1f} % "
-          f"({v['reinitializations']} re-initialisations, {v['mean_inliers']:.0f} inliers), "
+          f"({v['reinitializations']} re-initialisations, {v['relocalizations']} maps found "
+          f"again, {v['mean_inliers']:.0f} inliers), "
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
