@@ -89,7 +89,7 @@ vo:
   ransac_threshold_px: 1.5
   min_tracked_points: 25
   relocalize_max_s: 1.0
-  relocalize_min_inliers: 50
+  relocalize_min_ratio: 0.35
   keyframe_min_tracked_ratio: 0.7
   keyframe_parallax_px: 25.0
   keyframe_max_frames: 15

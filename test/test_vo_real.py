@@ -9,6 +9,7 @@ them beyond the defaults the renders use.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -54,6 +55,33 @@ def test_eisats_real_drive_tracks_in_one_map_and_holds_its_unit(
     assert u["unit_windows"] >= 5
     assert u["unit_max_deviation"] <= 0.05
     assert 160.0 < m["speed_path_length_m"] < 175.0  # the README's 169.2 m
+
+
+@pytest.mark.parametrize(("name", "black"), [("kitti06_snippet", 1), ("eisats_bridge", 3)])
+def test_real_drive_through_black_frames_keeps_its_one_map(data_dir: Path, tmp_path: Path,
+                                                           name: str, black: int) -> None:
+    """
+    Black frames mid-drive in the real folders: the VO finds its map again (one map, one unit).
+
+    Measured: KITTI 06 (10 Hz, 1.15 m a frame) with frame 25 black: 1 map, ATE 0.14 % of the
+    path (0.20 % without the black frame); EISATS (21 Hz) with frames 25-27 black: 1 map, its
+    unit within 1.7 % of its mean. Without relocalisation each starts a second map.
+    """
+    src = real_folder(data_dir, name, "times.txt")
+    folder = tmp_path / name  # a copy in the test's tmp: the shared data stay untouched
+    shutil.copytree(src, folder)
+    frames = sorted((folder / "image_0").glob("*.png"))
+    for f in frames[25:25 + black]:
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(f), np.zeros_like(img))
+    m = _vo_run(folder, tmp_path / "run")
+    v = m["vo"]
+    assert v["maps"] == 1 and v["relocalizations"] == 1 and v["reinitializations"] == 0
+    assert v["tracked_fraction"] >= 0.95
+    if name == "kitti06_snippet":  # ground truth: the ATE
+        assert m["vo_ate_sim3_pct_of_path"] <= 0.5
+    else:  # the speed channel: the VO's unit over the drive
+        assert v["unit_vs_speed"]["unit_max_deviation"] <= 0.05
 
 
 def test_euroc_real_standstill_frames_do_not_invent_motion(data_dir: Path) -> None:

@@ -229,9 +229,10 @@ class VoOptions:
     # on every frame, to find it again (its points projected from the dead-reckoned pose, matched
     # by ORB descriptor, PnP): found, it goes on in the same map and unit. A new map's
     # initialisation runs meanwhile; whichever succeeds first wins (0: a new map only) [s]
-    relocalize_min_inliers: int = 50  # PnP inliers a map found again needs (above
-    # min_tracked_points: on a rendered street after 0.4 s of black frames it was found with 34
-    # and lost again on the next frame) [-]
+    relocalize_min_ratio: float = 0.35  # PnP inliers a map found again needs, as a fraction of
+    # the mapped tracks of the last frame tracked (and at least min_tracked_points): on a
+    # rendered street after 0.4 s of black frames it was found with 34 of ~155 and lost again
+    # on the next frame [-]
     keyframe_min_tracked_ratio: float = 0.7  # keyframe when mapped tracks fall below this
     # fraction of those at the last keyframe [-]
     keyframe_parallax_px: float = 25.0  # ... or the median flow since it exceeds this [px]
@@ -293,6 +294,7 @@ class VoOptions:
                  "must be < 1")
         _require(self, "init_max_homography_ratio", self.init_max_homography_ratio <= 1.0,
                  "must be <= 1")
+        _require(self, "relocalize_min_ratio", self.relocalize_min_ratio <= 1.0, "must be <= 1")
         _require(self, "ground_max_step", self.ground_max_step < 0.5, "must be < 0.5")
         _require(self, "ground_inlier_ratio", self.ground_inlier_ratio < 1.0, "must be < 1")
         _require(self, "ground_max_tilt_deg", self.ground_max_tilt_deg < 90.0, "must be < 90")

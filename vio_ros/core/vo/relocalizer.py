@@ -9,7 +9,8 @@ rotation between frames when given, else the last frame-to-frame rotation; the l
 per frame). On every frame in that time, :func:`relocalize` tracks those pixels from the last
 tracked frame straight into the new one with the VO's forward-backward KLT, each starting where
 its map point projects from the dead-reckoned pose, and solves PnP with RANSAC from that pose.
-With ``relocalize_min_inliers`` inliers after a motion-only refinement the VO goes on in the same
+With enough inliers after a motion-only refinement (``relocalize_min_ratio`` of the lost
+frame's mapped tracks, at least ``min_tracked_points``) the VO goes on in the same
 map (same ``map_id``, same unit). The new map's initialisation runs on the same frames
 meanwhile; whichever succeeds first wins.
 
@@ -95,10 +96,10 @@ def relocalize(lost: LostMap, image: NDArray[np.uint8], camera: CameraModel, klt
 
     Two passes: the tracks start where the dead-reckoned pose projects their points, then,
     from the pose that pass found, again (a guess several frames old can be tens of pixels off,
-    and the tracks it loses the found pose brings back). Returns None when fewer than
-    ``relocalize_min_inliers`` tracks survive KLT, RANSAC and the refinement.
+    and the tracks it loses the found pose brings back). Returns None when too few tracks
+    survive KLT, RANSAC and the refinement.
     """
-    if len(lost.pids) < options.relocalize_min_inliers:
+    if len(lost.pids) < options.min_tracked_points:
         return None
     X = lost.map.positions(lost.pids)
     first = _pass(lost, X, lost.R_CV, lost.t_CV, image, camera, klt, options)
@@ -110,9 +111,9 @@ def relocalize(lost: LostMap, image: NDArray[np.uint8], camera: CameraModel, klt
 
 def _pass(lost: LostMap, X_all: Array, R_CV: Array, t_CV: Array, image: NDArray[np.uint8],
           camera: CameraModel, klt: KltTracker, options: VoOptions) -> Relocalization | None:
-    """One KLT + PnP pass from the pose (R_CV, t_CV); None below ``relocalize_min_inliers``."""
+    """One KLT + PnP pass from the pose (R_CV, t_CV); None with too few inliers (see below)."""
     o = options
-    need = o.relocalize_min_inliers
+    need = max(o.min_tracked_points, int(np.ceil(o.relocalize_min_ratio * len(lost.pids))))
     p_C = X_all @ R_CV.T + t_CV
     front = p_C[:, 2] > 1e-6
     if np.count_nonzero(front) < need:
