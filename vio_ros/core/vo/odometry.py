@@ -49,6 +49,7 @@ from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
 from vio_ros.core.vo.local_map import LocalMap
+from vio_ros.core.vo.pnp import solve_pnp
 from vio_ros.core.vo.relocalizer import LostMap, relocalize
 from vio_ros.core.vo.tracker import KltTracker
 from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
@@ -281,22 +282,11 @@ class VisualOdometry:
         X = self._map.positions(tr.mp[mapped])
         uv = tr.uv[mapped]
         R_p, t_p = self._predict(R_cur_prev)
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X, uv, cam.K, None, cv2.Rodrigues(R_p)[0], t_p.reshape(3, 1).copy(),
-            useExtrinsicGuess=True, iterationsCount=100,
-            reprojectionError=o.ransac_threshold_px * 2, confidence=0.999,
-            flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok or inl is None or len(inl) < o.min_tracked_points:
+        pose = solve_pnp(X, uv, cam.K, R_p, t_p, o.ransac_threshold_px * 2,
+                         o.min_tracked_points, 100)
+        if pose is None:
             return self._lose(image, t_ns, len(tr), R_cur_prev)
-        inl = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], cam.K, None, rvec, tvec)
-        R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
-        t = np.asarray(tvec, dtype=np.float64).ravel()
-        err = ba.reprojection_errors(R[None], t[None], X, np.zeros(len(X), np.int64),
-                                     np.arange(len(X)), uv, cam.K)
-        good = err < o.ransac_threshold_px * 2
-        if good.sum() < o.min_tracked_points:
-            return self._lose(image, t_ns, len(tr), R_cur_prev)
+        R, t, good = pose
         keep = np.ones(len(tr), dtype=bool)
         keep[mapped[~good]] = False
         self._tracks = tr.select(keep)

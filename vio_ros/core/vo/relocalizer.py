@@ -25,15 +25,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.options import VoOptions
-from vio_ros.core.vo import ba
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.ground import GroundScale
 from vio_ros.core.vo.local_map import LocalMap
+from vio_ros.core.vo.pnp import solve_pnp
 from vio_ros.core.vo.tracker import KltTracker
 
 Array = NDArray[Any]
@@ -125,19 +124,8 @@ def _pass(lost: LostMap, X_all: Array, R_CV: Array, t_CV: Array, image: NDArray[
         return None
     raw, X, pids = nxt[ok], X[ok], pids[ok]
     uv = camera.undistort(raw)
-    found, rvec, tvec, inl = cv2.solvePnPRansac(
-        X, uv, camera.K, None, cv2.Rodrigues(R_CV)[0], t_CV.reshape(3, 1).copy(),
-        useExtrinsicGuess=True, iterationsCount=200, reprojectionError=o.ransac_threshold_px * 2,
-        confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not found or inl is None or len(inl) < need:
+    pose = solve_pnp(X, uv, camera.K, R_CV, t_CV, o.ransac_threshold_px * 2, need, 200)
+    if pose is None:
         return None
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[inl], camera.K, None, rvec, tvec)
-    R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
-    t = np.asarray(tvec, dtype=np.float64).ravel()
-    err = ba.reprojection_errors(R[None], t[None], X, np.zeros(len(X), np.int64),
-                                 np.arange(len(X)), uv, camera.K)
-    good = err < o.ransac_threshold_px * 2
-    if np.count_nonzero(good) < need:
-        return None
+    R, t, good = pose
     return Relocalization(R, t, raw[good], uv[good], pids[good], X[good])
