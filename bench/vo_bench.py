@@ -7,6 +7,8 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``vo_reuse_ms_per_frame_median`` / ``_p95``: the VO with ``reuse_map_points`` (config/euroc.yaml);
 - ``vo_ground_ms_per_frame_median`` / ``_p95``: the VO with config/malaga.yaml's VO section
   (``ground_scale``: a road plane fit and a map rescale at every keyframe);
+- ``vo_reloc_lost_ms`` / ``vo_reloc_found_ms`` / ``vo_reloc_found``: two black frames at 75 %
+  of the drive: the frames that lose the map, the frame that finds it again (``_relocalization``);
 - ``pipeline_realtime_factor``: sequence duration / wall time of vio_run's loop (PNG decoding,
   VO, gyro prior, filter), single thread.
 - ``real_<folder>_vo_ms_per_frame_mean`` / ``_orb_ms_per_frame_mean`` / ``_vo_to_orb_mean_ratio``:
@@ -24,8 +26,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
-from vio_ros.core.io.euroc import read_euroc_dataset
+from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.options import PipelineOptions
 from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.vo.camera import CameraModel
@@ -65,6 +68,7 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
                 s = time.perf_counter()
                 other.process(img, t)
                 ms.append((time.perf_counter() - s) * 1e3)
+        out_reloc = _relocalization(ds, images, options)
         vio, wall = vio_run.run(ds, PipelineOptions(), progress=False)
         seq_s = (ds.frame_ns[-1] - ds.frame_ns[0]) * 1e-9
         vo_med, orb_med = statistics.median(vo_ms), statistics.median(orb_ms)
@@ -81,10 +85,34 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
         for name, ms in timed.items():
             out[f"vo_{name}_ms_per_frame_median"] = statistics.median(ms)
             out[f"vo_{name}_ms_per_frame_p95"] = float(np.percentile(ms, 95))
+        out.update(out_reloc)
         out["orb_ms_per_frame_mean"] = float(np.mean(orb_ms))
         out["vo_to_orb_mean_ratio"] = float(np.mean(vo_ms) / np.mean(orb_ms))
         out.update(run_real())
         return out
+
+
+def _relocalization(ds: EurocDataset, images: list[NDArray[np.uint8]],
+                    options: PipelineOptions) -> dict[str, float]:
+    """
+    The cost of finding a lost map again: two black frames at 75 % of the drive.
+
+    ``vo_reloc_lost_ms``: mean time of the black frames (the loss, then a search in a frame
+    that shows nothing); ``vo_reloc_found_ms``: the frame that found the map (its KLT from the
+    last tracked frame, PnP, and the keyframe it makes); ``vo_reloc_found``: 1 if it was found.
+    """
+    vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
+    k_dark = int(0.75 * len(images))
+    ms = []
+    for k, (img, t) in enumerate(zip(images, ds.frame_ns)):
+        frame = np.zeros_like(img) if k_dark <= k < k_dark + 2 else img
+        s = time.perf_counter()
+        vo.process(frame, t)
+        ms.append((time.perf_counter() - s) * 1e3)
+    return {"vo_reloc_lost_ms": float(np.mean(ms[k_dark:k_dark + 2])),
+            "vo_reloc_found_ms": ms[k_dark + 2],
+            "vo_reloc_found": float(vo.stats.relocalizations == 1
+                                    and vo.stats.reinitializations == 0)}
 
 
 REAL_FOLDERS = ("kitti06_snippet", "eisats_bridge", "gopro_karma", "gopro_max")
