@@ -95,7 +95,7 @@ def run(duration_s: float = 30.0) -> dict[str, float]:
 def _relocalization(ds: EurocDataset, images: list[NDArray[np.uint8]],
                     options: PipelineOptions) -> dict[str, float]:
     """
-    The cost of finding a lost map again: two black frames at 75 % of the drive.
+    Time finding a lost map again: two black frames at 75 % of the drive.
 
     ``vo_reloc_lost_ms``: mean time of the black frames (the loss, then a search in a frame
     that shows nothing); ``vo_reloc_found_ms``: the frame that found the map (its KLT from the
