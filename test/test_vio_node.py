@@ -464,7 +464,7 @@ class ImageRig(Rig):
         self.pub_img.publish(msg)
         return self.wait(lambda: c.images + c.bad_images > n)
 
-    def play_images(self, until_s: float | None = None) -> None:
+    def play_images(self, until_s: float | None = None, black: set[int] | None = None) -> None:
         ds = self.ds
         imu = ds.imu
         j = 0
@@ -474,7 +474,8 @@ class ImageRig(Rig):
             while j < len(imu) and imu.t_ns[j] <= t:
                 assert self.send_imu(int(imu.t_ns[j]), imu.w[j], imu.a[j])
                 j += 1
-            assert self.send_image(t, ds.image(k))
+            img = ds.image(k)
+            assert self.send_image(t, np.zeros_like(img) if black and k in black else img)
             worker = self.node.worker
             assert worker is not None
             # let the VO thread finish this frame, as a real-time stream would allow
@@ -567,6 +568,28 @@ def test_internal_vo_gives_metric_odometry_from_images(context: Context,
         assert 0.0 < lat[0] <= lat[1] <= lat[2] < 1000.0
         assert float(values["sigma_lambda"]) < 0.1 * float(values["lambda"])
         assert values["mean_lambda"] == values["sigma_mean_lambda"] == "nan"  # no wander model
+    finally:
+        rig.close()
+
+
+def test_black_frames_lose_the_map_and_the_node_finds_it_again(context: Context,
+                                                               rendered_drive: Path) -> None:
+    """Three black frames mid-drive: the VO (in its process) finds its map; no re-anchor."""
+    ds = read_euroc_dataset(rendered_drive)
+    rig = ImageRig(context, ds)
+    try:
+        cut = int(0.72 * len(ds.frame_ns))
+        rig.play_images(black={cut, cut + 1, cut + 2})
+        node = rig.node
+        assert node.pipeline.phase is Phase.RUNNING
+        values = {kv.key: kv.value for kv in node.diagnostic_status().values}
+        assert values["vo_lost"] == "1" and values["vo_relocalizations"] == "1", values
+        assert values["vo_reinitializations"] == "0" and values["reanchors"] == "0", values
+        assert values["vo_state"] == "tracking"
+        # odometry through the blackout, without a gap
+        t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom])
+        gap = (t > ds.frame_ns[cut - 5]) & (t < ds.frame_ns[cut + 8])
+        assert np.max(np.diff(t[gap])) * 1e-9 <= 0.05
     finally:
         rig.close()
 
