@@ -6,10 +6,11 @@ Pipeline per frame (all in the caller's thread; no threads inside):
 1. KLT tracks the features of the previous frame; the prediction uses the
    gyro rotation prior when given, else a constant-velocity model.
 2. Initialising: two-view geometry against a reference frame once the rotation-compensated flow is
-   large enough: essential matrix (``cv2.USAC_DEFAULT``), a homography check that waits while a
-   homography explains the matches as well (pure rotation, planar or low parallax), triangulation
-   with cheirality, reprojection and parallax checks. The unit of the map is set here, once: the
-   baseline of the two initial frames is one VO unit.
+   large enough: the essential matrix from several robust estimators, the best kept
+   (:mod:`.two_view`: no single one may silently return nothing), a homography check that waits
+   while a homography explains the matches as well (pure rotation, planar or low parallax),
+   triangulation with cheirality, reprojection and parallax checks. The unit of the map is set
+   here, once: the baseline of the two initial frames is one VO unit.
 3. Tracking: PnP with RANSAC on tracks with map points, then motion-only Levenberg-Marquardt.
    Outlier tracks are dropped.
 4. Keyframes (few mapped tracks left, flow or frame count): ORB descriptors check the KLT tracks
