@@ -51,7 +51,7 @@ from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
 from vio_ros.core.vo.local_map import LocalMap
 from vio_ros.core.vo.pnp import solve_pnp
-from vio_ros.core.vo.relocalizer import LostMap, relocalize
+from vio_ros.core.vo.relocalizer import LostMap, predict_pose, relocalize
 from vio_ros.core.vo.tracker import KltTracker
 from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
 
@@ -197,7 +197,7 @@ class VisualOdometry:
         R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
         if self.state is VoState.TRACKING and self._prev_img is not None:
             tr, m = self._tracks, self._tracks.mp >= 0  # kept, should this frame lose the map
-            self._last_good = (self._prev_img, tr.raw[m].copy(), tr.mp[m].copy())
+            self._last_good = (self._prev_img, tr.raw[m], tr.mp[m])  # (a mask's rows: copies)
         if self._prev_img is not None and len(self._tracks):
             self._track_klt(image, R_cur_prev)
         self._prev_img = image
@@ -237,13 +237,7 @@ class VisualOdometry:
     # ------------------------------------------------------------------ tracking
     def _predict(self, R_cur_prev: Array | None) -> tuple[Array, Array]:
         """Predicted T_CV of the new frame: gyro rotation and/or constant velocity."""
-        if self._vel is not None:
-            R_rel, t_rel = self._vel
-        else:
-            R_rel, t_rel = np.eye(3), np.zeros(3)
-        if R_cur_prev is not None:
-            R_rel = R_cur_prev
-        return R_rel @ self._R_CV, R_rel @ self._t_CV + t_rel
+        return predict_pose(self._R_CV, self._t_CV, self._vel, R_cur_prev)
 
     def _track_klt(self, image: NDArray[np.uint8], R_cur_prev: Array | None) -> None:
         """Move the tracks into the new frame (drop failures and out-of-image points)."""

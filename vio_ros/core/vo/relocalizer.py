@@ -64,10 +64,21 @@ class LostMap:
 
     def advance(self, R_cur_prev: Array | None) -> None:
         """Dead-reckon one frame: ``R_cur_prev`` (3, 3) the gyro's ``R_{C_cur C_prev}``, or None."""
-        R_rel, t_rel = self.vel if self.vel is not None else (np.eye(3), np.zeros(3))
-        if R_cur_prev is not None:
-            R_rel = R_cur_prev
-        self.R_CV, self.t_CV = R_rel @ self.R_CV, R_rel @ self.t_CV + t_rel
+        self.R_CV, self.t_CV = predict_pose(self.R_CV, self.t_CV, self.vel, R_cur_prev)
+
+
+def predict_pose(R_CV: Array, t_CV: Array, vel: tuple[Array, Array] | None,
+                 R_cur_prev: Array | None) -> tuple[Array, Array]:
+    """
+    Predict the next frame's ``T_CV`` from this one's (R (3, 3), t (3,) [VO units]).
+
+    ``vel``: the last frame-to-frame motion ``T_{C_k C_k-1}`` (R, t), or None (no motion);
+    ``R_cur_prev`` (3, 3): the gyro's rotation between the frames, used instead of vel's.
+    """
+    R_rel, t_rel = vel if vel is not None else (np.eye(3), np.zeros(3))
+    if R_cur_prev is not None:
+        R_rel = R_cur_prev
+    return R_rel @ R_CV, R_rel @ t_CV + t_rel
 
 
 @dataclass
@@ -110,7 +121,7 @@ def relocalize(lost: LostMap, image: NDArray[np.uint8], camera: CameraModel, klt
 
 def _pass(lost: LostMap, X_all: Array, R_CV: Array, t_CV: Array, image: NDArray[np.uint8],
           camera: CameraModel, klt: KltTracker, options: VoOptions) -> Relocalization | None:
-    """One KLT + PnP pass from the pose (R_CV, t_CV); None with too few inliers (see below)."""
+    """One KLT + PnP pass from the pose (R_CV, t_CV); None with fewer inliers than ``need``."""
     o = options
     need = max(o.min_tracked_points, int(np.ceil(o.relocalize_min_ratio * len(lost.pids))))
     p_C = X_all @ R_CV.T + t_CV
