@@ -36,6 +36,7 @@ from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.options import OptionsError
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
+from vio_ros.core.vo.tracks import GyroRotation
 from vio_ros.ros.conversions import ns_to_stamp, stamp_to_ns
 from vio_ros.ros.vio_node import VioNode
 
@@ -733,11 +734,13 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
     class SlowVo:
         def __init__(self) -> None:
             self.seen: list[tuple[int, np.ndarray | None]] = []
+            self.gyro: list[GyroRotation | None] = []
 
         def process(self, image: np.ndarray, t_ns: int, R: np.ndarray | None,
-                    defer_mapping: bool = False) -> VoResult:
+                    defer_mapping: bool = False, gyro: GyroRotation | None = None) -> VoResult:
             time.sleep(0.05)
             self.seen.append((t_ns, R))
+            self.gyro.append(gyro)
             return VoResult(t_ns, VoState.INITIALIZING, -1)
 
         def flush(self) -> None:
@@ -748,7 +751,7 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
     Rz = so3_exp(np.array([0.0, 0.0, 0.01]))
     img = np.zeros((4, 4), np.uint8)
     for k in range(6):
-        w.submit(img, k, Rz)
+        w.submit(img, k, Rz, GyroRotation(Rz, 0.001))
     deadline = time.monotonic() + 3.0
     while (not vo.seen or vo.seen[-1][0] != 5) and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -759,6 +762,10 @@ def test_vo_worker_drops_the_oldest_frame_and_keeps_the_rotation() -> None:
     # its prior spans every frame since the last processed one
     steps = 5 - (vo.seen[-2][0] if len(vo.seen) > 1 else -1)
     np.testing.assert_allclose(last_R, so3_exp(np.array([0.0, 0.0, 0.01 * steps])), atol=1e-12)
+    last_gyro = vo.gyro[-1]  # so does the local BA's bias-free rotation, and its error adds up
+    assert last_gyro is not None
+    np.testing.assert_allclose(last_gyro.R_prev_cur, last_R, atol=1e-12)
+    assert last_gyro.sigma_rad == pytest.approx(0.001 * steps)
     assert [o.result.t_ns for o in w.poll()] == [t for t, _ in vo.seen]
 
 

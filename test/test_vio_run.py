@@ -39,6 +39,38 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
         assert (out / name).stat().st_size > 0
 
 
+def test_the_running_filter_gives_the_vo_bias_free_gyro_rotations(rendered_drive: Path) -> None:
+    """
+    With ``vo.ba_gyro_prior`` the keyframes made while the filter runs carry the gyro's
+    rotation from the keyframe before, its bias removed: the camera's true rotation within
+    0.017 deg (measured; the raw gyro's, with the rendered IMU's biases, is 0.06-0.085 deg off
+    over the 0.2-0.25 s between keyframes).
+    """
+    from vio_ros.core.geometry import quats_to_rots, so3_log
+    from vio_ros.core.io.euroc import read_euroc_dataset
+    from vio_ros.core.options import PipelineOptions
+    from vio_ros.core.pipeline import Phase
+
+    ds = read_euroc_dataset(rendered_drive)
+    opts = PipelineOptions()
+    opts.vo.ba_gyro_prior = True
+    vio, _ = vio_run.run(ds, opts, progress=False)
+    assert vio.pipeline.phase is Phase.RUNNING
+    kfs = vio.vo._map.kfs
+    assert len(kfs) >= 5 and all(k.R_gyro is not None for k in kfs[1:])
+    assert ds.gt is not None
+    R_WC = quats_to_rots(ds.gt.interpolate(np.array([k.t_ns for k in kfs])).q) \
+        @ ds.camera.T_BS[:3, :3]
+    for n in range(1, len(kfs)):
+        truth = R_WC[n - 1].T @ R_WC[n]
+        err = np.degrees(np.linalg.norm(so3_log(kfs[n].R_gyro @ truth.T)))  # type: ignore
+        assert err < 0.03
+        assert 0.0 < kfs[n].gyro_sigma_rad < 0.01
+    # off: no keyframe carries one
+    vio_off, _ = vio_run.run(ds, PipelineOptions(), progress=False)
+    assert all(k.R_gyro is None for k in vio_off.vo._map.kfs)
+
+
 def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> None:
     def run(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-m", "vio_ros.tools.vio_run", *args,

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
-from vio_ros.core.geometry import quats_to_rots, so3_exp
+from vio_ros.core.geometry import quats_to_rots, so3_exp, so3_log
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, read_euroc_dataset
 from vio_ros.core.options import VoOptions
-from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
+from vio_ros.core.vio import GyroIntegrator, bias_free_rotation, camera_rotation_prior
 from vio_ros.core.vo import ba
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
+from vio_ros.core.vo.tracks import GyroRotation
 
 
 def run_vo(ds: EurocDataset, frames: list[int] | None = None,
@@ -277,6 +279,136 @@ def test_ba_holds_fixed_points_and_still_refines_the_poses() -> None:
     assert not np.allclose(res.points[~held], pb.points[~held])
     np.testing.assert_allclose(res.t_CV, t_true, atol=0.03)
     assert np.median(res.errors) < 0.5
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def test_ba_rotation_priors_pull_the_window_to_the_gyro() -> None:
+    """Weighted rotation priors move the free poses' relative rotations to the measured ones."""
+    pb, _, _ = _ba_problem(1)
+    rng = np.random.default_rng(5)
+    i, j = np.arange(4), np.arange(1, 5)
+    # "gyro" rotations 0.5-0.9 deg away from the images' (the first pair: both poses fixed)
+    G = np.array([so3_exp(rng.normal(0, 0.01, 3)) @ pb.R_CV[a] @ pb.R_CV[b].T
+                  for a, b in zip(i, j)])
+
+    def solved(w: float) -> tuple[list[float], ba.BaResult]:
+        res = ba.solve(dataclasses.replace(pb, rot_priors=ba.RotationPriors(
+            i, j, G, np.full(4, w))), 60)
+        return [_angle_deg(res.R_CV[a] @ res.R_CV[b].T @ g.T) for a, b, g in zip(i, j, G)], res
+
+    free, plain = solved(0.0)
+    ref = ba.solve(pb, 60)
+    np.testing.assert_allclose(plain.R_CV, ref.R_CV, atol=1e-12)  # weight 0 = no priors
+    held, res = solved(1e9)
+    assert min(free[1:]) > 0.3  # the images alone disagree with the priors
+    assert max(held[1:]) < 0.01  # a heavy prior wins
+    assert held[0] == pytest.approx(free[0])  # two fixed poses do not move
+    assert 0.3 < np.median(res.errors) < 3.0  # at the images' expense
+    mid, _ = solved(1e6)  # one pixel per mrad: in between
+    assert all(h < m < f for h, m, f in zip(held[1:], mid[1:], free[1:]))
+
+
+def test_ba_rotation_prior_jacobians_match_finite_differences() -> None:
+    rng = np.random.default_rng(0)
+    R = np.array([so3_exp(rng.normal(0, 0.5, 3)) for _ in range(2)])
+    pr = ba.RotationPriors(np.array([0]), np.array([1]),
+                           np.array([so3_exp(rng.normal(0, 0.2, 3)) @ R[0] @ R[1].T]), np.ones(1))
+    _, r, J_i, J_j = ba._prior_terms(R, pr)
+    for k, J in ((0, J_i[0]), (1, J_j[0])):
+        num = np.zeros((3, 3))
+        for a in range(3):
+            d = np.zeros(3)
+            d[a] = 1e-6
+            Rp, Rm = R.copy(), R.copy()
+            Rp[k], Rm[k] = so3_exp(d) @ R[k], so3_exp(-d) @ R[k]
+            num[:, a] = (ba._prior_terms(Rp, pr)[1][0] - ba._prior_terms(Rm, pr)[1][0]) / 2e-6
+        np.testing.assert_allclose(J, num, atol=2e-4)  # J_l^-1 to second order; |r| ~ 0.35 rad
+    assert np.linalg.norm(r[0]) > 0.1
+
+
+def _truth_gyro(ds: EurocDataset, bias_C: np.ndarray, sigma: float) -> list[GyroRotation | None]:
+    """Each frame's camera rotation from the previous one, from the truth, with a bias [rad/s]."""
+    assert ds.gt is not None
+    t = np.asarray(ds.frame_ns)
+    R_WC = quats_to_rots(ds.gt.interpolate(t).q) @ ds.camera.T_BS[:3, :3]
+    out: list[GyroRotation | None] = [None]
+    for k in range(1, len(t)):
+        dt = (t[k] - t[k - 1]) * 1e-9
+        out.append(GyroRotation(R_WC[k - 1].T @ R_WC[k] @ so3_exp(bias_C * dt), sigma))
+    return out
+
+
+def test_vo_holds_its_rotation_to_the_gyro_with_ba_priors(drive: EurocDataset) -> None:
+    """
+    With ``ba_gyro_prior`` each keyframe carries the chained gyro rotation from the previous one
+    and the local BA follows it: exact rotations keep the VO's rotation right; a biased gyro
+    (0.02 rad/s, trusted to 1e-5 rad) turns the VO's by about that bias over the drive.
+    """
+    cam = CameraModel.from_config(drive.camera)
+    t = np.asarray(drive.frame_ns)
+    R_WC = quats_to_rots(drive.gt.interpolate(t).q) @ drive.camera.T_BS[:3, :3]  # type: ignore
+
+    def run(gyro: list[GyroRotation | None], opts: VoOptions) -> tuple[VisualOdometry, float,
+                                                                       list[VoResult]]:
+        vo = VisualOdometry(cam, opts)
+        res = [vo.process(drive.image(k), int(t[k]), gyro=g) for k, g in enumerate(gyro)]
+        first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
+        assert all(r.state is VoState.TRACKING for r in res[first:])
+        R_a, R_b = res[first].T_VC[:3, :3], res[-1].T_VC[:3, :3]  # type: ignore[index]
+        err = _angle_deg((R_a.T @ R_b) @ (R_WC[first].T @ R_WC[-1]).T)
+        return vo, err, res
+
+    on = VoOptions(ba_gyro_prior=True, ba_gyro_prior_min_sigma_rad=1e-5)
+    vo, exact, res = run(_truth_gyro(drive, np.zeros(3), 1e-5), on)
+    kfs = vo._map.kfs
+    with_prior = [k for k in kfs if k.R_gyro is not None]
+    assert len(with_prior) == len(kfs)  # every one in the window (the map's first has left)
+    ids = [k.id for k in kfs]
+    assert [k.gyro_ref for k in kfs[1:]] == ids[:-1]  # each from the keyframe before
+    for k, ref in zip(kfs[1:], kfs[:-1]):  # the chained rotation is the camera's from there
+        assert _angle_deg(ref.R_CV @ k.R_CV.T @ k.R_gyro.T) < 0.05  # type: ignore[union-attr]
+        assert k.gyro_sigma_rad > 0
+    _, plain, _ = run([None] * len(t), VoOptions())
+    assert exact < 0.3 and exact <= plain + 0.05
+    duration = (t[-1] - t[next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)]) \
+        * 1e-9
+    _, biased, _ = run(_truth_gyro(drive, np.array([0.02, 0.0, 0.0]), 1e-5), on)
+    assert biased > 0.5 * np.degrees(0.02 * duration)  # followed the gyro, not the images
+    # a frame without a gyro rotation breaks the chain: that keyframe gets no prior
+    gaps = _truth_gyro(drive, np.zeros(3), 1e-5)
+    gap = len(t) // 2
+    gaps[gap] = None
+    vo_gap = VisualOdometry(cam, on)
+    new_kfs = []
+    for n, g in enumerate(gaps):
+        last = vo_gap._map.kfs[-1].id if vo_gap._map.kfs else None
+        vo_gap.process(drive.image(n), int(t[n]), gyro=g)
+        if n >= gap and vo_gap._map.kfs[-1].id != last:
+            new_kfs.append(vo_gap._map.kfs[-1])
+    assert len(new_kfs) >= 2
+    assert new_kfs[0].R_gyro is None and new_kfs[1].R_gyro is not None
+    # without the option the keyframes carry none
+    vo_off, _, _ = run(_truth_gyro(drive, np.zeros(3), 1e-5), VoOptions())
+    assert all(k.R_gyro is None for k in vo_off._map.kfs)
+
+
+def test_bias_free_rotation_removes_the_filters_gyro_bias() -> None:
+    w, b = np.array([0.1, -0.3, 0.5]), np.array([0.01, 0.02, -0.03])
+    g = GyroIntegrator()
+    for k in range(21):
+        g.add(k * 5_000_000, w + b)  # the raw gyro: rate plus bias
+    R_II = g.rotation(0, 100_000_000)
+    assert R_II is not None
+    R_IC = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    out = bias_free_rotation(R_II, 0.1, (b, 0.002), 1e-4, R_IC)
+    truth = R_IC.T @ so3_exp(w * 0.1) @ R_IC
+    # R_II Exp(-b dt) to first order: the commutator's 0.5 |w| |b| dt^2 is 0.006 deg here
+    assert _angle_deg(out.R_prev_cur @ truth.T) < 0.01
+    assert _angle_deg(camera_rotation_prior(R_II, R_IC) @ truth.T) > 0.2  # the raw one is off
+    assert out.sigma_rad == pytest.approx(0.002 * 0.1 + 1e-4 * np.sqrt(0.1))
 
 
 def test_map_points_found_again_close_a_retraced_loop(drive: EurocDataset) -> None:

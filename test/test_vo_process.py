@@ -24,6 +24,7 @@ from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState, VoStats
 from vio_ros.core.vo.process import CHILD_NICE, VoProcess, VoProcessError
+from vio_ros.core.vo.tracks import GyroRotation
 from vio_ros.core.vo.worker import VoProcessWorker, VoWorker
 
 # an exception on a worker's thread fails the test (it would otherwise be a warning)
@@ -106,7 +107,7 @@ def test_the_worker_goes_on_after_a_vo_failure() -> None:
             return InitAttempt()
 
         def process(self, image: np.ndarray, t_ns: int, R: np.ndarray | None = None,
-                    defer_mapping: bool = False) -> VoResult:
+                    defer_mapping: bool = False, gyro: GyroRotation | None = None) -> VoResult:
             if t_ns == 1:
                 raise ZeroDivisionError("boom")
             self.seen.append(t_ns)

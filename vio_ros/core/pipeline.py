@@ -155,6 +155,17 @@ class FusionPipeline:
         """Return the standstill's gyro bias [rad/s] (3,), zeros without one."""
         return self.static.gyro_bias if self.static is not None else np.zeros(3)
 
+    def gyro_bias_estimate(self) -> tuple[Array, float] | None:
+        """
+        Return the running filter's gyro bias [rad/s] (3,) and its largest axis' sigma [rad/s].
+
+        None before the filter runs.
+        """
+        if self.phase is not Phase.RUNNING:
+            return None
+        P = self.filter.P[st.BG, st.BG]
+        return self.filter.x.b_g.copy(), float(np.sqrt(np.max(np.diag(P))))
+
     @property
     def motion_ns(self) -> int | None:
         """Return when the IMU first showed motion (None while still)."""

@@ -34,6 +34,7 @@ from vio_ros.core.pipeline import FusionPipeline
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult
+from vio_ros.core.vo.tracks import GyroRotation
 
 
 class GyroIntegrator:
@@ -87,6 +88,39 @@ class GyroIntegrator:
 def camera_rotation_prior(R_II: Array, R_IC: Array) -> Array:
     """Camera rotation ``R_{C0 C1}`` from the IMU rotation ``R_{I0 I1}`` and ``R_IC``."""
     return np.asarray(R_IC.T @ R_II @ R_IC, dtype=np.float64)
+
+
+def bias_free_rotation(R_II: Array, dt_s: float, bias: tuple[Array, float],
+                       gyro_noise_density: float, R_IC: Array) -> GyroRotation:
+    """
+    The camera's gyro rotation ``R_{C0 C1}`` over ``dt_s`` [s] with the filter's bias removed.
+
+    ``R_II``: the raw integrated ``R_{I0 I1}``; ``bias``: (b_g (3,) [rad/s], its sigma
+    [rad/s]). Its error: the bias' sigma over the interval plus the white noise's
+    (``gyro_noise_density`` [rad/s/sqrt(Hz)]).
+    """
+    b, sigma_b = bias
+    R = camera_rotation_prior(R_II @ so3_exp(-np.asarray(b) * dt_s), R_IC)
+    return GyroRotation(R, sigma_b * dt_s + gyro_noise_density * float(np.sqrt(dt_s)))
+
+
+def frame_rotations(gyro: GyroIntegrator, t0_ns: int, t1_ns: int, R_IC: Array,
+                    bias: tuple[Array, float] | None, gyro_noise_density: float,
+                    ) -> tuple[Array | None, GyroRotation | None]:
+    """
+    The VO's rotation inputs for a frame at ``t1_ns`` after one at ``t0_ns`` (camera frame).
+
+    Returns the raw gyro prior ``R_{C0 C1}`` (for tracking) and, given the filter's ``bias``
+    (:meth:`FusionPipeline.gyro_bias_estimate`), the bias-free rotation for the local BA;
+    (None, None) when the gyro does not cover the interval.
+    """
+    R_II = gyro.rotation(t0_ns, t1_ns)
+    if R_II is None:
+        return None, None
+    prior = camera_rotation_prior(R_II, R_IC)
+    if bias is None:
+        return prior, None
+    return prior, bias_free_rotation(R_II, (t1_ns - t0_ns) * 1e-9, bias, gyro_noise_density, R_IC)
 
 
 def _body_q_VC(q_VS: Array, A: Array | None) -> Array:
@@ -167,15 +201,17 @@ class VisualInertialOdometry:
     def add_image(self, image: NDArray[np.uint8], t_ns: int) -> VoResult:
         """Run the VO on one grey frame; a tracked pose goes to the filter (at its stamp)."""
         A = self.image_rotation(t_ns) if self.image_rotation is not None else None
-        prior = None
+        prior, gyro = None, None
         if self.use_gyro_prior and self._last_frame_ns is not None:
-            R_II = self.gyro.rotation(self._last_frame_ns, t_ns)
-            if R_II is not None:
-                prior = camera_rotation_prior(R_II, self._R_IC)
-                if A is not None and self._last_A is not None:
-                    prior = self._last_A @ prior @ A.T  # between the stabilised images
+            bias = self.pipeline.gyro_bias_estimate() if self.options.vo.ba_gyro_prior else None
+            prior, gyro = frame_rotations(self.gyro, self._last_frame_ns, t_ns, self._R_IC, bias,
+                                          self.pipeline.noise.gyro_noise_density)
+            if prior is not None and A is not None and self._last_A is not None:
+                prior = self._last_A @ prior @ A.T  # between the stabilised images
+                if gyro is not None:
+                    gyro = gyro._replace(R_prev_cur=self._last_A @ gyro.R_prev_cur @ A.T)
         start = time.perf_counter()
-        result = self.vo.process(image, t_ns, prior)
+        result = self.vo.process(image, t_ns, prior, gyro=gyro)
         self.timing.vo_s.append(time.perf_counter() - start)
         self._last_frame_ns, self._last_A = t_ns, A
         self.results.append(result)

@@ -57,7 +57,7 @@ from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.core.sim.renderer import MALAGA_K
 from vio_ros.core.threads import limit_blas_threads
-from vio_ros.core.vio import GyroIntegrator, camera_rotation_prior
+from vio_ros.core.vio import GyroIntegrator, frame_rotations
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoState
 from vio_ros.core.vo.process import VoProcess, VoProcessError
@@ -383,14 +383,14 @@ class VioNode(Node):
             else:
                 self.worker = VoProcessWorker(self._vo_process.configure(cam, self.options.vo),
                                               self.queue_size, self._wake.trigger)
-        prior = None
+        prior, gyro = None, None
         if self.use_gyro_prior and self._last_image_ns is not None:
-            R_II = self.gyro.rotation(self._last_image_ns, t_ns)
-            if R_II is not None:
-                prior = camera_rotation_prior(R_II, self._R_IC)
+            bias = self.pipeline.gyro_bias_estimate() if self.options.vo.ba_gyro_prior else None
+            prior, gyro = frame_rotations(self.gyro, self._last_image_ns, t_ns, self._R_IC, bias,
+                                          self.noise.gyro_noise_density)
         self._last_image_ns = t_ns
         self.counters.images += 1
-        self.worker.submit(grey, t_ns, prior)
+        self.worker.submit(grey, t_ns, prior, gyro)
 
     def _on_vo_results(self) -> None:
         """Executor thread: fuse the VO results (each at its image stamp), then publish."""

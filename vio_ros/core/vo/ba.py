@@ -5,7 +5,12 @@ Residuals are ideal-pixel reprojection errors (2 per observation) with a Huber l
 ``T_CV`` (world-to-camera: ``p_C = R_CV p_V + t_CV``) parametrised by a left rotation increment
 ``R_CV = Exp(dtheta) R_CV0`` and the translation; the Jacobian is analytic and sparse.
 
-Two solvers minimise the same cost:
+Optionally, relative-rotation priors between keyframes (the gyro's rotation between them, its
+bias removed) add ``w |Log(R_Ci V R_Cj V^T G_ij^T)|^2 / 2`` to the cost, ``w = 1 / sigma^2`` in the
+pixel cost's units (one pixel of reprojection noise per ``sigma`` radians): they hold the
+window's rotations, hence the VO frame's tilt, where the images alone leave them drifting.
+
+Two solvers minimise the same cost (the scipy reference without rotation priors):
 
 - :func:`solve`: Levenberg-Marquardt on the normal equations with the points eliminated by the
   Schur complement (3x3 point blocks inverted in one vectorised step, a dense reduced camera
@@ -27,7 +32,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from vio_ros.core.geometry import so3_exp
+from vio_ros.core.geometry import skew, so3_exp, so3_log
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -41,6 +46,8 @@ class BaProblem:
     ``points`` (P, 3) in V. ``obs_kf`` (M,), ``obs_pt`` (M,): which keyframe saw which point;
     ``obs_uv`` (M, 2): where (ideal pixels). ``K``: intrinsics (3x3). ``fixed_points`` (P,) bool
     or None: points held constant (:func:`solve` only; they still constrain the poses).
+    ``rot_priors`` or None (:func:`solve` only): relative-rotation priors, see
+    :class:`RotationPriors`.
     """
 
     R_CV: Array
@@ -52,6 +59,46 @@ class BaProblem:
     obs_uv: Array
     K: Array
     fixed_points: Array | None = None
+    rot_priors: RotationPriors | None = None
+
+
+@dataclass
+class RotationPriors:
+    """
+    Priors on keyframe-pair rotations: ``R_{C_i C_j}`` = ``R[q]`` for ``i[q]``, ``j[q]``.
+
+    ``i``, ``j`` (Q,): keyframe indices of the problem; ``R`` (Q, 3, 3): the measured rotation of
+    camera j in camera i (``R_CV[i] R_CV[j]^T`` when exact); ``w`` (Q,): weights [px^2/rad^2].
+    """
+
+    i: Array
+    j: Array
+    R: Array
+    w: Array
+
+
+def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Array]:
+    """
+    Rotation priors' cost, residuals r (Q, 3) [rad] and Jacobians d r / d dtheta_i, _j (Q, 3, 3).
+
+    r = Log(M G^T), M = R_i R_j^T; with left increments M -> Exp(d_i) M Exp(-d_j), so
+    d r = J_l^-1(r) (d_i - M d_j) (J_l^-1 to second order).
+    """
+    M = R[pr.i] @ _tt(R[pr.j])
+    E = M @ _tt(pr.R)
+    r = np.array([so3_log(e) for e in E]).reshape(-1, 3)
+    Jinv = np.eye(3) - 0.5 * np.array([skew(v) for v in r]).reshape(-1, 3, 3) \
+        + np.array([skew(v) @ skew(v) for v in r]).reshape(-1, 3, 3) / 12.0
+    cost = 0.5 * float(np.sum(pr.w * np.sum(r * r, axis=1)))
+    return cost, r, Jinv, -(Jinv @ M)
+
+
+def _total_cost(R: Array, r: Array, huber_px: float, pb: BaProblem) -> float:
+    """Huber reprojection cost plus the rotation priors' cost."""
+    cost = _huber_cost(r, huber_px)
+    if pb.rot_priors is not None:
+        cost += _prior_terms(R, pb.rot_priors)[0]
+    return cost
 
 
 @dataclass
@@ -174,7 +221,11 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
     to_cell = _summer(pb.obs_pt[free_obs] * nf + obs_slot[free_obs], npt * nf)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
     p_C, RX, r = _project(R, t, X, pb)
-    cost = _huber_cost(r, huber_px)
+    cost = _total_cost(R, r, huber_px, pb)
+    pr = pb.rot_priors
+    if pr is not None:  # only the priors on a free pose move anything
+        on = (slot[pr.i] >= 0) | (slot[pr.j] >= 0)
+        pr = RotationPriors(pr.i[on], pr.j[on], pr.R[on], pr.w[on]) if np.any(on) else None
     mu = 1e-3
     it = 0
     while it < max_iterations:
@@ -194,10 +245,13 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
             Jp_w = Jp * w[free_obs, None, None]
             U = _sum(to_slot, _tt(Jp_w) @ Jp)
             gp = _sum(to_slot, _mv(_tt(Jp_w), r[free_obs]))
+            S_prior = np.zeros((6 * nf, 6 * nf))
+            if pr is not None:
+                _add_priors(R, pr, slot, U, gp, S_prior)
             Wp = _sum(to_cell, _tt(Jp_w) @ J_pt[free_obs]).reshape(npt, 6 * nf, 3)
             Y = Wp @ V_inv  # W_p V_p^-1 (npt, 6 F, 3)
-            S_full = -(Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
-                       @ Wp.transpose(1, 0, 2).reshape(6 * nf, 3 * npt).T)
+            S_full = S_prior - (Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
+                                @ Wp.transpose(1, 0, 2).reshape(6 * nf, 3 * npt).T)
             for k in range(nf):
                 blk = slice(6 * k, 6 * k + 6)
                 S_full[blk, blk] += U[k] + mu * np.diag(np.diag(U[k])) + 1e-9 * np.eye(6)
@@ -214,7 +268,7 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
             dx[pb.fixed_points] = 0.0
         R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
         p_C2, RX2, r2 = _project(R2, t2, X2, pb)
-        cost2 = _huber_cost(r2, huber_px)
+        cost2 = _total_cost(R2, r2, huber_px, pb)
         if np.isfinite(cost2) and cost2 < cost:
             done = cost - cost2 < 1e-6 * cost
             R, t, X, p_C, RX, r, cost = R2, t2, X2, p_C2, RX2, r2, cost2
@@ -227,6 +281,27 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
                 break
     err = reprojection_errors(R, t, X, pb.obs_kf, pb.obs_pt, pb.obs_uv, pb.K)
     return BaResult(R, t, X, err, it)
+
+
+def _add_priors(R: Array, pr: RotationPriors, slot: Array, U: Array, gp: Array,
+                S_off: Array) -> None:
+    """
+    Add the rotation priors' normal equations: U (F, 6, 6) and gp (F, 6) per free slot in place,
+    and the blocks between two free slots into ``S_off`` (6 F, 6 F).
+    """
+    _, r, J_i, J_j = _prior_terms(R, pr)
+    for q in range(len(pr.i)):
+        w = float(pr.w[q])
+        for a, Ja in ((slot[pr.i[q]], J_i[q]), (slot[pr.j[q]], J_j[q])):
+            if a < 0:
+                continue
+            U[a, :3, :3] += w * Ja.T @ Ja
+            gp[a, :3] += w * Ja.T @ r[q]
+        a, b = slot[pr.i[q]], slot[pr.j[q]]
+        if a >= 0 and b >= 0:
+            blk = w * J_i[q].T @ J_j[q]
+            S_off[6 * a:6 * a + 3, 6 * b:6 * b + 3] += blk
+            S_off[6 * b:6 * b + 3, 6 * a:6 * a + 3] += blk.T
 
 
 def solve_scipy(problem: BaProblem, max_evaluations: int = 50,

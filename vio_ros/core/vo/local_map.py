@@ -138,7 +138,7 @@ class LocalMap:
             np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
             np.array([self.points[p] for p in pids]), np.array(obs_kf, np.int64),
             np.array(obs_pt, np.int64), np.array(obs_uv), K,
-            np.array([p in self.anchored for p in pids], dtype=bool))
+            np.array([p in self.anchored for p in pids], dtype=bool), self._rotation_priors())
         res = ba.solve(problem, o.ba_max_iterations)
         for ki, k in enumerate(kfs):
             k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
@@ -154,6 +154,20 @@ class LocalMap:
             for k in kfs:
                 k.obs.pop(p, None)
         return bad_pts
+
+    def _rotation_priors(self) -> ba.RotationPriors | None:
+        """The window's gyro rotations between consecutive keyframes (``ba_gyro_prior``)."""
+        o = self.options
+        if not o.ba_gyro_prior:
+            return None
+        at = {k.id: n for n, k in enumerate(self.kfs)}
+        pairs = [(at[k.gyro_ref], n, k.R_gyro, max(k.gyro_sigma_rad, o.ba_gyro_prior_min_sigma_rad))
+                 for n, k in enumerate(self.kfs) if k.R_gyro is not None and k.gyro_ref in at]
+        if not pairs:
+            return None
+        i, j, R, sig = zip(*pairs)
+        return ba.RotationPriors(np.array(i, np.int64), np.array(j, np.int64), np.array(R),
+                                 1.0 / np.array(sig) ** 2)
 
     def rescale(self, f: float, p_VC: Array) -> None:
         """Scale every live point and keyframe centre by ``f`` about ``p_VC`` (3,) in V."""

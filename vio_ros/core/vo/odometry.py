@@ -53,7 +53,7 @@ from vio_ros.core.vo.local_map import LocalMap
 from vio_ros.core.vo.pnp import solve_pnp
 from vio_ros.core.vo.relocalizer import LostMap, predict_pose, relocalize
 from vio_ros.core.vo.tracker import KltTracker
-from vio_ros.core.vo.tracks import Keyframe, Tracks, invert
+from vio_ros.core.vo.tracks import GyroRotation, Keyframe, Tracks, invert
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -139,6 +139,9 @@ class VisualOdometry:
         self._frames_since_kf = 0
         self._kf_mapped = 0
         self._kf_uv: dict[int, Array] = {}  # map point -> ideal pixel at the last keyframe
+        # the gyro's rotation since the last keyframe, R_{C_kf C_cur}, and its error [rad]
+        # (ba_gyro_prior); None once a frame came without one
+        self._gyro_kf: tuple[Array, float] | None = None
         self._R_CV: Array = np.eye(3)
         self._t_CV: Array = np.zeros(3)
         self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
@@ -170,6 +173,7 @@ class VisualOdometry:
         self._ground = self._new_ground()  # a new map has a new unit
         self._lost = None
         self._last_good = None
+        self._gyro_kf = None
         self.state = VoState.INITIALIZING
 
     def _new_ground(self) -> ground.GroundScale | None:
@@ -180,7 +184,7 @@ class VisualOdometry:
                                   o.ground_max_deviation)
 
     def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
-                defer_mapping: bool = False) -> VoResult:
+                defer_mapping: bool = False, gyro: GyroRotation | None = None) -> VoResult:
         """
         Process one grey frame (H, W) uint8 stamped ``t_ns`` [ns].
 
@@ -189,9 +193,15 @@ class VisualOdometry:
         the tracked pose before a keyframe's mapping work (descriptor check, triangulation,
         feature detection, local BA); that work then runs in :meth:`flush`, or at the latest
         before the next frame. The pose then comes out without waiting for the BA.
+        ``gyro``: this frame's gyro rotation with its bias removed and its error, for the local
+        BA's rotation priors (``ba_gyro_prior``; ignored without it).
         """
         self._check_image(image, t_ns)
         self.flush()
+        if self._gyro_kf is not None:  # chained until the next keyframe
+            self._gyro_kf = None if gyro is None else (
+                self._gyro_kf[0] @ np.asarray(gyro.R_prev_cur, dtype=np.float64),
+                self._gyro_kf[1] + float(gyro.sigma_rad))
         self._defer = defer_mapping
         self.stats.frames += 1
         R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
@@ -468,8 +478,8 @@ class VisualOdometry:
         self._lost = None  # a new map: the lost one is not looked for any more
         if self.map_id > 0:
             self.stats.reinitializations += 1
-        kf0 = Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3))
-        kf1 = Keyframe(self._new_kf_id(), R, t)
+        kf0 = Keyframe(self._new_kf_id(), np.eye(3), np.zeros(3), t_ns=self._init.ref_t_ns)
+        kf1 = Keyframe(self._new_kf_id(), R, t, t_ns=t_ns)
         self._map.kfs = [kf0, kf1]
         mp = -np.ones(len(tr), np.int64)
         for X, j in zip(found.X, found.rows):
@@ -518,8 +528,13 @@ class VisualOdometry:
             keep = np.ones(len(tr), dtype=bool)
             keep[bad] = False
             tr = tr.select(keep)
-        kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy())
+        assert self._prev_t_ns is not None  # this frame's (a deferred one's until the next frame)
+        kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy(),
+                      t_ns=self._prev_t_ns)
         lm = self._map
+        if self._gyro_kf is not None and lm.kfs:
+            kf.R_gyro, kf.gyro_sigma_rad = self._gyro_kf
+            kf.gyro_ref = lm.kfs[-1].id
         kfs = {k.id: k for k in lm.kfs}
         for j in np.nonzero(tr.mp >= 0)[0]:
             kf.obs[int(tr.mp[j])] = tr.uv[j]
@@ -576,6 +591,8 @@ class VisualOdometry:
             tr = tr.extend(new)
         self._tracks = tr
         self._frames_since_kf = 0
+        if o.ba_gyro_prior:
+            self._gyro_kf = (np.eye(3), 0.0)
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
         self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
 

@@ -47,6 +47,7 @@ from vio_ros.core.options import VoOptions
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoStats
+from vio_ros.core.vo.tracks import GyroRotation
 
 # The child is a fresh interpreter (``python -m vio_ros.core.vo.process FD``), not a fork (forking
 # a process that runs ROS threads is unsafe) nor a multiprocessing spawn (which would import the
@@ -117,7 +118,8 @@ def _child_main(conn: Connection) -> None:
             elif vo is None:
                 reply = ("error", "the VO process has no camera yet (configure first)")
             elif kind == "frame":
-                reply = ("ok", vo.process(msg[1], msg[2], msg[3], defer_mapping=msg[4]))
+                reply = ("ok", vo.process(msg[1], msg[2], msg[3], defer_mapping=msg[4],
+                                          gyro=msg[5]))
                 mapping = bool(msg[4])
             elif kind == "reset":
                 vo.reset()
@@ -216,9 +218,9 @@ class VoProcess:
         return self
 
     def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
-                defer_mapping: bool = False) -> VoResult:
+                defer_mapping: bool = False, gyro: GyroRotation | None = None) -> VoResult:
         """Process one frame in the child (see :meth:`VisualOdometry.process`)."""
-        out = self._call(("frame", image, int(t_ns), R_prev_cur, bool(defer_mapping)))
+        out = self._call(("frame", image, int(t_ns), R_prev_cur, bool(defer_mapping), gyro))
         assert isinstance(out, VoResult)
         return out
 
@@ -234,7 +236,7 @@ class VoProcess:
             yield self.restarts
 
     def send_frame(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
-                   defer_mapping: bool = True) -> None:
+                   defer_mapping: bool = True, gyro: GyroRotation | None = None) -> None:
         """
         Send one frame without waiting for its result.
 
@@ -246,7 +248,8 @@ class VoProcess:
             if self._closed:
                 raise VoProcessError("the VO process was closed", ended=True)
             try:
-                self._conn.send(("frame", image, int(t_ns), R_prev_cur, bool(defer_mapping)))
+                self._conn.send(("frame", image, int(t_ns), R_prev_cur, bool(defer_mapping),
+                                 gyro))
             except (EOFError, OSError) as exc:
                 raise VoProcessError(f"the VO process ended: {exc}", ended=True,
                                      generation=self.restarts) from exc

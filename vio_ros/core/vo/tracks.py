@@ -8,7 +8,7 @@ Pixels: ``raw`` are image pixels, ``uv`` ideal (undistorted) pixels with the sam
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,12 +18,25 @@ Array = NDArray[Any]  # float arrays and integer index arrays alike
 
 @dataclass
 class Keyframe:
-    """A keyframe: id, pose T_CV and the map points it observes (id -> ideal pixel (2,))."""
+    """A keyframe: id, pose T_CV, the map points it observes (id -> ideal pixel (2,)), stamp."""
 
     id: int
     R_CV: Array
     t_CV: Array
     obs: dict[int, Array] = field(default_factory=dict)  # map point id -> ideal pixel (2,)
+    t_ns: int = -1  # the frame's stamp [ns]
+    # the gyro's rotation of this camera in the previous keyframe's (``gyro_ref``, its id):
+    # R_{C_ref C_this} (3x3) and its error [rad], or None (``ba_gyro_prior``)
+    R_gyro: Array | None = None
+    gyro_sigma_rad: float = 0.0
+    gyro_ref: int = -1
+
+
+class GyroRotation(NamedTuple):
+    """A frame's gyro rotation with its bias removed, for the local BA's rotation priors."""
+
+    R_prev_cur: Array  # R_{C_prev C_cur} (3x3): this camera frame in the previous one
+    sigma_rad: float  # its error (bias uncertainty and noise over the interval), 1 sigma [rad]
 
 
 @dataclass

@@ -32,6 +32,7 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.vo.initializer import InitAttempt
 from vio_ros.core.vo.odometry import VoResult, VoStats
 from vio_ros.core.vo.process import VoProcess, VoProcessError
+from vio_ros.core.vo.tracks import GyroRotation
 
 
 class VoBackend(Protocol):
@@ -44,7 +45,7 @@ class VoBackend(Protocol):
     def init_attempt(self) -> InitAttempt: ...
 
     def process(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
-                defer_mapping: bool = False) -> VoResult: ...
+                defer_mapping: bool = False, gyro: GyroRotation | None = None) -> VoResult: ...
 
     def flush(self) -> None: ...
 
@@ -53,12 +54,16 @@ class VoBackend(Protocol):
 
 @dataclass
 class Frame:
-    """One frame for the VO: grey image, stamp [ns], rotation prior, wall time it arrived [s]."""
+    """
+    One frame for the VO: grey image, stamp [ns], rotation prior, wall time it arrived [s], and
+    the bias-free gyro rotation for the local BA (``ba_gyro_prior``).
+    """
 
     image: NDArray[np.uint8]
     t_ns: int
     R_prev_cur: Array | None
     received_s: float
+    gyro: GyroRotation | None = None
 
 
 @dataclass
@@ -95,9 +100,10 @@ class VoWorker:
     def _start_threads(self) -> None:
         self._thread.start()
 
-    def submit(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None) -> bool:
+    def submit(self, image: NDArray[np.uint8], t_ns: int, R_prev_cur: Array | None = None,
+               gyro: GyroRotation | None = None) -> bool:
         """Queue a frame; returns False when an older waiting frame had to be dropped."""
-        frame = Frame(image, t_ns, R_prev_cur, time.monotonic())
+        frame = Frame(image, t_ns, R_prev_cur, time.monotonic(), gyro)
         with self._cv:
             dropped = False
             while len(self._in) >= self._size:
@@ -108,6 +114,11 @@ class VoWorker:
                     nxt.R_prev_cur = old.R_prev_cur @ nxt.R_prev_cur
                 else:
                     nxt.R_prev_cur = None
+                if old.gyro is not None and nxt.gyro is not None:
+                    nxt.gyro = GyroRotation(old.gyro.R_prev_cur @ nxt.gyro.R_prev_cur,
+                                            old.gyro.sigma_rad + nxt.gyro.sigma_rad)
+                else:
+                    nxt.gyro = None
                 self.dropped += 1
                 dropped = True
             self._in.append(frame)
@@ -183,7 +194,7 @@ class VoWorker:
             start = time.monotonic()
             try:
                 result = self.vo.process(frame.image, frame.t_ns, frame.R_prev_cur,
-                                         defer_mapping=True)
+                                         defer_mapping=True, gyro=frame.gyro)
             except Exception as exc:  # counted; the thread must go on
                 self._failed(exc)
                 continue
@@ -264,7 +275,8 @@ class VoProcessWorker(VoWorker):
             try:
                 with self.proc.sending() as generation:
                     entry.generation = generation
-                    self.proc.send_frame(frame.image, frame.t_ns, frame.R_prev_cur)
+                    self.proc.send_frame(frame.image, frame.t_ns, frame.R_prev_cur,
+                                         gyro=frame.gyro)
             except VoProcessError as exc:  # the child is gone: the receiver starts a new one
                 with self._cv:
                     if self._forget(entry):
