@@ -100,6 +100,8 @@ vo:
   ba_window: 6
   ba_fixed: 2
   ba_max_iterations: 5
+  ba_gyro_prior: true
+  ba_gyro_prior_min_sigma_rad: 0.0003
   reuse_map_points: false
   reuse_max_points: 5000
   reuse_radius_px: 3.0

@@ -27,6 +27,10 @@ vio_node:
       static_accel_std: 1.5
       static_gyro_std: 0.12
     vo:
+      # no gyro rotation priors in the local BA: on the V1_01 render (the real ADIS16448, its
+      # gyro 10x noisier in flight than its datasheet) they made it worse from 0.5 s (final
+      # lambda 2.49 -> 4.72 %, VO ATE 0.038 -> 0.148 m, fused ATE 0.073 -> 0.165 m)
+      ba_gyro_prior: false
       # a room at 1-4 m: near walls leave the view fast, so keyframe more often
       keyframe_parallax_px: 20.0
       # a room is seen again and again: points found again hold the map's unit (rendered V1_01:

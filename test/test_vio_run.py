@@ -41,6 +41,8 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
 
 def test_the_running_filter_gives_the_vo_bias_free_gyro_rotations(rendered_drive: Path) -> None:
     """
+    Give the VO's keyframes the gyro's rotation, bias removed, once the filter runs.
+
     With ``vo.ba_gyro_prior`` the keyframes made while the filter runs carry the gyro's
     rotation from the keyframe before, its bias removed: the camera's true rotation within
     0.017 deg (measured; the raw gyro's, with the rendered IMU's biases, is 0.06-0.085 deg off
@@ -63,11 +65,13 @@ def test_the_running_filter_gives_the_vo_bias_free_gyro_rotations(rendered_drive
         @ ds.camera.T_BS[:3, :3]
     for n in range(1, len(kfs)):
         truth = R_WC[n - 1].T @ R_WC[n]
-        err = np.degrees(np.linalg.norm(so3_log(kfs[n].R_gyro @ truth.T)))  # type: ignore
+        err = np.degrees(np.linalg.norm(so3_log(kfs[n].R_gyro @ truth.T)))
         assert err < 0.03
         assert 0.0 < kfs[n].gyro_sigma_rad < 0.01
     # off: no keyframe carries one
-    vio_off, _ = vio_run.run(ds, PipelineOptions(), progress=False)
+    off = PipelineOptions()
+    off.vo.ba_gyro_prior = False
+    vio_off, _ = vio_run.run(ds, off, progress=False)
     assert all(k.R_gyro is None for k in vio_off.vo._map.kfs)
 
 

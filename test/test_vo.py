@@ -343,6 +343,8 @@ def _truth_gyro(ds: EurocDataset, bias_C: np.ndarray, sigma: float) -> list[Gyro
 
 def test_vo_holds_its_rotation_to_the_gyro_with_ba_priors(drive: EurocDataset) -> None:
     """
+    Hold the VO's rotation to the gyro's with the local BA's rotation priors.
+
     With ``ba_gyro_prior`` each keyframe carries the chained gyro rotation from the previous one
     and the local BA follows it: exact rotations keep the VO's rotation right; a biased gyro
     (0.02 rad/s, trusted to 1e-5 rad) turns the VO's by about that bias over the drive.
@@ -371,7 +373,7 @@ def test_vo_holds_its_rotation_to_the_gyro_with_ba_priors(drive: EurocDataset) -
     for k, ref in zip(kfs[1:], kfs[:-1]):  # the chained rotation is the camera's from there
         assert _angle_deg(ref.R_CV @ k.R_CV.T @ k.R_gyro.T) < 0.05  # type: ignore[union-attr]
         assert k.gyro_sigma_rad > 0
-    _, plain, _ = run([None] * len(t), VoOptions())
+    _, plain, _ = run([None] * len(t), VoOptions(ba_gyro_prior=False))
     assert exact < 0.3 and exact <= plain + 0.05
     duration = (t[-1] - t[next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)]) \
         * 1e-9
@@ -391,7 +393,7 @@ def test_vo_holds_its_rotation_to_the_gyro_with_ba_priors(drive: EurocDataset) -
     assert len(new_kfs) >= 2
     assert new_kfs[0].R_gyro is None and new_kfs[1].R_gyro is not None
     # without the option the keyframes carry none
-    vo_off, _, _ = run(_truth_gyro(drive, np.zeros(3), 1e-5), VoOptions())
+    vo_off, _, _ = run(_truth_gyro(drive, np.zeros(3), 1e-5), VoOptions(ba_gyro_prior=False))
     assert all(k.R_gyro is None for k in vo_off._map.kfs)
 
 

@@ -250,12 +250,14 @@ class VoOptions:
     ba_fixed: int = 2  # oldest keyframes of the window held fixed (gauge and scale) [-]
     ba_max_iterations: int = 5  # Levenberg-Marquardt iterations per local BA (bounded, so
     # tracking never stalls) [-]
-    ba_gyro_prior: bool = False  # the local BA holds each keyframe's rotation from the previous
+    ba_gyro_prior: bool = True  # the local BA holds each keyframe's rotation from the previous
     # one to the gyro's (its bias removed by the running filter; none before it runs), weighted by
     # that rotation's error as the caller states it: the window's rotations, hence the VO frame's
-    # tilt against gravity, then drift no faster than the gyro's bias
-    ba_gyro_prior_min_sigma_rad: float = 1e-3  # the priors' error is taken as at least this,
-    # worth one pixel of reprojection error per this many radians [rad]
+    # tilt against gravity, then drift no faster than the gyro's bias (the worlds matrix: largest
+    # tilt 4.1 -> 2.4 deg; off in config/euroc.yaml: the MAV's vibrating IMU made V1_01 worse)
+    ba_gyro_prior_min_sigma_rad: float = 3e-4  # the priors' error is taken as at least this,
+    # worth one pixel of reprojection error per this many radians (1e-3: worlds' final lambda up
+    # to 3.42 %, 3e-4: 2.67 %) [rad]
     reuse_map_points: bool = False  # keep points that left the BA window and find them again
     # at keyframes (projection + ORB descriptor): revisited places hold the map's unit [-]
     reuse_max_points: int = 5000  # retired points kept for that, oldest dropped first [-]

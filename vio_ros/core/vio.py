@@ -93,7 +93,7 @@ def camera_rotation_prior(R_II: Array, R_IC: Array) -> Array:
 def bias_free_rotation(R_II: Array, dt_s: float, bias: tuple[Array, float],
                        gyro_noise_density: float, R_IC: Array) -> GyroRotation:
     """
-    The camera's gyro rotation ``R_{C0 C1}`` over ``dt_s`` [s] with the filter's bias removed.
+    Return the camera's gyro rotation ``R_{C0 C1}`` over ``dt_s`` [s], the filter's bias removed.
 
     ``R_II``: the raw integrated ``R_{I0 I1}``; ``bias``: (b_g (3,) [rad/s], its sigma
     [rad/s]). Its error: the bias' sigma over the interval plus the white noise's
@@ -108,7 +108,7 @@ def frame_rotations(gyro: GyroIntegrator, t0_ns: int, t1_ns: int, R_IC: Array,
                     bias: tuple[Array, float] | None, gyro_noise_density: float,
                     ) -> tuple[Array | None, GyroRotation | None]:
     """
-    The VO's rotation inputs for a frame at ``t1_ns`` after one at ``t0_ns`` (camera frame).
+    Return the VO's rotation inputs for a frame at ``t1_ns`` after one at ``t0_ns`` (camera).
 
     Returns the raw gyro prior ``R_{C0 C1}`` (for tracking) and, given the filter's ``bias``
     (:meth:`FusionPipeline.gyro_bias_estimate`), the bias-free rotation for the local BA;

@@ -286,8 +286,10 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
 def _add_priors(R: Array, pr: RotationPriors, slot: Array, U: Array, gp: Array,
                 S_off: Array) -> None:
     """
-    Add the rotation priors' normal equations: U (F, 6, 6) and gp (F, 6) per free slot in place,
-    and the blocks between two free slots into ``S_off`` (6 F, 6 F).
+    Add the rotation priors' normal equations in place.
+
+    U (F, 6, 6) and gp (F, 6) per free slot, and the blocks between two free slots into
+    ``S_off`` (6 F, 6 F).
     """
     _, r, J_i, J_j = _prior_terms(R, pr)
     for q in range(len(pr.i)):

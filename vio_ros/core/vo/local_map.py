@@ -156,7 +156,7 @@ class LocalMap:
         return bad_pts
 
     def _rotation_priors(self) -> ba.RotationPriors | None:
-        """The window's gyro rotations between consecutive keyframes (``ba_gyro_prior``)."""
+        """Return the window's gyro rotations between consecutive keyframes (``ba_gyro_prior``)."""
         o = self.options
         if not o.ba_gyro_prior:
             return None

@@ -55,8 +55,10 @@ class VoBackend(Protocol):
 @dataclass
 class Frame:
     """
-    One frame for the VO: grey image, stamp [ns], rotation prior, wall time it arrived [s], and
-    the bias-free gyro rotation for the local BA (``ba_gyro_prior``).
+    One frame for the VO.
+
+    Grey image, stamp [ns], rotation prior, wall time it arrived [s], and the bias-free gyro
+    rotation for the local BA (``ba_gyro_prior``).
     """
 
     image: NDArray[np.uint8]
