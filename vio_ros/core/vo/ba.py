@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from vio_ros.core.geometry import skew, so3_exp, so3_log
+from vio_ros.core.geometry import so3_exp, so3_log
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -77,6 +77,19 @@ class RotationPriors:
     w: Array
 
 
+def _log_batch(E: Array) -> Array:
+    """Rotation vectors (Q, 3) [rad] of rotation matrices (Q, 3, 3) (near pi: one by one)."""
+    c = np.clip((np.einsum("qii->q", E) - 1.0) * 0.5, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], 1)
+    small = th < 1e-4
+    f = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.sin(np.where(small, 1.0, th))))
+    r = f[:, None] * v
+    for q in np.nonzero(th > np.pi - 1e-3)[0]:
+        r[q] = so3_log(E[q])
+    return np.asarray(r)
+
+
 def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Array]:
     """
     Rotation priors' cost, residuals r (Q, 3) [rad] and Jacobians d r / d dtheta_i, _j (Q, 3, 3).
@@ -85,20 +98,23 @@ def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Arr
     d r = J_l^-1(r) (d_i - M d_j) (J_l^-1 to second order).
     """
     M = R[pr.i] @ _tt(R[pr.j])
-    E = M @ _tt(pr.R)
-    r = np.array([so3_log(e) for e in E]).reshape(-1, 3)
-    Jinv = np.eye(3) - 0.5 * np.array([skew(v) for v in r]).reshape(-1, 3, 3) \
-        + np.array([skew(v) @ skew(v) for v in r]).reshape(-1, 3, 3) / 12.0
+    r = _log_batch(M @ _tt(pr.R))
+    S = _skew_batch(r)
+    Jinv = np.eye(3) - 0.5 * S + (S @ S) / 12.0
     cost = 0.5 * float(np.sum(pr.w * np.sum(r * r, axis=1)))
     return cost, r, Jinv, -(Jinv @ M)
 
 
-def _total_cost(R: Array, r: Array, huber_px: float, pb: BaProblem) -> float:
-    """Huber reprojection cost plus the rotation priors' cost."""
-    cost = _huber_cost(r, huber_px)
-    if pb.rot_priors is not None:
-        cost += _prior_terms(R, pb.rot_priors)[0]
-    return cost
+PriorTerms = tuple[float, Array, Array, Array]
+
+
+def _total_cost(R: Array, r: Array, huber_px: float,
+                pr: RotationPriors | None) -> tuple[float, PriorTerms | None]:
+    """Huber reprojection cost plus the rotation priors' cost; the priors' terms (or None)."""
+    if pr is None:
+        return _huber_cost(r, huber_px), None
+    terms = _prior_terms(R, pr)
+    return _huber_cost(r, huber_px) + terms[0], terms
 
 
 @dataclass
@@ -221,11 +237,11 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
     to_cell = _summer(pb.obs_pt[free_obs] * nf + obs_slot[free_obs], npt * nf)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
     p_C, RX, r = _project(R, t, X, pb)
-    cost = _total_cost(R, r, huber_px, pb)
     pr = pb.rot_priors
-    if pr is not None:  # only the priors on a free pose move anything
+    if pr is not None:  # only the priors on a free pose move anything (the rest: a constant)
         on = (slot[pr.i] >= 0) | (slot[pr.j] >= 0)
         pr = RotationPriors(pr.i[on], pr.j[on], pr.R[on], pr.w[on]) if np.any(on) else None
+    cost, terms = _total_cost(R, r, huber_px, pr)
     mu = 1e-3
     it = 0
     while it < max_iterations:
@@ -246,8 +262,8 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
             U = _sum(to_slot, _tt(Jp_w) @ Jp)
             gp = _sum(to_slot, _mv(_tt(Jp_w), r[free_obs]))
             S_prior = np.zeros((6 * nf, 6 * nf))
-            if pr is not None:
-                _add_priors(R, pr, slot, U, gp, S_prior)
+            if pr is not None and terms is not None:
+                _add_priors(terms, pr, slot, U, gp, S_prior)
             Wp = _sum(to_cell, _tt(Jp_w) @ J_pt[free_obs]).reshape(npt, 6 * nf, 3)
             Y = Wp @ V_inv  # W_p V_p^-1 (npt, 6 F, 3)
             S_full = S_prior - (Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
@@ -268,10 +284,10 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
             dx[pb.fixed_points] = 0.0
         R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
         p_C2, RX2, r2 = _project(R2, t2, X2, pb)
-        cost2 = _total_cost(R2, r2, huber_px, pb)
+        cost2, terms2 = _total_cost(R2, r2, huber_px, pr)
         if np.isfinite(cost2) and cost2 < cost:
             done = cost - cost2 < 1e-6 * cost
-            R, t, X, p_C, RX, r, cost = R2, t2, X2, p_C2, RX2, r2, cost2
+            R, t, X, p_C, RX, r, cost, terms = R2, t2, X2, p_C2, RX2, r2, cost2, terms2
             mu = max(mu / 3.0, 1e-7)
             if done:
                 break
@@ -283,27 +299,28 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
     return BaResult(R, t, X, err, it)
 
 
-def _add_priors(R: Array, pr: RotationPriors, slot: Array, U: Array, gp: Array,
+def _add_priors(terms: PriorTerms, pr: RotationPriors, slot: Array, U: Array, gp: Array,
                 S_off: Array) -> None:
     """
-    Add the rotation priors' normal equations in place.
+    Add the rotation priors' normal equations (``terms``: :func:`_prior_terms`'s) in place.
 
     U (F, 6, 6) and gp (F, 6) per free slot, and the blocks between two free slots into
     ``S_off`` (6 F, 6 F).
     """
-    _, r, J_i, J_j = _prior_terms(R, pr)
-    for q in range(len(pr.i)):
-        w = float(pr.w[q])
-        for a, Ja in ((slot[pr.i[q]], J_i[q]), (slot[pr.j[q]], J_j[q])):
-            if a < 0:
-                continue
-            U[a, :3, :3] += w * Ja.T @ Ja
-            gp[a, :3] += w * Ja.T @ r[q]
-        a, b = slot[pr.i[q]], slot[pr.j[q]]
-        if a >= 0 and b >= 0:
-            blk = w * J_i[q].T @ J_j[q]
-            S_off[6 * a:6 * a + 3, 6 * b:6 * b + 3] += blk
-            S_off[6 * b:6 * b + 3, 6 * a:6 * a + 3] += blk.T
+    _, r, J_i, J_j = terms
+    w = pr.w[:, None, None]
+    for idx, J in ((pr.i, J_i), (pr.j, J_j)):
+        JtW = _tt(J) * w
+        H, g = JtW @ J, _mv(JtW, r)
+        a = slot[idx]
+        for q in np.nonzero(a >= 0)[0]:
+            U[a[q], :3, :3] += H[q]
+            gp[a[q], :3] += g[q]
+    cross = (_tt(J_i) * w) @ J_j
+    a, b = slot[pr.i], slot[pr.j]
+    for q in np.nonzero((a >= 0) & (b >= 0))[0]:
+        S_off[6 * a[q]:6 * a[q] + 3, 6 * b[q]:6 * b[q] + 3] += cross[q]
+        S_off[6 * b[q]:6 * b[q] + 3, 6 * a[q]:6 * a[q] + 3] += cross[q].T
 
 
 def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
