@@ -30,7 +30,7 @@ vio_node:
       # no gyro rotation priors in the local BA: on the V1_01 render they made it worse from
       # 0.5 s (final lambda 2.49 -> 4.72 %, VO ATE 0.038 -> 0.148 m, fused ATE 0.073 -> 0.165 m);
       # that render's images follow the ground truth while its IMU is the real one, and the
-      # two rotations differ by 0.84 mrad per 0.25 s (median), so it cannot judge them (README)
+      # two rotations differ by 1.43 mrad per 0.25 s (median), so it cannot judge them (README)
       ba_gyro_prior: false
       # a room at 1-4 m: near walls leave the view fast, so keyframe more often
       keyframe_parallax_px: 20.0

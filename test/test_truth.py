@@ -8,8 +8,10 @@ import numpy as np
 
 from vio_ros.core.evaluation.fusion import segment
 from vio_ros.core.evaluation.sweep import SweepCase, run_case, summarize
-from vio_ros.core.evaluation.truth import SpeedJumpOptions, speed_jumps
-from vio_ros.core.options import PipelineOptions
+from vio_ros.core.evaluation.truth import SpeedJumpOptions, gyro_disagreement, speed_jumps
+from vio_ros.core.geometry import quat_multiply, quats_to_rots, rot_to_quat, so3_exp
+from vio_ros.core.options import ImuNoise, PipelineOptions
+from vio_ros.core.sim.imu_synth import SynthOptions, synthesize_imu
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.tools.datasets import euroc_v102, kitti00
 
@@ -84,3 +86,34 @@ def test_kitti00_truth_jumps_where_its_sweep_converges_slowly(data_dir: Path) ->
     s = summarize(results)
     assert s["cases_truth_jump_first_30s"] == 1
     assert s["max_t_within_5pct_without_truth_jump"] == results[0].metrics["t_within_5pct"]
+
+
+def test_gyro_disagreement_is_the_noise_for_a_synthesised_imu_and_grows_with_a_wobble() -> None:
+    """
+    Agree to a synthesised gyro's noise; not with a truth that wobbles.
+
+    A gyro synthesised from the truth agrees with it to its noise; a truth whose orientation
+    wobbles (2 mrad at 3 Hz, as a smoothed or misaligned truth would) does not.
+    """
+    t = np.arange(0.0, 30.0, 0.01)
+    yaw = 0.3 * np.sin(0.2 * t)
+    q = np.array([rot_to_quat(so3_exp(np.array([0.0, 0.0, a]))) for a in yaw])
+    body = Trajectory(np.round(t * 1e9).astype(np.int64),
+                      np.column_stack([10.0 * t, np.zeros_like(t), np.zeros_like(t)]), q)
+    noise = ImuNoise(gyro_noise_density=1.7e-4, rate_hz=200.0)
+    opts = SynthOptions(rate_hz=200.0, seed=1, initial_gyro_bias=0.01)
+    imu, truth = synthesize_imu(body, noise, opts)
+    clean = gyro_disagreement(imu, truth)
+    # white noise over 0.25 s: 1.7e-4 * sqrt(0.25) = 0.085 mrad per axis
+    assert clean["gyro_vs_truth_windows"] == 119
+    assert 0.05 < clean["gyro_vs_truth_mrad_median"] < 0.2  # type: ignore[operator]
+    roll = 0.002 * np.sin(2 * np.pi * 3.0 * (truth.t_ns - truth.t_ns[0]) * 1e-9)
+    wobble = np.array([rot_to_quat(so3_exp(np.array([r, 0.0, 0.0]))) for r in roll])
+    shaken = Trajectory(truth.t_ns, truth.p,
+                        np.array([quat_multiply(a, b) for a, b in zip(truth.q, wobble)]))
+    bad = gyro_disagreement(imu, shaken)
+    assert bad["gyro_vs_truth_mrad_median"] > 5 * clean["gyro_vs_truth_mrad_median"]  # type: ignore
+    assert quats_to_rots(shaken.q).shape == (len(truth), 3, 3)
+    # too short for two windows
+    short = Trajectory(truth.t_ns[:40], truth.p[:40], truth.q[:40])
+    assert gyro_disagreement(imu, short)["gyro_vs_truth_mrad_median"] is None

@@ -31,6 +31,8 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
     # the VO's drift: a 10 s drive is too short for the tilt's 10 s lags, not for the unit's
     assert m["vo_tilt_random_walk"] is None and m["vo_tilt_max_deg"] < 3.0
     assert m["vo_unit_random_walk"] is not None and m["vo_unit_random_walk"] < 0.05
+    # the synthesised gyro agrees with the truth the images follow, to its noise
+    assert 0.0 < m["gyro_vs_truth_mrad_median"] < 0.5 and m["gyro_vs_truth_windows"] > 10
     vo = read_tum(out / "vo.tum")
     assert len(vo) == v["tracked_frames"]
     fused = read_tum(out / "trajectory.tum")

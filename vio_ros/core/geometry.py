@@ -127,6 +127,20 @@ def so3_log(R: Array) -> Array:
     return quat_log(rot_to_quat(R))
 
 
+def so3_log_batch(R: Array) -> Array:
+    """Rotation vectors (N, 3) [rad] of rotation matrices (N, 3, 3) (near pi: one by one)."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    c = np.clip((np.einsum("qii->q", R) - 1.0) * 0.5, -1.0, 1.0)
+    th = np.arccos(c)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    small = th < 1e-4
+    f = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.sin(np.where(small, 1.0, th))))
+    r = f[:, None] * v
+    for q in np.nonzero(th > np.pi - 1e-3)[0]:
+        r[q] = so3_log(R[q])
+    return np.asarray(r)
+
+
 def small_angle_error(q_a: Array, q_b: Array) -> Array:
     """Global (left) rotation error ``Log(q_a ⊗ q_b⁻¹)`` (3,) [rad], in the outer frame."""
     return quat_log(quat_multiply(q_a, quat_conjugate(q_b)))

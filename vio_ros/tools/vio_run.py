@@ -30,6 +30,7 @@ from vio_ros.core.evaluation.fusion import (
     true_scale,
 )
 from vio_ros.core.evaluation.plots import fusion_plots
+from vio_ros.core.evaluation.truth import gyro_disagreement
 from vio_ros.core.evaluation.vo import drift_rates, sim3_ate, unit_stability
 from vio_ros.core.geometry import rot_to_quat, so3_log
 from vio_ros.core.imu_noise import check_noise
@@ -317,6 +318,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
         m.update(drift_rates(vo, gt, ds.camera))
         m.update(scale_error_all_maps(vio, ds, pipe.init_ns or start))
+        m.update(gyro_disagreement(ds.imu, gt))  # a render's images follow gt, its IMU may not
     return m, result, inputs, lam
 
 

@@ -7,6 +7,10 @@ back (KITTI 00 at 307-310 s: steps of 0.78, 0.50, 0.63, 0.52 m per 0.104 s), giv
 synthesised IMU decelerations of up to 26 m/s^2 that the camera never saw. A filter then has
 to explain an IMU and a VO that disagree; its scale error over such a stretch is the data's.
 :func:`speed_jumps` finds such places, so a sweep can say which of its cases hold one.
+
+The other way round, a recording rendered along a ground truth with a real IMU (the V1_01
+render) has images that follow the truth and a gyro that follows the real motion:
+:func:`gyro_disagreement` measures how far the two rotations part over a keyframe's span.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from vio_ros.core.geometry import quats_to_rots, so3_log_batch
+from vio_ros.core.io.formats import ImuData
 from vio_ros.core.trajectory import Trajectory
 
 
@@ -55,3 +61,43 @@ def speed_jumps(truth: Trajectory, options: SpeedJumpOptions | None = None) -> N
     speed = np.linalg.norm(np.diff(truth.p[k], axis=0), axis=1) / dt
     accel = np.diff(speed) / (0.5 * (dt[1:] + dt[:-1]))
     return np.asarray(tk[1:-1][np.abs(accel) > o.max_accel], dtype=np.int64)
+
+
+def gyro_disagreement(imu: ImuData, truth: Trajectory, window_s: float = 0.25,
+                      bias_window_s: float = 10.0) -> dict[str, float | int | None]:
+    """
+    Compare the gyro's rotation with the truth's over windows of ``window_s`` [s].
+
+    ``truth``: the IMU (body) orientation in the world, on the IMU's clock. The gyro's rate,
+    its bias (the median difference to the truth's rate over ``bias_window_s`` around each
+    window) taken out, is integrated over each window and set against the truth's rotation there
+    (to first order: the rate errors summed in the window's first body frame). Returns the
+    median and 90th percentile of the difference [mrad] (``gyro_vs_truth_mrad_median`` /
+    ``_p90``) and the number of windows; None where fewer than two windows fit. A gyro
+    synthesised from the truth gives its noise; a real gyro against a smoothed truth more.
+    """
+    none: dict[str, float | int | None] = {"gyro_vs_truth_mrad_median": None,
+                                           "gyro_vs_truth_mrad_p90": None,
+                                           "gyro_vs_truth_windows": 0}
+    t = imu.t_ns
+    inside = (t >= truth.t_ns[0]) & (t <= truth.t_ns[-1])
+    t, w = t[inside], imu.w[inside]
+    if len(t) < 3:
+        return none
+    R = quats_to_rots(truth.interpolate(t).q)
+    dt = np.diff(t) * 1e-9
+    w_truth = so3_log_batch(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt[:, None]
+    err = 0.5 * (w[:-1] + w[1:]) - w_truth  # (N-1, 3) body-rate error: bias plus noise
+    step = max(round(window_s / float(np.median(dt))), 1)
+    half = max(round(0.5 * bias_window_s / float(np.median(dt))), 1)
+    out = []
+    for k in range(0, len(err) - step + 1, step):
+        b = np.median(err[max(0, k - half):k + step + half], axis=0)
+        R0 = R[k].T @ R[k:k + step]  # (step, 3, 3): each sample's body frame in the first
+        e = np.einsum("nij,nj->i", R0, (err[k:k + step] - b) * dt[k:k + step, None])
+        out.append(float(np.linalg.norm(e)) * 1e3)
+    if len(out) < 2:
+        return none
+    return {"gyro_vs_truth_mrad_median": float(np.median(out)),
+            "gyro_vs_truth_mrad_p90": float(np.percentile(out, 90)),
+            "gyro_vs_truth_windows": len(out)}

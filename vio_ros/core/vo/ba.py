@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from vio_ros.core.geometry import so3_exp, so3_log
+from vio_ros.core.geometry import so3_exp, so3_log_batch
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -77,19 +77,6 @@ class RotationPriors:
     w: Array
 
 
-def _log_batch(E: Array) -> Array:
-    """Rotation vectors (Q, 3) [rad] of rotation matrices (Q, 3, 3) (near pi: one by one)."""
-    c = np.clip((np.einsum("qii->q", E) - 1.0) * 0.5, -1.0, 1.0)
-    th = np.arccos(c)
-    v = np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], 1)
-    small = th < 1e-4
-    f = np.where(small, 0.5 + th**2 / 12.0, th / (2.0 * np.sin(np.where(small, 1.0, th))))
-    r = f[:, None] * v
-    for q in np.nonzero(th > np.pi - 1e-3)[0]:
-        r[q] = so3_log(E[q])
-    return np.asarray(r)
-
-
 def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Array]:
     """
     Rotation priors' cost, residuals r (Q, 3) [rad] and Jacobians d r / d dtheta_i, _j (Q, 3, 3).
@@ -98,7 +85,7 @@ def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Arr
     d r = J_l^-1(r) (d_i - M d_j) (J_l^-1 to second order).
     """
     M = R[pr.i] @ _tt(R[pr.j])
-    r = _log_batch(M @ _tt(pr.R))
+    r = so3_log_batch(M @ _tt(pr.R))
     S = _skew_batch(r)
     Jinv = np.eye(3) - 0.5 * S + (S @ S) / 12.0
     cost = 0.5 * float(np.sum(pr.w * np.sum(r * r, axis=1)))
