@@ -77,7 +77,10 @@ class RotationPriors:
     w: Array
 
 
-def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Array]:
+PriorTerms = tuple[float, Array, Array, Array]  # cost, residuals, d r / d dtheta_i, _j
+
+
+def _prior_terms(R: Array, pr: RotationPriors) -> PriorTerms:
     """
     Rotation priors' cost, residuals r (Q, 3) [rad] and Jacobians d r / d dtheta_i, _j (Q, 3, 3).
 
@@ -90,9 +93,6 @@ def _prior_terms(R: Array, pr: RotationPriors) -> tuple[float, Array, Array, Arr
     Jinv = np.eye(3) - 0.5 * S + (S @ S) / 12.0
     cost = 0.5 * float(np.sum(pr.w * np.sum(r * r, axis=1)))
     return cost, r, Jinv, -(Jinv @ M)
-
-
-PriorTerms = tuple[float, Array, Array, Array]
 
 
 def _total_cost(R: Array, r: Array, huber_px: float,

@@ -139,9 +139,9 @@ class VisualOdometry:
         self._frames_since_kf = 0
         self._kf_mapped = 0
         self._kf_uv: dict[int, Array] = {}  # map point -> ideal pixel at the last keyframe
-        # the gyro's rotation since the last keyframe, R_{C_kf C_cur}, and its error [rad]
+        # the gyro's rotation since the last keyframe, R_{C_kf C_cur}, and its error
         # (ba_gyro_prior); None once a frame came without one
-        self._gyro_kf: tuple[Array, float] | None = None
+        self._gyro_kf: GyroRotation | None = None
         self._R_CV: Array = np.eye(3)
         self._t_CV: Array = np.zeros(3)
         self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
@@ -199,9 +199,7 @@ class VisualOdometry:
         self._check_image(image, t_ns)
         self.flush()
         if self._gyro_kf is not None:  # chained until the next keyframe
-            self._gyro_kf = None if gyro is None else (
-                self._gyro_kf[0] @ np.asarray(gyro.R_prev_cur, dtype=np.float64),
-                self._gyro_kf[1] + float(gyro.sigma_rad))
+            self._gyro_kf = None if gyro is None else self._gyro_kf.then(gyro)
         self._defer = defer_mapping
         self.stats.frames += 1
         R_cur_prev = None if R_prev_cur is None else np.asarray(R_prev_cur, dtype=np.float64).T
@@ -533,7 +531,7 @@ class VisualOdometry:
                       t_ns=self._prev_t_ns)
         lm = self._map
         if self._gyro_kf is not None and lm.kfs:
-            kf.R_gyro, kf.gyro_sigma_rad = self._gyro_kf
+            kf.R_gyro, kf.gyro_sigma_rad = self._gyro_kf.R_prev_cur, self._gyro_kf.sigma_rad
             kf.gyro_ref = lm.kfs[-1].id
         kfs = {k.id: k for k in lm.kfs}
         for j in np.nonzero(tr.mp >= 0)[0]:
@@ -592,7 +590,7 @@ class VisualOdometry:
         self._tracks = tr
         self._frames_since_kf = 0
         if o.ba_gyro_prior:
-            self._gyro_kf = (np.eye(3), 0.0)
+            self._gyro_kf = GyroRotation(np.eye(3), 0.0)
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
         self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
 

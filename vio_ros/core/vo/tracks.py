@@ -38,6 +38,10 @@ class GyroRotation(NamedTuple):
     R_prev_cur: Array  # R_{C_prev C_cur} (3x3): this camera frame in the previous one
     sigma_rad: float  # its error (bias uncertainty and noise over the interval), 1 sigma [rad]
 
+    def then(self, nxt: GyroRotation) -> GyroRotation:
+        """Return this rotation followed by ``nxt`` (the next frame's); the errors add up."""
+        return GyroRotation(self.R_prev_cur @ nxt.R_prev_cur, self.sigma_rad + nxt.sigma_rad)
+
 
 @dataclass
 class Tracks:

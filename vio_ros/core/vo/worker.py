@@ -116,11 +116,8 @@ class VoWorker:
                     nxt.R_prev_cur = old.R_prev_cur @ nxt.R_prev_cur
                 else:
                     nxt.R_prev_cur = None
-                if old.gyro is not None and nxt.gyro is not None:
-                    nxt.gyro = GyroRotation(old.gyro.R_prev_cur @ nxt.gyro.R_prev_cur,
-                                            old.gyro.sigma_rad + nxt.gyro.sigma_rad)
-                else:
-                    nxt.gyro = None
+                nxt.gyro = old.gyro.then(nxt.gyro) \
+                    if old.gyro is not None and nxt.gyro is not None else None
                 self.dropped += 1
                 dropped = True
             self._in.append(frame)
