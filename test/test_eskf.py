@@ -504,7 +504,7 @@ def test_the_unit_wander_model_is_gauss_markov_between_updates() -> None:
     assert x0.m == pytest.approx(0.1)
     f.x.s = 0.2  # a wander of +0.1 about m
     P = f.P
-    im = len(f.active) - 1
+    im = list(f.active).index(st.M)
     assert P[15, 15] == pytest.approx(0.05**2 + 0.02**2) and P[im, im] == pytest.approx(0.05**2)
     for k in range(1, 2001):  # 20 s at 100 Hz
         f.propagate(ImuSample(k * 10_000_000, np.zeros(3), np.array([0.0, 0.0, 9.81])))
@@ -747,3 +747,67 @@ def test_moving_the_world_origin_changes_no_prediction(relative: bool) -> None:
     assert np.allclose(ra.r, rb.r, atol=1e-9)
     assert np.allclose(moved.x.p_WI - d, f.x.p_WI, atol=1e-9)
     assert moved.x.s == pytest.approx(f.x.s, abs=1e-12)
+
+
+def test_measurement_jacobian_with_a_clock_offset_matches_numerical() -> None:
+    """The pose predicted td after its stamp: every block and the td column, numerically."""
+    x = random_state()
+    x.td = 0.08
+    w = RNG.normal(size=3) * 0.5
+
+    def err(dx: np.ndarray) -> np.ndarray:
+        x1 = x.copy()
+        x1.inject(dx)
+        p0, q0 = measurement.predict(x, w)
+        p1, q1 = measurement.predict(x1, w)
+        return np.concatenate([p1 - p0, small_angle_error(q1, q0)])
+
+    H = measurement.jacobian(x, w)
+    assert np.abs(H[:, st.TD]).max() > 0.1 and np.abs(H[0:3, st.V]).max() > 0.05
+    eps = 1e-6
+    for name, sl in [*BLOCKS.items(), ("td", slice(st.TD, st.TD + 1))]:
+        for i in range(sl.start, sl.stop):
+            dx = np.zeros(st.N_ERR)
+            dx[i] = eps
+            num = (err(dx) - err(-dx)) / (2 * eps)
+            np.testing.assert_allclose(H[:, i], num, atol=1e-6, rtol=1e-5,
+                                       err_msg=f"column {i} ({name})")
+    # without an offset the prediction is the stamp's own pose, whatever the rate
+    x.td = 0.0
+    np.testing.assert_array_equal(measurement.predict(x, w)[0], measurement.predict(x)[0])
+
+
+def test_the_filter_finds_the_vos_clock_offset_and_the_trajectory_gains() -> None:
+    """
+    A VO stamped 80 ms early: the filter finds td within 3 sigma, and the fused path is better.
+
+    Measured (150 s built-in drive, seed 1): td 74 +- 12 ms, ATE 0.49 m against 1.04 m with td
+    not estimated; on time it finds 0 +- 12 ms.
+    """
+    from vio_ros.core.evaluation.fusion import metrics, on_imu_clock
+
+    base = simulated_inputs(150.0, 2.5, 1)
+    ate = {}
+    for shift, on in ((-0.08, True), (-0.08, False), (0.0, True)):
+        o = PipelineOptions()
+        o.filter.estimate_time_offset = on
+        inputs = on_imu_clock(base, shift)
+        m = metrics(run_fusion(inputs, o), inputs)
+        ate[shift, on] = m["ate_se3_m"]
+        td, sd = m["time_offset_estimate_s"], m["time_offset_estimate_sigma_s"]
+        if not on:
+            assert td is None and sd is None
+            continue
+        assert sd < 0.02
+        assert abs(td - (-shift)) < 3.0 * sd, (shift, td, sd)
+    assert ate[-0.08, True] < 0.7 * ate[-0.08, False]
+
+
+def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
+    """vo_relative measures increments: td is not among its states (the option is ignored)."""
+    on = Eskf(FilterOptions(), ImuNoise())
+    rel = Eskf(FilterOptions(vo_relative=True), ImuNoise())
+    off = Eskf(FilterOptions(estimate_time_offset=False), ImuNoise())
+    assert st.TD in on.active
+    assert st.TD not in rel.active and st.TD not in off.active
+    assert off.time_offset is None

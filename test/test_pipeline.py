@@ -143,11 +143,12 @@ def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
     assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
     assert p.stats.rejected_updates <= 2
     # the extrinsics' sigma shrank from its start (0.05 rad, 0.1 m) and covers the error; the
-    # rotation's third axis is at 3.2 sigma (0.0136 rad against 0.0043): over-confident
+    # rotation's third axis is at 3.5 sigma (0.0157 rad against 0.0044; 3.2 sigma with the
+    # VO's clock offset not estimated, which also acts on the rotation): over-confident
     sig = p.filter.sigma()
     assert np.all(sig[22:25] < 0.5 * 0.05) and np.all(sig[25:28] < 0.1)
     assert np.all(np.abs(x.p_IC - true_p) < 3.0 * sig[25:28])
-    assert np.all(np.abs(small_angle_error(x.q_IC, true_q)) < 3.5 * sig[22:25])
+    assert np.all(np.abs(small_angle_error(x.q_IC, true_q)) < 4.0 * sig[22:25])
 
 
 def _cruise(rate_vo: float) -> FusionPipeline:
@@ -491,20 +492,24 @@ def test_a_confidently_wrong_lambda_is_reopened_after_repeated_jumps(
     Each run of gated updates re-anchors the position; a second one within
     ``diverged_window_s`` opens lambda's variance, and lambda moves to the truth. With the
     window at 0 (each run taken for a VO jump) the filter re-anchors for ever and lambda stays.
+    The mechanism is shown with the VO's clock offset not estimated: estimated, the stuck
+    filter's td takes up some of the misfit (61 +- 33 ms, 9 re-anchors, lambda 27 % off).
     """
-    def run(window_s: float) -> FusionResult:
+    def run(window_s: float, td: bool) -> FusionResult:
         o = PipelineOptions()
         o.init.initial_scale, o.init.scale_check_s = 0.6 * 2.5, 0.0
         o.filter.sigma_s0, o.filter.diverged_window_s = 0.005, window_s
+        o.filter.estimate_time_offset = td
         return run_fusion(sim_drive, o)
 
-    stuck, fixed = run(0.0), run(10.0)
+    stuck, fixed = run(0.0, False), run(10.0, False)
     assert stuck.pipeline.stats.reanchors > 20
     assert abs(stuck.records[-1].scale / 2.5 - 1.0) > 0.3
-    assert 2 <= fixed.pipeline.stats.reanchors <= 4
-    assert abs(fixed.records[-1].scale / 2.5 - 1.0) < 0.15
-    late = [r for r in fixed.records if r.t_ns > fixed.records[-1].t_ns - 20_000_000_000]
-    assert all(r.accepted for r in late)
+    for f in (fixed, run(10.0, True)):  # and with the default options
+        assert 2 <= f.pipeline.stats.reanchors <= 4
+        assert abs(f.records[-1].scale / 2.5 - 1.0) < 0.15
+        late = [r for r in f.records if r.t_ns > f.records[-1].t_ns - 20_000_000_000]
+        assert all(r.accepted for r in late)
 
 
 def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
@@ -512,9 +517,10 @@ def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
     """
     A VO whose unit wanders +-3 % (15 s period) about the true 2.5: lambda follows the unit.
 
-    Held against the truth (one scale over the run), lambda's 3 sigma misses it for 9 % of
-    the run without the wander model; with it, the mean unit exp(m) and its std cover it
-    throughout (NEES near 1). A VO with a constant unit: the mean ends within 0.5 %.
+    Held against the truth (one scale over the run), lambda's 3 sigma misses it for 4 % of
+    the run without the wander model (9 % with the VO's clock offset not estimated); with it,
+    the mean unit exp(m) and its std cover it throughout (NEES near 1). A VO with a constant
+    unit: the mean ends within 0.5 %.
     """
     import dataclasses
 
@@ -533,7 +539,7 @@ def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
         return metrics(run_fusion(inputs, o), inputs)
 
     plain, model = run(wandering, 0.0), run(wandering, 0.02)
-    assert plain["sigma_coverage"] < 0.95 and plain["mean_scale_sigma_coverage"] is None
+    assert plain["sigma_coverage"] < 0.97 and plain["mean_scale_sigma_coverage"] is None
     assert model["mean_scale_sigma_coverage"] >= 0.99
     assert 0.3 < model["mean_scale_nees_mean"] < 3.0
     const = run(sim_drive, 0.02)

@@ -153,6 +153,9 @@ def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInput
         values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
         assert values["converged"] == "true" and int(values["updates"]) > 300
         assert 150.0 < float(values["imu_rate_hz"]) < 250.0
+        # the simulated VO is on time: the filter's clock offset is 0 within 3 sigma
+        td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
+        assert abs(td) < 3.0 * sd and 0.0 < sd < 0.05
     finally:
         rig.close()
 
@@ -720,6 +723,7 @@ def test_equidistant_camera_info_and_the_time_offset(
         assert rig.node._last_image_ns == ds.frame_ns[0] + 25_000_000  # on the IMU clock
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["time_offset_s"] == "0.025000"
+        assert values["time_offset_estimate_s"] == "nan"  # the filter has not started
         assert values["camera_distortion_model"] == "equidistant"
         assert float(values["camera_fx"]) == pytest.approx(ds.camera.intrinsics[0])
         assert len(values["R_IC_rotvec_rad"].split()) == 3

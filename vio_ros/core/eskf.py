@@ -39,7 +39,6 @@ from vio_ros.core.geometry import (
     quat_conjugate,
     quat_multiply,
     quat_normalize,
-    quat_to_rot,
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise
@@ -150,8 +149,11 @@ class Eskf:
         self._vo_bias = self._rel and options.vo_increment_bias_sigma > 0.0
         if self._vo_bias:
             active += list(range(st.B_VO.start, st.B_VO.stop))
+        self._td = options.estimate_time_offset and not self._rel  # poses only
+        if self._td:
+            active += [st.TD]
         self.active = np.array(active, dtype=int)  # active error dims in the N_ERR layout
-        self._im = len(active) - 1 if self._wander else -1  # row of m in P
+        self._im = active.index(st.M) if self._wander else -1  # row of m in P
         self._tau = options.scale_wander_tau_s
         n = len(active)
         self._qdiag = np.zeros(n)  # continuous noise density per active dim [unit^2/s]
@@ -170,6 +172,8 @@ class Eskf:
                 self._qdiag[i] = options.vision_yaw_random_walk**2
             elif st.P_VW.start <= dim < st.P_VW.stop:
                 self._qdiag[i] = options.vision_position_random_walk**2  # x lambda^2 below
+            elif dim == st.TD:
+                self._qdiag[i] = options.time_offset_random_walk**2
         self._pvw_rows = [i for i, d in enumerate(active) if st.P_VW.start <= d < st.P_VW.stop]
         # b_vo: Gauss-Markov, driving density 2 sigma^2 / tau
         self._bvo_rows = np.array([i for i, d in enumerate(active)
@@ -177,6 +181,21 @@ class Eskf:
         self._tau_b = options.vo_increment_bias_tau_s
         self._qdiag[self._bvo_rows] = 2.0 * options.vo_increment_bias_sigma**2 / self._tau_b
         self._n = n  # active error dims; with relative updates the clone's 6 follow in P
+        # td is learned from the orientation only: the position's dependence on it (p + v td)
+        # stays in the model, hence in S and in every other state's gain, but the position
+        # residual does not move td itself (a consider-style gain; the Joseph form keeps P
+        # right for it). A VO's position drift runs with its velocity and pulls td: KITTI 00's
+        # S-PTAM poses, stamped 113 ms early, gave td creeping to 74 ms over 150 s with it
+        # While lambda is still far from known (s's std above time_offset_hold_scale_sigma),
+        # td is not updated at all: the attitude's transient after the start is taken for a
+        # clock offset otherwise (EuRoC V1_02 from lambda0 0.7x: td -50 +- 20 ms, then back)
+        self._pose_gain_mask: Array | None = None
+        self._pose_gain_hold: Array | None = None
+        if self._td:
+            self._pose_gain_mask = np.ones((n, 6))
+            self._pose_gain_mask[active.index(st.TD), 0:3] = 0.0
+            self._pose_gain_hold = self._pose_gain_mask.copy()
+            self._pose_gain_hold[active.index(st.TD), :] = 0.0
         if self._rel:
             self._qdiag = np.concatenate([self._qdiag, np.zeros(st.N_CLONE)])  # constant
             n += st.N_CLONE
@@ -284,6 +303,7 @@ class Eskf:
         sig[st.TH_IC] = o.sigma_cam_rotation0
         sig[st.P_IC] = o.sigma_cam_position0
         sig[st.B_VO] = o.vo_increment_bias_sigma  # its stationary std
+        sig[st.TD] = o.sigma_time_offset0
         return sig
 
     # ------------------------------------------------------------------ propagation
@@ -526,7 +546,7 @@ class Eskf:
         if self.options.update_iterations > 1:
             S, nis, ok = self._iterated(z, H, r, R, gate)
         else:
-            S, nis, ok = self._kalman(H, r, R, gate)
+            S, nis, ok = self._kalman(H, r, R, gate, mask=self._pose_mask())
         if self._rel:  # the next increment starts here, whether this one was taken or not
             self._set_clone(z)
         if S is None:
@@ -541,10 +561,22 @@ class Eskf:
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
         return UpdateResult(z.t_ns, r, S, nis, True)
 
+    def _rate(self, x: NominalState) -> Array | None:
+        """
+        Return the body's bias-free angular rate now (3,) [rad/s] for the clock offset's model.
+
+        None when td is not estimated (the prediction then needs no rate).
+        """
+        if not self._td or self._last is None:
+            return None
+        return np.asarray(self._last.w, dtype=np.float64) - x.b_g
+
     def _model(self, x: NominalState, z: PoseMeasurement) -> tuple[Array, Array]:
         """Return the measurement Jacobian on P's dims (6 x dim P) and the residual (6,)."""
         if not self._rel:
-            return measurement.jacobian(x)[:, self.active], measurement.residual(x, z)
+            w = self._rate(x)
+            return (measurement.jacobian(x, w)[:, self.active],
+                    measurement.residual(x, z, w))
         assert x.clone is not None
         H, Hc = measurement.relative_jacobian(x, x.clone, z.t_ns)
         return (np.hstack([H[:, self.active], Hc]),
@@ -559,8 +591,9 @@ class Eskf:
         but cannot move lambda; S still holds lambda's uncertainty. Gated like a pose; its NIS
         is not counted (the increment's is).
         """
-        H = self._embed(measurement.jacobian(self.x))
-        r = measurement.residual(self.x, z)
+        w = self._rate(self.x)
+        H = self._embed(measurement.jacobian(self.x, w))
+        r = measurement.residual(self.x, z, w)
         hold = [st.S] + ([self._im] if self._wander else [])
         self._kalman(H, r, self.measurement_noise(z, increment=False), self._gate, hold)
 
@@ -616,7 +649,8 @@ class Eskf:
         if not np.isfinite(nis) or nis > gate:
             return S, nis, False
         x0 = self.x
-        K = PHt @ S_inv
+        mask = self._pose_mask()
+        K = PHt @ S_inv if mask is None else (PHt @ S_inv) * mask
         dx_a = K @ r
         Hi = H
         for _ in range(self.options.update_iterations - 1):
@@ -629,6 +663,8 @@ class Eskf:
                 K = PHt_i @ np.linalg.inv(0.5 * (S_i + S_i.T))
             except np.linalg.LinAlgError:
                 break
+            if mask is not None:
+                K = K * mask
             new = K @ (ri + Hi @ dx_a)
             done = float(np.max(np.abs(new - dx_a))) < 1e-9
             dx_a = new
@@ -641,14 +677,24 @@ class Eskf:
         self._refresh_noise()
         return S, nis, True
 
+    def _pose_mask(self) -> Array | None:
+        """Return the pose update's gain mask (dim P x 6) for the clock offset, None without it."""
+        if self._pose_gain_mask is None:
+            return None
+        if self.P[st.S, st.S] > self.options.time_offset_hold_scale_sigma**2:
+            return self._pose_gain_hold
+        return self._pose_gain_mask
+
     def _kalman(self, H: Array, r: Array, R: Array, gate: float,
-                hold: list[int] | None = None) -> tuple[Array | None, float, bool]:
+                hold: list[int] | None = None,
+                mask: Array | None = None) -> tuple[Array | None, float, bool]:
         """
         Joseph-form update with residual ``r`` = z - h(x) on the active error states.
 
         Returns (S, NIS, applied); S is None when it is singular. Nothing changes unless applied.
         ``hold``: rows of P whose states the update leaves as they are (their gain zeroed; the
-        Joseph form keeps P right for any gain).
+        Joseph form keeps P right for any gain). ``mask`` (dim P x len r): multiplies the gain
+        elementwise (0: that residual does not move that state).
         """
         PHt = self.P @ H.T
         S = H @ PHt + R  # S = H P H^T + R
@@ -661,6 +707,8 @@ class Eskf:
         if not np.isfinite(nis) or nis > gate:
             return S, nis, False
         K = PHt @ S_inv  # K = P H^T S^-1
+        if mask is not None:
+            K = K * mask
         if hold:
             K[hold, :] = 0.0
         dx_a = K @ r
@@ -725,10 +773,12 @@ class Eskf:
 
     def _set_anchor(self, z: PoseMeasurement, rotation: bool) -> None:
         x = self.x
+        # the camera when the pose was taken (td after its stamp, with the clock offset)
+        p_WC, _, q_WI = measurement.camera_at_pose_time(x, self._rate(x))
         if rotation:
-            q_WC = quat_multiply(x.q_WI, x.q_IC)
+            q_WC = quat_multiply(q_WI, x.q_IC)
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
-        x.p_pivot = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
+        x.p_pivot = p_WC
         x.p_VW = z.p_VC.copy()
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
@@ -798,6 +848,13 @@ class Eskf:
         out = np.zeros(st.N_ERR)
         out[self.active] = np.sqrt(np.maximum(np.diag(self.P)[:self._n], 0.0))
         return out
+
+    @property
+    def time_offset(self) -> tuple[float, float] | None:
+        """Return the VO's clock offset td and its std [s] when estimated, else None."""
+        if not self._td:
+            return None
+        return self.x.td, float(self.sigma()[st.TD])
 
     @property
     def scale(self) -> float:

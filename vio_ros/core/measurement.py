@@ -3,7 +3,8 @@ The VO pose measurement model: camera pose in the VO frame V, position in VO uni
 
 ``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW`` with ``p_WC = p_WI + R_WI p_IC``, and
 ``z_q = q_VW ⊗ q_WI ⊗ q_IC``. Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
-rotation part expressed in V.
+rotation part expressed in V. With the VO's clock offset td estimated, the body pose is the one
+td after the stamp, to first order (``p_WI + v_WI td``, ``q_WI ⊗ Exp(w td)``).
 
 Deviation from the design notes (``lambda * (R_VW p_WC + p_VW)``, p_VW metric): here p_VW is the
 VO-frame position of the pivot *in VO units*, outside the scale, and the scale pivots about a W
@@ -22,6 +23,7 @@ import numpy as np
 from vio_ros.core import state as st
 from vio_ros.core.geometry import (
     Array,
+    quat_exp,
     quat_multiply,
     quat_to_rot,
     skew,
@@ -50,29 +52,58 @@ class PoseMeasurement:
     # VO's initial baseline): on a new map the filter measures that distance to set lambda
 
 
-def predict(x: NominalState) -> tuple[Array, Array]:
-    """Predicted measurement ``(ẑ_p (3,) [VO units], ẑ_q (4,))`` of the nominal state."""
+def camera_at_pose_time(x: NominalState, w_I: Array | None = None) -> tuple[Array, Array, Array]:
+    """
+    Return the camera's pose in W when the pose was taken: ``(p_WC (3,) [m], R_WI, q_WI)``.
+
+    A pose stamped t shows the camera at t + ``x.td`` (the VO's clock offset, estimated with
+    ``filter.estimate_time_offset``): the body moved on by v td and turned by Exp(w td) meanwhile
+    (first order; ``w_I`` (3,) is the body's bias-free angular rate [rad/s], None: not turning).
+    With td = 0 this is the state's own camera pose. ``R_WI`` (3x3) and ``q_WI`` (4,) are the
+    body's rotation then; ``w_I``'s own bias error times td is left out (second order).
+    """
+    R_WI, q_WI = quat_to_rot(x.q_WI), x.q_WI
+    p_WI = x.p_WI
+    if x.td != 0.0:
+        p_WI = p_WI + x.v_WI * x.td
+        if w_I is not None:
+            q_WI = quat_multiply(q_WI, quat_exp(np.asarray(w_I, dtype=np.float64) * x.td))
+            R_WI = quat_to_rot(q_WI)
+    return p_WI + R_WI @ x.p_IC, R_WI, q_WI
+
+
+def predict(x: NominalState, w_I: Array | None = None) -> tuple[Array, Array]:
+    """
+    Predicted measurement ``(ẑ_p (3,) [VO units], ẑ_q (4,))`` of the nominal state.
+
+    ``w_I``: the body's bias-free angular rate [rad/s] (only used with a clock offset x.td).
+    """
     R_VW = quat_to_rot(x.q_VW)
-    p_WC = x.p_WI + quat_to_rot(x.q_WI) @ x.p_IC
+    p_WC, _, q_WI = camera_at_pose_time(x, w_I)
     z_p = x.scale * (R_VW @ (p_WC - x.p_pivot)) + x.p_VW
-    z_q = quat_multiply(quat_multiply(x.q_VW, x.q_WI), x.q_IC)
+    z_q = quat_multiply(quat_multiply(x.q_VW, q_WI), x.q_IC)
     return z_p, z_q
 
 
-def residual(x: NominalState, z: PoseMeasurement) -> Array:
-    """Residual (6,) of measurement ``z`` against the nominal state ``x``."""
-    z_p, z_q = predict(x)
+def residual(x: NominalState, z: PoseMeasurement, w_I: Array | None = None) -> Array:
+    """Residual (6,) of measurement ``z`` against the nominal state ``x`` (``w_I``: predict's)."""
+    z_p, z_q = predict(x, w_I)
     return np.concatenate([z.p_VC - z_p, small_angle_error(z.q_VC, z_q)])
 
 
-def jacobian(x: NominalState) -> Array:
-    """Jacobian H (6 x 28) of the residual's prediction w.r.t. the error state (global errors)."""
+def jacobian(x: NominalState, w_I: Array | None = None) -> Array:
+    """
+    Jacobian H (6 x N_ERR) of the residual's prediction w.r.t. the error state (global errors).
+
+    With the clock offset td (``w_I`` as in :func:`predict`): the position moves with the
+    camera's velocity ``v_WC = v_WI + R_WI (w x p_IC)`` and the rotation with the body's rate,
+    so dh_p/dtd = lambda R_VW v_WC, dh_th/dtd = R_VW R_WI w, and dh_p/ddv gains lambda R_VW td.
+    """
     lam = x.scale
     R_VW = quat_to_rot(x.q_VW)
-    R_WI = quat_to_rot(x.q_WI)
+    p_WC, R_WI, _ = camera_at_pose_time(x, w_I)
     R_IC = quat_to_rot(x.q_IC)
     Rp_IC = R_WI @ x.p_IC
-    p_WC = x.p_WI + Rp_IC
     d = p_WC - x.p_pivot
     Rp_WC = lam * (R_VW @ d)
     H = np.zeros((6, st.N_ERR))
@@ -85,6 +116,10 @@ def jacobian(x: NominalState) -> Array:
     H[3:6, st.TH] = R_VW  # dr_th/ddth
     H[3:6, st.TH_VW] = R_VW  # dr_th/ddth_VW
     H[3:6, st.TH_IC] = R_VW @ R_WI @ R_IC  # dr_th/ddth_IC (local)
+    w = np.zeros(3) if w_I is None else np.asarray(w_I, dtype=np.float64)
+    H[0:3, st.V] = lam * x.td * R_VW  # dr_p/ddv (the motion over td)
+    H[0:3, st.TD] = lam * (R_VW @ (x.v_WI + R_WI @ np.cross(w, x.p_IC)))  # dr_p/ddtd
+    H[3:6, st.TD] = R_VW @ (R_WI @ w)  # dr_th/ddtd
     return H
 
 

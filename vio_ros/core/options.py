@@ -54,6 +54,17 @@ class FilterOptions:
     estimate_vision_position: bool = True  # estimate p_VW as a slow random walk (VO drift)
     estimate_cam_rotation: bool = False  # estimate q_IC (camera-IMU rotation)
     estimate_cam_position: bool = False  # estimate p_IC (camera-IMU lever arm)
+    estimate_time_offset: bool = True  # estimate the VO's clock offset td (a pose stamped t
+    # shows the camera at IMU time t + td; on top of the camera's time_offset_s, which the
+    # tools apply first): the pose is predicted td after its stamp, to first order in the
+    # velocity and the turn rate, learned from the orientation. Absolute pose updates only
+    # (ignored with vo_relative)
+    sigma_time_offset0: float = 0.05  # initial std of td when estimated [s]
+    time_offset_random_walk: float = 0.0  # random walk of td [s/sqrt(s)] (0: a constant)
+    time_offset_hold_scale_sigma: float = 0.05  # td is held while the std of s = ln(lambda)
+    # is above this: a lambda far off moves the attitude after the start, and the rotation's
+    # transient would be taken for a clock offset (EuRoC V1_02 from lambda0 0.7x: fused ATE
+    # 0.126 -> 0.119 m; KITTI 00 unchanged) [-]
     sigma_p0: float = 0.01  # initial position std [m]
     sigma_v0: float = 1.0  # initial velocity std [m/s] (with a configured lambda0 the VO's
     # velocity fit over its first second, which carries the VO's start-up transient)
@@ -100,14 +111,16 @@ class FilterOptions:
                      "vo_increment_sigma_p", "vo_increment_sigma_theta",
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
-                     "reanchor_metric_sigma_s", "vo_increment_bias_tau_s"):
+                     "reanchor_metric_sigma_s", "vo_increment_bias_tau_s",
+                     "sigma_time_offset0", "time_offset_hold_scale_sigma"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
                      "diverged_window_s",
                      "vo_increment_sigma_rel",
                      "vision_rollpitch_random_walk",
-                     "vision_yaw_random_walk", "vision_position_random_walk"):
+                     "vision_yaw_random_walk", "vision_position_random_walk",
+                     "time_offset_random_walk"):
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,
                  "must be in [0, 1)")

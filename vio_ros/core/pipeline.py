@@ -88,6 +88,7 @@ class FusionPipeline:
         self.q_IC = np.asarray(q_IC, dtype=np.float64)
         self.p_IC = np.asarray(p_IC, dtype=np.float64)
         self.filter = Eskf(options.filter, noise)
+        self._td0 = 0.0  # the VO clock offset a (re)started filter starts from [s]
         self.phase = Phase.WAITING
         self.stats = PipelineStats()
         self.records: list[FusionRecord] = []
@@ -441,7 +442,11 @@ class FusionPipeline:
         at = next((r for r in self.records if r.t_ns == poses[0].t_ns), None)
         out = self.records[-1] if self.records else None  # the newest output
         kept = dataclasses.replace(self.stats, reasons=dict(self.stats.reasons))
+        td = self.filter.time_offset
         self.filter = Eskf(self.options.filter, self.noise)
+        # the VO's clock offset goes on from the old filter's estimate (as a start: with its
+        # prior std, since the replay sees the same poses again)
+        self._td0 = td[0] if td is not None else 0.0
         self._cam_hist.clear()
         self._window = list(poses)
         self._imu = deque(imu)
@@ -489,6 +494,7 @@ class FusionPipeline:
         x.q_VW = rot_to_quat(R_WV.T)
         x.q_IC = self.q_IC.copy()
         x.p_IC = self.p_IC.copy()
+        x.td = self._td0
         init = self.options.init
         if metric_v0:
             sigma_s = self.options.filter.sigma_s0

@@ -1,14 +1,15 @@
 """
 Nominal state and error-state layout of the ESKF.
 
-Error state (32): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
-dm, db_vo.
+Error state (33): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
+dm, db_vo, dtd.
 
 ``s`` is the log of the VO's unit now (what a pose measures); ``m`` the slowly varying mean it
 wanders about (first-order Gauss-Markov: s - m decays with a time constant), estimated only when
 the unit-wander model is on. ``b_vo`` is the VO's velocity error in the camera frame of an
 increment's first pose (first-order Gauss-Markov), estimated only with relative updates and
-``vo_increment_bias_sigma`` > 0.
+``vo_increment_bias_sigma`` > 0. ``td`` is the VO's clock offset the filter estimates (a pose
+stamped t shows the camera at IMU time t + td), only with ``estimate_time_offset``.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -35,7 +36,8 @@ TH_IC = slice(22, 25)  # attitude error of q_IC (local, C) [rad]
 P_IC = slice(25, 28)  # p_IC [m]
 M = 28  # m: the mean of s the VO's unit wanders about [-]
 B_VO = slice(29, 32)  # b_vo: the VO's velocity error over an increment (camera frame) [m/s]
-N_ERR = 32
+TD = 32  # td: a VO pose stamped t shows the camera at IMU time t + td [s]
+N_ERR = 33
 N_CLONE = 6  # the clone's error [dp, dth] after the active dims in P (relative updates)
 
 
@@ -81,6 +83,7 @@ class NominalState:
     m: float = 0.0  # the mean ln(lambda) the unit wanders about (Gauss-Markov model) [-]
     clone: Clone | None = None  # the state at the previous VO pose (relative updates only)
     b_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO velocity error, camera [m/s]
+    td: float = 0.0  # the VO's clock offset: a pose stamped t is the camera at t + td [s]
 
     @property
     def scale(self) -> float:
@@ -92,10 +95,11 @@ class NominalState:
         return NominalState(self.p_WI.copy(), self.v_WI.copy(), self.q_WI.copy(),
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
-                            self.p_pivot.copy(), self.m, self.clone, self.b_vo.copy())
+                            self.p_pivot.copy(), self.m, self.clone, self.b_vo.copy(),
+                            self.td)
 
     def inject(self, dx: Array) -> None:
-        """Apply an error-state correction ``dx`` (28,) to the nominal state in place."""
+        """Apply an error-state correction ``dx`` (N_ERR,) to the nominal state in place."""
         self.p_WI = self.p_WI + dx[P]
         self.v_WI = self.v_WI + dx[V]
         self.q_WI = quat_normalize(quat_multiply(quat_exp(dx[TH]), self.q_WI))
@@ -108,6 +112,7 @@ class NominalState:
         self.p_IC = self.p_IC + dx[P_IC]
         self.m = self.m + float(dx[M])
         self.b_vo = self.b_vo + dx[B_VO]
+        self.td = self.td + float(dx[TD])
 
     @property
     def R_WI(self) -> Array:

@@ -590,6 +590,8 @@ class VioNode(Node):
             "out_of_order_vo": str(st.reasons.get("out_of_order", 0)),
             # the camera calibration in use (vio_calibrate: offset, rotation, focal length)
             "time_offset_s": f"{self._offset_ns * 1e-9:.6f}",
+            # the VO's remaining clock offset the filter estimates on top of it, and its std
+            "time_offset_estimate_s": self._time_offset_estimate(),
             "camera_fx": f"{self.camera.K[0, 0]:.3f}",
             "camera_fy": f"{self.camera.K[1, 1]:.3f}",
             "camera_distortion_model": self.camera.model,
@@ -604,6 +606,15 @@ class VioNode(Node):
         }
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         return status
+
+    def _time_offset_estimate(self) -> str:
+        """Return the filter's VO clock offset as "td +- std" [s], or "off"/"nan" before it runs."""
+        td = self.pipeline.filter.time_offset
+        if td is None:
+            return "off"
+        if self.pipeline.phase is not Phase.RUNNING:
+            return "nan"
+        return f"{td[0]:.6f} +- {td[1]:.6f}"
 
     def publish_diagnostics(self) -> None:
         """Publish /diagnostics (and ~/scale)."""

@@ -20,7 +20,7 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
-from vio_ros.core.pipeline import FusionPipeline, FusionRecord
+from vio_ros.core.pipeline import FusionPipeline, FusionRecord, Phase
 from vio_ros.core.scale_check import ScaleCheck
 from vio_ros.core.trajectory import Trajectory
 
@@ -231,6 +231,9 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "scale_restarted": any(c.restarted for c in checks) if checks else None,
         "standstill_updates": len(pipe.standstill_records),
         "vo_time_offset_s": inputs.vo_time_offset_s,
+        # the filter's own estimate of the VO's remaining clock offset (estimate_time_offset)
+        "time_offset_estimate_s": _time_offset(pipe, 0),
+        "time_offset_estimate_sigma_s": _time_offset(pipe, 1),
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
             - pipe.standstill_records[0].p_WI, axis=1))) if pipe.standstill_records else None),
@@ -304,6 +307,12 @@ def _mean_unit_metrics(recs: list[FusionRecord], t: Array, lam: float) -> dict[s
     z = (m - lam) / np.maximum(sig, 1e-12)
     return dict(zip(keys, (float(err[-1]), _t_within(t, err, 0.05),
                            float(np.mean(np.abs(z) <= 3.0)), float(np.mean(z * z))), strict=True))
+
+
+def _time_offset(pipe: FusionPipeline, k: int) -> float | None:
+    """Return the filter's VO clock offset (k = 0) or its std (k = 1) [s]; None if not estimated."""
+    td = pipe.filter.time_offset if pipe.phase is Phase.RUNNING else None
+    return None if td is None else float(td[k])
 
 
 def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> dict[str, Any]:
