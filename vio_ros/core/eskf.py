@@ -185,7 +185,7 @@ class Eskf:
         # stays in the model, hence in S and in every other state's gain, but the position
         # residual does not move td itself (a consider-style gain; the Joseph form keeps P
         # right for it). A VO's position drift runs with its velocity and pulls td: KITTI 00's
-        # S-PTAM poses, stamped 113 ms early, gave td creeping to 74 ms over 150 s with it
+        # S-PTAM poses, stamped 113 ms early, gave td creeping to 74 ms over 150 s with it.
         # While lambda is still far from known (s's std above time_offset_hold_scale_sigma),
         # td is not updated at all: the attitude's transient after the start is taken for a
         # clock offset otherwise (EuRoC V1_02 from lambda0 0.7x: td -50 +- 20 ms, then back)
