@@ -13,7 +13,7 @@ filter:
   estimate_vision_position: true
   estimate_cam_rotation: false
   estimate_cam_position: false
-  estimate_time_offset: true
+  estimate_time_offset: false
   sigma_time_offset0: 0.05
   time_offset_random_walk: 0.0
   time_offset_hold_scale_sigma: 0.05

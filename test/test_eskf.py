@@ -805,9 +805,9 @@ def test_the_filter_finds_the_vos_clock_offset_and_the_trajectory_gains() -> Non
 
 def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
     """vo_relative measures increments: td is not among its states (the option is ignored)."""
-    on = Eskf(FilterOptions(), ImuNoise())
-    rel = Eskf(FilterOptions(vo_relative=True), ImuNoise())
-    off = Eskf(FilterOptions(estimate_time_offset=False), ImuNoise())
+    on = Eskf(FilterOptions(estimate_time_offset=True), ImuNoise())
+    rel = Eskf(FilterOptions(estimate_time_offset=True, vo_relative=True), ImuNoise())
+    off = Eskf(FilterOptions(), ImuNoise())  # off by default
     assert st.TD in on.active
     assert st.TD not in rel.active and st.TD not in off.active
     assert off.time_offset is None

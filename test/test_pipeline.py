@@ -143,12 +143,11 @@ def test_camera_extrinsics_can_be_estimated(sim_drive: FusionInputs) -> None:
     assert abs(p.records[-1].scale / 2.5 - 1.0) < 0.03
     assert p.stats.rejected_updates <= 2
     # the extrinsics' sigma shrank from its start (0.05 rad, 0.1 m) and covers the error; the
-    # rotation's third axis is at 3.5 sigma (0.0157 rad against 0.0044; 3.2 sigma with the
-    # VO's clock offset not estimated, which also acts on the rotation): over-confident
+    # rotation's third axis is at 3.2 sigma (0.0136 rad against 0.0043): over-confident
     sig = p.filter.sigma()
     assert np.all(sig[22:25] < 0.5 * 0.05) and np.all(sig[25:28] < 0.1)
     assert np.all(np.abs(x.p_IC - true_p) < 3.0 * sig[25:28])
-    assert np.all(np.abs(small_angle_error(x.q_IC, true_q)) < 4.0 * sig[22:25])
+    assert np.all(np.abs(small_angle_error(x.q_IC, true_q)) < 3.5 * sig[22:25])
 
 
 def _cruise(rate_vo: float) -> FusionPipeline:
@@ -505,7 +504,7 @@ def test_a_confidently_wrong_lambda_is_reopened_after_repeated_jumps(
     stuck, fixed = run(0.0, False), run(10.0, False)
     assert stuck.pipeline.stats.reanchors > 20
     assert abs(stuck.records[-1].scale / 2.5 - 1.0) > 0.3
-    for f in (fixed, run(10.0, True)):  # and with the default options
+    for f in (fixed, run(10.0, True)):  # and with the clock offset estimated
         assert 2 <= f.pipeline.stats.reanchors <= 4
         assert abs(f.records[-1].scale / 2.5 - 1.0) < 0.15
         late = [r for r in f.records if r.t_ns > f.records[-1].t_ns - 20_000_000_000]
@@ -517,10 +516,9 @@ def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
     """
     A VO whose unit wanders +-3 % (15 s period) about the true 2.5: lambda follows the unit.
 
-    Held against the truth (one scale over the run), lambda's 3 sigma misses it for 4 % of
-    the run without the wander model (9 % with the VO's clock offset not estimated); with it,
-    the mean unit exp(m) and its std cover it throughout (NEES near 1). A VO with a constant
-    unit: the mean ends within 0.5 %.
+    Held against the truth (one scale over the run), lambda's 3 sigma misses it for 9 % of
+    the run without the wander model; with it, the mean unit exp(m) and its std cover it
+    throughout (NEES near 1). A VO with a constant unit: the mean ends within 0.5 %.
     """
     import dataclasses
 
@@ -539,7 +537,7 @@ def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
         return metrics(run_fusion(inputs, o), inputs)
 
     plain, model = run(wandering, 0.0), run(wandering, 0.02)
-    assert plain["sigma_coverage"] < 0.97 and plain["mean_scale_sigma_coverage"] is None
+    assert plain["sigma_coverage"] < 0.95 and plain["mean_scale_sigma_coverage"] is None
     assert model["mean_scale_sigma_coverage"] >= 0.99
     assert 0.3 < model["mean_scale_nees_mean"] < 3.0
     const = run(sim_drive, 0.02)

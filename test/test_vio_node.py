@@ -153,9 +153,7 @@ def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInput
         values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
         assert values["converged"] == "true" and int(values["updates"]) > 300
         assert 150.0 < float(values["imu_rate_hz"]) < 250.0
-        # the simulated VO is on time: the filter's clock offset is 0 within 3 sigma
-        td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
-        assert abs(td) < 3.0 * sd and 0.0 < sd < 0.05
+        assert values["time_offset_estimate_s"] == "off"  # filter.estimate_time_offset
     finally:
         rig.close()
 
@@ -787,7 +785,8 @@ def test_parameters_carry_descriptions_and_ranges(context: Context) -> None:
 
 
 def test_odometry_rate_can_be_limited(context: Context, sim_drive: FusionInputs) -> None:
-    rig = Rig(context, sim_drive, [Parameter("odometry_rate_hz", value=50.0)])
+    rig = Rig(context, sim_drive, [Parameter("odometry_rate_hz", value=50.0),
+                                   Parameter("filter.estimate_time_offset", value=True)])
     try:
         rig.play(sim_drive, until_s=15.0)
         assert rig.node.pipeline.phase is Phase.RUNNING
@@ -795,6 +794,11 @@ def test_odometry_rate_can_be_limited(context: Context, sim_drive: FusionInputs)
                            for m in rig.odom])
         steps = np.diff(stamps)
         assert len(stamps) > 100 and np.median(steps) == 20_000_000
+        # with the clock offset estimated the diagnostics carry it: the simulated VO is on
+        # time, so 0 within 3 sigma (at most its prior 0.05 s)
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
+        assert abs(td) < 3.0 * sd and 0.0 < sd <= 0.05
     finally:
         rig.close()
 

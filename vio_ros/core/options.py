@@ -54,11 +54,13 @@ class FilterOptions:
     estimate_vision_position: bool = True  # estimate p_VW as a slow random walk (VO drift)
     estimate_cam_rotation: bool = False  # estimate q_IC (camera-IMU rotation)
     estimate_cam_position: bool = False  # estimate p_IC (camera-IMU lever arm)
-    estimate_time_offset: bool = True  # estimate the VO's clock offset td (a pose stamped t
+    estimate_time_offset: bool = False  # estimate the VO's clock offset td (a pose stamped t
     # shows the camera at IMU time t + td; on top of the camera's time_offset_s, which the
     # tools apply first): the pose is predicted td after its stamp, to first order in the
     # velocity and the turn rate, learned from the orientation. Absolute pose updates only
-    # (ignored with vo_relative)
+    # (ignored with vo_relative). Off by default: better on long drives (KITTI 00 as stamped,
+    # final lambda <= 1.31 % from 2.25 %), but on a short, straight bag it is never learned and
+    # its prior discounts the along-track positions (make demo's 14 s: 5.2 % off in one of two)
     sigma_time_offset0: float = 0.05  # initial std of td when estimated [s]
     time_offset_random_walk: float = 0.0  # random walk of td [s/sqrt(s)] (0: a constant)
     time_offset_hold_scale_sigma: float = 0.05  # td is held while the std of s = ln(lambda)
