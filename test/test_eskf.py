@@ -811,3 +811,9 @@ def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
     assert st.TD in on.active
     assert st.TD not in rel.active and st.TD not in off.active
     assert off.time_offset is None
+    # the shipped options file that turns it on (README: the sweeps with the clock offset)
+    from pathlib import Path
+
+    from vio_ros.tools.common import load_options
+    shipped = Path(__file__).resolve().parents[1] / "config" / "time_offset.yaml"
+    assert load_options(str(shipped)).filter.estimate_time_offset

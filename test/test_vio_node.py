@@ -721,7 +721,7 @@ def test_equidistant_camera_info_and_the_time_offset(
         assert rig.node._last_image_ns == ds.frame_ns[0] + 25_000_000  # on the IMU clock
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["time_offset_s"] == "0.025000"
-        assert values["time_offset_estimate_s"] == "nan"  # the filter has not started
+        assert values["time_offset_estimate_s"] == "off"  # filter.estimate_time_offset
         assert values["camera_distortion_model"] == "equidistant"
         assert float(values["camera_fx"]) == pytest.approx(ds.camera.intrinsics[0])
         assert len(values["R_IC_rotvec_rad"].split()) == 3
@@ -788,6 +788,8 @@ def test_odometry_rate_can_be_limited(context: Context, sim_drive: FusionInputs)
     rig = Rig(context, sim_drive, [Parameter("odometry_rate_hz", value=50.0),
                                    Parameter("filter.estimate_time_offset", value=True)])
     try:
+        before = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert before["time_offset_estimate_s"] == "nan"  # the filter has not started
         rig.play(sim_drive, until_s=15.0)
         assert rig.node.pipeline.phase is Phase.RUNNING
         stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
