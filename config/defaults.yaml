@@ -13,9 +13,10 @@ filter:
   estimate_vision_position: true
   estimate_cam_rotation: false
   estimate_cam_position: false
-  estimate_time_offset: false
+  estimate_time_offset: true
   sigma_time_offset0: 0.05
   time_offset_random_walk: 0.0
+  time_offset_position_sigma: 0.01
   time_offset_hold_scale_sigma: 0.05
   sigma_p0: 0.01
   sigma_v0: 1.0

@@ -749,8 +749,14 @@ def test_moving_the_world_origin_changes_no_prediction(relative: bool) -> None:
     assert moved.x.s == pytest.approx(f.x.s, abs=1e-12)
 
 
-def test_measurement_jacobian_with_a_clock_offset_matches_numerical() -> None:
-    """The pose predicted td after its stamp: every block and the td column, numerically."""
+@pytest.mark.parametrize("f", [1.0, 0.4, 0.0])
+def test_measurement_jacobian_with_a_clock_offset_matches_numerical(f: float) -> None:
+    """
+    The pose predicted td after its stamp: every block and the td column, numerically.
+
+    Also with td only partly (``f`` 0.4) or not at all (0) in the position, as the filter
+    phases it in while it learns it: the rotation always takes all of td.
+    """
     x = random_state()
     x.td = 0.08
     w = RNG.normal(size=3) * 0.5
@@ -758,12 +764,13 @@ def test_measurement_jacobian_with_a_clock_offset_matches_numerical() -> None:
     def err(dx: np.ndarray) -> np.ndarray:
         x1 = x.copy()
         x1.inject(dx)
-        p0, q0 = measurement.predict(x, w)
-        p1, q1 = measurement.predict(x1, w)
+        p0, q0 = measurement.predict(x, w, f)
+        p1, q1 = measurement.predict(x1, w, f)
         return np.concatenate([p1 - p0, small_angle_error(q1, q0)])
 
-    H = measurement.jacobian(x, w)
-    assert np.abs(H[:, st.TD]).max() > 0.1 and np.abs(H[0:3, st.V]).max() > 0.05
+    H = measurement.jacobian(x, w, f)
+    assert np.abs(H[3:6, st.TD]).max() > 0.1
+    assert (np.abs(H[0:3, st.V]).max() > 0.02) == (f > 0.0)
     eps = 1e-6
     for name, sl in [*BLOCKS.items(), ("td", slice(st.TD, st.TD + 1))]:
         for i in range(sl.start, sl.stop):
@@ -772,6 +779,15 @@ def test_measurement_jacobian_with_a_clock_offset_matches_numerical() -> None:
             num = (err(dx) - err(-dx)) / (2 * eps)
             np.testing.assert_allclose(H[:, i], num, atol=1e-6, rtol=1e-5,
                                        err_msg=f"column {i} ({name})")
+    # the position moves by f v td (the lever arm turns with all of td)
+    x0 = x.copy()
+    x0.td = 0.0
+    x0.q_WI = measurement.camera_at_pose_time(x, w)[2]
+    np.testing.assert_allclose(measurement.camera_at_pose_time(x, w, f)[0],
+                               measurement.camera_at_pose_time(x0)[0] + f * x.v_WI * x.td,
+                               atol=1e-12)
+    if f != 1.0:
+        return
     # without an offset the prediction is the stamp's own pose, whatever the rate
     x.td = 0.0
     np.testing.assert_array_equal(measurement.predict(x, w)[0], measurement.predict(x)[0])
@@ -803,17 +819,52 @@ def test_the_filter_finds_the_vos_clock_offset_and_the_trajectory_gains() -> Non
     assert ate[-0.08, True] < 0.7 * ate[-0.08, False]
 
 
+def test_an_unlearned_clock_offset_stays_out_of_the_position_model() -> None:
+    """
+    The clock offset enters the position as it is learned (``time_offset_position_sigma``).
+
+    At its prior std the position's part of S is that of the filter without td, so a td never
+    learned (a straight drive) does not discount the along-track positions; at the option's
+    std and below, all of it (S gains sigma_td^2 h h^T); linear between.
+    """
+    o = FilterOptions(estimate_time_offset=True, sigma_time_offset0=0.05,
+                      time_offset_position_sigma=0.01)
+    on, samples = _filter_with_motion(o)
+    off, _ = _filter_with_motion(FilterOptions(estimate_time_offset=False))
+    poses = _poses_along(off, samples, 20)
+    for s in samples[1:21]:
+        on.propagate(s)
+        off.propagate(s)
+    assert on.td_position_weight() == pytest.approx(0.0, abs=1e-9)
+    assert off.td_position_weight() == 1.0  # without the state
+    i = list(on.active).index(st.TD)
+    learned = copy.deepcopy(on)
+    learned.P[i, i] = 0.01**2
+    assert learned.td_position_weight() == pytest.approx(1.0)
+    h = measurement.jacobian(learned.x, learned._rate(learned.x))[0:3, st.TD]
+    assert np.linalg.norm(h) > 0.5  # v = 1 m/s, lambda 1
+    ra, rb, rc = (g.update_pose(poses[20]) for g in (on, off, learned))
+    assert ra.accepted and rb.accepted and rc.accepted
+    np.testing.assert_allclose(ra.S[0:3, 0:3], rb.S[0:3, 0:3], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rc.S[0:3, 0:3], rb.S[0:3, 0:3] + 0.01**2 * np.outer(h, h),
+                               rtol=1e-9, atol=1e-12)
+    for sigma, weight in ((0.03, 0.5), (0.01, 1.0), (0.004, 1.0), (0.06, 0.0)):
+        on.P[i, i] = sigma**2
+        assert on.td_position_weight() == pytest.approx(weight)
+
+
 def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
     """vo_relative measures increments: td is not among its states (the option is ignored)."""
     on = Eskf(FilterOptions(estimate_time_offset=True), ImuNoise())
     rel = Eskf(FilterOptions(estimate_time_offset=True, vo_relative=True), ImuNoise())
-    off = Eskf(FilterOptions(), ImuNoise())  # off by default
+    off = Eskf(FilterOptions(estimate_time_offset=False), ImuNoise())
+    assert FilterOptions().estimate_time_offset  # on by default
     assert st.TD in on.active
     assert st.TD not in rel.active and st.TD not in off.active
     assert off.time_offset is None
-    # the shipped options file that turns it on (README: the sweeps with the clock offset)
+    # the shipped options file that turns it off (README: the sweeps without the clock offset)
     from pathlib import Path
 
     from vio_ros.tools.common import load_options
-    shipped = Path(__file__).resolve().parents[1] / "config" / "time_offset.yaml"
-    assert load_options(str(shipped)).filter.estimate_time_offset
+    shipped = Path(__file__).resolve().parents[1] / "config" / "no_time_offset.yaml"
+    assert not load_options(str(shipped)).filter.estimate_time_offset

@@ -153,7 +153,10 @@ def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInput
         values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
         assert values["converged"] == "true" and int(values["updates"]) > 300
         assert 150.0 < float(values["imu_rate_hz"]) < 250.0
-        assert values["time_offset_estimate_s"] == "off"  # filter.estimate_time_offset
+        # the VO's clock offset, estimated by default: the simulated VO is on time, so 0
+        # within 3 sigma, sigma below its 0.05 s prior
+        td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
+        assert abs(td) < 3.0 * sd and 0.0 < sd < 0.05
     finally:
         rig.close()
 
@@ -721,7 +724,7 @@ def test_equidistant_camera_info_and_the_time_offset(
         assert rig.node._last_image_ns == ds.frame_ns[0] + 25_000_000  # on the IMU clock
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["time_offset_s"] == "0.025000"
-        assert values["time_offset_estimate_s"] == "off"  # filter.estimate_time_offset
+        assert values["time_offset_estimate_s"] == "nan"  # estimated; the filter has not started
         assert values["camera_distortion_model"] == "equidistant"
         assert float(values["camera_fx"]) == pytest.approx(ds.camera.intrinsics[0])
         assert len(values["R_IC_rotvec_rad"].split()) == 3
@@ -786,21 +789,17 @@ def test_parameters_carry_descriptions_and_ranges(context: Context) -> None:
 
 def test_odometry_rate_can_be_limited(context: Context, sim_drive: FusionInputs) -> None:
     rig = Rig(context, sim_drive, [Parameter("odometry_rate_hz", value=50.0),
-                                   Parameter("filter.estimate_time_offset", value=True)])
+                                   Parameter("filter.estimate_time_offset", value=False)])
     try:
-        before = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
-        assert before["time_offset_estimate_s"] == "nan"  # the filter has not started
         rig.play(sim_drive, until_s=15.0)
         assert rig.node.pipeline.phase is Phase.RUNNING
         stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
                            for m in rig.odom])
         steps = np.diff(stamps)
         assert len(stamps) > 100 and np.median(steps) == 20_000_000
-        # with the clock offset estimated the diagnostics carry it: the simulated VO is on
-        # time, so 0 within 3 sigma (at most its prior 0.05 s)
+        # the clock offset turned off by its parameter: the diagnostics say so
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
-        td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
-        assert abs(td) < 3.0 * sd and 0.0 < sd <= 0.05
+        assert values["time_offset_estimate_s"] == "off"
     finally:
         rig.close()
 

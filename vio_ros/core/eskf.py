@@ -154,6 +154,7 @@ class Eskf:
             active += [st.TD]
         self.active = np.array(active, dtype=int)  # active error dims in the N_ERR layout
         self._im = active.index(st.M) if self._wander else -1  # row of m in P
+        self._itd = active.index(st.TD) if self._td else -1  # row of td in P
         self._tau = options.scale_wander_tau_s
         n = len(active)
         self._qdiag = np.zeros(n)  # continuous noise density per active dim [unit^2/s]
@@ -574,9 +575,9 @@ class Eskf:
     def _model(self, x: NominalState, z: PoseMeasurement) -> tuple[Array, Array]:
         """Return the measurement Jacobian on P's dims (6 x dim P) and the residual (6,)."""
         if not self._rel:
-            w = self._rate(x)
-            return (measurement.jacobian(x, w)[:, self.active],
-                    measurement.residual(x, z, w))
+            w, f = self._rate(x), self.td_position_weight()
+            return (measurement.jacobian(x, w, f)[:, self.active],
+                    measurement.residual(x, z, w, f))
         assert x.clone is not None
         H, Hc = measurement.relative_jacobian(x, x.clone, z.t_ns)
         return (np.hstack([H[:, self.active], Hc]),
@@ -591,9 +592,9 @@ class Eskf:
         but cannot move lambda; S still holds lambda's uncertainty. Gated like a pose; its NIS
         is not counted (the increment's is).
         """
-        w = self._rate(self.x)
-        H = self._embed(measurement.jacobian(self.x, w))
-        r = measurement.residual(self.x, z, w)
+        w, f = self._rate(self.x), self.td_position_weight()
+        H = self._embed(measurement.jacobian(self.x, w, f))
+        r = measurement.residual(self.x, z, w, f)
         hold = [st.S] + ([self._im] if self._wander else [])
         self._kalman(H, r, self.measurement_noise(z, increment=False), self._gate, hold)
 
@@ -676,6 +677,27 @@ class Eskf:
         self._inject(self.x, dx_a)
         self._refresh_noise()
         return S, nis, True
+
+    def td_position_weight(self) -> float:
+        """
+        Return td's weight in the predicted position, f in [0, 1] (1 without the clock offset).
+
+        td is learned from the orientation; its effect on the position (``f v td`` and, in S,
+        the position's dependence on td) comes in as it is learned: 0 while its std is at its
+        prior ``sigma_time_offset0``, rising linearly to 1 at ``time_offset_position_sigma``.
+        With all of it from the start, an unlearned td (a short, straight drive: make demo's
+        14 s bag kept 46-48 ms) discounts the along-track positions for the whole run; held
+        out until learned and then let in at once, the learned offset moves the predicted
+        positions by v td (1.4 m on KITTI 00) within seconds and jolts the filter.
+        """
+        if not self._td:
+            return 1.0
+        o = self.options
+        lo, hi = o.time_offset_position_sigma, o.sigma_time_offset0
+        if hi <= lo:
+            return 1.0
+        sigma = math.sqrt(max(float(self.P[self._itd, self._itd]), 0.0))
+        return min(1.0, max(0.0, (hi - sigma) / (hi - lo)))
 
     def _pose_mask(self) -> Array | None:
         """Return the pose update's gain mask (dim P x 6) for the clock offset, None without it."""
@@ -774,7 +796,8 @@ class Eskf:
     def _set_anchor(self, z: PoseMeasurement, rotation: bool) -> None:
         x = self.x
         # the camera when the pose was taken (td after its stamp, with the clock offset)
-        p_WC, _, q_WI = measurement.camera_at_pose_time(x, self._rate(x))
+        p_WC, _, q_WI = measurement.camera_at_pose_time(x, self._rate(x),
+                                                        self.td_position_weight())
         if rotation:
             q_WC = quat_multiply(q_WI, x.q_IC)
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))

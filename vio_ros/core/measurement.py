@@ -4,7 +4,9 @@ The VO pose measurement model: camera pose in the VO frame V, position in VO uni
 ``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW`` with ``p_WC = p_WI + R_WI p_IC``, and
 ``z_q = q_VW ⊗ q_WI ⊗ q_IC``. Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
 rotation part expressed in V. With the VO's clock offset td estimated, the body pose is the one
-td after the stamp, to first order (``p_WI + v_WI td``, ``q_WI ⊗ Exp(w td)``).
+td after the stamp, to first order (``p_WI + v_WI td``, ``q_WI ⊗ Exp(w td)``); the position's
+share of it may be weighted by ``f`` in [0, 1] (``p_WI + f v_WI td``: the filter phases td into
+the position model as it learns it, see ``Eskf.td_position_weight``).
 
 Deviation from the design notes (``lambda * (R_VW p_WC + p_VW)``, p_VW metric): here p_VW is the
 VO-frame position of the pivot *in VO units*, outside the scale, and the scale pivots about a W
@@ -52,7 +54,8 @@ class PoseMeasurement:
     # VO's initial baseline): on a new map the filter measures that distance to set lambda
 
 
-def camera_at_pose_time(x: NominalState, w_I: Array | None = None) -> tuple[Array, Array, Array]:
+def camera_at_pose_time(x: NominalState, w_I: Array | None = None,
+                        f: float = 1.0) -> tuple[Array, Array, Array]:
     """
     Return the camera's pose in W when the pose was taken: ``(p_WC (3,) [m], R_WI, q_WI)``.
 
@@ -60,48 +63,52 @@ def camera_at_pose_time(x: NominalState, w_I: Array | None = None) -> tuple[Arra
     ``filter.estimate_time_offset``): the body moved on by v td and turned by Exp(w td) meanwhile
     (first order; ``w_I`` (3,) is the body's bias-free angular rate [rad/s], None: not turning).
     With td = 0 this is the state's own camera pose. ``R_WI`` (3x3) and ``q_WI`` (4,) are the
-    body's rotation then; ``w_I``'s own bias error times td is left out (second order).
+    body's rotation then; ``w_I``'s own bias error times td is left out (second order). ``f``:
+    the weight of td in the position (1: all of it; the rotation always takes all of it).
     """
     R_WI, q_WI = quat_to_rot(x.q_WI), x.q_WI
     p_WI = x.p_WI
     if x.td != 0.0:
-        p_WI = p_WI + x.v_WI * x.td
+        p_WI = p_WI + x.v_WI * (f * x.td)
         if w_I is not None:
             q_WI = quat_multiply(q_WI, quat_exp(np.asarray(w_I, dtype=np.float64) * x.td))
             R_WI = quat_to_rot(q_WI)
     return p_WI + R_WI @ x.p_IC, R_WI, q_WI
 
 
-def predict(x: NominalState, w_I: Array | None = None) -> tuple[Array, Array]:
+def predict(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> tuple[Array, Array]:
     """
     Predicted measurement ``(ẑ_p (3,) [VO units], ẑ_q (4,))`` of the nominal state.
 
-    ``w_I``: the body's bias-free angular rate [rad/s] (only used with a clock offset x.td).
+    ``w_I``: the body's bias-free angular rate [rad/s] (only used with a clock offset x.td);
+    ``f``: td's weight in the position (:func:`camera_at_pose_time`).
     """
     R_VW = quat_to_rot(x.q_VW)
-    p_WC, _, q_WI = camera_at_pose_time(x, w_I)
+    p_WC, _, q_WI = camera_at_pose_time(x, w_I, f)
     z_p = x.scale * (R_VW @ (p_WC - x.p_pivot)) + x.p_VW
     z_q = quat_multiply(quat_multiply(x.q_VW, q_WI), x.q_IC)
     return z_p, z_q
 
 
-def residual(x: NominalState, z: PoseMeasurement, w_I: Array | None = None) -> Array:
-    """Residual (6,) of measurement ``z`` against the nominal state ``x`` (``w_I``: predict's)."""
-    z_p, z_q = predict(x, w_I)
+def residual(x: NominalState, z: PoseMeasurement, w_I: Array | None = None,
+             f: float = 1.0) -> Array:
+    """Residual (6,) of ``z`` against the nominal state ``x`` (``w_I``, ``f``: as in predict)."""
+    z_p, z_q = predict(x, w_I, f)
     return np.concatenate([z.p_VC - z_p, small_angle_error(z.q_VC, z_q)])
 
 
-def jacobian(x: NominalState, w_I: Array | None = None) -> Array:
+def jacobian(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> Array:
     """
     Jacobian H (6 x N_ERR) of the residual's prediction w.r.t. the error state (global errors).
 
     With the clock offset td (``w_I`` as in :func:`predict`): the position moves with the
     camera's velocity ``v_WC = v_WI + R_WI (w x p_IC)`` and the rotation with the body's rate,
-    so dh_p/dtd = lambda R_VW v_WC, dh_th/dtd = R_VW R_WI w, and dh_p/ddv gains lambda R_VW td.
+    so dh_p/dtd = lambda R_VW v_WC, dh_th/dtd = R_VW R_WI w, and dh_p/ddv gains lambda R_VW td;
+    the velocity's terms times ``f``, td's weight in the position (:func:`camera_at_pose_time`).
     """
     lam = x.scale
     R_VW = quat_to_rot(x.q_VW)
-    p_WC, R_WI, _ = camera_at_pose_time(x, w_I)
+    p_WC, R_WI, _ = camera_at_pose_time(x, w_I, f)
     R_IC = quat_to_rot(x.q_IC)
     Rp_IC = R_WI @ x.p_IC
     d = p_WC - x.p_pivot
@@ -117,8 +124,8 @@ def jacobian(x: NominalState, w_I: Array | None = None) -> Array:
     H[3:6, st.TH_VW] = R_VW  # dr_th/ddth_VW
     H[3:6, st.TH_IC] = R_VW @ R_WI @ R_IC  # dr_th/ddth_IC (local)
     w = np.zeros(3) if w_I is None else np.asarray(w_I, dtype=np.float64)
-    H[0:3, st.V] = lam * x.td * R_VW  # dr_p/ddv (the motion over td)
-    H[0:3, st.TD] = lam * (R_VW @ (x.v_WI + R_WI @ np.cross(w, x.p_IC)))  # dr_p/ddtd
+    H[0:3, st.V] = (lam * f * x.td) * R_VW  # dr_p/ddv (the motion over td)
+    H[0:3, st.TD] = lam * (R_VW @ (f * x.v_WI + R_WI @ np.cross(w, x.p_IC)))  # dr_p/ddtd
     H[3:6, st.TD] = R_VW @ (R_WI @ w)  # dr_th/ddtd
     return H
 

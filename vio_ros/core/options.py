@@ -54,15 +54,18 @@ class FilterOptions:
     estimate_vision_position: bool = True  # estimate p_VW as a slow random walk (VO drift)
     estimate_cam_rotation: bool = False  # estimate q_IC (camera-IMU rotation)
     estimate_cam_position: bool = False  # estimate p_IC (camera-IMU lever arm)
-    estimate_time_offset: bool = False  # estimate the VO's clock offset td (a pose stamped t
+    estimate_time_offset: bool = True  # estimate the VO's clock offset td (a pose stamped t
     # shows the camera at IMU time t + td; on top of the camera's time_offset_s, which the
     # tools apply first): the pose is predicted td after its stamp, to first order in the
-    # velocity and the turn rate, learned from the orientation. Absolute pose updates only
-    # (ignored with vo_relative). Off by default: better on long drives (KITTI 00 as stamped,
-    # final lambda <= 1.31 % from 2.25 %), but on a short, straight bag it is never learned and
-    # its prior discounts the along-track positions (make demo's 14 s: 5.2 % off in one of two)
+    # velocity and the turn rate, learned from the orientation, and let into the position as
+    # it is learned (time_offset_position_sigma). Absolute pose updates only (ignored with
+    # vo_relative). KITTI 00 as stamped (S-PTAM 113 ms early): final lambda <= 1.22 % from
+    # 2.25 % without it
     sigma_time_offset0: float = 0.05  # initial std of td when estimated [s]
     time_offset_random_walk: float = 0.0  # random walk of td [s/sqrt(s)] (0: a constant)
+    time_offset_position_sigma: float = 0.01  # td enters the predicted position (v td, and
+    # the position's dependence on td in S) in proportion as its std falls from
+    # sigma_time_offset0 to this, fully below it (Eskf.td_position_weight) [s]
     time_offset_hold_scale_sigma: float = 0.05  # td is held while the std of s = ln(lambda)
     # is above this: a lambda far off moves the attitude after the start, and the rotation's
     # transient would be taken for a clock offset (EuRoC V1_02 from lambda0 0.7x: fused ATE
@@ -114,7 +117,8 @@ class FilterOptions:
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
                      "reanchor_metric_sigma_s", "vo_increment_bias_tau_s",
-                     "sigma_time_offset0", "time_offset_hold_scale_sigma"):
+                     "sigma_time_offset0", "time_offset_hold_scale_sigma",
+                     "time_offset_position_sigma"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
