@@ -194,9 +194,9 @@ class Eskf:
         self._pose_gain_hold: Array | None = None
         if self._td:
             self._pose_gain_mask = np.ones((n, 6))
-            self._pose_gain_mask[active.index(st.TD), 0:3] = 0.0
+            self._pose_gain_mask[self._itd, 0:3] = 0.0
             self._pose_gain_hold = self._pose_gain_mask.copy()
-            self._pose_gain_hold[active.index(st.TD), :] = 0.0
+            self._pose_gain_hold[self._itd, :] = 0.0
         if self._rel:
             self._qdiag = np.concatenate([self._qdiag, np.zeros(st.N_CLONE)])  # constant
             n += st.N_CLONE
@@ -696,8 +696,11 @@ class Eskf:
         lo, hi = o.time_offset_position_sigma, o.sigma_time_offset0
         if hi <= lo:
             return 1.0
-        sigma = math.sqrt(max(float(self.P[self._itd, self._itd]), 0.0))
-        return min(1.0, max(0.0, (hi - sigma) / (hi - lo)))
+        return min(1.0, max(0.0, (hi - self._td_sigma()) / (hi - lo)))
+
+    def _td_sigma(self) -> float:
+        """Return td's std [s] (only with the clock offset estimated)."""
+        return math.sqrt(max(float(self.P[self._itd, self._itd]), 0.0))
 
     def _pose_mask(self) -> Array | None:
         """Return the pose update's gain mask (dim P x 6) for the clock offset, None without it."""
@@ -877,7 +880,7 @@ class Eskf:
         """Return the VO's clock offset td and its std [s] when estimated, else None."""
         if not self._td:
             return None
-        return self.x.td, float(self.sigma()[st.TD])
+        return self.x.td, self._td_sigma()
 
     @property
     def scale(self) -> float:

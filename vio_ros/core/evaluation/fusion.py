@@ -212,6 +212,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
             and (scale_from_ns is None or r.t_ns >= scale_from_ns)]
     stats = pipe.stats
     checks = [c for c in (pipe.scale_check, pipe.scale_recheck) if c is not None]
+    # the filter's own estimate of the VO's remaining clock offset (estimate_time_offset)
+    td = pipe.filter.time_offset if pipe.phase is Phase.RUNNING else None
     out: dict[str, Any] = {
         "updates": stats.updates,
         "rejected_updates": stats.rejected_updates,
@@ -231,9 +233,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "scale_restarted": any(c.restarted for c in checks) if checks else None,
         "standstill_updates": len(pipe.standstill_records),
         "vo_time_offset_s": inputs.vo_time_offset_s,
-        # the filter's own estimate of the VO's remaining clock offset (estimate_time_offset)
-        "time_offset_estimate_s": _time_offset(pipe, 0),
-        "time_offset_estimate_sigma_s": _time_offset(pipe, 1),
+        "time_offset_estimate_s": None if td is None else float(td[0]),
+        "time_offset_estimate_sigma_s": None if td is None else float(td[1]),
         "standstill_drift_m": (float(np.max(np.linalg.norm(
             np.array([r.p_WI for r in pipe.standstill_records])
             - pipe.standstill_records[0].p_WI, axis=1))) if pipe.standstill_records else None),
@@ -307,12 +308,6 @@ def _mean_unit_metrics(recs: list[FusionRecord], t: Array, lam: float) -> dict[s
     z = (m - lam) / np.maximum(sig, 1e-12)
     return dict(zip(keys, (float(err[-1]), _t_within(t, err, 0.05),
                            float(np.mean(np.abs(z) <= 3.0)), float(np.mean(z * z))), strict=True))
-
-
-def _time_offset(pipe: FusionPipeline, k: int) -> float | None:
-    """Return the filter's VO clock offset (k = 0) or its std (k = 1) [s]; None if not estimated."""
-    td = pipe.filter.time_offset if pipe.phase is Phase.RUNNING else None
-    return None if td is None else float(td[k])
 
 
 def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> dict[str, Any]:
