@@ -82,7 +82,7 @@ vo:
   fast_threshold: 7
   min_feature_distance_px: 12.0
   detect_grid_px: 48.0
-  klt_window_px: 21
+  klt_window_px: 11
   klt_levels: 3
   klt_max_fb_error_px: 1.0
   klt_back_levels: 3

@@ -223,6 +223,61 @@ def test_schur_bundle_adjustment_matches_scipy_least_squares() -> None:
     np.testing.assert_array_equal(ours.t_CV[:2], pb.t_CV[:2])
 
 
+def test_ba_jacobians_match_finite_differences() -> None:
+    """The written-out pose and point Jacobians against central differences of the residuals."""
+    pb, _, _ = _ba_problem(3)
+    groups = ba._by_keyframe(pb.obs_kf, len(pb.fixed))
+    R, t, X = pb.R_CV, pb.t_CV, pb.points
+    p_C, RX, _ = ba._project(R, t, X, pb, groups)
+    J_pose, J_pt = ba._jacobians(R, RX, p_C, pb)
+    num_pose, num_pt = np.zeros_like(J_pose), np.zeros_like(J_pt)
+    h = 1e-6
+    for a in range(6):
+        d = np.zeros(6)
+        d[a] = h
+        res = []
+        for sgn in (1.0, -1.0):
+            R2 = np.array([so3_exp(sgn * d[:3]) @ Rk for Rk in R])
+            res.append(ba._project(R2, t + sgn * d[3:], X, pb, groups)[2])
+        num_pose[:, :, a] = (res[0] - res[1]) / (2 * h)  # every pose moved: each obs sees one
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = h
+        res = [ba._project(R, t, X + sgn * d, pb, groups)[2] for sgn in (1.0, -1.0)]
+        num_pt[:, :, a] = (res[0] - res[1]) / (2 * h)
+    scale = np.abs(J_pose).max()
+    np.testing.assert_allclose(J_pose, num_pose, atol=1e-5 * scale)
+    np.testing.assert_allclose(J_pt, num_pt, atol=1e-5 * np.abs(J_pt).max())
+    # the same rotated points as one batched product
+    np.testing.assert_allclose(RX, np.einsum("mij,mj->mi", R[pb.obs_kf], X[pb.obs_pt]),
+                               atol=1e-12)
+
+
+def test_ba_symmetric_inverse_and_repeated_observations() -> None:
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(50, 3, 4))
+    V = A @ np.swapaxes(A, 1, 2)
+    V[0] += 1e12 * np.eye(3)  # a held point's block
+    np.testing.assert_allclose(ba._inv_sym3(V), np.linalg.inv(V), rtol=1e-9, atol=1e-20)
+    # observations in any order, one of them repeated: the summed (not scattered) W blocks
+    pb, _, _ = _ba_problem(1)
+    ref = ba.solve(pb, 8)
+    order = rng.permutation(len(pb.obs_kf))
+    shuffled = dataclasses.replace(pb, obs_kf=pb.obs_kf[order], obs_pt=pb.obs_pt[order],
+                                   obs_uv=pb.obs_uv[order])
+    res = ba.solve(shuffled, 8)
+    np.testing.assert_allclose(res.t_CV, ref.t_CV, atol=1e-9)
+    np.testing.assert_allclose(res.points, ref.points, atol=1e-9)
+    free = np.nonzero(~pb.fixed[pb.obs_kf])[0][0]
+    twice = dataclasses.replace(pb, obs_kf=np.r_[pb.obs_kf, pb.obs_kf[free]],
+                                obs_pt=np.r_[pb.obs_pt, pb.obs_pt[free]],
+                                obs_uv=np.vstack([pb.obs_uv, pb.obs_uv[free]]))
+    dup = ba.solve(twice, 8)
+    assert np.median(dup.errors) < 0.5
+    assert not np.allclose(dup.points, ref.points, atol=1e-9)  # the repeat counted twice
+    np.testing.assert_allclose(dup.t_CV, ref.t_CV, atol=0.01)
+
+
 def test_camera_model_undistorts_what_opencv_distorts() -> None:
     import cv2
 

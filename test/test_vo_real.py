@@ -63,9 +63,10 @@ def test_real_drive_through_black_frames_keeps_its_one_map(data_dir: Path, tmp_p
     """
     Black frames mid-drive in the real folders: the VO finds its map again (one map, one unit).
 
-    Measured: KITTI 06 (10 Hz, 1.15 m a frame) with frame 25 black: 1 map, ATE 0.14 % of the
-    path (0.20 % without the black frame); EISATS (21 Hz) with frames 25-27 black: 1 map, its
-    unit within 1.7 % of its mean. Without relocalisation each starts a second map.
+    Measured (11 px KLT window): KITTI 06 (10 Hz, 1.15 m a frame) with frame 25 black: 1 map,
+    ATE 0.11 % of the path (0.15 % without the black frame); EISATS (21 Hz) with frames 25-27
+    black: 1 map, its unit within 2.4 % of its mean. Without relocalisation each starts a
+    second map.
     """
     src = real_folder(data_dir, name, "times.txt")
     folder = tmp_path / name  # a copy in the test's tmp: the shared data stay untouched

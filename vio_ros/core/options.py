@@ -228,7 +228,9 @@ class VoOptions:
     # each other [px]
     detect_grid_px: float = 48.0  # new corners are taken in rounds over cells of this size
     # (the best of every cell first): features spread over the whole image [px]
-    klt_window_px: int = 21  # KLT window edge [px]
+    klt_window_px: int = 11  # KLT window edge; 11 rather than VINS-Fusion's 21: one KLT call
+    # 2-3x faster, the worlds matrix's 32 runs all within 3 % (mean final lambda 1.00 -> 0.75 %,
+    # mean VO ATE 0.19 -> 0.16 % of the path), KITTI 06's ATE 0.20 -> 0.15 % (README) [px]
     klt_levels: int = 3  # KLT pyramid levels above the base [-]
     klt_max_fb_error_px: float = 1.0  # a track must return this close to its start when
     # tracked back (forward-backward check; 0 turns it off) [px]

@@ -143,9 +143,25 @@ def reprojection_errors(R_CV: Array, t_CV: Array, points: Array, obs_kf: Array, 
     return np.where(p_C[:, 2] > 0, err, np.inf)
 
 
-def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array, Array]:
+def _by_keyframe(obs_kf: Array, n_kf: int) -> list[tuple[int, Array]]:
+    """Return (keyframe, its observation indices) for every keyframe that has observations."""
+    order = np.argsort(obs_kf, kind="stable")
+    bounds = np.searchsorted(obs_kf[order], np.arange(n_kf + 1))
+    return [(k, order[bounds[k]:bounds[k + 1]]) for k in range(n_kf) if bounds[k + 1] > bounds[k]]
+
+
+def _rotate(R: Array, X: Array, pb: BaProblem, groups: list[tuple[int, Array]]) -> Array:
+    """R_CV X of every observation (M, 3): one matrix product per keyframe."""
+    RX = np.empty((len(pb.obs_pt), 3))
+    for k, idx in groups:
+        RX[idx] = X[pb.obs_pt[idx]] @ R[k].T
+    return RX
+
+
+def _project(R: Array, t: Array, X: Array, pb: BaProblem,
+             groups: list[tuple[int, Array]]) -> tuple[Array, Array, Array]:
     """Camera points (M, 3), their rotated world points R X (M, 3), residuals (M, 2) [px]."""
-    RX = _mv(R[pb.obs_kf], X[pb.obs_pt])
+    RX = _rotate(R, X, pb, groups)
     p_C = RX + t[pb.obs_kf]
     z = np.maximum(p_C[:, 2], 1e-6)
     r = np.column_stack([pb.K[0, 0] * p_C[:, 0] / z + pb.K[0, 2] - pb.obs_uv[:, 0],
@@ -153,27 +169,50 @@ def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array,
     return p_C, RX, r
 
 
+def _projection_terms(K: Array, p_C: Array) -> tuple[Array, Array, Array, Array]:
+    """
+    Return the non-zero entries of d uv / d p_C = [[a, 0, b], [0, c, d]], each (M,).
+
+    a = fx / z, b = -fx x / z^2, c = fy / z, d = -fy y / z^2 (z floored at 1e-6).
+    """
+    iz = 1.0 / np.maximum(p_C[:, 2], 1e-6)
+    a, c = K[0, 0] * iz, K[1, 1] * iz
+    return a, -a * p_C[:, 0] * iz, c, -c * p_C[:, 1] * iz
+
+
 def pose_jacobian(K: Array, RX: Array, p_C: Array) -> tuple[Array, Array]:
     """
     Pixel Jacobians of points seen by a pose T_CV.
 
     ``RX`` (M, 3) = R_CV X, ``p_C`` (M, 3) = RX + t_CV. Returns d uv / d (dtheta, t) (M, 2, 6)
-    for the left rotation increment, and d uv / d p_C (M, 2, 3).
+    for the left rotation increment, and d uv / d p_C (M, 2, 3). The rotation block is
+    -A [RX]x, written out row by row: (RX x a_row) for each row a_row of A = d uv / d p_C.
     """
-    m = len(p_C)
-    z = np.maximum(p_C[:, 2], 1e-6)
-    A = np.zeros((m, 2, 3))
-    A[:, 0, 0] = K[0, 0] / z
-    A[:, 0, 2] = -K[0, 0] * p_C[:, 0] / z**2
-    A[:, 1, 1] = K[1, 1] / z
-    A[:, 1, 2] = -K[1, 1] * p_C[:, 1] / z**2
-    return np.concatenate([-(A @ _skew_batch(RX)), A], axis=2), A
+    a, b, c, d = _projection_terms(K, p_C)
+    v0, v1, v2 = RX[:, 0], RX[:, 1], RX[:, 2]
+    J = np.zeros((len(p_C), 2, 6))
+    J[:, 0, 0] = v1 * b
+    J[:, 0, 1] = v2 * a - v0 * b
+    J[:, 0, 2] = -v1 * a
+    J[:, 1, 0] = v1 * d - v2 * c
+    J[:, 1, 1] = -v0 * d
+    J[:, 1, 2] = v0 * c
+    J[:, 0, 3] = a
+    J[:, 0, 5] = b
+    J[:, 1, 4] = c
+    J[:, 1, 5] = d
+    return J, J[:, :, 3:]
 
 
 def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
     """Return the residual Jacobians: pose (dtheta, t) (M, 2, 6) and point X (M, 2, 3)."""
-    J_pose, A = pose_jacobian(pb.K, RX, p_C)
-    return J_pose, A @ R[pb.obs_kf]
+    J_pose, _ = pose_jacobian(pb.K, RX, p_C)
+    a, b, c, d = _projection_terms(pb.K, p_C)
+    Rk = R[pb.obs_kf]
+    J_pt = np.empty((len(p_C), 2, 3))  # A R_CV: its two rows from R's rows
+    J_pt[:, 0] = a[:, None] * Rk[:, 0] + b[:, None] * Rk[:, 2]
+    J_pt[:, 1] = c[:, None] * Rk[:, 1] + d[:, None] * Rk[:, 2]
+    return J_pose, J_pt
 
 
 def _huber_cost(r: Array, k: float) -> float:
@@ -188,6 +227,47 @@ def _apply(pb: BaProblem, R: Array, t: Array, X: Array, free: Array, dp: Array,
         R2[k] = so3_exp(dp[6 * i:6 * i + 3]) @ R[k]
         t2[k] = t[k] + dp[6 * i + 3:6 * i + 6]
     return R2, t2, X + dx.reshape(-1, 3)
+
+
+_UPPER3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _point_normal_equations(J_pt: Array, w: Array, r: Array,
+                            to_pt: csr_matrix) -> tuple[Array, Array]:
+    """
+    Per point: V = sum J^T w J (P, 3, 3) and g = sum J^T w r (P, 3) over its observations.
+
+    ``J_pt`` (M, 2, 3), ``w`` (M,) Huber weights, ``r`` (M, 2) residuals [px]; the six distinct
+    entries of each symmetric block and g summed in one sparse product.
+    """
+    Jw = J_pt * w[:, None, None]
+    cols = [np.einsum("mr,mr->m", Jw[:, :, i], J_pt[:, :, k]) for i, k in _UPPER3]
+    cols += [np.einsum("mr,mr->m", Jw[:, :, i], r) for i in range(3)]
+    sums = np.asarray(to_pt @ np.column_stack(cols))
+    V = np.empty((len(sums), 3, 3))
+    for n, (i, k) in enumerate(_UPPER3):
+        V[:, i, k] = V[:, k, i] = sums[:, n]
+    return V, sums[:, 6:]
+
+
+def _inv_sym3(V: Array) -> Array:
+    """
+    Inverses (N, 3, 3) of symmetric 3x3 matrices (N, 3, 3) by their cofactors.
+
+    One vectorised step (np.linalg.inv runs LAPACK once per matrix). Only the upper triangle
+    is read; a singular matrix gives non-finite entries, as a point with no depth information
+    would (its block is then useless either way: V gets 1e-9 on the diagonal).
+    """
+    a, b, c = V[:, 0, 0], V[:, 0, 1], V[:, 0, 2]
+    d, e, f = V[:, 1, 1], V[:, 1, 2], V[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    out = np.empty_like(V)
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = A * inv_det, B * inv_det, C * inv_det
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = out[:, 0, 1], D * inv_det, E * inv_det
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = out[:, 0, 2], out[:, 1, 2], F * inv_det
+    return out
 
 
 def _summer(index: Array, n: int) -> csr_matrix:
@@ -219,11 +299,15 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
     on_free = obs_slot >= 0
     to_pt = _summer(pb.obs_pt, npt)
     free_obs = np.nonzero(on_free)[0]
-    to_slot = _summer(obs_slot[free_obs], nf)
-    # (point, free keyframe) cells: a point's blocks for every free keyframe, in S's order
-    to_cell = _summer(pb.obs_pt[free_obs] * nf + obs_slot[free_obs], npt * nf)
+    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
+    # each free keyframe's observations: its U and gp are one product over them
+    slot_obs = [(int(slot[k]), idx) for k, idx in groups if slot[k] >= 0]
+    # (point, free keyframe) cells: a point's blocks for every free keyframe, in S's order; a
+    # point seen once per keyframe (as LocalMap builds it) fills each cell once: a scatter
+    cells = pb.obs_pt[free_obs] * nf + obs_slot[free_obs]
+    to_cell = None if len(np.unique(cells)) == len(cells) else _summer(cells, npt * nf)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
-    p_C, RX, r = _project(R, t, X, pb)
+    p_C, RX, r = _project(R, t, X, pb, groups)
     pr = pb.rot_priors
     if pr is not None:  # only the priors on a free pose move anything (the rest: a constant)
         on = (slot[pr.i] >= 0) | (slot[pr.j] >= 0)
@@ -236,22 +320,28 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
         J_pose, J_pt = _jacobians(R, RX, p_C, pb)
         n = np.linalg.norm(r, axis=1)
         w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
-        Jx_w = J_pt * w[:, None, None]
-        V = _sum(to_pt, _tt(Jx_w) @ J_pt)
-        gx = _sum(to_pt, _mv(_tt(Jx_w), r))
+        V, gx = _point_normal_equations(J_pt, w, r, to_pt)
         if pb.fixed_points is not None:  # an overwhelming prior: no step, no coupling (V^-1 ~ 0)
             V[pb.fixed_points] += 1e12 * np.eye(3)
         V_d = V + mu * np.einsum("nii->ni", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3)
-        V_inv = np.linalg.inv(V_d)
+        V_inv = _inv_sym3(V_d)
         if nf:
-            Jp = J_pose[free_obs]
-            Jp_w = Jp * w[free_obs, None, None]
-            U = _sum(to_slot, _tt(Jp_w) @ Jp)
-            gp = _sum(to_slot, _mv(_tt(Jp_w), r[free_obs]))
+            Jp_w_all = J_pose * w[:, None, None]
+            U, gp = np.zeros((nf, 6, 6)), np.zeros((nf, 6))
+            for k, idx in slot_obs:
+                A = Jp_w_all[idx].reshape(-1, 6)  # (2 m, 6): both rows of every observation
+                U[k] = A.T @ J_pose[idx].reshape(-1, 6)
+                gp[k] = A.T @ r[idx].ravel()
             S_prior = np.zeros((6 * nf, 6 * nf))
             if pr is not None and terms is not None:
                 _add_priors(terms, pr, slot, U, gp, S_prior)
-            Wp = _sum(to_cell, _tt(Jp_w) @ J_pt[free_obs]).reshape(npt, 6 * nf, 3)
+            blocks = _tt(Jp_w_all[free_obs]) @ J_pt[free_obs]
+            if to_cell is None:
+                Wp = np.zeros((npt * nf, 6, 3))
+                Wp[cells] = blocks
+            else:
+                Wp = _sum(to_cell, blocks)
+            Wp = Wp.reshape(npt, 6 * nf, 3)
             Y = Wp @ V_inv  # W_p V_p^-1 (npt, 6 F, 3)
             S_full = S_prior - (Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
                                 @ Wp.transpose(1, 0, 2).reshape(6 * nf, 3 * npt).T)
@@ -270,7 +360,7 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
         if pb.fixed_points is not None:
             dx[pb.fixed_points] = 0.0
         R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
-        p_C2, RX2, r2 = _project(R2, t2, X2, pb)
+        p_C2, RX2, r2 = _project(R2, t2, X2, pb, groups)
         cost2, terms2 = _total_cost(R2, r2, huber_px, pr)
         if np.isfinite(cost2) and cost2 < cost:
             done = cost - cost2 < 1e-6 * cost
@@ -329,9 +419,10 @@ def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
 
     def fun(x: Array) -> Array:
         R, t, X = unpack(x)
-        return _project(R, t, X, pb)[2].ravel()
+        return _project(R, t, X, pb, groups)[2].ravel()
 
     obs_free = pose_col[pb.obs_kf] >= 0
+    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
     rows, cols = [], []
     for d in range(2):
         r = np.arange(m) * 2 + d
@@ -342,7 +433,7 @@ def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
 
     def jac(x: Array) -> csr_matrix:
         R, t, X = unpack(x)
-        p_C, RX, _ = _project(R, t, X, pb)
+        p_C, RX, _ = _project(R, t, X, pb, groups)
         J_pose, J_pt = _jacobians(R, RX, p_C, pb)
         data = []
         for d in range(2):

@@ -111,38 +111,39 @@ class LocalMap:
         kfs = self.kfs
         if len(kfs) < 3:
             return None
-        pids = sorted({p for k in kfs for p in k.obs if p in self.points})
-        count = dict.fromkeys(pids, 0)
-        for k in kfs:
-            for p in k.obs:
-                if p in count:
-                    count[p] += 1
+        # each keyframe's observations as arrays (its dict's order): point ids and ideal pixels
+        kf_ids = [np.fromiter(k.obs.keys(), np.int64, len(k.obs)) for k in kfs]
+        kf_uvs = [np.array(list(k.obs.values()), dtype=np.float64).reshape(-1, 2) for k in kfs]
+        ids, count = np.unique(np.concatenate(kf_ids), return_counts=True)
+        live = np.isin(ids, np.fromiter(self.points.keys(), np.int64, len(self.points)))
+        anchored = np.isin(ids, np.fromiter(self.anchored, np.int64, len(self.anchored)))
         # a point needs two views to be refined; an anchored (revived, held) one constrains the
         # poses from one
-        pids = [p for p in pids if count[p] >= 2 or p in self.anchored]
-        for p in pids:
-            self.views[p] = max(self.views.get(p, 0), count[p])
+        use = live & ((count >= 2) | anchored)
+        pids_arr, count = ids[use], count[use]
+        pids = pids_arr.tolist()
+        for p, c in zip(pids, count.tolist()):
+            self.views[p] = max(self.views.get(p, 0), c)
         if len(pids) < 10:
             return None
-        index = {p: i for i, p in enumerate(pids)}
-        obs_kf, obs_pt, obs_uv = [], [], []
-        for ki, k in enumerate(kfs):
-            for p, uv in k.obs.items():
-                if p in index:
-                    obs_kf.append(ki)
-                    obs_pt.append(index[p])
-                    obs_uv.append(uv)
+        obs_kf_l, obs_pt_l, obs_uv_l = [], [], []
+        for ki, (k_ids, k_uv) in enumerate(zip(kf_ids, kf_uvs)):
+            used = np.isin(k_ids, pids_arr)
+            obs_kf_l.append(np.full(int(used.sum()), ki, np.int64))
+            obs_pt_l.append(np.searchsorted(pids_arr, k_ids[used]))
+            obs_uv_l.append(k_uv[used])
+        obs_kf, obs_pt = np.concatenate(obs_kf_l), np.concatenate(obs_pt_l)
+        obs_uv = np.concatenate(obs_uv_l)
         fixed = np.zeros(len(kfs), dtype=bool)
         fixed[:min(o.ba_fixed, len(kfs) - 1)] = True
         problem = ba.BaProblem(
             np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
-            np.array([self.points[p] for p in pids]), np.array(obs_kf, np.int64),
-            np.array(obs_pt, np.int64), np.array(obs_uv), K,
-            np.array([p in self.anchored for p in pids], dtype=bool), self._rotation_priors())
+            np.array([self.points[p] for p in pids]), obs_kf, obs_pt, obs_uv, K,
+            anchored[use], self._rotation_priors())
         res = ba.solve(problem, o.ba_max_iterations)
         for ki, k in enumerate(kfs):
             k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
-        for p, i in index.items():
+        for i, p in enumerate(pids):
             self.points[p] = res.points[i]
         bad = res.errors > o.max_reprojection_px * 2
         for m in np.nonzero(bad)[0]:

@@ -138,7 +138,9 @@ class VisualOdometry:
         self._map = LocalMap(o)
         self._frames_since_kf = 0
         self._kf_mapped = 0
-        self._kf_uv: dict[int, Array] = {}  # map point -> ideal pixel at the last keyframe
+        # the map points the last keyframe tracked (sorted ids) and their ideal pixels there
+        self._kf_ids: NDArray[np.int64] = np.zeros(0, np.int64)
+        self._kf_uvs: Array = np.zeros((0, 2))
         # the gyro's rotation since the last keyframe, R_{C_kf C_cur}, and its error
         # (ba_gyro_prior); None once a frame came without one
         self._gyro_kf: GyroRotation | None = None
@@ -167,7 +169,7 @@ class VisualOdometry:
         self._deferred = None
         self._tracks = Tracks.empty()
         self._map.clear()
-        self._kf_uv.clear()
+        self._kf_ids, self._kf_uvs = np.zeros(0, np.int64), np.zeros((0, 2))
         self._ref = None
         self._vel = None
         self._ground = self._new_ground()  # a new map has a new unit
@@ -317,13 +319,16 @@ class VisualOdometry:
         if n_mapped < o.keyframe_min_tracked_ratio * self._kf_mapped:
             return True
         tr = self._tracks
-        ids = tr.mp[tr.mp >= 0]
-        if len(ids):
-            prev = np.array([self._kf_uv.get(int(i), (np.nan, np.nan)) for i in ids])
-            flow = np.linalg.norm(tr.uv[tr.mp >= 0] - prev, axis=1)
-            flow = flow[np.isfinite(flow)]
-            if len(flow) and float(np.median(flow)) > o.keyframe_parallax_px:
-                return True
+        mapped = tr.mp >= 0
+        ids = tr.mp[mapped]
+        if len(ids) and len(self._kf_ids):
+            # the flow since the last keyframe of the tracks it already had
+            at = np.minimum(np.searchsorted(self._kf_ids, ids), len(self._kf_ids) - 1)
+            seen = self._kf_ids[at] == ids
+            if np.any(seen):
+                flow = np.linalg.norm(tr.uv[mapped][seen] - self._kf_uvs[at[seen]], axis=1)
+                if float(np.median(flow)) > o.keyframe_parallax_px:
+                    return True
         return False
 
     def _lose(self, image: NDArray[np.uint8], t_ns: int, tracked: int,
@@ -592,7 +597,9 @@ class VisualOdometry:
         if o.ba_gyro_prior:
             self._gyro_kf = GyroRotation(np.eye(3), 0.0)
         self._kf_mapped = int(np.count_nonzero(tr.mp >= 0))
-        self._kf_uv = {int(tr.mp[j]): tr.uv[j] for j in np.nonzero(tr.mp >= 0)[0]}
+        mapped = tr.mp >= 0
+        order = np.argsort(tr.mp[mapped], kind="stable")
+        self._kf_ids, self._kf_uvs = tr.mp[mapped][order], tr.uv[mapped][order]
 
     def _revive(self, image: NDArray[np.uint8], existing: Array,
                 corners: tuple[NDArray[np.float32], Array]) -> Tracks:
