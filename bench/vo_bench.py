@@ -13,7 +13,8 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
   VO, gyro prior, filter), single thread.
 - ``real_<folder>_vo_ms_per_frame_mean`` / ``_orb_ms_per_frame_mean`` / ``_vo_to_orb_mean_ratio``:
   the same on the real KITTI 06, EISATS and GoPro frames (VIO_DATA_DIR), throughput (the mean over
-  every frame, keyframes included), with the tracked fraction and maps of that run.
+  every frame, keyframes included), with the tracked fraction and maps of that run; the two
+  timed frame by frame in turn, the ratio the median over 3 repeats (:func:`run_real`).
 """
 
 from __future__ import annotations
@@ -120,10 +121,13 @@ REAL_FOLDERS = ("kitti06_snippet", "eisats_bridge", "gopro_karma", "gopro_max")
 
 def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[str, float]:
     """
-    Time the VO (defaults) against ORB(1000) detectAndCompute on real frames (best of 3).
+    Time the VO (defaults) against ORB(1000) detectAndCompute on real frames, ``repeats`` times.
 
     KITTI-layout folders (KITTI 06, EISATS) and EuRoC-layout ones (the GoPro clips, with their
-    equidistant camera); the VO alone, no gyro prior.
+    equidistant camera); the VO alone, no gyro prior. The two are timed frame by frame in turn
+    (VO, then ORB on the same frame), so a machine that slows down slows both: the ratio is the
+    median of the repeats' ratios of means (``_vo_to_orb_mean_ratio``); the ms figures are each
+    the best repeat's mean.
     """
     limit_blas_threads()
     from vio_ros.core.io.euroc import read_euroc_dataset
@@ -145,17 +149,20 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
         vo_means, orb_means = [], []
         for _ in range(repeats):
             vo = VisualOdometry(CameraModel.from_config(ds.camera), PipelineOptions().vo)
-            s = time.perf_counter()
-            states = [vo.process(img, t).state for img, t in zip(images, ds.frame_ns)]
-            vo_means.append((time.perf_counter() - s) * 1e3 / len(images))
-            s = time.perf_counter()
-            for img in images:
+            states, vo_s, orb_s = [], 0.0, 0.0
+            for img, t in zip(images, ds.frame_ns):
+                s = time.perf_counter()
+                states.append(vo.process(img, t).state)
+                m = time.perf_counter()
                 orb.detectAndCompute(img, None)
-            orb_means.append((time.perf_counter() - s) * 1e3 / len(images))
+                vo_s, orb_s = vo_s + (m - s), orb_s + (time.perf_counter() - m)
+            vo_means.append(vo_s * 1e3 / len(images))
+            orb_means.append(orb_s * 1e3 / len(images))
         key = f"real_{name}"
         out[f"{key}_vo_ms_per_frame_mean"] = min(vo_means)
         out[f"{key}_orb_ms_per_frame_mean"] = min(orb_means)
-        out[f"{key}_vo_to_orb_mean_ratio"] = min(vo_means) / min(orb_means)
+        out[f"{key}_vo_to_orb_mean_ratio"] = statistics.median(
+            v / o for v, o in zip(vo_means, orb_means))
         out[f"{key}_tracked_fraction"] = sum(st is VoState.TRACKING for st in states) / len(states)
         out[f"{key}_maps"] = float(vo.map_id + 1)
     return out
