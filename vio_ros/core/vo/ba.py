@@ -185,12 +185,21 @@ def pose_jacobian(K: Array, RX: Array, p_C: Array) -> tuple[Array, Array]:
     Pixel Jacobians of points seen by a pose T_CV.
 
     ``RX`` (M, 3) = R_CV X, ``p_C`` (M, 3) = RX + t_CV. Returns d uv / d (dtheta, t) (M, 2, 6)
-    for the left rotation increment, and d uv / d p_C (M, 2, 3). The rotation block is
-    -A [RX]x, written out row by row: (RX x a_row) for each row a_row of A = d uv / d p_C.
+    for the left rotation increment, and d uv / d p_C (M, 2, 3).
     """
-    a, b, c, d = _projection_terms(K, p_C)
+    J = _pose_jacobian(RX, *_projection_terms(K, p_C))
+    return J, J[:, :, 3:]
+
+
+def _pose_jacobian(RX: Array, a: Array, b: Array, c: Array, d: Array) -> Array:
+    """
+    Return d uv / d (dtheta, t) (M, 2, 6) from the entries of A = d uv / d p_C.
+
+    The rotation block is -A [RX]x, written out row by row: (RX x a_row) for each row of A; the
+    translation block is A.
+    """
     v0, v1, v2 = RX[:, 0], RX[:, 1], RX[:, 2]
-    J = np.zeros((len(p_C), 2, 6))
+    J = np.zeros((len(RX), 2, 6))
     J[:, 0, 0] = v1 * b
     J[:, 0, 1] = v2 * a - v0 * b
     J[:, 0, 2] = -v1 * a
@@ -201,18 +210,17 @@ def pose_jacobian(K: Array, RX: Array, p_C: Array) -> tuple[Array, Array]:
     J[:, 0, 5] = b
     J[:, 1, 4] = c
     J[:, 1, 5] = d
-    return J, J[:, :, 3:]
+    return J
 
 
 def _jacobians(R: Array, RX: Array, p_C: Array, pb: BaProblem) -> tuple[Array, Array]:
     """Return the residual Jacobians: pose (dtheta, t) (M, 2, 6) and point X (M, 2, 3)."""
-    J_pose, _ = pose_jacobian(pb.K, RX, p_C)
     a, b, c, d = _projection_terms(pb.K, p_C)
     Rk = R[pb.obs_kf]
     J_pt = np.empty((len(p_C), 2, 3))  # A R_CV: its two rows from R's rows
     J_pt[:, 0] = a[:, None] * Rk[:, 0] + b[:, None] * Rk[:, 2]
     J_pt[:, 1] = c[:, None] * Rk[:, 1] + d[:, None] * Rk[:, 2]
-    return J_pose, J_pt
+    return _pose_jacobian(RX, a, b, c, d), J_pt
 
 
 def _huber_cost(r: Array, k: float) -> float:
@@ -417,12 +425,13 @@ def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
             t[k] = x[6 * i + 3:6 * i + 6]
         return R, t, x[n_pose:].reshape(n_pts, 3)
 
+    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
+
     def fun(x: Array) -> Array:
         R, t, X = unpack(x)
         return _project(R, t, X, pb, groups)[2].ravel()
 
     obs_free = pose_col[pb.obs_kf] >= 0
-    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
     rows, cols = [], []
     for d in range(2):
         r = np.arange(m) * 2 + d
