@@ -82,6 +82,7 @@ vo:
   fast_threshold: 7
   min_feature_distance_px: 12.0
   detect_grid_px: 48.0
+  helper_threads: true
   klt_window_px: 11
   klt_levels: 3
   klt_max_fb_error_px: 1.0
@@ -105,6 +106,7 @@ vo:
   ba_window: 6
   ba_fixed: 2
   ba_max_iterations: 5
+  ba_cost_tolerance: 1.0e-06
   ba_gyro_prior: true
   ba_gyro_prior_min_sigma_rad: 0.0003
   reuse_map_points: false

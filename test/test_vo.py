@@ -707,3 +707,34 @@ def test_match_retired_takes_the_clearly_best_feature_only() -> None:
     pairs = lm.match_retired(np.array([7, 9]), uv, kp_uv, kp_desc)
     assert pairs == [(3, 9)]
     assert list(lm.retired) == [7] and 9 in lm.points and lm.anchored == {9}
+
+
+def test_helper_threads_give_the_same_poses(drive: EurocDataset) -> None:
+    """
+    Give every pose the same with the helper threads as without.
+
+    They (a keyframe's FAST corners and descriptor check, the initialisation's estimators side
+    by side) change when the work runs, not its result.
+    """
+    frames = list(range(30, 100))  # the start of the motion: an initialisation, keyframes
+    on = run_vo(drive, frames)
+    off = run_vo(drive, frames, vo=VisualOdometry(CameraModel.from_config(drive.camera),
+                                                  VoOptions(helper_threads=False)))
+    assert sum(r.keyframe for r in on) >= 5
+    assert [r.state for r in on] == [r.state for r in off]
+    assert any(r.T_VC is not None for r in on)
+    for a, b in zip(on, off):
+        assert (a.T_VC is None) == (b.T_VC is None)
+        if a.T_VC is not None:
+            np.testing.assert_array_equal(a.T_VC, b.T_VC)
+
+
+def test_ba_cost_tolerance_stops_once_a_step_gains_little() -> None:
+    """A loose tolerance stops after fewer steps, at a cost within its fraction of the full one."""
+    pb, _, _ = _ba_problem(2)
+    full = ba.solve(pb, 15, cost_tolerance=1e-9)
+    short = ba.solve(pb, 15, cost_tolerance=1e-2)
+    assert short.evaluations < full.evaluations
+    sq_full = float(np.sum(np.minimum(full.errors, 1.5) ** 2))
+    sq_short = float(np.sum(np.minimum(short.errors, 1.5) ** 2))
+    assert sq_full <= sq_short < 1.1 * sq_full

@@ -170,3 +170,40 @@ def test_corners_of_a_larger_mask_filtered_by_a_smaller_are_its_own() -> None:
     assert np.array_equal(pts[keep], own_pts) and np.array_equal(resp[keep], own_resp)
     a, b = det.select(pts[keep], resp[keep], 50), det.detect(img, free, 50)
     assert np.array_equal(a[0], b[0])
+
+
+def test_estimators_on_a_pool_give_the_same_models() -> None:
+    """Run side by side on threads, the estimators' best model is the sequential one."""
+    from concurrent.futures import ThreadPoolExecutor
+    a, b, _ = _forward_pair(7)
+    with ThreadPoolExecutor(2) as pool:
+        for seq, par in ((two_view.find_essential(a, b, K, 1.5),
+                          two_view.find_essential(a, b, K, 1.5, pool=pool)),
+                         (two_view.find_homography(a, b, 1.5),
+                          two_view.find_homography(a, b, 1.5, pool=pool))):
+            assert seq is not None and par is not None
+            assert seq.method == par.method
+            np.testing.assert_array_equal(seq.M, par.M)
+            np.testing.assert_array_equal(seq.inliers, par.inliers)
+        assert two_view.start_essential(a[:5], b[:5], K, 1.5, pool=pool) is None
+
+
+def test_corner_selection_by_whole_responses_matches_the_general_sort() -> None:
+    """
+    Select the same corners by the combined key as by the general sort.
+
+    FAST's whole-number responses take one combined sort key; responses that are not whole
+    (shifted by a constant: the same order) take the general sort.
+    """
+    rng = np.random.default_rng(11)
+    pts = rng.uniform([0, 0], [640, 480], (3000, 2)).astype(np.float32)
+    resp = rng.integers(7, 60, 3000).astype(np.float64)  # many ties, as FAST has
+    det = features.CornerDetector(7, 12.0, 48.0)
+    whole = det.select(pts, resp, 300)
+    shifted = det.select(pts, resp + 0.5, 300)
+    assert len(whole[0]) == 300
+    np.testing.assert_array_equal(whole[0], shifted[0])
+    np.testing.assert_array_equal(whole[1] + 0.5, shifted[1])
+    cell = rng.integers(0, 50, 3000)
+    np.testing.assert_array_equal(features._by_cell_then_response(cell, resp),
+                                  np.lexsort((-resp, cell)))

@@ -228,6 +228,10 @@ class VoOptions:
     # each other [px]
     detect_grid_px: float = 48.0  # new corners are taken in rounds over cells of this size
     # (the best of every cell first): features spread over the whole image [px]
+    helper_threads: bool = True  # two helper threads for OpenCV work that can run meanwhile:
+    # a keyframe's FAST corners while its descriptor check, triangulation and local BA run, and
+    # an initialisation's robust estimators side by side. The same results either way (False:
+    # all in the caller's thread) [-]
     klt_window_px: int = 11  # KLT window edge; 11 rather than VINS-Fusion's 21: one KLT call
     # 2-3x faster, the worlds matrix's 32 runs all within 3 % (mean final lambda 1.00 -> 0.75 %,
     # mean VO ATE 0.19 -> 0.16 % of the path), KITTI 06's ATE 0.20 -> 0.15 % (README) [px]
@@ -271,6 +275,8 @@ class VoOptions:
     ba_fixed: int = 2  # oldest keyframes of the window held fixed (gauge and scale) [-]
     ba_max_iterations: int = 5  # Levenberg-Marquardt iterations per local BA (bounded, so
     # tracking never stalls) [-]
+    ba_cost_tolerance: float = 1e-6  # ... or fewer, once a step lowers the cost by less than
+    # this fraction of it [-]
     ba_gyro_prior: bool = True  # the local BA holds each keyframe's rotation from the previous
     # one to the gyro's (its bias removed by the running filter; none before it runs), weighted by
     # that rotation's error as the caller states it: the window's rotations, hence the VO frame's

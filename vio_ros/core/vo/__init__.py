@@ -1,1 +1,1 @@
-"""Monocular ORB visual odometry (no ROS, no threads)."""
+"""Monocular ORB visual odometry (no ROS; one helper thread for a keyframe's FAST corners)."""

@@ -290,13 +290,15 @@ def _sum(summer: csr_matrix, values: Array) -> Array:
     return np.asarray(summer @ flat).reshape((summer.shape[0],) + values.shape[1:])
 
 
-def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaResult:
+def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
+          cost_tolerance: float = 1e-6) -> BaResult:
     """
     Refine the free poses and all points by Schur-complement Levenberg-Marquardt.
 
     The point-pose blocks are gathered per point, W_p (6 F, 3) over the F free keyframes
     (zeros where unseen), so the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T is one
-    matrix product over all points.
+    matrix product over all points. It stops after ``max_iterations`` steps, or at the first
+    accepted step that lowers the cost by less than ``cost_tolerance`` of it.
     """
     pb = problem
     free = np.nonzero(np.logical_not(pb.fixed))[0]
@@ -371,7 +373,7 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5) -> BaR
         p_C2, RX2, r2 = _project(R2, t2, X2, pb, groups)
         cost2, terms2 = _total_cost(R2, r2, huber_px, pr)
         if np.isfinite(cost2) and cost2 < cost:
-            done = cost - cost2 < 1e-6 * cost
+            done = cost - cost2 < cost_tolerance * cost
             R, t, X, p_C, RX, r, cost, terms = R2, t2, X2, p_C2, RX2, r2, cost2, terms2
             mu = max(mu / 3.0, 1e-7)
             if done:

@@ -13,6 +13,7 @@ Pixels are raw image pixels (N, 2) float32 ``(x, y)``.
 
 from __future__ import annotations
 
+from concurrent.futures import Executor, Future
 from typing import Any
 
 import cv2
@@ -87,6 +88,21 @@ class CornerDetector:
         self._cell = max(float(min_distance_px), 1.0)
         self._grid = max(float(grid_px), self._cell)
 
+    def corners_async(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
+                      pool: Executor | None) -> Future[tuple[NDArray[np.float32], Array]]:
+        """
+        Start :meth:`corners` of ``image`` inside ``mask``; its result is the same.
+
+        ``pool``: on it, so the caller's own work runs meanwhile (FAST releases the GIL); None:
+        computed now. The caller takes the result before it detects again (one detection at a
+        time per detector).
+        """
+        if pool is not None:
+            return pool.submit(self.corners, image, mask)
+        done: Future[tuple[NDArray[np.float32], Array]] = Future()
+        done.set_result(self.corners(image, mask))
+        return done
+
     def detect(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
                limit: int) -> tuple[NDArray[np.float32], Array]:
         """Return up to ``limit`` corners (N, 2) float32 and their responses (N,), best first."""
@@ -113,12 +129,12 @@ class CornerDetector:
         """Return up to ``limit`` of the corners (N, 2) with responses (N,), spread, best first."""
         if limit <= 0 or not len(pts):
             return np.zeros((0, 2), np.float32), np.zeros(0)
-        # the strongest corner per fine cell
+        # the strongest corner per fine cell (of equals the first in the given order)
         fine = (pts[:, 1] // self._cell).astype(np.int64) * 100000 \
             + (pts[:, 0] // self._cell).astype(np.int64)
-        order = np.argsort(-resp, kind="stable")
-        _, first = np.unique(fine[order], return_index=True)
-        keep = order[first]
+        order = _by_cell_then_response(fine, resp)
+        f = fine[order]
+        keep = order[np.r_[True, f[1:] != f[:-1]]]
         pts, resp = pts[keep], resp[keep]
         # rounds over the coarse grid: rank within the cell, then response
         coarse = (pts[:, 1] // self._grid).astype(np.int64) * 100000 \
@@ -129,6 +145,19 @@ class CornerDetector:
         rank = np.arange(len(order)) - np.repeat(start, np.diff(np.r_[start, len(order)]))
         chosen = order[np.lexsort((-resp[order], rank))][:limit]
         return pts[chosen], resp[chosen]
+
+
+def _by_cell_then_response(cell: Array, resp: Array) -> Array:
+    """
+    Return the indices sorting by ``cell`` (N,) int64, then ``resp`` (N,) descending, then index.
+
+    FAST's responses are whole grey levels (0-255): one stable sort of a combined integer key,
+    2-3x faster than sorting twice; other responses take :func:`numpy.lexsort`.
+    """
+    r = resp.astype(np.int64)
+    if len(r) and r.min() >= 0 and r.max() < 1024 and np.array_equal(r, resp):
+        return np.argsort(cell * 1024 + (1023 - r), kind="stable")
+    return np.lexsort((-resp, cell))
 
 
 def descriptors_at(orb: Any, image: NDArray[np.uint8], raw: Array) -> tuple[Array, Array]:

@@ -20,6 +20,7 @@ waits).
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,9 +61,16 @@ class TwoViewMap:
 class Initializer:
     """Decides, frame by frame, whether the tracks since the reference start a map."""
 
-    def __init__(self, K: Array, options: VoOptions) -> None:
+    def __init__(self, K: Array, options: VoOptions, pool: Executor | None = None) -> None:
+        """
+        Set up for intrinsics ``K`` (3x3).
+
+        ``pool``: the essential-matrix and homography estimators run side by side on it (the
+        same answers); None: one after the other.
+        """
         self.K = np.asarray(K, dtype=np.float64)
         self.options = options
+        self._pool = pool
         self.frames = 0
         self.ref_t_ns = 0
         self._R_cur_ref = np.eye(3)  # the rotation since the reference (gyro prior)
@@ -112,12 +120,17 @@ class Initializer:
             a.reason = "too little parallax"
             return None
         thr = o.ransac_threshold_px
-        ess = two_view.find_essential(uv0, uv1, self.K, thr)
+        # the homography's estimators start too: with a pool they run beside the essential's
+        pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=self._pool)
+        pending_h = two_view.start_homography(uv0, uv1, thr, pool=self._pool)
+        ess = None if pending_e is None else pending_e.best()
         if ess is None:
+            if pending_h is not None:
+                pending_h.cancel()
             a.reason = "no essential matrix"
             return None
         a.essential_inliers = ess.count
-        hom = two_view.find_homography(uv0, uv1, thr)
+        hom = None if pending_h is None else pending_h.best()
         n_h = hom.count if hom is not None else 0
         a.homography_ratio = n_h / max(ess.count + n_h, 1)
         if a.homography_ratio > o.init_max_homography_ratio:

@@ -140,7 +140,7 @@ class LocalMap:
             np.array([k.R_CV for k in kfs]), np.array([k.t_CV for k in kfs]), fixed,
             np.array([self.points[p] for p in pids]), obs_kf, obs_pt, obs_uv, K,
             anchored[use], self._rotation_priors())
-        res = ba.solve(problem, o.ba_max_iterations)
+        res = ba.solve(problem, o.ba_max_iterations, cost_tolerance=o.ba_cost_tolerance)
         for ki, k in enumerate(kfs):
             k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
         for i, p in enumerate(pids):

@@ -1,7 +1,8 @@
 """
 Monocular visual odometry: ORB features tracked by KLT against a local map of 3-D points.
 
-Pipeline per frame (all in the caller's thread; no threads inside):
+Pipeline per frame (in the caller's thread; a keyframe's FAST corners and an initialisation's
+robust estimators may run on helper threads meanwhile, ``helper_threads``, with the same result):
 
 1. KLT tracks the features of the previous frame; the prediction uses the
    gyro rotation prior when given, else a constant-velocity model.
@@ -34,6 +35,7 @@ This file is the frame loop and the keyframe decisions; the work is in its neigh
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -126,6 +128,9 @@ class VisualOdometry:
         self.options.validate()
         o = self.options
         self._orb = cv2.ORB.create(nlevels=1)  # descriptors only, at the base level
+        # OpenCV work that runs meanwhile (``helper_threads``; threads start on first use)
+        self._pool = (ThreadPoolExecutor(max_workers=2, thread_name_prefix="vo-helper")
+                      if o.helper_threads else None)
         self._corners = features.CornerDetector(o.fast_threshold, o.min_feature_distance_px,
                                                 o.detect_grid_px)
         self._klt = KltTracker(o)
@@ -149,7 +154,7 @@ class VisualOdometry:
         self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
         # initialisation
         self._ref: Tracks | None = None
-        self._init = Initializer(camera.K, o)
+        self._init = Initializer(camera.K, o, self._pool)
         self._valid: NDArray[np.uint8] | None = None  # where corners may be detected
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
@@ -520,17 +525,21 @@ class VisualOdometry:
     # ------------------------------------------------------------------ keyframes
     def _make_keyframe(self, image: NDArray[np.uint8]) -> None:
         o = self.options
+        # the new features' FAST corners do not depend on this mapping work: found meanwhile
+        corners = self._corners.corners_async(image, self._valid_region(image), self._pool)
         tr = self._tracks
-        # descriptor check of KLT tracks that carry a map point
+        # the descriptor check of the KLT tracks that carry a map point: their descriptors are
+        # computed meanwhile too, since the triangulation below concerns only the tracks
+        # without a map point, which the check leaves alone
         mapped = np.nonzero(tr.mp >= 0)[0]
+        check = None
         if len(mapped):
-            got, desc = self._descriptors_at(image, tr.raw[mapped])
-            ref = np.array([self._map.desc[int(i)] for i in tr.mp[mapped[got]]])
-            dist = np.unpackbits(np.bitwise_xor(desc, ref), axis=1).sum(axis=1)
-            bad = mapped[got[dist > o.descriptor_max_distance]]
-            keep = np.ones(len(tr), dtype=bool)
-            keep[bad] = False
-            tr = tr.select(keep)
+            check = (self._pool.submit(self._descriptors_at, image, tr.raw[mapped])
+                     if self._pool is not None else None)
+            if check is None:
+                done: Future[tuple[Array, Array]] = Future()
+                done.set_result(self._descriptors_at(image, tr.raw[mapped]))
+                check = done
         assert self._prev_t_ns is not None  # this frame's (a deferred one's until the next frame)
         kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy(),
                       t_ns=self._prev_t_ns)
@@ -539,9 +548,8 @@ class VisualOdometry:
             kf.R_gyro, kf.gyro_sigma_rad = self._gyro_kf.R_prev_cur, self._gyro_kf.sigma_rad
             kf.gyro_ref = lm.kfs[-1].id
         kfs = {k.id: k for k in lm.kfs}
-        for j in np.nonzero(tr.mp >= 0)[0]:
-            kf.obs[int(tr.mp[j])] = tr.uv[j]
         # triangulate unmapped tracks against their first keyframe
+        new_obs: list[tuple[int, Array]] = []  # this keyframe's views of the new points
         cand = np.nonzero((tr.mp < 0) & (tr.anchor_kf >= 0))[0]
         for a in np.unique(tr.anchor_kf[cand]):
             anchor = kfs.get(int(a))
@@ -556,11 +564,23 @@ class VisualOdometry:
                 j = sel[k]
                 pid = lm.add_point(X[k], tr.desc[j])
                 anchor.obs[pid] = tr.anchor_uv[j]
-                kf.obs[pid] = tr.uv[j]
+                new_obs.append((pid, tr.uv[j]))
                 tr.mp[j] = pid
                 for kid, uv in lm.pending_obs.pop(int(tr.tid[j]), []):
                     if kid in kfs:
                         kfs[kid].obs[pid] = uv
+        keep = np.ones(len(tr), dtype=bool)
+        if check is not None:  # drop the tracks whose descriptor moved too far from the point's
+            got, desc = check.result()
+            ref = np.array([self._map.desc[int(i)] for i in tr.mp[mapped[got]]])
+            dist = np.unpackbits(np.bitwise_xor(desc, ref), axis=1).sum(axis=1)
+            keep[mapped[got[dist > o.descriptor_max_distance]]] = False
+        # the keyframe's views: the mapped tracks kept, then the new points
+        for j in mapped[keep[mapped]]:
+            kf.obs[int(tr.mp[j])] = tr.uv[j]
+        for pid, uv in new_obs:
+            kf.obs[pid] = uv
+        tr = tr.select(keep)
         if o.multi_view_points:  # this keyframe's view of the tracks still waiting for parallax
             alive = {int(i) for i in tr.tid}
             lm.pending_obs = {i: v for i, v in lm.pending_obs.items() if i in alive}
@@ -573,18 +593,28 @@ class VisualOdometry:
         tr.anchor_uv[new_anchor] = tr.uv[new_anchor]
         self._tracks = tr
         lm.push_keyframe(kf)
-        self._local_ba()
-        self._hold_unit_with_ground()
-        self._after_keyframe(image)
+        try:
+            self._local_ba()
+            self._hold_unit_with_ground()
+        finally:
+            found = corners.result()  # taken even when the mapping fails (one FAST at a time)
+        self._after_keyframe(image, found)
 
-    def _after_keyframe(self, image: NDArray[np.uint8]) -> None:
-        """Cull, detect new features, remember the keyframe's pixels."""
+    def _after_keyframe(self, image: NDArray[np.uint8],
+                        corners: tuple[NDArray[np.float32], Array] | None = None) -> None:
+        """
+        Cull, detect new features, remember the keyframe's pixels.
+
+        ``corners``: the image's FAST corners in the valid region (pixels, responses), when the
+        caller found them already; else found here.
+        """
         o = self.options
         tr = self._tracks
         self._map.cull({int(i) for i in tr.mp[tr.mp >= 0]})
-        corners = None
-        if self._map.retired:  # the search and the new features share one FAST run
-            corners = self._corners.corners(image, self._valid_region(image))
+        if corners is None and self._map.retired:  # the search and the new features share one
+            corners = self._corners.corners(image, self._valid_region(image))  # FAST run
+        if self._map.retired:
+            assert corners is not None
             tr = self._tracks = tr.extend(self._revive(image, tr.raw, corners))
         new = self._detect(image, tr.raw, o.max_features - len(tr), corners)
         if len(new):

@@ -13,7 +13,10 @@ Coordinates: ``uv0``/``uv1`` are ideal (undistorted) pixels (N, 2); ``K`` (3x3) 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import cv2
@@ -88,53 +91,98 @@ def _models(M: Any) -> list[Array]:
     return [m for m in np.split(M, M.shape[0] // 3) if np.all(np.isfinite(m))]
 
 
+class PendingModel:
+    """
+    Hold a two-view estimate's robust estimators, started: :meth:`best` scores them in order.
+
+    Without a pool each estimator runs inside :meth:`best`, in order, and once one's model fits
+    every pair the later ones are not run. With a pool (OpenCV releases the GIL) they all start
+    at once and run meanwhile; :meth:`best` reads them in the same order with the same stop, so
+    the answer is the same.
+    """
+
+    def __init__(self, runs: list[tuple[str, Callable[[], Any]]],
+                 inliers: Callable[[Array], NDArray[np.bool_]], n: int, min_inliers: int,
+                 pool: Executor | None) -> None:
+        """Keep the runs: ``runs`` (name, estimator call), ``inliers`` (a model -> (n,) bool)."""
+        self._runs = runs
+        self._inliers = inliers
+        self._n, self._min = n, min_inliers
+        self._futures = None if pool is None else [pool.submit(f) for _, f in runs]
+
+    def best(self) -> TwoViewModel | None:
+        """Return the model with the most inliers (at least ``min_inliers``), or None."""
+        best: TwoViewModel | None = None
+        for k, (name, run) in enumerate(self._runs):
+            try:
+                answer = run() if self._futures is None else self._futures[k].result()
+            except cv2.error:
+                continue
+            for m in _models(answer[0]):
+                inl = self._inliers(m)
+                if inl.sum() >= self._min and (best is None or inl.sum() > best.count):
+                    best = TwoViewModel(m, inl, name)
+            if best is not None and best.count == self._n:
+                break  # every point fits: no later estimator can have more (a still camera)
+        self.cancel()
+        return best
+
+    def cancel(self) -> None:
+        """Drop the estimators not started yet (their answer is not needed)."""
+        for f in self._futures or ():
+            f.cancel()
+
+
+def start_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
+                    prob: float = 0.999, pool: Executor | None = None) -> PendingModel | None:
+    """Start :func:`find_essential`'s estimators (on ``pool`` when given); None: too few."""
+    if len(uv0) < 8:
+        return None
+    f = 0.5 * float(K[0, 0] + K[1, 1])
+    n0, n1 = normalize(uv0, K), normalize(uv1, K)
+    runs: list[tuple[str, Callable[[], Any]]] = [
+        (name, partial(_essential, n0, n1, method, prob, threshold_px / f))
+        for name, method in _ESTIMATORS]
+    return PendingModel(runs, lambda m: sampson_px(m, n0, n1, f) < threshold_px, len(uv0), 5,
+                        pool)
+
+
+def _essential(n0: Array, n1: Array, method: int, prob: float, threshold: float) -> Any:
+    return cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=prob,
+                                threshold=threshold)
+
+
 def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
-                   prob: float = 0.999) -> TwoViewModel | None:
+                   prob: float = 0.999, pool: Executor | None = None) -> TwoViewModel | None:
     """
     Find the essential matrix (x1' E x0 = 0, normalised coordinates) with the most inliers.
 
     Every estimator of ``_ESTIMATORS`` runs on normalised coordinates; each model is re-scored
     by its Sampson distance under ``threshold_px`` (pixels of the mean focal length). None if
-    no estimator gave a model with 5 or more inliers.
+    no estimator gave a model with 5 or more inliers. ``pool``: see :class:`PendingModel`.
     """
-    if len(uv0) < 8:
-        return None
-    f = 0.5 * float(K[0, 0] + K[1, 1])
-    n0, n1 = normalize(uv0, K), normalize(uv1, K)
-    best: TwoViewModel | None = None
-    for name, method in _ESTIMATORS:
-        try:
-            E, _ = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=prob,
-                                        threshold=threshold_px / f)
-        except cv2.error:
-            continue
-        for m in _models(E):
-            inl = sampson_px(m, n0, n1, f) < threshold_px
-            if inl.sum() >= 5 and (best is None or inl.sum() > best.count):
-                best = TwoViewModel(m, inl, name)
-        if best is not None and best.count == len(uv0):
-            break  # every point fits: no later estimator can have more (a still camera)
-    return best
+    pending = start_essential(uv0, uv1, K, threshold_px, prob, pool)
+    return None if pending is None else pending.best()
 
 
-def find_homography(uv0: Array, uv1: Array, threshold_px: float) -> TwoViewModel | None:
-    """Find the pixel homography (uv1 ~ H uv0) with the most inliers over several estimators."""
+def start_homography(uv0: Array, uv1: Array, threshold_px: float,
+                     pool: Executor | None = None) -> PendingModel | None:
+    """Start :func:`find_homography`'s estimators (on ``pool`` when given); None: too few."""
     if len(uv0) < 4:
         return None
-    best: TwoViewModel | None = None
-    for name, method in (("usac", cv2.USAC_MAGSAC), ("ransac", cv2.RANSAC),
-                         ("lmeds", cv2.LMEDS)):
-        try:
-            H, _ = cv2.findHomography(uv0, uv1, method, threshold_px)
-        except cv2.error:
-            continue
-        for m in _models(H):
-            inl = homography_error_px(m, uv0, uv1) < threshold_px
-            if best is None or inl.sum() > best.count:
-                best = TwoViewModel(m, inl, name)
-        if best is not None and best.count == len(uv0):
-            break  # as for the essential matrix
-    return best
+    runs: list[tuple[str, Callable[[], Any]]] = [
+        (name, partial(cv2.findHomography, uv0, uv1, method, threshold_px))
+        for name, method in (("usac", cv2.USAC_MAGSAC), ("ransac", cv2.RANSAC),
+                             ("lmeds", cv2.LMEDS))]
+    return PendingModel(runs, lambda m: homography_error_px(m, uv0, uv1) < threshold_px,
+                        len(uv0), 0, pool)
+
+
+def find_homography(uv0: Array, uv1: Array, threshold_px: float,
+                    pool: Executor | None = None) -> TwoViewModel | None:
+    """Find the pixel homography (uv1 ~ H uv0) with the most inliers over several estimators."""
+    pending = start_homography(uv0, uv1, threshold_px, pool)
+    return None if pending is None else pending.best()
 
 
 def recover_pose(E: Array, uv0: Array, uv1: Array, K: Array,
