@@ -44,3 +44,37 @@ def test_every_tool_caps_blas_when_it_starts() -> None:
     before, after = ast.literal_eval(out.strip().splitlines()[-1])
     assert len(before) >= 2 and set(before) == {2}
     assert len(after) == len(before) and set(after) == {1}
+
+
+def test_helper_threads_work_again_in_a_forked_child() -> None:
+    """A pool used before a fork is made again in the child (the old one's threads are gone)."""
+    import os
+    import time
+
+    from vio_ros.core.threads import HelperThreads
+
+    helpers = HelperThreads(2, "test-helper")
+    pool = helpers.pool()
+    assert pool is not None and pool.submit(lambda: 41 + 1).result(timeout=5) == 42
+    assert HelperThreads(0, "none").pool() is None
+    pid = os.fork()
+    if pid == 0:  # the child: exit code 0 only if the pool answers
+        try:
+            child = helpers.pool()
+            ok = child is not None and child is not pool and \
+                child.submit(lambda: 7).result(timeout=5) == 7
+        except BaseException:
+            ok = False
+        os._exit(0 if ok else 1)
+    deadline = time.monotonic() + 20.0
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child's helper pool never answered")
+        time.sleep(0.05)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert helpers.pool() is pool  # the parent keeps its own

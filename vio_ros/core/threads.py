@@ -14,11 +14,15 @@ on one thread, 2.13 % on two).
 user chose a count through ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` or ``MKL_NUM_THREADS``
 (theirs is kept). The tools and the node call it at start; it imports OpenCV first, so OpenCV's
 own OpenBLAS is loaded and capped too.
+
+:class:`HelperThreads` is the VO's own small pool for OpenCV calls that run while its Python
+work goes on (``vo.helper_threads``), safe to use again after a fork.
 """
 
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 _ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -58,3 +62,28 @@ def blas_threads() -> list[int]:
     except ImportError:
         return []
     return [int(i["num_threads"]) for i in threadpool_info() if i.get("user_api") == "blas"]
+
+
+class HelperThreads:
+    """
+    A small thread pool for work that runs meanwhile (the VO's OpenCV calls release the GIL).
+
+    Its threads start on first use; in a child forked after that, a new pool is made (a fork
+    keeps no threads, and the old pool would wait on them for ever). ``workers`` 0: no pool
+    (:meth:`pool` is None and callers compute in their own thread).
+    """
+
+    def __init__(self, workers: int, name: str) -> None:
+        """Keep the size ``workers`` and the threads' ``name`` prefix; nothing starts yet."""
+        self._workers, self._name = workers, name
+        self._pool: ThreadPoolExecutor | None = None
+        self._pid = os.getpid()
+
+    def pool(self) -> ThreadPoolExecutor | None:
+        """Return the pool (made now, or again in a forked child), or None with no workers."""
+        if self._workers <= 0:
+            return None
+        if self._pool is None or self._pid != os.getpid():
+            self._pool = ThreadPoolExecutor(self._workers, thread_name_prefix=self._name)
+            self._pid = os.getpid()
+        return self._pool

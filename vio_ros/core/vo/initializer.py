@@ -20,7 +20,6 @@ waits).
 
 from __future__ import annotations
 
-from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.options import VoOptions
+from vio_ros.core.threads import HelperThreads
 from vio_ros.core.vo import two_view
 
 Array = NDArray[Any]
@@ -61,16 +61,17 @@ class TwoViewMap:
 class Initializer:
     """Decides, frame by frame, whether the tracks since the reference start a map."""
 
-    def __init__(self, K: Array, options: VoOptions, pool: Executor | None = None) -> None:
+    def __init__(self, K: Array, options: VoOptions,
+                 helpers: HelperThreads | None = None) -> None:
         """
         Set up for intrinsics ``K`` (3x3).
 
-        ``pool``: the essential-matrix and homography estimators run side by side on it (the
-        same answers); None: one after the other.
+        ``helpers``: the essential-matrix and homography estimators run side by side on their
+        pool (the same answers); None or no pool: one after the other.
         """
         self.K = np.asarray(K, dtype=np.float64)
         self.options = options
-        self._pool = pool
+        self._helpers = helpers
         self.frames = 0
         self.ref_t_ns = 0
         self._R_cur_ref = np.eye(3)  # the rotation since the reference (gyro prior)
@@ -121,8 +122,9 @@ class Initializer:
             return None
         thr = o.ransac_threshold_px
         # the homography's estimators start too: with a pool they run beside the essential's
-        pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=self._pool)
-        pending_h = two_view.start_homography(uv0, uv1, thr, pool=self._pool)
+        pool = None if self._helpers is None else self._helpers.pool()
+        pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=pool)
+        pending_h = two_view.start_homography(uv0, uv1, thr, pool=pool)
         ess = None if pending_e is None else pending_e.best()
         if ess is None:
             if pending_h is not None:

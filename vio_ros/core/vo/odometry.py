@@ -35,7 +35,7 @@ This file is the frame loop and the keyframe decisions; the work is in its neigh
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -48,6 +48,7 @@ from vio_ros.core.geometry import rot_to_quat, skew
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import VoOptions
+from vio_ros.core.threads import HelperThreads
 from vio_ros.core.vo import ba, features, ground, two_view
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
@@ -129,8 +130,7 @@ class VisualOdometry:
         o = self.options
         self._orb = cv2.ORB.create(nlevels=1)  # descriptors only, at the base level
         # OpenCV work that runs meanwhile (``helper_threads``; threads start on first use)
-        self._pool = (ThreadPoolExecutor(max_workers=2, thread_name_prefix="vo-helper")
-                      if o.helper_threads else None)
+        self._helpers = HelperThreads(2 if o.helper_threads else 0, "vo-helper")
         self._corners = features.CornerDetector(o.fast_threshold, o.min_feature_distance_px,
                                                 o.detect_grid_px)
         self._klt = KltTracker(o)
@@ -154,7 +154,7 @@ class VisualOdometry:
         self._vel: tuple[Array, Array] | None = None  # last (R, t) of T_{C_k C_{k-1}}
         # initialisation
         self._ref: Tracks | None = None
-        self._init = Initializer(camera.K, o, self._pool)
+        self._init = Initializer(camera.K, o, self._helpers)
         self._valid: NDArray[np.uint8] | None = None  # where corners may be detected
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
@@ -526,7 +526,8 @@ class VisualOdometry:
     def _make_keyframe(self, image: NDArray[np.uint8]) -> None:
         o = self.options
         # the new features' FAST corners do not depend on this mapping work: found meanwhile
-        corners = self._corners.corners_async(image, self._valid_region(image), self._pool)
+        pool = self._helpers.pool()
+        corners = self._corners.corners_async(image, self._valid_region(image), pool)
         tr = self._tracks
         # the descriptor check of the KLT tracks that carry a map point: their descriptors are
         # computed meanwhile too, since the triangulation below concerns only the tracks
@@ -534,8 +535,8 @@ class VisualOdometry:
         mapped = np.nonzero(tr.mp >= 0)[0]
         check = None
         if len(mapped):
-            check = (self._pool.submit(self._descriptors_at, image, tr.raw[mapped])
-                     if self._pool is not None else None)
+            check = (pool.submit(self._descriptors_at, image, tr.raw[mapped])
+                     if pool is not None else None)
             if check is None:
                 done: Future[tuple[Array, Array]] = Future()
                 done.set_result(self._descriptors_at(image, tr.raw[mapped]))
