@@ -80,7 +80,7 @@ class HelperThreads:
         self._pid = os.getpid()
 
     def pool(self) -> ThreadPoolExecutor | None:
-        """Return the pool (made now, or again in a forked child), or None with no workers."""
+        """Return the thread pool, made now or made again in a forked child; None: no workers."""
         if self._workers <= 0:
             return None
         if self._pool is None or self._pid != os.getpid():
