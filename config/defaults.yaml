@@ -96,7 +96,8 @@ vo:
   min_tracked_points: 25
   relocalize_max_s: 1.0
   relocalize_min_ratio: 0.35
-  keyframe_min_tracked_ratio: 0.7
+  keyframe_min_tracked_ratio: 0.5
+  keyframe_min_mapped: 50
   keyframe_parallax_px: 25.0
   keyframe_max_frames: 15
   triangulation_min_angle_deg: 1.0

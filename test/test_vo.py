@@ -738,3 +738,13 @@ def test_ba_cost_tolerance_stops_once_a_step_gains_little() -> None:
     sq_full = float(np.sum(np.minimum(full.errors, 1.5) ** 2))
     sq_short = float(np.sum(np.minimum(short.errors, 1.5) ** 2))
     assert sq_full <= sq_short < 1.1 * sq_full
+
+
+def test_keyframe_when_few_mapped_tracks_are_left() -> None:
+    """Below ``keyframe_min_mapped`` mapped tracks a keyframe comes, whatever the ratio says."""
+    cam = CameraModel(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), 640, 480)
+    for min_mapped, expected in ((50, True), (40, False)):
+        vo = VisualOdometry(cam, VoOptions(keyframe_min_mapped=min_mapped))
+        vo._frames_since_kf, vo._kf_mapped = 1, 60
+        assert vo._need_keyframe(45) is expected  # 45 of 60: above the ratio's 0.5
+        assert vo._need_keyframe(29) is True  # below the ratio

@@ -63,10 +63,11 @@ def test_real_drive_through_black_frames_keeps_its_one_map(data_dir: Path, tmp_p
     """
     Black frames mid-drive in the real folders: the VO finds its map again (one map, one unit).
 
-    Measured (11 px KLT window): KITTI 06 (10 Hz, 1.15 m a frame) with frame 25 black: 1 map,
-    ATE 0.11 % of the path (0.15 % without the black frame); EISATS (21 Hz) with frames 25-27
-    black: 1 map, its unit within 2.4 % of its mean. Without relocalisation each starts a
-    second map.
+    Measured (keyframes at half the mapped tracks, or below 50): KITTI 06 (10 Hz, 1.15 m a
+    frame) with frame 25 black: 1 map, ATE 0.079 % of the path (0.094 % without the black
+    frame); EISATS (21 Hz) with frames 25-27 black: 1 map, its unit within 2.1 % of its mean.
+    Without relocalisation each starts a second map; on EISATS so does a found map's keyframe
+    that checks descriptors (57 tracks found, 24 kept) or a keyframe rule without the 50.
     """
     src = real_folder(data_dir, name, "times.txt")
     folder = tmp_path / name  # a copy in the test's tmp: the shared data stay untouched

@@ -159,6 +159,9 @@ class VisualOdometry:
         self._unit_ns: tuple[int, int] | None = None
         self._defer = False
         self._deferred: NDArray[np.uint8] | None = None
+        # the next keyframe is a found map's: its tracks were just verified by PnP against the
+        # map, after a gap the descriptor check was not made for (see _make_keyframe)
+        self._found_keyframe = False
         self._next_track = 0
         self._lost: LostMap | None = None  # the map last lost, while it may be found again
         # the last frame tracked: image, raw pixels (N, 2) and map points (N,) of its mapped tracks
@@ -172,6 +175,7 @@ class VisualOdometry:
     def reset(self) -> None:
         """Drop the map; initialisation starts again with the next frame (new map id)."""
         self._deferred = None
+        self._found_keyframe = False
         self._tracks = Tracks.empty()
         self._map.clear()
         self._kf_ids, self._kf_uvs = np.zeros(0, np.int64), np.zeros((0, 2))
@@ -323,6 +327,8 @@ class VisualOdometry:
             return True
         if n_mapped < o.keyframe_min_tracked_ratio * self._kf_mapped:
             return True
+        if n_mapped < o.keyframe_min_mapped:
+            return True
         tr = self._tracks
         mapped = tr.mp >= 0
         ids = tr.mp[mapped]
@@ -381,6 +387,7 @@ class VisualOdometry:
         self._R_CV, self._t_CV, self._vel = found.R_CV, found.t_CV, lost.vel
         self.state = VoState.TRACKING
         self.stats.relocalizations += 1
+        self._found_keyframe = True
         cov = self._pose_covariance(found.X, found.uv)
         if self._defer:  # a keyframe here: new features, the BA with the pose found
             self._deferred = image
@@ -534,7 +541,12 @@ class VisualOdometry:
         # without a map point, which the check leaves alone
         mapped = np.nonzero(tr.mp >= 0)[0]
         check = None
-        if len(mapped):
+        # a found map's keyframe skips the check: its tracks are the found map's PnP inliers,
+        # their pixels carried by KLT across the gap from the last good frame, and compared
+        # with descriptors made frames before they drop good matches (EISATS after 3 black
+        # frames: 57 found, 24 left, fewer than min_tracked_points: lost on the next frame)
+        found_map, self._found_keyframe = self._found_keyframe, False
+        if len(mapped) and not found_map:
             check = (pool.submit(self._descriptors_at, image, tr.raw[mapped])
                      if pool is not None else None)
             if check is None:
