@@ -262,7 +262,7 @@ class VoOptions:
     # fraction of those at the last keyframe; 0.5 rather than 0.7: KITTI 06's wide forward
     # view loses ~17 % of its mapped tracks a frame, so 0.7 made a keyframe every 2.1 frames
     # (24 in 51; now 18, EISATS 60 -> 42 in 251) and the VO 1.2-1.3x ORB's time there (now
-    # 1.0x); the worlds matrix's 32 runs all within 3 % either way (worst / mean final lambda
+    # about 1.0x); the worlds matrix's 32 runs all within 3 % either way (worst / mean final lambda
     # 2.50 / 0.77 -> 1.62 / 0.67 %, mean VO ATE 0.150 -> 0.144 % of the path; README) [-]
     keyframe_min_mapped: int = 50  # ... or when fewer mapped tracks than this are left
     # (twice min_tracked_points: new points before PnP runs short; KITTI 06 after a found map
