@@ -57,6 +57,7 @@ def test_helper_threads_work_again_in_a_forked_child() -> None:
     pool = helpers.pool()
     assert pool is not None and pool.submit(lambda: 41 + 1).result(timeout=5) == 42
     assert HelperThreads(0, "none").pool() is None
+    assert HelperThreads(0, "none").submit(max, 2, 3).result() == 3  # run now, no pool
     pid = os.fork()
     if pid == 0:  # the child: exit code 0 only if the pool answers
         try:

@@ -22,8 +22,11 @@ work goes on (``vo.helper_threads``), safe to use again after a fork.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 _ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _applied: dict[int, Any] = {}  # thread count -> its threadpoolctl handle (kept: never undone)
@@ -87,3 +90,12 @@ class HelperThreads:
             self._pool = ThreadPoolExecutor(self._workers, thread_name_prefix=self._name)
             self._pid = os.getpid()
         return self._pool
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        """Run ``fn(*args)`` on the pool, or now in the caller's thread without one."""
+        pool = self.pool()
+        if pool is not None:
+            return pool.submit(fn, *args)
+        done: Future[T] = Future()
+        done.set_result(fn(*args))
+        return done

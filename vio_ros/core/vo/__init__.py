@@ -1,1 +1,1 @@
-"""Monocular ORB visual odometry (no ROS; one helper thread for a keyframe's FAST corners)."""
+"""Monocular ORB visual odometry (no ROS; two helper threads for OpenCV calls, same results)."""

@@ -13,7 +13,6 @@ Pixels are raw image pixels (N, 2) float32 ``(x, y)``.
 
 from __future__ import annotations
 
-from concurrent.futures import Executor, Future
 from typing import Any
 
 import cv2
@@ -87,21 +86,6 @@ class CornerDetector:
         self._fast = cv2.FastFeatureDetector.create(threshold=threshold, nonmaxSuppression=True)
         self._cell = max(float(min_distance_px), 1.0)
         self._grid = max(float(grid_px), self._cell)
-
-    def corners_async(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
-                      pool: Executor | None) -> Future[tuple[NDArray[np.float32], Array]]:
-        """
-        Start :meth:`corners` of ``image`` inside ``mask``; its result is the same.
-
-        ``pool``: on it, so the caller's own work runs meanwhile (FAST releases the GIL); None:
-        computed now. The caller takes the result before it detects again (one detection at a
-        time per detector).
-        """
-        if pool is not None:
-            return pool.submit(self.corners, image, mask)
-        done: Future[tuple[NDArray[np.float32], Array]] = Future()
-        done.set_result(self.corners(image, mask))
-        return done
 
     def detect(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
                limit: int) -> tuple[NDArray[np.float32], Array]:

@@ -35,7 +35,6 @@ This file is the frame loop and the keyframe decisions; the work is in its neigh
 
 from __future__ import annotations
 
-from concurrent.futures import Future
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -533,8 +532,7 @@ class VisualOdometry:
     def _make_keyframe(self, image: NDArray[np.uint8]) -> None:
         o = self.options
         # the new features' FAST corners do not depend on this mapping work: found meanwhile
-        pool = self._helpers.pool()
-        corners = self._corners.corners_async(image, self._valid_region(image), pool)
+        corners = self._helpers.submit(self._corners.corners, image, self._valid_region(image))
         tr = self._tracks
         # the descriptor check of the KLT tracks that carry a map point: their descriptors are
         # computed meanwhile too, since the triangulation below concerns only the tracks
@@ -547,12 +545,7 @@ class VisualOdometry:
         # frames: 57 found, 24 left, fewer than min_tracked_points: lost on the next frame)
         found_map, self._found_keyframe = self._found_keyframe, False
         if len(mapped) and not found_map:
-            check = (pool.submit(self._descriptors_at, image, tr.raw[mapped])
-                     if pool is not None else None)
-            if check is None:
-                done: Future[tuple[Array, Array]] = Future()
-                done.set_result(self._descriptors_at(image, tr.raw[mapped]))
-                check = done
+            check = self._helpers.submit(self._descriptors_at, image, tr.raw[mapped])
         assert self._prev_t_ns is not None  # this frame's (a deferred one's until the next frame)
         kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy(),
                       t_ns=self._prev_t_ns)
@@ -624,10 +617,9 @@ class VisualOdometry:
         o = self.options
         tr = self._tracks
         self._map.cull({int(i) for i in tr.mp[tr.mp >= 0]})
-        if corners is None and self._map.retired:  # the search and the new features share one
-            corners = self._corners.corners(image, self._valid_region(image))  # FAST run
-        if self._map.retired:
-            assert corners is not None
+        if self._map.retired:  # the search and the new features share one FAST run
+            if corners is None:
+                corners = self._corners.corners(image, self._valid_region(image))
             tr = self._tracks = tr.extend(self._revive(image, tr.raw, corners))
         new = self._detect(image, tr.raw, o.max_features - len(tr), corners)
         if len(new):
