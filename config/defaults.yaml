@@ -91,6 +91,7 @@ vo:
   init_min_points: 80
   init_min_angle_deg: 1.0
   init_max_homography_ratio: 0.6
+  init_accept_inlier_ratio: 0.95
   init_max_frames: 40
   ransac_threshold_px: 1.5
   min_tracked_points: 25

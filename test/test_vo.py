@@ -106,8 +106,12 @@ def test_vo_finds_its_map_again_after_an_occlusion(drive: EurocDataset, defer: b
     moved = al.apply(p_a[:20]) - g_a[:20]  # the first second after the gap
     path = float(np.sum(np.linalg.norm(np.diff(g_b, axis=0), axis=1)))
     assert float(np.max(np.linalg.norm(moved, axis=1))) < 0.01 * path
-    s_a = umeyama(p_a, g_a, with_scale=True).scale
-    assert abs(s_a / al.scale - 1.0) < 0.02
+    # the unit either side of the gap (2 s each): the map's own, not a new one's. Over the whole
+    # drive the VO's unit drifts (7 seeds of this drive: up to 2.1 %), 2 s either side up to 1.2 %
+    k = 40
+    s_b = umeyama(p_b[-k:], g_b[-k:], with_scale=True).scale
+    s_a = umeyama(p_a[:k], g_a[:k], with_scale=True).scale
+    assert abs(s_a / s_b - 1.0) < 0.02
 
 
 def test_vo_reinitialises_with_a_new_map_after_an_occlusion(drive: EurocDataset) -> None:

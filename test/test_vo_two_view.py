@@ -207,3 +207,131 @@ def test_corner_selection_by_whole_responses_matches_the_general_sort() -> None:
     cell = rng.integers(0, 50, 3000)
     np.testing.assert_array_equal(features._by_cell_then_response(cell, resp),
                                   np.lexsort((-resp, cell)))
+
+
+def _count_calls(monkeypatch: pytest.MonkeyPatch) -> tuple[list[int], list[int]]:
+    """Count the essential-matrix and homography estimators run: (methods E, methods H)."""
+    calls_e: list[int] = []
+    calls_h: list[int] = []
+    real_e, real_h = cv2.findEssentialMat, cv2.findHomography
+
+    def count_e(*args: Any, **kw: Any) -> Any:
+        calls_e.append(kw["method"])
+        return real_e(*args, **kw)
+
+    def count_h(*args: Any, **kw: Any) -> Any:
+        calls_h.append(args[2])
+        return real_h(*args, **kw)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", count_e)
+    monkeypatch.setattr(cv2, "findHomography", count_h)
+    return calls_e, calls_h
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_a_model_that_explains_enough_pairs_ends_the_search(
+        monkeypatch: pytest.MonkeyPatch, pooled: bool) -> None:
+    """
+    Run the later estimators only while the best model leaves too many pairs unexplained.
+
+    3 of 300 pairs are outliers: at 95 % the first estimator's model is kept, alone; at 100 %
+    (and with 60 outliers at 95 %) every estimator runs. With a pool the same.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+    calls_e, _ = _count_calls(monkeypatch)
+    a, b, t_true = _forward_pair(8, outliers=3)
+    with ThreadPoolExecutor(2) as pool:
+        p = pool if pooled else None
+        ess = two_view.find_essential(a, b, K, 1.5, pool=p, enough_ratio=0.95)
+        assert ess is not None and ess.method == "usac_normalized" and ess.count >= 285
+        assert calls_e == [cv2.USAC_MAGSAC]
+        _, t, _ = two_view.recover_pose(ess.M, a, b, K, ess.inliers)
+        assert float(t @ t_true) > 0.999
+        calls_e.clear()
+        every = two_view.find_essential(a, b, K, 1.5, pool=p)
+        assert every is not None and len(calls_e) == 3 and every.count >= ess.count
+        calls_e.clear()
+        c, d, _ = _forward_pair(9)  # 60 outliers: no model explains 95 %
+        assert two_view.find_essential(c, d, K, 1.5, pool=p, enough_ratio=0.95) is not None
+        assert len(calls_e) == 3
+
+
+def test_an_estimator_that_returns_nothing_is_followed_by_the_others(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The early stop needs a model: a first estimator that answers nothing starts the rest."""
+    from concurrent.futures import ThreadPoolExecutor
+    real = cv2.findEssentialMat
+    calls: list[int] = []
+
+    def usac_fails(*args: Any, **kw: Any) -> Any:
+        calls.append(kw["method"])
+        if kw.get("method") == cv2.USAC_MAGSAC:
+            return None, None
+        return real(*args, **kw)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", usac_fails)
+    a, b, _ = _forward_pair(8, outliers=3)
+    with ThreadPoolExecutor(2) as pool:
+        ess = two_view.find_essential(a, b, K, 1.5, pool=pool, enough_ratio=0.95)
+    assert ess is not None and ess.method == "ransac" and ess.count >= 285
+    assert calls[0] == cv2.USAC_MAGSAC and cv2.RANSAC in calls
+
+
+def test_waiting_count_is_where_the_homography_ratio_crosses_its_limit() -> None:
+    from vio_ros.core.vo.initializer import homography_ratio, waiting_count
+    for r in (0.3, 0.5, 0.6, 0.75, 0.9):
+        for n_e in (0, 1, 2, 7, 100, 231, 1000):
+            m = waiting_count(n_e, r)
+            assert homography_ratio(m, n_e) > r
+            assert m == 0 or homography_ratio(m - 1, n_e) <= r
+
+
+def test_the_homography_is_estimated_only_where_it_can_decide(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """
+    Estimate the homography only when its answer can make the VO wait.
+
+    Forward motion: the essential matrix explains so many tracks that even a homography of all
+    of them could not make the VO wait: none is estimated, the map starts. A homography that
+    explains more tracks than the essential matrix: it is estimated, and the VO waits.
+    """
+    from vio_ros.core.options import VoOptions
+    from vio_ros.core.vo.initializer import Initializer
+    calls_e, calls_h = _count_calls(monkeypatch)
+    o = VoOptions()
+    a, b, _ = _forward_pair(10, outliers=3)
+    init = Initializer(K, o)
+    init.restart(0)
+    found = init.step(a, b, None)
+    assert found is not None and init.last.reason == "ok"
+    assert not calls_h and not init.last.homography_estimated
+    assert init.last.homography_ratio <= o.init_max_homography_ratio
+    # a homography that explains more tracks than the essential matrix: it is estimated, the
+    # search stops once it makes the VO wait, and the VO waits. The essential matrix's
+    # estimators all answer with the forward motion's (x1' E x0 = 0); 90 pairs follow it, 210 a
+    # pure 4 deg yaw (a homography)
+    yaw = np.radians(2.0)
+    R_f = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    t_f = -R_f @ np.array([0.0, 0.0, 1.0])
+    E_f = np.array([[0, -t_f[2], t_f[1]], [t_f[2], 0, -t_f[0]], [-t_f[1], t_f[0], 0]]) @ R_f
+
+    def forward_e(*args: Any, **kw: Any) -> Any:
+        calls_e.append(kw["method"])
+        return E_f, None
+
+    monkeypatch.setattr(cv2, "findEssentialMat", forward_e)
+    a, b, _ = _forward_pair(11, n=90, outliers=0)
+    rng = np.random.default_rng(12)
+    uv0 = rng.uniform([20, 20], [620, 460], (210, 2))
+    yaw = np.radians(4.0)
+    R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    p = np.hstack([uv0, np.ones((210, 1))]) @ (K @ R @ np.linalg.inv(K)).T
+    uv1 = p[:, :2] / p[:, 2:3]
+    init.restart(0)
+    calls_e.clear()
+    assert init.step(np.vstack([a, uv0]), np.vstack([b, uv1]), None) is None
+    last = init.last
+    assert 90 <= last.essential_inliers < 120 and len(calls_e) == 3
+    assert last.homography_estimated and last.reason.startswith("a homography explains")
+    assert last.homography_ratio > o.init_max_homography_ratio
+    assert len(calls_h) == 1  # the first one's 210 were enough to wait: the rest not run

@@ -335,9 +335,10 @@ class VioNode(Node):
         seen = "no images yet"
         if self.worker is not None:
             a = self.worker.init_attempt  # replaced whole per attempt: a consistent read
+            h = "" if a.homography_estimated else "at most "
             seen = (f"VO {self.vo_state}: {a.tracks} tracks, median flow {a.flow_px:.1f} px, "
                     f"{a.essential_inliers} essential-matrix inliers, homography ratio "
-                    f"{a.homography_ratio:.2f}, {a.points} points at median "
+                    f"{h}{a.homography_ratio:.2f}, {a.points} points at median "
                     f"{a.median_angle_deg:.2f} deg ({a.reason})")
         self.get_logger().warning(
             f"moving for {self._vo_init_warn_s:g} s and the filter has not started "

@@ -7,9 +7,13 @@ the tracks against the reference:
 1. enough parallax: the median flow after removing the rotation since the reference (the gyro's,
    when given) is at least ``init_min_parallax_px``;
 2. an essential matrix from several robust estimators (:func:`two_view.find_essential`: no
-   dependence on one that can silently return nothing);
+   dependence on one that can silently return nothing; the later ones run only while the best
+   so far explains less than ``init_accept_inlier_ratio`` of the tracks);
 3. not a homography: while a homography explains the tracks nearly as well (pure rotation, a
-   planar scene, low parallax), the two-view depths are unreliable, so it waits;
+   planar scene, low parallax), the two-view depths are unreliable, so it waits. The homography
+   is estimated only when it can decide: when the essential matrix explains so many tracks that
+   even a homography of all of them would stay under ``init_max_homography_ratio``, it is not,
+   and its estimators stop once it explains enough tracks to make the VO wait;
 4. the decomposition with the most points in front, triangulated with reprojection and parallax
    checks: at least ``init_min_points`` points with a median angle of ``init_min_angle_deg``.
 
@@ -42,7 +46,8 @@ class InitAttempt:
     tracks: int = 0  # tracks alive since the reference
     flow_px: float = 0.0  # median rotation-compensated flow [px]
     essential_inliers: int = 0
-    homography_ratio: float = 0.0  # S_H / (S_H + S_E) [-]
+    homography_ratio: float = 0.0  # S_H / (S_H + S_E); not estimated: its bound [-]
+    homography_estimated: bool = False  # False: not needed (see the module docstring)
     points: int = 0  # triangulated points that passed the checks
     median_angle_deg: float = 0.0
     reason: str = "no reference"  # "ok" or why it waits
@@ -56,6 +61,21 @@ class TwoViewMap:
     t: Array  # (3,)
     rows: NDArray[np.int64]  # rows of the track arrays that got a point
     X: Array  # (n, 3) those points in the reference camera frame [VO units]
+
+
+def homography_ratio(n_h: int, n_e: int) -> float:
+    """Return S_H / (S_H + S_E) of ``n_h`` homography and ``n_e`` essential inliers."""
+    return n_h / max(n_e + n_h, 1)
+
+
+def waiting_count(n_e: int, max_ratio: float) -> int:
+    """Return the fewest homography inliers whose :func:`homography_ratio` exceeds ``max_ratio``."""
+    m = int(max_ratio * n_e / max(1.0 - max_ratio, 1e-12))
+    while m > 0 and homography_ratio(m - 1, n_e) > max_ratio:
+        m -= 1
+    while homography_ratio(m, n_e) <= max_ratio:
+        m += 1
+    return m
 
 
 class Initializer:
@@ -123,7 +143,8 @@ class Initializer:
         thr = o.ransac_threshold_px
         # the homography's estimators start too: with a pool they run beside the essential's
         pool = None if self._helpers is None else self._helpers.pool()
-        pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=pool)
+        pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=pool,
+                                             enough_ratio=o.init_accept_inlier_ratio)
         pending_h = two_view.start_homography(uv0, uv1, thr, pool=pool)
         ess = None if pending_e is None else pending_e.best()
         if ess is None:
@@ -132,10 +153,19 @@ class Initializer:
             a.reason = "no essential matrix"
             return None
         a.essential_inliers = ess.count
-        hom = None if pending_h is None else pending_h.best()
-        n_h = hom.count if hom is not None else 0
-        a.homography_ratio = n_h / max(ess.count + n_h, 1)
-        if a.homography_ratio > o.init_max_homography_ratio:
+        r_max = o.init_max_homography_ratio
+        if pending_h is None or homography_ratio(len(uv0), ess.count) <= r_max:
+            # even a homography of every track would not make it wait: not estimated
+            if pending_h is not None:
+                pending_h.cancel()
+            a.homography_ratio = homography_ratio(len(uv0), ess.count)
+        else:
+            # the search stops once the homography makes it wait (more cannot change that)
+            pending_h.enough = waiting_count(ess.count, r_max)
+            hom = pending_h.best()
+            a.homography_estimated = True
+            a.homography_ratio = homography_ratio(hom.count if hom is not None else 0, ess.count)
+        if a.homography_ratio > r_max:
             a.reason = "a homography explains the tracks (rotation, plane or low parallax)"
             return None
         R, t, front = two_view.recover_pose(ess.M, uv0, uv1, self.K, ess.inliers)

@@ -6,15 +6,20 @@ pixels and K (KITTI 06, frame 0 -> 2: 345 KLT tracks, 30 px median flow; ``cv2.R
 238 inliers), while the same USAC on normalised coordinates finds 241. So every estimate here is
 tried with several estimators, each candidate is re-scored with one error (the Sampson distance
 in pixels of a mean focal length), and the best is kept. An estimator that fails, raises or
-returns a model of the wrong shape is just one candidate fewer.
+returns a model of the wrong shape is just one candidate fewer. The later estimators run only
+while the best model so far leaves too many pairs unexplained (:class:`PendingModel`: the VO's
+essential matrix stops at ``init_accept_inlier_ratio`` of them; its homography once its answer
+can no longer change, see :mod:`.initializer`), so one that silently returns nothing is always
+followed by the others.
 
 Coordinates: ``uv0``/``uv1`` are ideal (undistorted) pixels (N, 2); ``K`` (3x3) the intrinsics.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -93,49 +98,70 @@ def _models(M: Any) -> list[Array]:
 
 class PendingModel:
     """
-    Hold a two-view estimate's robust estimators, started: :meth:`best` scores them in order.
+    Hold a two-view estimate's robust estimators: :meth:`best` scores them in order.
 
-    Without a pool each estimator runs inside :meth:`best`, in order, and once one's model fits
-    every pair the later ones are not run. With a pool (OpenCV releases the GIL) they all start
-    at once and run meanwhile; :meth:`best` reads them in the same order with the same stop, so
-    the answer is the same.
+    They are tried in order until one's model explains ``enough`` of the pairs (every pair by
+    default): a later estimator could add at most the pairs left over. Without a pool each runs
+    inside :meth:`best`, only when needed. With a pool (OpenCV releases the GIL) the first starts
+    at once and runs meanwhile (beside another estimate's first); once it falls short the others
+    start side by side. :meth:`best` reads them in the same order with the same stop, so the
+    answer is the same either way.
     """
 
     def __init__(self, runs: list[tuple[str, Callable[[], Any]]],
                  inliers: Callable[[Array], NDArray[np.bool_]], n: int, min_inliers: int,
-                 pool: Executor | None) -> None:
-        """Keep the runs: ``runs`` (name, estimator call), ``inliers`` (a model -> (n,) bool)."""
+                 pool: Executor | None, enough: int | None = None) -> None:
+        """
+        Keep the runs: ``runs`` (name, estimator call), ``inliers`` (a model -> (n,) bool).
+
+        ``enough``: the inlier count at which the later estimators are not run (default ``n``).
+        """
         self._runs = runs
         self._inliers = inliers
         self._n, self._min = n, min_inliers
-        self._futures = None if pool is None else [pool.submit(f) for _, f in runs]
+        self.enough = n if enough is None else int(enough)
+        self._pool = pool
+        self._futures: list[Future[Any]] = [] if pool is None else [pool.submit(runs[0][1])]
 
     def best(self) -> TwoViewModel | None:
         """Return the model with the most inliers (at least ``min_inliers``), or None."""
         best: TwoViewModel | None = None
         for k, (name, run) in enumerate(self._runs):
             try:
-                answer = run() if self._futures is None else self._futures[k].result()
+                answer = run() if self._pool is None else self._result(k)
             except cv2.error:
                 continue
             for m in _models(answer[0]):
                 inl = self._inliers(m)
                 if inl.sum() >= self._min and (best is None or inl.sum() > best.count):
                     best = TwoViewModel(m, inl, name)
-            if best is not None and best.count == self._n:
-                break  # every point fits: no later estimator can have more (a still camera)
+            if best is not None and best.count >= self.enough:
+                break  # the pairs left over could not make a later estimator's model better
         self.cancel()
         return best
 
+    def _result(self, k: int) -> Any:
+        """Estimator ``k``'s answer; asked for the second, the rest start side by side."""
+        assert self._pool is not None
+        if k >= len(self._futures):
+            self._futures += [self._pool.submit(f) for _, f in self._runs[len(self._futures):]]
+        return self._futures[k].result()
+
     def cancel(self) -> None:
         """Drop the estimators not started yet (their answer is not needed)."""
-        for f in self._futures or ():
+        for f in self._futures:
             f.cancel()
 
 
 def start_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
-                    prob: float = 0.999, pool: Executor | None = None) -> PendingModel | None:
-    """Start :func:`find_essential`'s estimators (on ``pool`` when given); None: too few."""
+                    prob: float = 0.999, pool: Executor | None = None,
+                    enough_ratio: float = 1.0) -> PendingModel | None:
+    """
+    Start :func:`find_essential`'s estimators (on ``pool`` when given); None: too few pairs.
+
+    ``enough_ratio``: a model with inliers of at least this fraction of the pairs ends the search
+    (1: every estimator runs unless one explains every pair).
+    """
     if len(uv0) < 8:
         return None
     f = 0.5 * float(K[0, 0] + K[1, 1])
@@ -144,7 +170,7 @@ def start_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
         (name, partial(_essential, n0, n1, method, prob, threshold_px / f))
         for name, method in _ESTIMATORS]
     return PendingModel(runs, lambda m: sampson_px(m, n0, n1, f) < threshold_px, len(uv0), 5,
-                        pool)
+                        pool, math.ceil(enough_ratio * len(uv0)))
 
 
 def _essential(n0: Array, n1: Array, method: int, prob: float, threshold: float) -> Any:
@@ -153,15 +179,18 @@ def _essential(n0: Array, n1: Array, method: int, prob: float, threshold: float)
 
 
 def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
-                   prob: float = 0.999, pool: Executor | None = None) -> TwoViewModel | None:
+                   prob: float = 0.999, pool: Executor | None = None,
+                   enough_ratio: float = 1.0) -> TwoViewModel | None:
     """
     Find the essential matrix (x1' E x0 = 0, normalised coordinates) with the most inliers.
 
-    Every estimator of ``_ESTIMATORS`` runs on normalised coordinates; each model is re-scored
-    by its Sampson distance under ``threshold_px`` (pixels of the mean focal length). None if
-    no estimator gave a model with 5 or more inliers. ``pool``: see :class:`PendingModel`.
+    The estimators of ``_ESTIMATORS`` run in turn on normalised coordinates until a model
+    explains ``enough_ratio`` of the pairs (1: every estimator runs unless one explains every
+    pair); each model is re-scored by its Sampson distance under ``threshold_px`` (pixels of
+    the mean focal length). None if no estimator gave a model with 5 or more inliers.
+    ``pool``: see :class:`PendingModel`.
     """
-    pending = start_essential(uv0, uv1, K, threshold_px, prob, pool)
+    pending = start_essential(uv0, uv1, K, threshold_px, prob, pool, enough_ratio)
     return None if pending is None else pending.best()
 
 
