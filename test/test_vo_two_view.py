@@ -27,6 +27,25 @@ def _forward_pair(seed: int = 0, n: int = 300, outliers: int = 60) -> tuple[Any,
     return uv0, uv1, t / np.linalg.norm(t)
 
 
+def _count_calls(monkeypatch: pytest.MonkeyPatch) -> tuple[list[int], list[int]]:
+    """Count the essential-matrix and homography estimators run: (methods E, methods H)."""
+    calls_e: list[int] = []
+    calls_h: list[int] = []
+    real_e, real_h = cv2.findEssentialMat, cv2.findHomography
+
+    def count_e(*args: Any, **kw: Any) -> Any:
+        calls_e.append(kw["method"])
+        return real_e(*args, **kw)
+
+    def count_h(*args: Any, **kw: Any) -> Any:
+        calls_h.append(args[2])
+        return real_h(*args, **kw)
+
+    monkeypatch.setattr(cv2, "findEssentialMat", count_e)
+    monkeypatch.setattr(cv2, "findHomography", count_h)
+    return calls_e, calls_h
+
+
 def test_essential_recovers_forward_motion_and_rejects_outliers() -> None:
     uv0, uv1, t_true = _forward_pair()
     ess = two_view.find_essential(uv0, uv1, K, 1.5)
@@ -69,30 +88,19 @@ def test_essential_gives_none_when_every_estimator_fails(monkeypatch: pytest.Mon
 def test_once_every_point_fits_the_other_estimators_are_not_run(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """A still camera (every pair fits any model): one estimator each, the same answer."""
-    calls: list[int] = []
-    real_e, real_h = cv2.findEssentialMat, cv2.findHomography
-
-    def count_e(*args: Any, **kw: Any) -> Any:
-        calls.append(kw["method"])
-        return real_e(*args, **kw)
-
-    def count_h(*args: Any, **kw: Any) -> Any:
-        calls.append(args[2])
-        return real_h(*args, **kw)
-
-    monkeypatch.setattr(cv2, "findEssentialMat", count_e)
-    monkeypatch.setattr(cv2, "findHomography", count_h)
+    calls_e, calls_h = _count_calls(monkeypatch)
     rng = np.random.default_rng(6)
     uv = rng.uniform([0, 0], [640, 480], (150, 2))
     still = uv + rng.normal(0.0, 0.05, uv.shape)
     ess = two_view.find_essential(uv, still, K, 1.5)
     hom = two_view.find_homography(uv, still, 1.5)
     assert ess is not None and ess.count == 150 and hom is not None and hom.count == 150
-    assert len(calls) == 2  # the first essential and the first homography estimator only
-    calls.clear()
+    # the first essential and the first homography estimator only
+    assert len(calls_e) == 1 and len(calls_h) == 1
+    calls_e.clear()
     a, b, _ = _forward_pair(7)  # outliers: every estimator has its say
     two_view.find_essential(a, b, K, 1.5)
-    assert len(calls) == 3
+    assert len(calls_e) == 3
 
 
 def test_homography_explains_a_rotation_better_than_a_translation() -> None:
@@ -207,25 +215,6 @@ def test_corner_selection_by_whole_responses_matches_the_general_sort() -> None:
     cell = rng.integers(0, 50, 3000)
     np.testing.assert_array_equal(features._by_cell_then_response(cell, resp),
                                   np.lexsort((-resp, cell)))
-
-
-def _count_calls(monkeypatch: pytest.MonkeyPatch) -> tuple[list[int], list[int]]:
-    """Count the essential-matrix and homography estimators run: (methods E, methods H)."""
-    calls_e: list[int] = []
-    calls_h: list[int] = []
-    real_e, real_h = cv2.findEssentialMat, cv2.findHomography
-
-    def count_e(*args: Any, **kw: Any) -> Any:
-        calls_e.append(kw["method"])
-        return real_e(*args, **kw)
-
-    def count_h(*args: Any, **kw: Any) -> Any:
-        calls_h.append(args[2])
-        return real_h(*args, **kw)
-
-    monkeypatch.setattr(cv2, "findEssentialMat", count_e)
-    monkeypatch.setattr(cv2, "findHomography", count_h)
-    return calls_e, calls_h
 
 
 @pytest.mark.parametrize("pooled", [False, True])
