@@ -534,9 +534,10 @@ class VisualOdometry:
         # the new features' FAST corners do not depend on this mapping work: found meanwhile
         corners = self._helpers.submit(self._corners.corners, image, self._valid_region(image))
         tr = self._tracks
-        # the descriptor check of the KLT tracks that carry a map point: their descriptors are
-        # computed meanwhile too, since the triangulation below concerns only the tracks
-        # without a map point, which the check leaves alone
+        # the descriptor check of the KLT tracks that carry a map point (the triangulation below
+        # concerns only the tracks without one, which the check leaves alone). Computed here,
+        # beside the FAST run, not on a helper: a helper's call would then wait for the GIL
+        # behind the triangulation's Python work (1.25 ms a keyframe on KITTI 06)
         mapped = np.nonzero(tr.mp >= 0)[0]
         check = None
         # a found map's keyframe skips the check: its tracks are the found map's PnP inliers,
@@ -545,7 +546,7 @@ class VisualOdometry:
         # frames: 57 found, 24 left, fewer than min_tracked_points: lost on the next frame)
         found_map, self._found_keyframe = self._found_keyframe, False
         if len(mapped) and not found_map:
-            check = self._helpers.submit(self._descriptors_at, image, tr.raw[mapped])
+            check = self._descriptors_at(image, tr.raw[mapped])
         assert self._prev_t_ns is not None  # this frame's (a deferred one's until the next frame)
         kf = Keyframe(self._new_kf_id(), self._R_CV.copy(), self._t_CV.copy(),
                       t_ns=self._prev_t_ns)
@@ -577,7 +578,7 @@ class VisualOdometry:
                         kfs[kid].obs[pid] = uv
         keep = np.ones(len(tr), dtype=bool)
         if check is not None:  # drop the tracks whose descriptor moved too far from the point's
-            got, desc = check.result()
+            got, desc = check
             ref = np.array([self._map.desc[int(i)] for i in tr.mp[mapped[got]]])
             dist = np.unpackbits(np.bitwise_xor(desc, ref), axis=1).sum(axis=1)
             keep[mapped[got[dist > o.descriptor_max_distance]]] = False
