@@ -86,8 +86,8 @@ class Initializer:
         """
         Set up for intrinsics ``K`` (3x3).
 
-        ``helpers``: the essential-matrix and homography estimators run side by side on their
-        pool (the same answers); None or no pool: one after the other.
+        ``helpers``: an estimate's later estimators run side by side on their pool (the same
+        answers); None or no pool: one after the other.
         """
         self.K = np.asarray(K, dtype=np.float64)
         self.options = options
@@ -141,28 +141,22 @@ class Initializer:
             a.reason = "too little parallax"
             return None
         thr = o.ransac_threshold_px
-        # the homography's estimators start too: with a pool they run beside the essential's
         pool = None if self._helpers is None else self._helpers.pool()
         pending_e = two_view.start_essential(uv0, uv1, self.K, thr, pool=pool,
                                              enough_ratio=o.init_accept_inlier_ratio)
-        pending_h = two_view.start_homography(uv0, uv1, thr, pool=pool)
         ess = None if pending_e is None else pending_e.best()
         if ess is None:
-            if pending_h is not None:
-                pending_h.cancel()
             a.reason = "no essential matrix"
             return None
         a.essential_inliers = ess.count
         r_max = o.init_max_homography_ratio
-        if pending_h is None or homography_ratio(len(uv0), ess.count) <= r_max:
-            # even a homography of every track would not make it wait: not estimated
-            if pending_h is not None:
-                pending_h.cancel()
-            a.homography_ratio = homography_ratio(len(uv0), ess.count)
-        else:
-            # the search stops once the homography makes it wait (more cannot change that)
-            pending_h.enough = waiting_count(ess.count, r_max)
-            hom = pending_h.best()
+        # even a homography of every track would not make it wait: not estimated, the bound kept
+        a.homography_ratio = homography_ratio(len(uv0), ess.count)
+        if a.homography_ratio > r_max:
+            # its search stops once the homography makes it wait (more cannot change that)
+            pending_h = two_view.start_homography(uv0, uv1, thr, pool,
+                                                  waiting_count(ess.count, r_max))
+            hom = None if pending_h is None else pending_h.best()
             a.homography_estimated = True
             a.homography_ratio = homography_ratio(hom.count if hom is not None else 0, ess.count)
         if a.homography_ratio > r_max:

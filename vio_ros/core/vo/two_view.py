@@ -98,14 +98,13 @@ def _models(M: Any) -> list[Array]:
 
 class PendingModel:
     """
-    Hold a two-view estimate's robust estimators: :meth:`best` scores them in order.
+    Hold a two-view estimate's robust estimators: :meth:`best` runs and scores them in order.
 
     They are tried in order until one's model explains ``enough`` of the pairs (every pair by
-    default): a later estimator could add at most the pairs left over. Without a pool each runs
-    inside :meth:`best`, only when needed. With a pool (OpenCV releases the GIL) the first starts
-    at once and runs meanwhile (beside another estimate's first); once it falls short the others
-    start side by side. :meth:`best` reads them in the same order with the same stop, so the
-    answer is the same either way.
+    default): a later estimator could add at most the pairs left over. The first runs in the
+    caller's thread; when it falls short, the others run side by side on the pool when given
+    (OpenCV releases the GIL), else one after the other. They are read in the same order with the
+    same stop, so the answer is the same either way.
     """
 
     def __init__(self, runs: list[tuple[str, Callable[[], Any]]],
@@ -119,45 +118,45 @@ class PendingModel:
         self._runs = runs
         self._inliers = inliers
         self._n, self._min = n, min_inliers
-        self.enough = n if enough is None else int(enough)
+        self._enough = n if enough is None else int(enough)
         self._pool = pool
-        self._futures: list[Future[Any]] = [] if pool is None else [pool.submit(runs[0][1])]
+        self._later: list[Future[Any]] = []  # the estimators after the first, on the pool
 
     def best(self) -> TwoViewModel | None:
         """Return the model with the most inliers (at least ``min_inliers``), or None."""
         best: TwoViewModel | None = None
-        for k, (name, run) in enumerate(self._runs):
+        for k, (name, _) in enumerate(self._runs):
             try:
-                answer = run() if self._pool is None else self._result(k)
+                answer = self._result(k)
             except cv2.error:
                 continue
             for m in _models(answer[0]):
                 inl = self._inliers(m)
-                if inl.sum() >= self._min and (best is None or inl.sum() > best.count):
+                count = int(inl.sum())
+                if count >= self._min and (best is None or count > best.count):
                     best = TwoViewModel(m, inl, name)
-            if best is not None and best.count >= self.enough:
+            if best is not None and best.count >= self._enough:
                 break  # the pairs left over could not make a later estimator's model better
-        self.cancel()
+        for f in self._later:
+            f.cancel()  # those not started yet: their answer is not needed
         return best
 
     def _result(self, k: int) -> Any:
         """Estimator ``k``'s answer; asked for the second, the rest start side by side."""
-        assert self._pool is not None
-        if k >= len(self._futures):
-            self._futures += [self._pool.submit(f) for _, f in self._runs[len(self._futures):]]
-        return self._futures[k].result()
-
-    def cancel(self) -> None:
-        """Drop the estimators not started yet (their answer is not needed)."""
-        for f in self._futures:
-            f.cancel()
+        if k == 0 or self._pool is None:
+            return self._runs[k][1]()
+        if not self._later:
+            self._later = [self._pool.submit(f) for _, f in self._runs[1:]]
+        return self._later[k - 1].result()
 
 
 def start_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
                     prob: float = 0.999, pool: Executor | None = None,
                     enough_ratio: float = 1.0) -> PendingModel | None:
     """
-    Start :func:`find_essential`'s estimators (on ``pool`` when given); None: too few pairs.
+    Set up :func:`find_essential`'s estimators; None: too few pairs.
+
+    ``pool``: see :class:`PendingModel`.
 
     ``enough_ratio``: a model with inliers of at least this fraction of the pairs ends the search
     (1: every estimator runs unless one explains every pair).
@@ -195,8 +194,14 @@ def find_essential(uv0: Array, uv1: Array, K: Array, threshold_px: float,
 
 
 def start_homography(uv0: Array, uv1: Array, threshold_px: float,
-                     pool: Executor | None = None) -> PendingModel | None:
-    """Start :func:`find_homography`'s estimators (on ``pool`` when given); None: too few."""
+                     pool: Executor | None = None,
+                     enough: int | None = None) -> PendingModel | None:
+    """
+    Set up :func:`find_homography`'s estimators; None: too few pairs.
+
+    ``pool``: see :class:`PendingModel`. ``enough``: a model with this many inliers ends the
+    search (default: every pair).
+    """
     if len(uv0) < 4:
         return None
     runs: list[tuple[str, Callable[[], Any]]] = [
@@ -204,7 +209,7 @@ def start_homography(uv0: Array, uv1: Array, threshold_px: float,
         for name, method in (("usac", cv2.USAC_MAGSAC), ("ransac", cv2.RANSAC),
                              ("lmeds", cv2.LMEDS))]
     return PendingModel(runs, lambda m: homography_error_px(m, uv0, uv1) < threshold_px,
-                        len(uv0), 0, pool)
+                        len(uv0), 0, pool, enough)
 
 
 def find_homography(uv0: Array, uv1: Array, threshold_px: float,
