@@ -717,8 +717,8 @@ def test_helper_threads_give_the_same_poses(drive: EurocDataset) -> None:
     """
     Give every pose the same with the helper threads as without.
 
-    They (a keyframe's FAST corners and descriptor check, the initialisation's estimators side
-    by side) change when the work runs, not its result.
+    They (a keyframe's FAST corners, an initialisation's later estimators side by side) change
+    when the work runs, not its result.
     """
     frames = list(range(30, 100))  # the start of the motion: an initialisation, keyframes
     on = run_vo(drive, frames)

@@ -230,8 +230,8 @@ class VoOptions:
     # (the best of every cell first): features spread over the whole image [px]
     helper_threads: bool = True  # two helper threads for OpenCV work that can run meanwhile:
     # a keyframe's FAST corners while its descriptor check, triangulation and local BA run, and
-    # an initialisation's robust estimators side by side. The same results either way (False:
-    # all in the caller's thread) [-]
+    # an initialisation's later robust estimators side by side (when its first falls short).
+    # The same results either way (False: all in the caller's thread) [-]
     klt_window_px: int = 11  # KLT window edge; 11 rather than VINS-Fusion's 21: one KLT call
     # 2-3x faster, the worlds matrix's 32 runs all within 3 % (mean final lambda 1.00 -> 0.75 %,
     # mean VO ATE 0.19 -> 0.16 % of the path), KITTI 06's ATE 0.20 -> 0.15 % (README) [px]
