@@ -80,7 +80,14 @@ def test_vio_fuse_writes_every_output_with_sane_metrics(
     # the simulated VO's pose noise is white: it neither tilts nor walks in unit
     assert m["vo_tilt_random_walk"] < 5e-4 and m["vo_unit_random_walk"] < 1e-3
     assert m["tilt_lag_s"] == 10.0 and m["vo_tilt_max_deg"] < 2.0
-    assert "drifts faster" not in capsys.readouterr().err
+    # its increments: white pose noise differenced (0.02 m, 0.003 rad per pose: sqrt(2) x
+    # that per increment, lag 1 of -0.5, ten increments sum to two poses' noise)
+    assert m["vo_increment_sigma_total_m"] == pytest.approx(0.02 * np.sqrt(2), rel=0.15)
+    assert m["vo_increment_sigma_theta_rad"] == pytest.approx(0.003 * np.sqrt(2), rel=0.15)
+    assert m["vo_increment_lag1"] == pytest.approx(-0.5, abs=0.1)
+    assert m["vo_increment_sum_ratio"] < 0.3 and m["vo_increment_count"] > 300
+    err = capsys.readouterr().err
+    assert "drifts faster" not in err and "increments" not in err  # absolute poses: no note
     rows = (out / "scale.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,lambda,sigma_lambda") and len(rows) > 100
     assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]

@@ -331,3 +331,39 @@ def drift_note(prog: str, m: dict[str, Any], options: FilterOptions,
         return None
     return (f"{prog}: the VO drifts faster than the filter assumes (measured against the "
             f"truth): " + ", ".join(parts))
+
+
+def increment_note(prog: str, m: dict[str, Any], options: FilterOptions,
+                   factor: float = 2.0) -> str | None:
+    """
+    Say when the VO's increments err otherwise than relative updates assume (with a truth).
+
+    Only with ``filter.vo_relative`` (the default filter measures poses, not increments).
+    Compares ``m``'s ``vo_increment_sigma_total_m`` / ``vo_increment_sigma_theta_rad``
+    (:func:`vio_ros.core.evaluation.vo.increment_noise`) with the configured
+    ``vo_increment_sigma_p`` (combined with ``vo_increment_sigma_rel`` at the median step) /
+    ``vo_increment_sigma_theta``, either way by more than ``factor``; and says when ten
+    increments' errors sum to more than ``factor`` x what white errors would (``sum_ratio``:
+    a white noise then over-counts lambda's information). None when nothing is off.
+    """
+    if not options.vo_relative:
+        return None
+    parts = []
+    step = m.get("vo_increment_step_median_m") or 0.0
+    configured_p = math.hypot(options.vo_increment_sigma_p, options.vo_increment_sigma_rel * step)
+    for key, what, configured, name in (
+            ("vo_increment_sigma_total_m", "translation", configured_p,
+             "vo_increment_sigma_p (+ _rel at the median step)"),
+            ("vo_increment_sigma_theta_rad", "rotation", options.vo_increment_sigma_theta,
+             "vo_increment_sigma_theta")):
+        got = m.get(key)
+        if got is not None and configured > 0.0 and not 1.0 / factor <= got / configured <= factor:
+            parts.append(f"its increments' {what} errs {got:.3g} per axis (filter.{name} "
+                         f"{configured:.3g})")
+    ratio = m.get("vo_increment_sum_ratio")
+    if ratio is not None and ratio > factor:
+        parts.append(f"its increment errors are correlated: ten sum to {ratio:.1f}x what white "
+                     f"errors would (lag 1: {m.get('vo_increment_lag1') or 0.0:.2f})")
+    if not parts:
+        return None
+    return f"{prog}: measured against the truth, " + "; ".join(parts)

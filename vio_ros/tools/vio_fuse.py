@@ -9,13 +9,14 @@ from typing import Any
 
 from vio_ros.core.evaluation.fusion import fused_span, metrics, run_fusion, scaled, true_scale
 from vio_ros.core.evaluation.plots import fusion_plots
-from vio_ros.core.evaluation.vo import drift_rates
+from vio_ros.core.evaluation.vo import drift_rates, increment_noise
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.tools.common import (
     add_input_args,
     cli,
     drift_note,
+    increment_note,
     load_inputs,
     load_options,
     write_outputs,
@@ -88,14 +89,17 @@ def main(argv: list[str] | None = None) -> int:
     m = metrics(result, inputs)
     if inputs.gt is not None:  # the VO's drift, for filter.vision_rollpitch/scale_random_walk
         m.update(drift_rates(inputs.vo, inputs.gt, inputs.camera))
+        # its increments' errors over the span fused, for filter.vo_increment_sigma_*
+        m.update(increment_noise(inputs.vo, inputs.gt, inputs.camera, fused_span(inputs)))
     out = Path(args.out)
     write_outputs(out, result, m)
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
     print(summary_line(m, lam_true) + f" -> {out}")
-    note = drift_note("vio_fuse", m, options.filter)
-    if note:
-        print(note, file=sys.stderr)
+    for note in (drift_note("vio_fuse", m, options.filter),
+                 increment_note("vio_fuse", m, options.filter)):
+        if note:
+            print(note, file=sys.stderr)
     warn_started_at_end("vio_fuse", result.pipeline)
     if result.pipeline.phase is not Phase.RUNNING:
         print(f"vio_fuse: warning: the filter never initialised ({result.pipeline.phase.value}): "

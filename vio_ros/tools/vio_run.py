@@ -31,7 +31,7 @@ from vio_ros.core.evaluation.fusion import (
 )
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.truth import gyro_disagreement
-from vio_ros.core.evaluation.vo import drift_rates, sim3_ate, unit_stability
+from vio_ros.core.evaluation.vo import drift_rates, increment_noise, sim3_ate, unit_stability
 from vio_ros.core.geometry import rot_to_quat, so3_log
 from vio_ros.core.imu_noise import check_noise
 from vio_ros.core.io.bag import BagTopics, read_bag_dataset
@@ -55,6 +55,7 @@ from vio_ros.tools.common import (
     camera_from_parameters,
     cli,
     drift_note,
+    increment_note,
     load_options,
     node_parameters,
     read_covering_orientation,
@@ -220,6 +221,7 @@ def vo_only_metrics(vo: VisualOdometry, results: list[VoResult], frame_s: list[f
         m.update(sim3_ate(maps, ds.gt, ds.camera))
         if maps:  # the last map's (the one a filter would be fusing)
             m.update(drift_rates(maps[-1], ds.gt, ds.camera))
+            m.update(increment_noise(maps[-1], ds.gt, ds.camera))
     if ds.speed is not None:
         m["vo"]["unit_vs_speed"] = unit_stability(maps, ds.speed)
         t0, t1 = ds.frame_ns[0], ds.frame_ns[-1]
@@ -317,6 +319,7 @@ def evaluate(vio: VisualInertialOdometry, ds: EurocDataset,
         start = max(pipe.init_ns or 0, int(vo.t_ns[0]))
         m.update(scale_diagnostics(pipe.records, vo, gt, ds.camera, start))
         m.update(drift_rates(vo, gt, ds.camera))
+        m.update(increment_noise(vo, gt, ds.camera))
         m.update(scale_error_all_maps(vio, ds, pipe.init_ns or start))
         m.update(gyro_disagreement(ds.imu, gt))  # a render's images follow gt, its IMU may not
     return m, result, inputs, lam
@@ -426,9 +429,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
-    note = drift_note("vio_run", m, options.filter)
-    if note:
-        print(note, file=sys.stderr)
+    for note in (drift_note("vio_run", m, options.filter),
+                 increment_note("vio_run", m, options.filter)):
+        if note:
+            print(note, file=sys.stderr)
     warn_started_at_end("vio_run", vio.pipeline)
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)

@@ -12,10 +12,11 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.optimize import nnls
 
 from vio_ros.core.evaluation.alignment import umeyama
 from vio_ros.core.evaluation.fusion import common_camera_positions, local_units
-from vio_ros.core.geometry import Array, quats_to_rots
+from vio_ros.core.geometry import Array, quats_to_rots, so3_log_batch
 from vio_ros.core.io.euroc import SpeedReference
 from vio_ros.core.io.formats import CameraConfig
 from vio_ros.core.trajectory import Trajectory
@@ -171,3 +172,89 @@ def _mean_sq_increment(t: Array, e: Array, lag_s: float) -> tuple[float, float]:
     ok = k < len(t)
     d = e[k[ok]] - e[ok]
     return float(np.mean(np.sum(d * d, axis=1))), float(np.mean(t[k[ok]] - t[ok]))
+
+
+def increment_noise(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
+                    span_ns: tuple[int, int] | None = None, sum_n: int = 10,
+                    max_gap: float = 2.5) -> dict[str, Any]:
+    """
+    A VO's increment errors against the truth: what ``filter.vo_increment_sigma_*`` describe.
+
+    ``vo``: camera poses of one VO map (VO frame and units); ``gt``: the body truth;
+    ``span_ns``: only the VO stamps inside this (first, last) span [ns] (e.g. a span the filter
+    will not fuse, to calibrate on held-out data). The unit λ is the GT -> VO Sim(3) scale over
+    the poses used. Each increment k-1 -> k is the motion in camera k-1, as the filter's relative
+    update measures it: the VO's ``R_VC'^T (p_VC - p_VC') / λ`` [m] and ``R_VC'^T R_VC`` against
+    the truth's camera ``R_WC'^T (p_WC - p_WC')`` and ``R_WC'^T R_WC`` (``R_WC = R_WI R_IC``).
+    Increments across a gap (more than ``max_gap`` x the median interval) are left out.
+
+    Returns (None values when fewer than 20 increments):
+
+    - ``vo_increment_sigma_total_m``: RMS translation error per axis [m];
+    - ``vo_increment_sigma_p_m``, ``vo_increment_sigma_rel``: the per-axis variance fitted as
+      sigma_p^2 + (sigma_rel * step)^2 (non-negative least squares on the axes' mean square error
+      against the true step's squared length), the model of ``vo_increment_sigma_p`` and
+      ``vo_increment_sigma_rel``; ``vo_increment_split_identifiable`` False when the steps are
+      too alike (90th / 10th percentile under 2: a car at one speed) to tell the two apart,
+      and then all of it is put in sigma_p;
+    - ``vo_increment_sigma_theta_rad``: RMS rotation error per axis [rad];
+    - ``vo_increment_lag1``: lag-1 autocorrelation of the translation error (mean of the axes);
+    - ``vo_increment_sum_ratio``: the mean square error of the sum of ``sum_n`` consecutive
+      increments over ``sum_n`` times that of one (1 for white errors; what correlated errors
+      add to the λ information a filter reads from many increments);
+    - ``vo_increment_step_median_m``, ``vo_increment_count``.
+    """
+    keys = ("vo_increment_sigma_total_m", "vo_increment_sigma_p_m", "vo_increment_sigma_rel",
+            "vo_increment_split_identifiable", "vo_increment_sigma_theta_rad",
+            "vo_increment_lag1", "vo_increment_sum_ratio", "vo_increment_step_median_m")
+    out: dict[str, Any] = dict.fromkeys(keys) | {"vo_increment_count": 0}
+    mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
+    if span_ns is not None:
+        mask &= (vo.t_ns >= span_ns[0]) & (vo.t_ns <= span_ns[1])
+    if int(mask.sum()) < 21:
+        return out
+    t_ns = vo.t_ns[mask]
+    vo_c, gt_c = common_camera_positions(vo, gt, camera, span_ns)
+    lam = umeyama(gt_c, vo_c, with_scale=True).scale
+    R_VC = quats_to_rots(vo.q[mask])
+    R_WC = quats_to_rots(gt.interpolate(t_ns).q) @ camera.T_BS[:3, :3]
+    dt = np.diff(t_ns).astype(np.float64)
+    ok = dt <= max_gap * float(np.median(dt))
+    d_vo = np.einsum("nji,nj->ni", R_VC[:-1], np.diff(vo_c, axis=0)) / lam
+    d_gt = np.einsum("nji,nj->ni", R_WC[:-1], np.diff(gt_c, axis=0))
+    e_all = d_vo - d_gt
+    e = e_all[ok]
+    if len(e) < 20:
+        return out
+    step = np.linalg.norm(d_gt[ok], axis=1)
+    rel_vo = np.einsum("nji,njk->nik", R_VC[:-1], R_VC[1:])[ok]
+    rel_gt = np.einsum("nji,njk->nik", R_WC[:-1], R_WC[1:])[ok]
+    e_rot = so3_log_batch(rel_vo @ np.transpose(rel_gt, (0, 2, 1)))
+    e2 = np.mean(e * e, axis=1)  # per-axis mean square of each increment
+    lo, hi = np.percentile(step, [10.0, 90.0])
+    identifiable = bool(hi >= 2.0 * lo)
+    if identifiable:
+        coef, _ = nnls(np.column_stack([np.ones_like(step), step * step]), e2)
+    else:
+        coef = np.array([float(np.mean(e2)), 0.0])
+    # the sum of n consecutive increments (one run of errors, no gap inside) against n single
+    sums = np.array([e_all[k:k + sum_n].sum(axis=0)
+                     for k in range(0, len(e_all) - sum_n + 1, sum_n)
+                     if np.all(ok[k:k + sum_n])]).reshape(-1, 3)
+    pair = ok[:-1] & ok[1:]  # consecutive increments, no gap between them
+    a, b = e_all[:-1][pair], e_all[1:][pair]
+    lag1 = [float(np.corrcoef(a[:, i], b[:, i])[0, 1]) for i in range(3)
+            if len(a) > 2 and np.std(a[:, i]) > 0.0 and np.std(b[:, i]) > 0.0]
+    out.update({
+        "vo_increment_sigma_total_m": float(np.sqrt(np.mean(e2))),
+        "vo_increment_sigma_p_m": float(np.sqrt(coef[0])),
+        "vo_increment_sigma_rel": float(np.sqrt(coef[1])),
+        "vo_increment_split_identifiable": identifiable,
+        "vo_increment_sigma_theta_rad": float(np.sqrt(np.mean(e_rot * e_rot))),
+        "vo_increment_lag1": float(np.mean(lag1)) if lag1 else None,
+        "vo_increment_sum_ratio": (float(np.mean(sums * sums) / (sum_n * np.mean(e * e)))
+                                   if len(sums) >= 5 and np.mean(e * e) > 0.0 else None),
+        "vo_increment_step_median_m": float(np.median(step)),
+        "vo_increment_count": len(e),
+    })
+    return out
