@@ -34,9 +34,9 @@ def _drive(n: int, speeds: tuple[float, float] = (2.0, 14.0)
 
 def _vo(R_WC: np.ndarray, p_WC: np.ndarray, e_p: np.ndarray, e_rot: np.ndarray) -> Trajectory:
     """
-    A VO (another frame, LAMBDA units per metre) whose increments err by e_p [m] and e_rot [rad].
+    Make a VO (another frame, LAMBDA units per metre) whose increments err by e_p and e_rot.
 
-    ``e_p``, ``e_rot`` (N - 1, 3): the errors of increment k-1 -> k in camera k-1.
+    ``e_p`` [m], ``e_rot`` [rad] (N - 1, 3): the errors of increment k-1 -> k in camera k-1.
     """
     R_V0 = so3_exp(np.array([0.3, -0.2, 1.0]))  # the VO's frame against the world
     R, p = [R_V0 @ R_WC[0]], [np.array([5.0, -1.0, 2.0])]

@@ -178,7 +178,7 @@ def increment_noise(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
                     span_ns: tuple[int, int] | None = None, sum_n: int = 10,
                     max_gap: float = 2.5) -> dict[str, Any]:
     """
-    A VO's increment errors against the truth: what ``filter.vo_increment_sigma_*`` describe.
+    Measure a VO's increment errors against the truth (what vo_increment_sigma_* model).
 
     ``vo``: camera poses of one VO map (VO frame and units); ``gt``: the body truth;
     ``span_ns``: only the VO stamps inside this (first, last) span [ns] (e.g. a span the filter
