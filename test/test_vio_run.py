@@ -31,6 +31,10 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
     # the VO's drift: a 10 s drive is too short for the tilt's 10 s lags, not for the unit's
     assert m["vo_tilt_random_walk"] is None and m["vo_tilt_max_deg"] < 3.0
     assert m["vo_unit_random_walk"] is not None and m["vo_unit_random_walk"] < 0.05
+    # its increments against the truth (a few % of the step, well under a milliradian)
+    assert m["vo_increment_count"] >= v["tracked_frames"] - 5
+    assert 0.0 < m["vo_increment_sigma_total_m"] < 0.05 * m["vo_increment_step_median_m"]
+    assert 0.0 < m["vo_increment_sigma_theta_rad"] < 2e-3
     # the synthesised gyro agrees with the truth the images follow, to its noise
     assert 0.0 < m["gyro_vs_truth_mrad_median"] < 0.5 and m["gyro_vs_truth_windows"] > 10
     vo = read_tum(out / "vo.tum")
