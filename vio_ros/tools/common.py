@@ -367,3 +367,10 @@ def increment_note(prog: str, m: dict[str, Any], options: FilterOptions,
     if not parts:
         return None
     return f"{prog}: measured against the truth, " + "; ".join(parts)
+
+
+def print_truth_notes(prog: str, m: dict[str, Any], options: FilterOptions) -> None:
+    """Print :func:`drift_note` and :func:`increment_note` to stderr, those that say something."""
+    for note in (drift_note(prog, m, options), increment_note(prog, m, options)):
+        if note:
+            print(note, file=sys.stderr)

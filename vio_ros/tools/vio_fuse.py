@@ -15,10 +15,9 @@ from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.tools.common import (
     add_input_args,
     cli,
-    drift_note,
-    increment_note,
     load_inputs,
     load_options,
+    print_truth_notes,
     write_outputs,
 )
 
@@ -96,10 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_plots:
         fusion_plots(result, inputs, out, lam_true)
     print(summary_line(m, lam_true) + f" -> {out}")
-    for note in (drift_note("vio_fuse", m, options.filter),
-                 increment_note("vio_fuse", m, options.filter)):
-        if note:
-            print(note, file=sys.stderr)
+    print_truth_notes("vio_fuse", m, options.filter)
     warn_started_at_end("vio_fuse", result.pipeline)
     if result.pipeline.phase is not Phase.RUNNING:
         print(f"vio_fuse: warning: the filter never initialised ({result.pipeline.phase.value}): "

@@ -54,10 +54,9 @@ from vio_ros.tools.common import (
     PrintOptions,
     camera_from_parameters,
     cli,
-    drift_note,
-    increment_note,
     load_options,
     node_parameters,
+    print_truth_notes,
     read_covering_orientation,
     write_json,
     write_outputs,
@@ -429,10 +428,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{v['ms_per_frame_median']:.1f} ms/frame median, "
           f"{m['realtime_factor']:.1f}x real time")
     print(summary_line(m, lam).replace("vio_fuse", "vio_run") + f" -> {out}")
-    for note in (drift_note("vio_run", m, options.filter),
-                 increment_note("vio_run", m, options.filter)):
-        if note:
-            print(note, file=sys.stderr)
+    print_truth_notes("vio_run", m, options.filter)
     warn_started_at_end("vio_run", vio.pipeline)
     if vio.pipeline.phase is not Phase.RUNNING:
         held = len(vio.pipeline.standstill_records)

@@ -231,12 +231,13 @@ def increment_noise(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
     rel_gt = np.einsum("nji,njk->nik", R_WC[:-1], R_WC[1:])[ok]
     e_rot = so3_log_batch(rel_vo @ np.transpose(rel_gt, (0, 2, 1)))
     e2 = np.mean(e * e, axis=1)  # per-axis mean square of each increment
+    ms = float(np.mean(e2))
     lo, hi = np.percentile(step, [10.0, 90.0])
     identifiable = bool(hi >= 2.0 * lo)
     if identifiable:
         coef, _ = nnls(np.column_stack([np.ones_like(step), step * step]), e2)
     else:
-        coef = np.array([float(np.mean(e2)), 0.0])
+        coef = np.array([ms, 0.0])
     # the sum of n consecutive increments (one run of errors, no gap inside) against n single
     sums = np.array([e_all[k:k + sum_n].sum(axis=0)
                      for k in range(0, len(e_all) - sum_n + 1, sum_n)
@@ -246,14 +247,14 @@ def increment_noise(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
     lag1 = [float(np.corrcoef(a[:, i], b[:, i])[0, 1]) for i in range(3)
             if len(a) > 2 and np.std(a[:, i]) > 0.0 and np.std(b[:, i]) > 0.0]
     out.update({
-        "vo_increment_sigma_total_m": float(np.sqrt(np.mean(e2))),
+        "vo_increment_sigma_total_m": math.sqrt(ms),
         "vo_increment_sigma_p_m": float(np.sqrt(coef[0])),
         "vo_increment_sigma_rel": float(np.sqrt(coef[1])),
         "vo_increment_split_identifiable": identifiable,
         "vo_increment_sigma_theta_rad": float(np.sqrt(np.mean(e_rot * e_rot))),
         "vo_increment_lag1": float(np.mean(lag1)) if lag1 else None,
-        "vo_increment_sum_ratio": (float(np.mean(sums * sums) / (sum_n * np.mean(e * e)))
-                                   if len(sums) >= 5 and np.mean(e * e) > 0.0 else None),
+        "vo_increment_sum_ratio": (float(np.mean(sums * sums)) / (sum_n * ms)
+                                   if len(sums) >= 5 and ms > 0.0 else None),
         "vo_increment_step_median_m": float(np.median(step)),
         "vo_increment_count": len(e),
     })
