@@ -66,6 +66,8 @@ init:
   align_max_residual: 0.05
   align_accel_bias_prior: 0.1
   align_min_displacement_m: 0.2
+  gyro_bias_from_vo: true
+  gyro_bias_refit_growth: 1.5
   scale_check_s: 20.0
   scale_check_sigmas: 0.5
   auto_check_s: 15.0

@@ -12,6 +12,7 @@ from vio_ros.core.initialization import (
     align,
     align_vo_observed,
     detect_static,
+    fit_gyro_bias,
     world_from_vision,
 )
 from vio_ros.core.io.formats import ImuData
@@ -227,3 +228,73 @@ def test_preintegration_cache_gives_the_uncached_alignment() -> None:
                   **{**kw, "b_g": np.full(3, 1e-3)})  # another gyro bias: nothing reused
     plain = align(samples, poses[10:60], **{**kw, "b_g": np.full(3, 1e-3)})
     assert other is not None and plain is not None and other.scale == plain.scale
+
+
+def test_gyro_bias_fit_recovers_the_bias_from_the_vo_rotations() -> None:
+    """Rotations carry no scale: the VO's increments against the gyro's give its bias."""
+    from vio_ros.core.geometry import quat_multiply, rot_to_quat, so3_exp
+
+    imu, poses, T = drive(True, 0.0)
+    b = np.array([0.03, -0.02, 0.076])  # EuRoC V1_02's ADIS16448 has 0.076 rad/s about z
+    biased = ImuData(imu.t_ns, imu.w + b, imu.a)
+    q_IC = rot_to_quat(T[:3, :3])
+    window = poses[20:100]
+    fit = fit_gyro_bias(list(biased.samples()), window, q_IC=q_IC)
+    assert fit is not None and fit.pairs == len(window[::5]) - 1
+    assert np.abs(fit.b_g - b).max() < 2e-4, fit.b_g
+    assert fit.residual_rms_rad < 1e-3 and fit.t_ns == window[::5][-1].t_ns
+    # the camera-IMU rotation matters: without it the rotations do not fit
+    wrong = fit_gyro_bias(list(biased.samples()), window, q_IC=np.array([1.0, 0, 0, 0]))
+    assert wrong is not None and wrong.residual_rms_rad > 0.01
+    assert np.abs(wrong.b_g - b).max() > 2e-3
+    # one VO glitch (a pose turned 0.1 rad) is left out, the bias stays
+    kf = window[::5]
+    bad = kf[6]
+    turned = PoseMeasurement(bad.t_ns, bad.p_VC,
+                             quat_multiply(bad.q_VC, rot_to_quat(so3_exp(np.array([0.1, 0, 0])))))
+    glitchy = [turned if p is bad else p for p in kf]
+    fit = fit_gyro_bias(list(biased.samples()), glitchy, q_IC=q_IC, keyframe_interval_s=0.0)
+    assert fit is not None and fit.pairs == len(kf) - 3
+    assert np.abs(fit.b_g - b).max() < 2e-4
+    # too few poses, or an IMU that does not span them: no fit
+    assert fit_gyro_bias(list(biased.samples()), window[:12], q_IC=q_IC) is None
+    late = [s for s in biased.samples() if s.t_ns > window[10].t_ns]
+    assert fit_gyro_bias(late, window, q_IC=q_IC) is None
+
+
+def test_gyro_bias_fit_sigma_is_honest_for_drifting_vo_rotations() -> None:
+    """
+    The fit's std treats the pairs' residuals as independent.
+
+    That holds for a VO whose rotation error drifts in V (a random walk: white increments); for
+    white pose errors (consecutive pairs share a pose) it is wider than the error.
+    """
+    from vio_ros.core.geometry import quat_multiply, rot_to_quat, so3_exp
+
+    b = np.array([-0.01, 0.02, 0.05])
+    z_walk: list[float] = []
+    z_white: list[float] = []
+    for seed in range(8):
+        body = builtin_drive(20.0, 200.0, seed=seed, standstill_s=0.0)
+        imu, truth = synthesize_imu(body, ImuNoise(), SynthOptions(rate_hz=200.0,
+                                                                   noise_free=True))
+        T = np.eye(4)
+        T[:3, :3] = R_CB_KITTI.T
+        samples = list(ImuData(imu.t_ns, imu.w + b, imu.a).samples())
+        q_IC = rot_to_quat(T[:3, :3])
+        exact = simulate_vo(truth, T, VoSimOptions(scale=2.0, sigma_p=0.0, sigma_theta=0.0))
+        rng = np.random.default_rng(seed)
+        walk = np.cumsum(rng.normal(0.0, 0.001, (len(exact.t_ns), 3)), axis=0)
+        white = rng.normal(0.0, 0.002, (len(exact.t_ns), 3))
+        for errs, z in ((walk, z_walk), (white, z_white)):
+            # the error in V (a VO's rotation drifts in its own frame)
+            poses = [PoseMeasurement(int(t), p, quat_multiply(rot_to_quat(so3_exp(e)), q))
+                     for t, p, q, e in zip(exact.t_ns, exact.p, exact.q, errs)]
+            fit = fit_gyro_bias(samples, poses[20:120], q_IC=q_IC)
+            assert fit is not None
+            z.extend((fit.b_g - b) / np.sqrt(np.diag(fit.covariance)))
+    zw, zn = np.array(z_walk), np.array(z_white)
+    # 24 normalised errors each: a drift's within its two-sided 95 % band of RMS 1
+    assert np.abs(zw).max() < 3.5 and 0.6 < float(np.sqrt(np.mean(zw**2))) < 1.4, zw
+    # white errors: well inside (conservative), never outside
+    assert float(np.sqrt(np.mean(zn**2))) < 0.6, zn

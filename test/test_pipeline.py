@@ -543,3 +543,40 @@ def test_the_wander_model_s_mean_unit_covers_the_one_scale_truth(
     const = run(sim_drive, 0.02)
     assert const["mean_scale_final_error"] < 0.005
     assert const["mean_scale_t_within_5pct"] is not None
+
+
+def test_a_moving_start_fits_the_gyro_bias_to_the_vo_rotations(
+        sim_drive: FusionInputs, moving_drive: FusionInputs) -> None:
+    """No standstill: the gyro bias from the VO's rotations starts the alignment and filter."""
+    from dataclasses import replace
+
+    from vio_ros.core.evaluation.fusion import metrics
+    from vio_ros.core.io.formats import ImuData
+
+    b = np.array([0.01, -0.03, 0.06])  # a real MEMS gyro's (EuRoC's: 0.076 rad/s about z)
+    imu = moving_drive.imu
+    biased = replace(moving_drive, imu=ImuData(imu.t_ns, imu.w + b, imu.a))
+    on = run_fusion(biased, PipelineOptions())
+    fit = on.pipeline.gyro_bias_fit
+    assert on.pipeline.static is None and fit is not None
+    assert np.abs(fit.b_g - b).max() < 0.005, fit.b_g  # the drive's own bias is ~0.002
+    init_ns, first_vo_ns = on.pipeline.init_ns, on.pipeline.first_vo_ns
+    assert init_ns is not None and first_vo_ns is not None
+    assert fit.t_ns <= init_ns  # fitted over the alignment's window
+    first = next(r for r in on.records if r.t_ns >= first_vo_ns)
+    assert np.allclose(first.b_g, fit.b_g, atol=2e-3)
+    off_options = PipelineOptions()
+    off_options.init.gyro_bias_from_vo = False
+    off = run_fusion(biased, off_options)
+    assert off.pipeline.gyro_bias_fit is None
+    plain = run_fusion(moving_drive, PipelineOptions())
+    m_on, m_off, m_plain = metrics(on, biased), metrics(off, biased), metrics(plain, moving_drive)
+    # with the fit, the biased gyro gives what the drive's own gives; from zero the VO's
+    # orientations disagree with the gyro for seconds (measured NIS 0.13 -> 0.62)
+    assert m_on["nis_mean"] == pytest.approx(m_plain["nis_mean"], rel=0.05)
+    assert m_on["ate_se3_m"] == pytest.approx(m_plain["ate_se3_m"], rel=0.15)
+    assert m_off["nis_mean"] > 3.0 * m_on["nis_mean"], (m_on["nis_mean"], m_off["nis_mean"])
+    assert m_off["ate_se3_m"] > 1.1 * m_on["ate_se3_m"]
+    assert m_on["sigma_coverage"] == 1.0
+    # a standstill gives the bias itself: no fit
+    assert run_fusion(sim_drive, PipelineOptions()).pipeline.gyro_bias_fit is None

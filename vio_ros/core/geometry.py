@@ -122,6 +122,21 @@ def so3_exp(phi: Array) -> Array:
             + (1.0 - np.cos(angle)) / angle**2 * K @ K)
 
 
+def so3_exp_batch(phi: Array) -> Array:
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) [rad] (Rodrigues, vectorised)."""
+    phi = np.asarray(phi, dtype=np.float64).reshape(-1, 3)
+    th2 = np.einsum("ni,ni->n", phi, phi)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    K = np.zeros((len(phi), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    return np.asarray(np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K))
+
+
 def so3_log(R: Array) -> Array:
     """Rotation vector (3,) [rad] of a rotation matrix."""
     return quat_log(rot_to_quat(R))

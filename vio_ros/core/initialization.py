@@ -18,7 +18,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.eskf import NS, ImuSample, interpolate_imu
-from vio_ros.core.geometry import Array, quat_to_rot, rot_between, so3_exp
+from vio_ros.core.geometry import (
+    Array,
+    quat_to_rot,
+    rot_between,
+    so3_exp,
+    so3_exp_batch,
+    so3_log,
+)
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import InitOptions
 
@@ -77,6 +84,33 @@ Preintegrated = tuple[float, Array, Array, Array, Array]
 PreintegrationCache = dict[tuple[int, int, bytes], Preintegrated]
 
 
+def _spanning(imu: list[ImuSample], poses: list[PoseMeasurement]) -> list[ImuSample]:
+    """
+    Return the IMU samples that span the poses' stamps.
+
+    From the last sample at or before the first pose to the first at or after the last one;
+    raises ValueError when the samples do not span the poses.
+    """
+    t_first, t_last = poses[0].t_ns, poses[-1].t_ns
+    before = [s for s in imu if s.t_ns <= t_first]
+    after = [s for s in imu if s.t_ns >= t_last]
+    if not before or not after:
+        raise ValueError("IMU samples do not span the VO window")
+    inside = [s for s in imu if t_first < s.t_ns < t_last]
+    return [before[-1], *inside, after[0]]
+
+
+def _cut(stream: list[ImuSample], j: int, t0: int, t1: int) -> list[ImuSample]:
+    """Return the samples spanning [t0, t1] [ns], cut exactly there (``stream[j]`` <= t0)."""
+    seg = [interpolate_imu(stream[j], stream[j + 1], t0)]
+    i = j + 1
+    while i < len(stream) and stream[i].t_ns < t1:
+        seg.append(stream[i])
+        i += 1
+    seg.append(interpolate_imu(stream[i - 1], stream[min(i, len(stream) - 1)], t1))
+    return seg
+
+
 def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array,
                   cache: PreintegrationCache | None = None) -> list[Preintegrated]:
     """
@@ -90,13 +124,7 @@ def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array
     by this call's pairs. The IMU stream arrives in order, so a pair's samples do not change
     once a sample at or after its later stamp exists (which this call requires).
     """
-    t_first, t_last = poses[0].t_ns, poses[-1].t_ns
-    before = [s for s in imu if s.t_ns <= t_first]
-    after = [s for s in imu if s.t_ns >= t_last]
-    if not before or not after:
-        raise ValueError("IMU samples do not span the VO window")
-    inside = [s for s in imu if t_first < s.t_ns < t_last]
-    stream = [before[-1], *inside, after[0]]
+    stream = _spanning(imu, poses)
     out: list[Preintegrated] = []
     used: PreintegrationCache = {}
     bias_key = np.asarray(b_g, dtype=np.float64).tobytes()
@@ -110,13 +138,7 @@ def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array
             out.append(cache[key])
             used[key] = cache[key]
             continue
-        # samples spanning [t0, t1], cut exactly at the pose stamps
-        seg = [interpolate_imu(stream[j], stream[j + 1], t0)]
-        i = j + 1
-        while i < len(stream) and stream[i].t_ns < t1:
-            seg.append(stream[i])
-            i += 1
-        seg.append(interpolate_imu(stream[i - 1], stream[min(i, len(stream) - 1)], t1))
+        seg = _cut(stream, j, t0, t1)
         R = np.eye(3)
         alpha = np.zeros(3)
         beta = np.zeros(3)
@@ -185,6 +207,108 @@ def _scaled_covariance(A: Array, res: Array) -> Array | None:
         return None
 
 
+def _keyframes(poses: list[PoseMeasurement], interval_s: float) -> list[PoseMeasurement]:
+    """Return the poses at least ``interval_s`` [s] apart, from the first on (0: all)."""
+    if interval_s <= 0.0 or not poses:
+        return list(poses)
+    kept = [poses[0]]
+    for p in poses[1:]:
+        if (p.t_ns - kept[-1].t_ns) * NS >= interval_s - 1e-6:
+            kept.append(p)
+    return kept
+
+
+@dataclass
+class GyroBiasFit:
+    """
+    The gyro bias fitted to the VO's rotation increments (:func:`fit_gyro_bias`).
+
+    ``b_g`` (3,) [rad/s] in I with its covariance (3, 3) [(rad/s)^2] (from the residuals),
+    ``residual_rms_rad``: the rotation residual per keyframe pair after the fit [rad] (RMS of
+    the norms), ``pairs``: the pairs used (outliers left out), ``t_ns``: the last pose's stamp.
+    """
+
+    b_g: Array
+    covariance: Array
+    residual_rms_rad: float
+    pairs: int
+    t_ns: int
+
+
+def _gyro_increment(seg: list[ImuSample], b_g: Array) -> tuple[Array, Array]:
+    """
+    Integrate the gyro over ``seg`` (midpoint rule) less ``b_g`` [rad/s] (3,).
+
+    Returns dR (3, 3), the rotation from the first sample's IMU frame to the last's, and J (3, 3)
+    with dR(b_g + d) ~ dR(b_g) Exp(-J d) to first order [s]: J = dR^T sum_k dt_k R_k, with R_k
+    the rotation after step k.
+    """
+    w = np.array([s.w for s in seg])
+    dt: Array = np.diff(np.array([s.t_ns for s in seg], dtype=np.int64)).astype(np.float64) * NS
+    D = so3_exp_batch((0.5 * (w[1:] + w[:-1]) - b_g) * dt[:, None])
+    R = np.eye(3)
+    S = np.zeros((3, 3))
+    for k in np.nonzero(dt > 0.0)[0]:
+        R = R @ D[k]
+        S += dt[k] * R
+    return R, R.T @ S
+
+
+def fit_gyro_bias(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array,
+                  keyframe_interval_s: float = 0.5, iterations: int = 2,
+                  outlier_rad: float = 0.02) -> GyroBiasFit | None:
+    """
+    Fit the gyro bias [rad/s] to the VO's rotations over ``poses`` (no standstill needed).
+
+    Rotations carry no scale, so the VO's rotation increments between poses
+    ``keyframe_interval_s`` apart (R_VI = R_VC R_CI, ``q_IC`` the camera in I) measure the
+    gyro's: Gauss-Newton on sum_k |Log(dR_gyro,k(b_g)^T dR_VO,k)|^2, re-integrating at each
+    iterate (VINS-Mono's gyroscope bias calibration). At the second iterate (or the only one),
+    pairs whose residual exceeds ``outlier_rad`` [rad] and 4x the median are left out (a VO
+    glitch).
+    Returns None with fewer than 3 pairs or when the IMU does not span the poses.
+    """
+    kept = _keyframes(poses, keyframe_interval_s)
+    if len(kept) < 4:
+        return None
+    try:
+        stream = _spanning(imu, kept)
+    except ValueError:
+        return None
+    R_CI = quat_to_rot(q_IC).T
+    R_VI = [quat_to_rot(p.q_VC) @ R_CI for p in kept]
+    dR_vo = [a.T @ b for a, b in itertools.pairwise(R_VI)]
+    segs = []
+    j = 0
+    for k in range(len(kept) - 1):
+        t0, t1 = kept[k].t_ns, kept[k + 1].t_ns
+        while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
+            j += 1
+        segs.append(_cut(stream, j, t0, t1))
+    b = np.zeros(3)
+    use = np.ones(len(segs), dtype=bool)
+    for it in range(iterations):
+        inc = [_gyro_increment(seg, b) for seg in segs]
+        r = np.array([so3_log(R.T @ Rv) for (R, _), Rv in zip(inc, dR_vo, strict=True)])
+        if it == 1 or iterations == 1:
+            norm = np.linalg.norm(r, axis=1)
+            use = ~((norm > outlier_rad) & (norm > 4.0 * np.median(norm)))
+            if use.sum() < 3:
+                return None
+        H = sum((inc[k][1].T @ inc[k][1] for k in np.nonzero(use)[0]), np.zeros((3, 3)))
+        g = sum((inc[k][1].T @ r[k] for k in np.nonzero(use)[0]), np.zeros(3))
+        d = -np.linalg.solve(H, g)
+        b = b + d
+    # the residuals at the last step, to first order
+    r = r + np.array([J @ d for _, J in inc])
+    n = int(use.sum())
+    sse = float(np.sum(r[use] ** 2))
+    var = sse / max(3 * n - 3, 1)
+    return GyroBiasFit(b_g=b, covariance=np.asarray(var * np.linalg.inv(H), dtype=np.float64),
+                       pairs=n,
+                       residual_rms_rad=float(np.sqrt(sse / n)), t_ns=kept[-1].t_ns)
+
+
 def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g: Array,
             keyframe_interval_s: float, cache: PreintegrationCache | None = None,
             ) -> tuple[list[PoseMeasurement], list[Preintegrated], list[Array], Array] | None:
@@ -194,12 +318,7 @@ def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g
     Poses at least ``keyframe_interval_s`` apart (0: all); None with fewer than 3 or when the
     IMU does not span them.
     """
-    if keyframe_interval_s > 0.0 and poses:
-        kept = [poses[0]]
-        for p in poses[1:]:
-            if (p.t_ns - kept[-1].t_ns) * NS >= keyframe_interval_s - 1e-6:
-                kept.append(p)
-        poses = kept
+    poses = _keyframes(poses, keyframe_interval_s)
     if len(poses) < 3:
         return None
     try:

@@ -163,6 +163,13 @@ class InitOptions:
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
+    gyro_bias_from_vo: bool = True  # no standstill: fit the gyro bias to the VO's rotation
+    # increments over the alignment window (initialization.fit_gyro_bias; rotations carry no
+    # scale) for the alignment and the filter start, its std align_sigma_inflation x the fit's
+    # (at least sigma_bg0). A real gyro's bias is many sigma_bg0: EuRoC V1_02's ADIS16448 has
+    # 0.076 rad/s about z, and from zero the filter's lambda went 38 % off from an exact lambda0
+    gyro_bias_refit_growth: float = 1.5  # ... fitted again when the window has grown this
+    # many times (or slid) since the last fit [-]
     scale_check_s: float = 20.0  # configured lambda0: for this long after the filter start the
     # free-lambda alignment over the data since then re-checks it, once, when it is confident
     # (as for the automatic lambda0); 0 = never [s]
@@ -206,6 +213,8 @@ class InitOptions:
                  "must be >= align_min_window_s")
         _require(self, "align_min_window_fixed_s", self.align_min_window_fixed_s > 0.0,
                  "must be > 0")
+        _require(self, "gyro_bias_refit_growth", self.gyro_bias_refit_growth >= 1.0,
+                 "must be >= 1")
         _require(self, "vo_settle_s", self.vo_settle_s >= 0.0, "must be >= 0")
         _require(self, "scale_check_s", self.scale_check_s >= 0.0, "must be >= 0 (0 = never)")
         _require(self, "scale_check_sigmas", self.scale_check_sigmas > 0.0, "must be > 0")

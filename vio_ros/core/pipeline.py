@@ -23,7 +23,13 @@ import numpy as np
 from vio_ros.core import state as st
 from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
-from vio_ros.core.initialization import AlignmentResult, StaticInit, world_from_vision
+from vio_ros.core.initialization import (
+    AlignmentResult,
+    GyroBiasFit,
+    StaticInit,
+    fit_gyro_bias,
+    world_from_vision,
+)
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.records import FusionRecord as FusionRecord
@@ -112,6 +118,10 @@ class FusionPipeline:
         self.recheck = ScaleRecheck(self.aligner)
         self._replaying_after: int | None = None  # a restart replays: no records up to here
         self.started_at_end = False  # the filter was started by :meth:`finish`
+        # no standstill: the gyro bias fitted to the VO's rotations (init.gyro_bias_from_vo),
+        # with the window's first stamp and span [s] it was fitted over
+        self.gyro_bias_fit: GyroBiasFit | None = None
+        self._fit_window: tuple[int, float] | None = None
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample) -> bool:
@@ -153,8 +163,32 @@ class FusionPipeline:
         return self.recheck.scale_recheck
 
     def _gyro_bias(self) -> Array:
-        """Return the standstill's gyro bias [rad/s] (3,), zeros without one."""
-        return self.static.gyro_bias if self.static is not None else np.zeros(3)
+        """Return the standstill's gyro bias [rad/s] (3,), else the VO's fit, else zeros."""
+        if self.static is not None:
+            return self.static.gyro_bias
+        if self.gyro_bias_fit is not None:
+            return self.gyro_bias_fit.b_g
+        return np.zeros(3)
+
+    def _fit_gyro_bias(self, span_s: float) -> None:
+        """
+        Fit the gyro bias to the VO over the window (no standstill, ``init.gyro_bias_from_vo``).
+
+        Again only when the window slid or grew ``init.gyro_bias_refit_growth`` times since
+        the last fit: the alignment's preintegration is kept per bias.
+        """
+        init = self.options.init
+        if self.static is not None or not init.gyro_bias_from_vo:
+            return
+        first = self._window[0].t_ns
+        if self._fit_window is not None and self._fit_window[0] == first \
+                and span_s < init.gyro_bias_refit_growth * self._fit_window[1]:
+            return
+        fit = fit_gyro_bias(list(self._imu), self._window, q_IC=self.q_IC,
+                            keyframe_interval_s=init.align_keyframe_interval_s)
+        if fit is not None:
+            self.gyro_bias_fit = fit
+            self._fit_window = (first, span_s)
 
     def gyro_bias_estimate(self) -> tuple[Array, float] | None:
         """
@@ -349,6 +383,7 @@ class FusionPipeline:
                 and span_s < longest:
             return
         self._last_attempt_ns = last.t_ns
+        self._fit_gyro_bias(span_s)
         g_V = self._gravity_in_vision()  # from the standstill, if any
         result = self.aligner.align(list(self._imu), self._window, fixed, g_V)
         if result is None:
@@ -507,6 +542,11 @@ class FusionPipeline:
         else:
             start = samples.pop(0)
         sig = f.default_sigmas(sigma_s)
+        if self.static is None and self.gyro_bias_fit is not None:
+            # the gyro bias from the VO's rotations: as uncertain as the fit, inflated as
+            # lambda's is, and never below sigma_bg0
+            sig[st.BG] = np.maximum(sig[st.BG], init.align_sigma_inflation * np.sqrt(
+                np.diag(self.gyro_bias_fit.covariance)))
         if a.gravity_sigma > 0.0:
             # gravity from the alignment (no standstill): roll and pitch are as uncertain as
             # its gravity direction, inflated as lambda's is (the standstill's figure is not)

@@ -232,6 +232,12 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "scale_recheck": _scale_check(pipe, pipe.scale_recheck),
         "scale_restarted": any(c.restarted for c in checks) if checks else None,
         "standstill_updates": len(pipe.standstill_records),
+        # no standstill: the gyro bias fitted to the VO's rotations that started the filter
+        "gyro_bias_fit": None if pipe.gyro_bias_fit is None else {
+            "b_g_rad_s": pipe.gyro_bias_fit.b_g.tolist(),
+            "sigma_rad_s": np.sqrt(np.diag(pipe.gyro_bias_fit.covariance)).tolist(),
+            "residual_rms_rad": pipe.gyro_bias_fit.residual_rms_rad,
+            "pairs": pipe.gyro_bias_fit.pairs},
         "vo_time_offset_s": inputs.vo_time_offset_s,
         "time_offset_estimate_s": None if td is None else float(td[0]),
         "time_offset_estimate_sigma_s": None if td is None else float(td[1]),
