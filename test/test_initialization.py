@@ -298,3 +298,30 @@ def test_gyro_bias_fit_sigma_is_honest_for_drifting_vo_rotations() -> None:
     assert np.abs(zw).max() < 3.5 and 0.6 < float(np.sqrt(np.mean(zw**2))) < 1.4, zw
     # white errors: well inside (conservative), never outside
     assert float(np.sqrt(np.mean(zn**2))) < 0.6, zn
+
+
+def test_gyro_bias_fit_solves_the_vo_clock_offset_with_it() -> None:
+    """A VO stamped early shows turns late: without td in the fit that goes into the bias."""
+    from vio_ros.core.geometry import rot_to_quat
+    from vio_ros.core.sim.imu_synth import forward_camera_T_BS, rotation_dance
+
+    b = np.array([0.01, -0.02, 0.03])
+    imu, truth = synthesize_imu(rotation_dance(30.0, 200.0, 0), ImuNoise(),
+                                SynthOptions(rate_hz=200.0, noise_free=True))
+    T = forward_camera_T_BS()
+    vo = simulate_vo(truth, T, VoSimOptions(scale=2.0, sigma_p=0.0, sigma_theta=0.0))
+    samples = list(ImuData(imu.t_ns, imu.w + b, imu.a).samples())
+    q_IC = rot_to_quat(T[:3, :3])
+    for td in (0.0, 0.08):
+        shift = int(td * 1e9)  # the pose of IMU time t stamped t - td
+        poses = [PoseMeasurement(int(t) - shift, p, q)
+                 for t, p, q in zip(vo.t_ns, vo.p, vo.q)][30:110]
+        fit = fit_gyro_bias(samples, poses, q_IC=q_IC)
+        assert fit is not None
+        assert fit.time_offset_s == pytest.approx(td, abs=0.005), fit.time_offset_s
+        assert fit.time_offset_sigma_s < 0.02
+        assert np.abs(fit.b_g - b).max() < 2e-3, (td, fit.b_g)
+    # with td held at 0 (a prior of 1 us) the same offset biases the fit
+    held = fit_gyro_bias(samples, poses, q_IC=q_IC, time_offset_sigma_s=1e-6)
+    assert held is not None
+    assert np.abs(held.b_g - b).max() > 5e-3, held.b_g

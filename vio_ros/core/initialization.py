@@ -223,9 +223,12 @@ class GyroBiasFit:
     """
     The gyro bias fitted to the VO's rotation increments (:func:`fit_gyro_bias`).
 
-    ``b_g`` (3,) [rad/s] in I with its covariance (3, 3) [(rad/s)^2] (from the residuals),
-    ``residual_rms_rad``: the rotation residual per keyframe pair after the fit [rad] (RMS of
-    the norms), ``pairs``: the pairs used (outliers left out), ``t_ns``: the last pose's stamp.
+    ``b_g`` (3,) [rad/s] in I with its covariance (3, 3) [(rad/s)^2] (from the residuals, the
+    clock offset's share included), ``residual_rms_rad``: the rotation residual per keyframe
+    pair after the fit [rad] (RMS of the norms), ``pairs``: the pairs used (outliers left out),
+    ``t_ns``: the last pose's stamp, ``time_offset_s`` and ``time_offset_sigma_s``: the VO's
+    clock offset solved with it (a nuisance; its prior's std where the turns do not show it)
+    [s].
     """
 
     b_g: Array
@@ -233,6 +236,8 @@ class GyroBiasFit:
     residual_rms_rad: float
     pairs: int
     t_ns: int
+    time_offset_s: float = 0.0
+    time_offset_sigma_s: float = 0.0
 
 
 def _gyro_increment(seg: list[ImuSample], b_g: Array) -> tuple[Array, Array]:
@@ -256,17 +261,21 @@ def _gyro_increment(seg: list[ImuSample], b_g: Array) -> tuple[Array, Array]:
 
 def fit_gyro_bias(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: Array,
                   keyframe_interval_s: float = 0.5, iterations: int = 2,
-                  outlier_rad: float = 0.02) -> GyroBiasFit | None:
+                  outlier_rad: float = 0.02, time_offset_sigma_s: float = 0.2,
+                  ) -> GyroBiasFit | None:
     """
     Fit the gyro bias [rad/s] to the VO's rotations over ``poses`` (no standstill needed).
 
     Rotations carry no scale, so the VO's rotation increments between poses
     ``keyframe_interval_s`` apart (R_VI = R_VC R_CI, ``q_IC`` the camera in I) measure the
     gyro's: Gauss-Newton on sum_k |Log(dR_gyro,k(b_g)^T dR_VO,k)|^2, re-integrating at each
-    iterate (VINS-Mono's gyroscope bias calibration). At the second iterate (or the only one),
-    pairs whose residual exceeds ``outlier_rad`` [rad] and 4x the median are left out (a VO
-    glitch).
-    Returns None with fewer than 3 pairs or when the IMU does not span the poses.
+    iterate (VINS-Mono's gyroscope bias calibration). The VO's clock offset td (a pose stamped
+    t shows the camera at t + td) is solved with it, as a nuisance with a zero-mean prior of
+    std ``time_offset_sigma_s`` [s]: to first order it adds (w_k+1 - dR_k^T w_k) td to pair k's
+    residual, which a turn that speeds up would otherwise put into the bias (S-PTAM's 113 ms on
+    KITTI 00: 0.01 rad/s about z). At the second iterate (or the only one), pairs whose residual
+    exceeds ``outlier_rad`` [rad] and 4x the median are left out (a VO glitch). Returns None
+    with fewer than 3 pairs or when the IMU does not span the poses.
     """
     kept = _keyframes(poses, keyframe_interval_s)
     if len(kept) < 4:
@@ -295,18 +304,24 @@ def fit_gyro_bias(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: A
             use = ~((norm > outlier_rad) & (norm > 4.0 * np.median(norm)))
             if use.sum() < 3:
                 return None
-        H = sum((inc[k][1].T @ inc[k][1] for k in np.nonzero(use)[0]), np.zeros((3, 3)))
-        g = sum((inc[k][1].T @ r[k] for k in np.nonzero(use)[0]), np.zeros(3))
-        d = -np.linalg.solve(H, g)
-        b = b + d
+        # [d b_g, td] per pair: r + J d - c td, c = w_k+1 - dR^T w_k (bias-free rates)
+        A = [np.hstack([J, -((seg[-1].w - b) - R.T @ (seg[0].w - b))[:, None]])
+             for (R, J), seg in zip(inc, segs, strict=True)]
+        idx = np.nonzero(use)[0]
+        H = sum((A[k].T @ A[k] for k in idx), np.zeros((4, 4)))
+        g = sum((A[k].T @ r[k] for k in idx), np.zeros(4))
+        H[3, 3] += float(np.mean(r[use] ** 2)) / time_offset_sigma_s**2  # the td prior
+        x = -np.linalg.solve(H, g)
+        b = b + x[:3]
     # the residuals at the last step, to first order
-    r = r + np.array([J @ d for _, J in inc])
+    r = r + np.array([a @ x for a in A])
     n = int(use.sum())
     sse = float(np.sum(r[use] ** 2))
-    var = sse / max(3 * n - 3, 1)
-    return GyroBiasFit(b_g=b, covariance=np.asarray(var * np.linalg.inv(H), dtype=np.float64),
-                       pairs=n,
-                       residual_rms_rad=float(np.sqrt(sse / n)), t_ns=kept[-1].t_ns)
+    var = sse / max(3 * n - 4, 1)
+    cov = np.asarray(var * np.linalg.inv(H), dtype=np.float64)
+    return GyroBiasFit(b_g=b, covariance=cov[:3, :3].copy(), pairs=n,
+                       residual_rms_rad=float(np.sqrt(sse / n)), t_ns=kept[-1].t_ns,
+                       time_offset_s=float(x[3]), time_offset_sigma_s=float(np.sqrt(cov[3, 3])))
 
 
 def _window(imu: list[ImuSample], poses: list[PoseMeasurement], q_IC: Array, b_g: Array,

@@ -163,12 +163,13 @@ class InitOptions:
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]
-    gyro_bias_from_vo: bool = True  # no standstill: fit the gyro bias to the VO's rotation
-    # increments over the alignment window (initialization.fit_gyro_bias; rotations carry no
-    # scale) for the alignment and the filter start, its std align_sigma_inflation x the fit's
-    # (at least sigma_bg0). A real gyro's bias is many sigma_bg0: EuRoC V1_02's ADIS16448 has
-    # 0.076 rad/s about z, and from zero the filter's lambda went 38 % off from an exact lambda0
-    gyro_bias_refit_growth: float = 1.5  # ... fitted again when the window has grown this
+    gyro_bias_from_vo: bool = True  # no standstill: fit the gyro bias (and, as a nuisance,
+    # the VO's clock offset) to the VO's rotation increments over the alignment window from
+    # vo_settle_s on (initialization.fit_gyro_bias; rotations carry no scale), for the
+    # alignment and the filter start, its std align_sigma_inflation x the fit's (at least
+    # sigma_bg0). A real gyro's bias is many sigma_bg0: EuRoC V1_02's ADIS16448 has 0.076 rad/s
+    # about z, and from zero the filter's lambda went 38 % off from an exact lambda0
+    gyro_bias_refit_growth: float = 1.5  # ... fitted again when that stretch has grown this
     # many times (or slid) since the last fit [-]
     scale_check_s: float = 20.0  # configured lambda0: for this long after the filter start the
     # free-lambda alignment over the data since then re-checks it, once, when it is confident

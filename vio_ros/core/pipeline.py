@@ -170,21 +170,26 @@ class FusionPipeline:
             return self.gyro_bias_fit.b_g
         return np.zeros(3)
 
-    def _fit_gyro_bias(self, span_s: float) -> None:
+    def _fit_gyro_bias(self) -> None:
         """
         Fit the gyro bias to the VO over the window (no standstill, ``init.gyro_bias_from_vo``).
 
-        Again only when the window slid or grew ``init.gyro_bias_refit_growth`` times since
+        From ``init.vo_settle_s`` after the window's first pose (a VO's first frames carry its
+        start-up transient: S-PTAM's first second on KITTI 00 took the fit 6 mrad/s off), and
+        again only when that stretch slid or grew ``init.gyro_bias_refit_growth`` times since
         the last fit: the alignment's preintegration is kept per bias.
         """
         init = self.options.init
         if self.static is not None or not init.gyro_bias_from_vo:
             return
-        first = self._window[0].t_ns
+        poses = self.aligner.settled(self._window)
+        if len(poses) < 2:
+            return
+        first, span_s = poses[0].t_ns, (poses[-1].t_ns - poses[0].t_ns) * NS
         if self._fit_window is not None and self._fit_window[0] == first \
                 and span_s < init.gyro_bias_refit_growth * self._fit_window[1]:
             return
-        fit = fit_gyro_bias(list(self._imu), self._window, q_IC=self.q_IC,
+        fit = fit_gyro_bias(list(self._imu), poses, q_IC=self.q_IC,
                             keyframe_interval_s=init.align_keyframe_interval_s)
         if fit is not None:
             self.gyro_bias_fit = fit
@@ -383,7 +388,7 @@ class FusionPipeline:
                 and span_s < longest:
             return
         self._last_attempt_ns = last.t_ns
-        self._fit_gyro_bias(span_s)
+        self._fit_gyro_bias()
         g_V = self._gravity_in_vision()  # from the standstill, if any
         result = self.aligner.align(list(self._imu), self._window, fixed, g_V)
         if result is None:
