@@ -41,6 +41,30 @@ def test_euroc_v102_scale(data_dir: Path, case: SweepCase) -> None:
     assert m["rejected_updates"] <= 5
 
 
+@pytest.mark.parametrize("offset", [1.0, None], ids=["exact", "auto"])
+def test_euroc_v102_mid_flight_the_gyro_bias_from_the_vo_keeps_lambda_honest(
+        data_dir: Path, offset: float | None) -> None:
+    """
+    No standstill (the variety's segments): the gyro bias comes from the VO's rotations.
+
+    V1_02's gyro has 0.076 rad/s about z (the dataset's estimate); from zero an exact lambda0
+    went 38 % off in 4 s with a 3 sigma of 35 % (coverage 0.90); fitted, the filter covers it.
+    """
+    seg = segment(euroc_inputs(data_dir), 0.0, None)
+    case = SweepCase(1.0, offset)
+    res = run_case(case, seg, PipelineOptions())
+    m = res.metrics
+    fit = m["gyro_bias_fit"]
+    assert fit is not None and 0.07 < fit["b_g_rad_s"][2] < 0.085, fit
+    assert m["sigma_coverage"] >= 0.95 and m["final_scale_error"] < 0.01
+    assert m["scale_nees_mean"] < 2.0 and m["t_within_5pct"] < 10.0
+    off = PipelineOptions()
+    off.init.gyro_bias_from_vo = False
+    m_off = run_case(case, seg, off).metrics
+    assert m_off["gyro_bias_fit"] is None
+    assert m_off["sigma_coverage"] < 0.95 and m_off["final_scale_error"] > 0.01
+
+
 # A car at nearly constant speed carries little scale information: from a wrong lambda0 the
 # filter alone needs 20+ s here; the batch re-check (InitOptions.scale_check_s) restarts it.
 # Offset 0.9 took 17.6 s before the filter started with the alignment's gravity sigma (7.0 s).
