@@ -63,6 +63,7 @@ init:
   align_vo_observed: false
   vo_settle_s: 1.0
   vo_settle_fixed_s: 0.0
+  refine_configured_scale: true
   align_max_residual: 0.05
   align_accel_bias_prior: 0.1
   align_min_displacement_m: 0.2

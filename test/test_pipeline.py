@@ -203,9 +203,11 @@ def test_scale_diagnostics_read_the_vo_unit_three_ways(sim_drive: FusionInputs) 
 
 
 def _with_lambda0(inputs: FusionInputs, lam0: float,
-                  check_s: float | None = None) -> FusionResult:
+                  check_s: float | None = None, refine: bool = False) -> FusionResult:
+    """Run with lambda0 given (by default not refined over the start window: the re-check's)."""
     o = PipelineOptions()
     o.init.initial_scale = lam0
+    o.init.refine_configured_scale = refine
     if check_s is not None:
         o.init.scale_check_s = check_s
     return run_fusion(inputs, o)
@@ -231,6 +233,29 @@ def test_a_wrong_lambda0_is_rechecked_and_the_filter_restarted(sim_drive: Fusion
     assert abs(steps[k - 1] - 0.5 * (steps[k - 2] + steps[k])) < 0.3
     m = metrics(r, sim_drive)
     assert m["scale_check"]["restarted"] is True and m["scale_check"]["t_s"] > 0.0
+
+
+def test_a_configured_lambda0_is_refined_over_the_start_window(sim_drive: FusionInputs) -> None:
+    """One pass over the window, undone, then the start from its lambda (std sigma_s0)."""
+    from vio_ros.core.evaluation.fusion import metrics
+
+    on, off = (_with_lambda0(sim_drive, 0.6 * 2.5, refine=r) for r in (True, False))
+    for r in (on, off):
+        t = np.array([x.t_ns for x in r.records])
+        assert np.all(np.diff(t) > 0)  # the undone pass leaves no records behind
+        assert r.pipeline.stats.updates <= r.pipeline.stats.vo_poses  # nor counts
+    first = r.pipeline.first_vo_ns
+    assert first is not None
+    # the window's replayed records: from lambda0 (0.6x) without, from the refined one with
+    head = [(x.scale / 2.5, x.scale_sigma / x.scale) for x in on.records
+            if x.replayed and x.t_ns >= first][:3]
+    head_off = [x.scale / 2.5 for x in off.records if x.replayed and x.t_ns >= first][:3]
+    assert head_off[0] == pytest.approx(0.6, abs=0.01)
+    assert abs(head[0][0] - 1.0) < 0.1, head
+    assert head[0][1] == pytest.approx(PipelineOptions().filter.sigma_s0, rel=0.05)
+    m_on, m_off = metrics(on, sim_drive), metrics(off, sim_drive)
+    assert m_on["ate_se3_m"] < 0.9 * m_off["ate_se3_m"], (m_on["ate_se3_m"], m_off["ate_se3_m"])
+    assert m_on["final_scale_error"] < 0.01 and m_on["sigma_coverage"] >= 0.95
 
 
 def test_a_right_lambda0_passes_the_recheck_and_the_check_can_be_off(

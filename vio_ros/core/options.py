@@ -160,6 +160,9 @@ class InitOptions:
     vo_settle_s: float = 1.0  # automatic lambda0: VO poses this soon after the VO (re)starts
     # are not used (a VO's first frames carry its start-up transient) [s]
     vo_settle_fixed_s: float = 0.0  # the same with a configured lambda0 [s]
+    refine_configured_scale: bool = True  # configured lambda0: run the filter over its start
+    # window once, and start it from the lambda it has at the window's end (with the same
+    # std, sigma_s0): the window's replayed records then follow the data, not lambda0
     align_max_residual: float = 0.05  # automatic lambda0 only if the fit's RMS is below [m]
     align_accel_bias_prior: float = 0.1  # std of the accel-bias prior in the alignment [m/s^2]
     align_min_displacement_m: float = 0.2  # VO window must move at least this (metric est.) [m]

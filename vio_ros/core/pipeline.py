@@ -428,7 +428,32 @@ class FusionPipeline:
             imu[:0] = earlier[-1:]
             self.recheck.start(imu, self._window, g_V,
                                None if fixed is not None else result.rel_sigma)
+        if fixed is not None and init.refine_configured_scale:
+            result = self._refined(result)
         self._start_filter(result, metric_v0=fixed is not None)
+
+    def _refined(self, a: AlignmentResult) -> AlignmentResult:
+        """
+        Return ``a`` with the configured lambda0 refined by one pass of the filter over the window.
+
+        The filter is run over the start window from ``a`` (as :meth:`_start_filter` does), its
+        lambda at the window's end read, and everything it did undone; ``a`` comes back with
+        that lambda and the VO's velocity divided by it. The start that follows is the same
+        filter re-linearised about a better lambda0, its std still ``sigma_s0``: the records
+        the window's replay leaves are then not those of a lambda0 up to 30 % off (EuRoC V1_02's
+        variety, 24 cases: fused ATE up to 3.2x the VO's -> 1.44x).
+        """
+        saved = (list(self._window), deque(self._imu), len(self.records),
+                 dataclasses.replace(self.stats, reasons=dict(self.stats.reasons)),
+                 list(self._pending), self.phase, self.init_ns, self._map_id,
+                 self._last_jump_ns)
+        self._start_filter(a, metric_v0=True)
+        scale = self.filter.x.scale
+        (self._window, self._imu, n, self.stats, self._pending, self.phase,
+         self.init_ns, self._map_id, self._last_jump_ns) = saved
+        del self.records[n:]
+        self.filter = Eskf(self.options.filter, self.noise)
+        return dataclasses.replace(a, scale=scale, v0_V=self._body_velocity_from_vo(scale))
 
     def _body_velocity_from_vo(self, scale: float) -> Array:
         """
