@@ -170,20 +170,25 @@ def test_a_wrong_initial_scale_is_rechecked_and_the_node_keeps_publishing(
     default) there is nothing left to restart.
     """
     for refine, restarts in ((False, "1"), (True, "0")):
-        rig = Rig(context, sim_drive, [Parameter("init.initial_scale", value=1.25),
-                                       Parameter("init.refine_configured_scale", value=refine)])
-        try:
-            rig.play(sim_drive)
-            assert rig.wait(lambda: len(rig.scale) > 10, 3.0)
-            stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom]
-            assert len(stamps) > 1000 and all(b > a for a, b in itertools.pairwise(stamps))
-            assert abs(rig.scale[-1].vector.x / 2.5 - 1.0) < 0.03
-            rig.node.publish_diagnostics()
-            assert rig.wait(lambda: len(rig.diag) > 0)
-            values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
-            assert values["scale_restarts"] == restarts, refine
-        finally:
-            rig.close()
+        _wrong_initial_scale_run(context, sim_drive, refine, restarts)
+
+
+def _wrong_initial_scale_run(context: Context, sim_drive: FusionInputs, refine: bool,
+                             restarts: str) -> None:
+    rig = Rig(context, sim_drive, [Parameter("init.initial_scale", value=1.25),
+                                   Parameter("init.refine_configured_scale", value=refine)])
+    try:
+        rig.play(sim_drive)
+        assert rig.wait(lambda: len(rig.scale) > 10, 3.0)
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom]
+        assert len(stamps) > 1000 and all(b > a for a, b in itertools.pairwise(stamps))
+        assert abs(rig.scale[-1].vector.x / 2.5 - 1.0) < 0.03
+        rig.node.publish_diagnostics()
+        assert rig.wait(lambda: len(rig.diag) > 0)
+        values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
+        assert values["scale_restarts"] == restarts, refine
+    finally:
+        rig.close()
 
 
 def test_bad_messages_are_counted_and_the_node_survives(context: Context,
