@@ -100,15 +100,22 @@ def _spanning(imu: list[ImuSample], poses: list[PoseMeasurement]) -> list[ImuSam
     return [before[-1], *inside, after[0]]
 
 
-def _cut(stream: list[ImuSample], j: int, t0: int, t1: int) -> list[ImuSample]:
-    """Return the samples spanning [t0, t1] [ns], cut exactly there (``stream[j]`` <= t0)."""
+def _cut(stream: list[ImuSample], j: int, t0: int, t1: int) -> tuple[list[ImuSample], int]:
+    """
+    Return the samples spanning [t0, t1] [ns], cut exactly there, and the last index <= t0.
+
+    The search for that index starts at ``j`` (``stream[j]`` <= t0): consecutive pairs pass the
+    previous call's index on.
+    """
+    while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
+        j += 1
     seg = [interpolate_imu(stream[j], stream[j + 1], t0)]
     i = j + 1
     while i < len(stream) and stream[i].t_ns < t1:
         seg.append(stream[i])
         i += 1
     seg.append(interpolate_imu(stream[i - 1], stream[min(i, len(stream) - 1)], t1))
-    return seg
+    return seg, j
 
 
 def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array,
@@ -131,14 +138,12 @@ def _preintegrate(imu: list[ImuSample], poses: list[PoseMeasurement], b_g: Array
     j = 0
     for k in range(len(poses) - 1):
         t0, t1 = poses[k].t_ns, poses[k + 1].t_ns
-        while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
-            j += 1
         key = (t0, t1, bias_key)
         if cache is not None and key in cache:
             out.append(cache[key])
             used[key] = cache[key]
             continue
-        seg = _cut(stream, j, t0, t1)
+        seg, j = _cut(stream, j, t0, t1)
         R = np.eye(3)
         alpha = np.zeros(3)
         beta = np.zeros(3)
@@ -289,11 +294,9 @@ def fit_gyro_bias(imu: list[ImuSample], poses: list[PoseMeasurement], *, q_IC: A
     dR_vo = [a.T @ b for a, b in itertools.pairwise(R_VI)]
     segs = []
     j = 0
-    for k in range(len(kept) - 1):
-        t0, t1 = kept[k].t_ns, kept[k + 1].t_ns
-        while j + 1 < len(stream) and stream[j + 1].t_ns <= t0:
-            j += 1
-        segs.append(_cut(stream, j, t0, t1))
+    for p0, p1 in itertools.pairwise(kept):
+        seg, j = _cut(stream, j, p0.t_ns, p1.t_ns)
+        segs.append(seg)
     b = np.zeros(3)
     use = np.ones(len(segs), dtype=bool)
     for it in range(iterations):

@@ -60,6 +60,10 @@ class PipelineStats:
     nis_sum: float = 0.0
     reasons: dict[str, int] = field(default_factory=dict)
 
+    def copy(self) -> PipelineStats:
+        """Return a copy whose ``reasons`` is its own."""
+        return dataclasses.replace(self, reasons=dict(self.reasons))
+
 
 def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:
     """Velocity (3,) [VO units/s] in V at the first pose: quadratic fit over ``span_s``."""
@@ -444,7 +448,7 @@ class FusionPipeline:
         variety, 24 cases: fused ATE up to 3.2x the VO's -> 1.44x).
         """
         saved = (list(self._window), deque(self._imu), len(self.records),
-                 dataclasses.replace(self.stats, reasons=dict(self.stats.reasons)),
+                 self.stats.copy(),
                  list(self._pending), self.phase, self.init_ns, self._map_id,
                  self._last_jump_ns)
         self._start_filter(a, metric_v0=True)
@@ -506,7 +510,7 @@ class FusionPipeline:
         self._count("scale_restart")
         at = next((r for r in self.records if r.t_ns == poses[0].t_ns), None)
         out = self.records[-1] if self.records else None  # the newest output
-        kept = dataclasses.replace(self.stats, reasons=dict(self.stats.reasons))
+        kept = self.stats.copy()
         td = self.filter.time_offset
         self.filter = Eskf(self.options.filter, self.noise)
         # the VO's clock offset goes on from the old filter's estimate (as a start: with its
