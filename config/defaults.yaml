@@ -30,6 +30,9 @@ filter:
   sigma_cam_position0: 0.02
   vo_sigma_p: 0.1
   vo_sigma_theta: 0.05
+  repivot: false
+  vo_error_sigma: 0.0
+  vo_error_tau_s: 2.0
   use_vo_covariance: false
   vo_relative: false
   vo_increment_sigma_p: 0.02

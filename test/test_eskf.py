@@ -61,7 +61,7 @@ def predicted_error(x0: NominalState, dx: np.ndarray) -> np.ndarray:
 
 BLOCKS = {"p": st.P, "theta": st.TH, "s": slice(st.S, st.S + 1), "theta_VW": st.TH_VW,
           "p_VW": st.P_VW, "theta_IC": st.TH_IC, "p_IC": st.P_IC, "v": st.V, "b_a": st.BA,
-          "b_g": st.BG}
+          "b_g": st.BG, "e_vo": st.E_VO}
 
 
 @pytest.mark.parametrize("block", list(BLOCKS))
@@ -868,3 +868,100 @@ def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
     from vio_ros.tools.common import load_options
     shipped = Path(__file__).resolve().parents[1] / "config" / "no_time_offset.yaml"
     assert not load_options(str(shipped)).filter.estimate_time_offset
+
+
+def _driving_filter(options: FilterOptions, seconds: float) -> tuple[Eskf, list[ImuSample]]:
+    """A filter anchored at the origin, driving straight at 10 m/s; ``seconds`` of IMU (200 Hz)."""
+    f = Eskf(options, ImuNoise())
+    x = NominalState()
+    x.v_WI = np.array([10.0, 0.0, 0.0])
+    x.s = math.log(2.0)
+    samples = [ImuSample(k * 5_000_000, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+               for k in range(int(seconds * 200) + 1)]
+    f.initialize(samples[0], x, f.default_sigmas(0.1))
+    f.anchor(PoseMeasurement(0, *measurement.predict(f.x)))
+    return f, samples
+
+
+def _predicted_position_cov(f: Eskf) -> np.ndarray:
+    """H P H^T of the position part of the next pose (3x3, VO units^2)."""
+    H = measurement.jacobian(f.x, f._rate(f.x), f.td_position_weight())[:3, f.active]
+    return np.asarray(H @ f.P @ H.T)
+
+
+def test_repivoting_changes_no_prediction_and_no_predicted_covariance() -> None:
+    """
+    Moving the scale's pivot to the camera is a change of parameters, not of the model.
+
+    60 m from the anchor, the pose's prediction and its covariance H P H^T stay as they were
+    (to rounding), while the lever arm of s in H (lambda R_VW (p_WC - p_pivot)) goes to zero.
+    """
+    f, samples = _driving_filter(FilterOptions(repivot=True), 6.0)
+    for s in samples[1:]:
+        f.propagate(s)
+    z0 = measurement.predict(f.x)
+    cov0 = _predicted_position_cov(f)
+    H0 = measurement.jacobian(f.x)
+    assert np.linalg.norm(H0[:3, st.S]) > 100.0  # 2 x 60 m: the pivot is far behind
+    f._repivot()
+    z1 = measurement.predict(f.x)
+    np.testing.assert_allclose(z1[0], z0[0], atol=1e-9)
+    np.testing.assert_allclose(z1[1], z0[1], atol=1e-12)
+    np.testing.assert_allclose(_predicted_position_cov(f), cov0, rtol=1e-9, atol=1e-12)
+    assert np.linalg.norm(measurement.jacobian(f.x)[:3, st.S]) < 1e-9
+    np.testing.assert_allclose(f.P, f.P.T, atol=1e-12)
+
+
+def test_repivoting_keeps_the_scale_walk_to_the_motion_since_the_last_pose() -> None:
+    """
+    Far from the anchor, lambda's random walk scales the whole way back to it without re-pivoting.
+
+    Poses every 0.1 s while driving 60 m: the next pose's predicted position std is then far
+    above what the 0.1 s since the last pose can explain with the pivot at the anchor, and close
+    to it with the pivot moved after each accepted pose.
+    """
+    stds = {}
+    for repivot in (False, True):
+        f, samples = _driving_filter(FilterOptions(repivot=repivot, scale_random_walk=0.01), 6.0)
+        truth = copy.deepcopy(f)
+        for k, s in enumerate(samples[1:], start=1):
+            f.propagate(s)
+            truth.propagate(s)
+            if k % 20 == 0:
+                z = PoseMeasurement(s.t_ns, *measurement.predict(truth.x))
+                assert f.update_pose(z).accepted
+        for s in samples[1:21]:  # 0.1 s on
+            f.propagate(ImuSample(s.t_ns + samples[-1].t_ns, s.w, s.a))
+        stds[repivot] = float(np.sqrt(np.trace(_predicted_position_cov(f)) / 3))
+    # scale walk 0.01 / sqrt(s) over 0.1 s at 60 m (x lambda 2): 0.38 VO units about the anchor
+    assert stds[False] > 0.2
+    assert stds[True] < 0.5 * stds[False]
+
+
+def test_the_vo_position_error_is_gauss_markov_and_measured_with_the_pose() -> None:
+    """
+    e_vo decays as exp(-dt / tau) at its stationary variance (sigma lambda)^2 between poses.
+
+    A pose offset from the prediction moves e_vo by its share of the residual (H's block is
+    the identity), and the state is only active with absolute poses.
+    """
+    o = FilterOptions(vo_error_sigma=0.1, vo_error_tau_s=0.5)
+    f, samples = _driving_filter(o, 1.0)
+    rows = [list(f.active).index(i) for i in range(st.E_VO.start, st.E_VO.stop)]
+    np.testing.assert_allclose(np.diag(f.P)[rows], (0.1 * 2.0) ** 2)  # in VO units (lambda 2)
+    f.x.e_vo = np.array([0.2, -0.1, 0.05])
+    e0 = f.x.e_vo.copy()
+    for s in samples[1:]:
+        f.propagate(s)
+    np.testing.assert_allclose(f.x.e_vo, e0 * math.exp(-1.0 / 0.5), rtol=1e-9)
+    np.testing.assert_allclose(np.diag(f.P)[rows], (0.1 * 2.0) ** 2, rtol=1e-2)
+    z_p, z_q = measurement.predict(f.x)
+    z = PoseMeasurement(samples[-1].t_ns, z_p + np.array([0.3, 0, 0]), z_q)
+    H, r = f._model(f.x, z)
+    K = f.P @ H.T @ np.linalg.inv(H @ f.P @ H.T + f.measurement_noise(z))
+    assert np.abs(K[rows] @ r).max() > 1e-3  # e_vo takes a share of the residual ...
+    before = f.x.e_vo.copy()
+    assert f.update_pose(z).accepted
+    np.testing.assert_allclose(f.x.e_vo - before, K[rows] @ r, rtol=1e-6)  # ... its gain's
+    g = Eskf(FilterOptions(vo_error_sigma=0.1, vo_relative=True), ImuNoise())
+    assert not set(range(st.E_VO.start, st.E_VO.stop)) & set(g.active.tolist())

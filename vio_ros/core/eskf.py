@@ -39,6 +39,8 @@ from vio_ros.core.geometry import (
     quat_conjugate,
     quat_multiply,
     quat_normalize,
+    quat_to_rot,
+    skew,
 )
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import FilterOptions, ImuNoise
@@ -149,6 +151,11 @@ class Eskf:
         self._vo_bias = self._rel and options.vo_increment_bias_sigma > 0.0
         if self._vo_bias:
             active += list(range(st.B_VO.start, st.B_VO.stop))
+        self._vo_err = not self._rel and options.vo_error_sigma > 0.0  # poses only
+        self._repivot_on = (options.repivot and not self._rel
+                            and options.estimate_vision_position)
+        if self._vo_err:
+            active += list(range(st.E_VO.start, st.E_VO.stop))
         self._td = options.estimate_time_offset and not self._rel  # poses only
         if self._td:
             active += [st.TD]
@@ -181,6 +188,11 @@ class Eskf:
                                    if st.B_VO.start <= d < st.B_VO.stop], dtype=int)
         self._tau_b = options.vo_increment_bias_tau_s
         self._qdiag[self._bvo_rows] = 2.0 * options.vo_increment_bias_sigma**2 / self._tau_b
+        # e_vo: Gauss-Markov in VO units, driving density 2 sigma^2 / tau (x lambda^2 below)
+        self._evo_rows = np.array([i for i, d in enumerate(active)
+                                   if st.E_VO.start <= d < st.E_VO.stop], dtype=int)
+        self._tau_e = options.vo_error_tau_s
+        self._qdiag[self._evo_rows] = 2.0 * options.vo_error_sigma**2 / self._tau_e
         self._n = n  # active error dims; with relative updates the clone's 6 follow in P
         # td is learned from the orientation only: the position's dependence on it (p + v td)
         # stays in the model, hence in S and in every other state's gain, but the position
@@ -288,6 +300,8 @@ class Eskf:
         self._qdiag_eff = self._qdiag.copy()
         if self._pvw_rows:
             self._qdiag_eff[self._pvw_rows] *= self.x.scale**2
+        if self._vo_err:
+            self._qdiag_eff[self._evo_rows] *= self.x.scale**2
 
     def default_sigmas(self, sigma_s: float, sigma_v: float | None = None) -> Array:
         """Return initial std devs (N_ERR,) from the options, ``sigma_s`` for s = ln(lambda)."""
@@ -305,6 +319,7 @@ class Eskf:
         sig[st.P_IC] = o.sigma_cam_position0
         sig[st.B_VO] = o.vo_increment_bias_sigma  # its stationary std
         sig[st.TD] = o.sigma_time_offset0
+        sig[st.E_VO] = o.vo_error_sigma  # metric: the anchor sets it in VO units
         return sig
 
     # ------------------------------------------------------------------ propagation
@@ -402,6 +417,12 @@ class Eskf:
             x.s = phi * x.s + (1.0 - phi) * x.m
             P[15, :] = phi * P[15, :] + (1.0 - phi) * P[im, :]
             P[:, 15] = phi * P[:, 15] + (1.0 - phi) * P[:, im]
+        if self._vo_err:  # e_vo -> exp(-dt / tau) e_vo
+            phi_e = math.exp(-dt / self._tau_e)
+            e = self._evo_rows
+            x.e_vo = phi_e * x.e_vo
+            P[e, :] *= phi_e
+            P[:, e] *= phi_e
         if self._vo_bias:  # b_vo -> exp(-dt / tau) b_vo
             phi_b = math.exp(-dt / self._tau_b)
             b = self._bvo_rows
@@ -559,8 +580,35 @@ class Eskf:
             return UpdateResult(z.t_ns, r, S, nis, False, "gated")
         self.updates += 1
         self.consecutive_rejections = 0
+        if self._repivot_on:
+            self._repivot()
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
         return UpdateResult(z.t_ns, r, S, nis, True)
+
+    def _repivot(self) -> None:
+        """
+        Move the scale's pivot to the camera now; p_VW and P follow, every prediction unchanged.
+
+        ``z_p = lambda R_VW (p_WC - p_pivot) + p_VW``: with the pivot at p' the same prediction
+        needs ``p_VW' = p_VW + lambda R_VW (p' - p_pivot)``, so the error state transforms as
+        ``dp_VW' = dp_VW + lambda R_VW d ds - lambda R_VW [d]x dth_VW`` (d = p' - p_pivot), and
+        P <- T P T^T with that T.
+        """
+        x = self.x
+        p_WC, _, _ = measurement.camera_at_pose_time(x, self._rate(x), self.td_position_weight())
+        d = p_WC - x.p_pivot
+        lam = x.scale
+        R_VW = quat_to_rot(x.q_VW)
+        J = np.zeros((3, st.N_ERR))
+        J[:, st.S] = lam * (R_VW @ d)
+        J[:, st.TH_VW] = -lam * R_VW @ skew(d)
+        Ja = J[:, self.active]
+        rows = self._pvw_rows
+        P = self.P
+        P[rows, :] += Ja @ P
+        P[:, rows] += P @ Ja.T
+        x.p_VW = x.p_VW + lam * (R_VW @ d)
+        x.p_pivot = p_WC
 
     def _rate(self, x: NominalState) -> Array | None:
         """
@@ -806,6 +854,12 @@ class Eskf:
             x.q_VW = quat_normalize(quat_multiply(z.q_VC, quat_conjugate(q_WC)))
         x.p_pivot = p_WC
         x.p_VW = z.p_VC.copy()
+        if self._vo_err:  # the anchor pose defines the frame: its error starts again
+            x.e_vo = np.zeros(3)
+            e = self._evo_rows
+            self.P[e, :] = 0.0
+            self.P[:, e] = 0.0
+            self.P[e, e] = (self.options.vo_error_sigma * x.scale) ** 2
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
                  sigma_s: float | None = None, scale: float | None = None) -> None:

@@ -1,7 +1,8 @@
 """
 The VO pose measurement model: camera pose in the VO frame V, position in VO units.
 
-``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW`` with ``p_WC = p_WI + R_WI p_IC``, and
+``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW + e_vo`` with ``p_WC = p_WI + R_WI p_IC`` (``e_vo``
+the VO's correlated position error when modelled, else 0), and
 ``z_q = q_VW ⊗ q_WI ⊗ q_IC``. Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
 rotation part expressed in V. With the VO's clock offset td estimated, the body pose is the one
 td after the stamp, to first order (``p_WI + v_WI td``, ``q_WI ⊗ Exp(w td)``); the position's
@@ -85,7 +86,7 @@ def predict(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> tuple[
     """
     R_VW = quat_to_rot(x.q_VW)
     p_WC, _, q_WI = camera_at_pose_time(x, w_I, f)
-    z_p = x.scale * (R_VW @ (p_WC - x.p_pivot)) + x.p_VW
+    z_p = x.scale * (R_VW @ (p_WC - x.p_pivot)) + x.p_VW + x.e_vo
     z_q = quat_multiply(quat_multiply(x.q_VW, q_WI), x.q_IC)
     return z_p, z_q
 
@@ -119,6 +120,7 @@ def jacobian(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> Array
     H[0:3, st.S] = Rp_WC  # dr_p/dds
     H[0:3, st.TH_VW] = -lam * R_VW @ skew(d)  # dr_p/ddth_VW (right perturbation, W)
     H[0:3, st.P_VW] = np.eye(3)  # dr_p/ddp_VW (VO units)
+    H[0:3, st.E_VO] = np.eye(3)  # dr_p/dde_vo (VO units)
     H[0:3, st.P_IC] = lam * R_VW @ R_WI  # dr_p/ddp_IC
     H[3:6, st.TH] = R_VW  # dr_th/ddth
     H[3:6, st.TH_VW] = R_VW  # dr_th/ddth_VW

@@ -83,6 +83,14 @@ class FilterOptions:
     sigma_cam_position0: float = 0.02  # initial std of p_IC when estimated [m]
     vo_sigma_p: float = 0.1  # VO position noise [m], scaled by lambda into VO units
     vo_sigma_theta: float = 0.05  # VO orientation noise [rad] (covers slow VO heading drift)
+    repivot: bool = False  # after each accepted pose the scale pivots about the camera there
+    # (p_pivot moved, p_VW and P transformed: the same prediction), so a change of lambda
+    # scales the VO's motion from here on, not the whole way back to the anchor
+    vo_error_sigma: float = 0.0  # a VO's position error is correlated over seconds, not
+    # white: a first-order Gauss-Markov state e_vo (in V) that each pose measures beside the
+    # camera's position, with this stationary std [m], scaled by lambda into VO units; absolute
+    # pose updates only; 0 = off (vo_sigma_p alone, white)
+    vo_error_tau_s: float = 2.0  # ... and its correlation time [s]
     use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
     vo_relative: bool = False  # measure the VO's motion between consecutive poses (the
     # previous pose's state cloned) instead of each pose in V: the VO's accumulated drift and
@@ -116,12 +124,13 @@ class FilterOptions:
                      "vo_increment_sigma_p", "vo_increment_sigma_theta",
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
-                     "reanchor_metric_sigma_s", "vo_increment_bias_tau_s",
+                     "reanchor_metric_sigma_s", "vo_increment_bias_tau_s", "vo_error_tau_s",
                      "sigma_time_offset0", "time_offset_hold_scale_sigma",
                      "time_offset_position_sigma"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
+                     "vo_error_sigma",
                      "diverged_window_s",
                      "vo_increment_sigma_rel",
                      "vision_rollpitch_random_walk",

@@ -1,15 +1,18 @@
 """
 Nominal state and error-state layout of the ESKF.
 
-Error state (33): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
-dm, db_vo, dtd.
+Error state (36): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
+dm, db_vo, dtd, de_vo.
 
 ``s`` is the log of the VO's unit now (what a pose measures); ``m`` the slowly varying mean it
 wanders about (first-order Gauss-Markov: s - m decays with a time constant), estimated only when
 the unit-wander model is on. ``b_vo`` is the VO's velocity error in the camera frame of an
 increment's first pose (first-order Gauss-Markov), estimated only with relative updates and
 ``vo_increment_bias_sigma`` > 0. ``td`` is the VO's clock offset the filter estimates (a pose
-stamped t shows the camera at IMU time t + td), only with ``estimate_time_offset``.
+stamped t shows the camera at IMU time t + td), only with ``estimate_time_offset``. ``e_vo`` is
+the VO's position error in V (VO units), correlated over seconds (first-order Gauss-Markov): a
+pose measures the camera's position plus it; estimated only with absolute pose updates and
+``vo_error_sigma`` > 0.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -37,7 +40,8 @@ P_IC = slice(25, 28)  # p_IC [m]
 M = 28  # m: the mean of s the VO's unit wanders about [-]
 B_VO = slice(29, 32)  # b_vo: the VO's velocity error over an increment (camera frame) [m/s]
 TD = 32  # td: a VO pose stamped t shows the camera at IMU time t + td [s]
-N_ERR = 33
+E_VO = slice(33, 36)  # e_vo: the VO's correlated position error in V [VO units]
+N_ERR = 36
 N_CLONE = 6  # the clone's error [dp, dth] after the active dims in P (relative updates)
 
 
@@ -84,6 +88,7 @@ class NominalState:
     clone: Clone | None = None  # the state at the previous VO pose (relative updates only)
     b_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO velocity error, camera [m/s]
     td: float = 0.0  # the VO's clock offset: a pose stamped t is the camera at t + td [s]
+    e_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO position error, V [VO units]
 
     @property
     def scale(self) -> float:
@@ -96,7 +101,7 @@ class NominalState:
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
                             self.p_pivot.copy(), self.m, self.clone, self.b_vo.copy(),
-                            self.td)
+                            self.td, self.e_vo.copy())
 
     def inject(self, dx: Array) -> None:
         """Apply an error-state correction ``dx`` (N_ERR,) to the nominal state in place."""
@@ -113,6 +118,7 @@ class NominalState:
         self.m = self.m + float(dx[M])
         self.b_vo = self.b_vo + dx[B_VO]
         self.td = self.td + float(dx[TD])
+        self.e_vo = self.e_vo + dx[E_VO]
 
     @property
     def R_WI(self) -> Array:
