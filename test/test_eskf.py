@@ -871,7 +871,7 @@ def test_the_clock_offset_is_not_estimated_with_relative_updates() -> None:
 
 
 def _driving_filter(options: FilterOptions, seconds: float) -> tuple[Eskf, list[ImuSample]]:
-    """A filter anchored at the origin, driving straight at 10 m/s; ``seconds`` of IMU (200 Hz)."""
+    """Return a filter anchored at the origin, driving at 10 m/s, and ``seconds`` of IMU."""
     f = Eskf(options, ImuNoise())
     x = NominalState()
     x.v_WI = np.array([10.0, 0.0, 0.0])
