@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from numpy.typing import NDArray
 from vio_ros.core import measurement
 from vio_ros.core import state as st
 from vio_ros.core.eskf import Eskf, ImuSample
-from vio_ros.core.evaluation.fusion import FusionInputs, run_fusion, true_scale
+from vio_ros.core.evaluation.fusion import FusionInputs, metrics, run_fusion, true_scale
 from vio_ros.core.geometry import (
     quat_exp,
     quat_multiply,
@@ -289,6 +290,48 @@ def test_scale_nees_and_nis_are_consistent_both_ways_with_the_true_noise_model()
     nees, nis = _monte_carlo_scale(options)
     assert 0.48 < float(np.mean(nees)) < 1.71, np.round(nees, 2)
     assert 3.0 < float(np.mean(nis)) < 12.0, np.round(nis, 2)
+
+
+def _innovation_split(**filter_options: float) -> dict[str, Any]:
+    """metrics.json's innovation keys for one simulated drive (lambda0 5 % off)."""
+    options = PipelineOptions()
+    for k, v in filter_options.items():
+        setattr(options.filter, k, v)
+    inputs = simulated_inputs(25.0, 1.7, 101)
+    assert inputs.gt is not None
+    options.init.initial_scale = 1.05 * true_scale(inputs.vo, inputs.gt, inputs.camera)
+    m = metrics(run_fusion(inputs, options), inputs)
+    return {k: m[k] for k in ("nis_mean", "nis_position_mean", "nis_rotation_mean",
+                              "innovation_rms", "innovation_sqrt_R", "innovation_sqrt_HPH")}
+
+
+def test_the_innovation_split_says_which_part_of_s_is_off() -> None:
+    """
+    The NIS per block and S split into the residuals, R and H P H^T (metrics.json).
+
+    With the simulation's own noise (0.02 m x lambda, 0.003 rad) the rotation block's NIS is
+    near its 3 dof (measured 3.18) and R is what was set; with the defaults (0.1 m, 0.05 rad)
+    the rotation residuals are a fifteenth of R and the NIS tiny. A scale walk 200 times
+    smaller shrinks the position's H P H^T (0.085 -> 0.053 VO units on x and z: the walk acts
+    about the pivot, 25 s of driving behind), R unchanged.
+    """
+    true = _innovation_split(imu_noise_inflation=1.0, vo_sigma_p=0.02, vo_sigma_theta=0.003,
+                             update_iterations=5)
+    np.testing.assert_allclose(true["innovation_sqrt_R"][3:], 0.003, rtol=1e-9)
+    # the position's is 0.02 m x the filter's lambda (1.7, above it in the start's transient)
+    assert 0.034 <= min(true["innovation_sqrt_R"][:3]) < 0.05
+    np.testing.assert_allclose(true["innovation_rms"][3:], 0.003, rtol=0.2)
+    assert 2.0 < true["nis_rotation_mean"] < 4.5
+    assert 0.5 < true["nis_position_mean"] < true["nis_mean"]
+    default = _innovation_split()
+    assert max(default["innovation_rms"][3:]) < 0.1 * min(default["innovation_sqrt_R"][3:])
+    assert default["nis_rotation_mean"] < 0.05 and default["nis_mean"] < 0.3
+    calm = _innovation_split(imu_noise_inflation=1.0, vo_sigma_p=0.02, vo_sigma_theta=0.003,
+                             update_iterations=5, scale_random_walk=1e-5)
+    hph = {k: float(np.linalg.norm(v["innovation_sqrt_HPH"][:3])) for k, v in
+           (("true", true), ("calm", calm))}
+    assert hph["calm"] < 0.75 * hph["true"]  # measured 0.089 against 0.136 (norm over x, y, z)
+    np.testing.assert_allclose(calm["innovation_sqrt_R"], true["innovation_sqrt_R"], rtol=0.01)
 
 
 def test_the_iterated_update_equals_the_ekf_for_a_linear_step_and_reaches_the_map() -> None:

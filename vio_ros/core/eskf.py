@@ -91,6 +91,7 @@ class UpdateResult:
     nis: float
     accepted: bool
     reason: str = ""  # "" when accepted, else "gated", "too_old", "future", "not_initialized"
+    R: Array | None = None  # the measurement noise used (6x6; S - R = H P H^T), when updated
 
 
 class FilterError(RuntimeError):
@@ -577,13 +578,13 @@ class Eskf:
             self.rejected += 1
             self.consecutive_rejections += 1
             self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
-            return UpdateResult(z.t_ns, r, S, nis, False, "gated")
+            return UpdateResult(z.t_ns, r, S, nis, False, "gated", R)
         self.updates += 1
         self.consecutive_rejections = 0
         if self._repivot_on:
             self._repivot()
         self.state_at_update = (z.t_ns, self.x.copy(), self.sigma())
-        return UpdateResult(z.t_ns, r, S, nis, True)
+        return UpdateResult(z.t_ns, r, S, nis, True, "", R)
 
     def _repivot(self) -> None:
         """

@@ -59,10 +59,27 @@ class PipelineStats:
     reanchors: int = 0
     nis_sum: float = 0.0
     reasons: dict[str, int] = field(default_factory=dict)
+    # the accepted VO updates' innovations split up (position in VO units, rotation in rad):
+    # NIS of each 3-dof block, and per axis the sums of r^2, of R's and of S's diagonal
+    innovations: int = 0
+    nis_position_sum: float = 0.0
+    nis_rotation_sum: float = 0.0
+    innovation_sq_sum: Array = field(default_factory=lambda: np.zeros(6))
+    noise_var_sum: Array = field(default_factory=lambda: np.zeros(6))
+    innovation_var_sum: Array = field(default_factory=lambda: np.zeros(6))
 
     def copy(self) -> PipelineStats:
-        """Return a copy whose ``reasons`` is its own."""
+        """Return a copy whose ``reasons`` is its own (the sums are rebound, never mutated)."""
         return dataclasses.replace(self, reasons=dict(self.reasons))
+
+    def add_innovation(self, r: Array, S: Array, R: Array) -> None:
+        """Add one accepted update's innovation ``r`` (6,), its covariance ``S`` and noise ``R``."""
+        self.innovations += 1
+        self.nis_position_sum += float(r[:3] @ np.linalg.solve(S[:3, :3], r[:3]))
+        self.nis_rotation_sum += float(r[3:] @ np.linalg.solve(S[3:, 3:], r[3:]))
+        self.innovation_sq_sum = self.innovation_sq_sum + r**2
+        self.noise_var_sum = self.noise_var_sum + np.diag(R)
+        self.innovation_var_sum = self.innovation_var_sum + np.diag(S)
 
 
 def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:
@@ -633,6 +650,8 @@ class FusionPipeline:
         if result.accepted:
             self.stats.updates += 1
             self.stats.nis_sum += result.nis
+            if result.R is not None:
+                self.stats.add_innovation(result.r, result.S, result.R)
         else:
             self.stats.rejected_updates += 1
             self._count(result.reason)

@@ -156,6 +156,11 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         # the VO update's NIS (6 dof: 6 when R and P are honest) and lambda's NEES (1 dof)
         "min_nis_mean": min(nis) if nis else None,
         "max_nis_mean": max(nis) if nis else None,
+        # ... its position and rotation blocks (3 dof each)
+        "min_nis_position_mean": min(vals("nis_position_mean"), default=None),
+        "max_nis_position_mean": max(vals("nis_position_mean"), default=None),
+        "min_nis_rotation_mean": min(vals("nis_rotation_mean"), default=None),
+        "max_nis_rotation_mean": max(vals("nis_rotation_mean"), default=None),
         "min_scale_nees_mean": min(nees) if nees else None,
         "max_scale_nees_mean": max(nees) if nees else None,
         "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
