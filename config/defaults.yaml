@@ -113,6 +113,7 @@ vo:
   descriptor_max_distance: 70
   ba_window: 6
   ba_fixed: 2
+  ba_every_keyframes: 1
   ba_max_iterations: 5
   ba_cost_tolerance: 1.0e-06
   ba_gyro_prior: true

@@ -327,6 +327,30 @@ def test_multi_view_points_get_every_keyframe_view(drive: EurocDataset) -> None:
     assert multi > two_view  # more views per point in the BA window
 
 
+def test_the_local_ba_runs_at_every_nth_keyframe(drive: EurocDataset) -> None:
+    """
+    ``ba_every_keyframes``: the window's BA at every n-th keyframe (ids divisible by n) only.
+
+    Every keyframe from the third on has a BA with 1; about half of them with 2, the drive
+    still tracked to its end in one map.
+    """
+    from vio_ros.core.options import OptionsError
+
+    runs = {}
+    for n in (1, 2):
+        vo = VisualOdometry(CameraModel.from_config(drive.camera), VoOptions(ba_every_keyframes=n))
+        res = run_vo(drive, vo=vo)
+        first = next(k for k, r in enumerate(res) if r.state is VoState.TRACKING)
+        assert all(r.state is VoState.TRACKING for r in res[first:]) and vo.map_id == 0
+        runs[n] = (vo.stats.keyframes, vo.stats.ba_runs)
+    kf1, ba1 = runs[1]
+    kf2, ba2 = runs[2]
+    assert kf1 > 20 and ba1 >= kf1 - 3  # the window needs 3 keyframes
+    assert abs(ba2 - kf2 / 2) <= 2
+    with pytest.raises(OptionsError, match="ba_every_keyframes"):
+        VoOptions(ba_every_keyframes=0).validate()
+
+
 def test_ba_holds_fixed_points_and_still_refines_the_poses() -> None:
     pb, t_true, X_true = _ba_problem(2)
     held = np.zeros(len(pb.points), dtype=bool)

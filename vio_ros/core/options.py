@@ -305,6 +305,9 @@ class VoOptions:
     # this Hamming distance from the map point's are dropped at keyframes [bits]
     ba_window: int = 6  # keyframes in the local bundle adjustment [-]
     ba_fixed: int = 2  # oldest keyframes of the window held fixed (gauge and scale) [-]
+    ba_every_keyframes: int = 1  # the local BA runs at every this many keyframes (the window
+    # still slides at each): 2 makes KITTI 06 about 8 % faster, but the KITTI 00 and V1_01
+    # renders' lambda and ATE worse (README) [-]
     ba_max_iterations: int = 5  # Levenberg-Marquardt iterations per local BA (bounded, so
     # tracking never stalls) [-]
     ba_cost_tolerance: float = 1e-6  # ... or fewer, once a step lowers the cost by less than
@@ -357,6 +360,7 @@ class VoOptions:
             elif not isinstance(value, bool):
                 _require(self, f.name, value > 0, "must be > 0")
         _require(self, "ba_fixed", self.ba_fixed < self.ba_window, "must be < ba_window")
+        _require(self, "ba_every_keyframes", self.ba_every_keyframes >= 1, "must be >= 1")
         _require(self, "keyframe_min_tracked_ratio", self.keyframe_min_tracked_ratio < 1.0,
                  "must be < 1")
         _require(self, "init_max_homography_ratio", self.init_max_homography_ratio <= 1.0,

@@ -671,7 +671,9 @@ class VisualOdometry:
                       np.full(n, lm.kfs[-1].id, np.int64), kp_uv[sel].copy(), desc[sel], tid)
 
     def _local_ba(self) -> None:
-        """Run the window's BA; drop the tracks of the points it rejected."""
+        """Run the window's BA (every ``ba_every_keyframes``); drop its rejected points' tracks."""
+        if self._map.kfs[-1].id % self.options.ba_every_keyframes:
+            return
         bad_pts = self._map.bundle_adjust(self.camera.K)
         if bad_pts is None:
             return
