@@ -94,6 +94,12 @@ class UpdateResult:
     R: Array | None = None  # the measurement noise used (6x6; S - R = H P H^T), when updated
 
 
+def _decay(P: Array, rows: Array, phi: float) -> None:
+    """Scale the ``rows`` of P and their columns by ``phi`` in place (a Gauss-Markov step)."""
+    P[rows, :] *= phi
+    P[:, rows] *= phi
+
+
 class FilterError(RuntimeError):
     """The filter was used out of order (e.g. an IMU stamp going back)."""
 
@@ -420,16 +426,12 @@ class Eskf:
             P[:, 15] = phi * P[:, 15] + (1.0 - phi) * P[:, im]
         if self._vo_err:  # e_vo -> exp(-dt / tau) e_vo
             phi_e = math.exp(-dt / self._tau_e)
-            e = self._evo_rows
             x.e_vo = phi_e * x.e_vo
-            P[e, :] *= phi_e
-            P[:, e] *= phi_e
+            _decay(P, self._evo_rows, phi_e)
         if self._vo_bias:  # b_vo -> exp(-dt / tau) b_vo
             phi_b = math.exp(-dt / self._tau_b)
-            b = self._bvo_rows
             x.b_vo = phi_b * x.b_vo
-            P[b, :] *= phi_b
-            P[:, b] *= phi_b
+            _decay(P, self._bvo_rows, phi_b)
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
         P.flat[:: P.shape[0] + 1] += self._qdiag_eff * dt
 
