@@ -41,7 +41,7 @@ from vio_ros.core.sim.imu_synth import (
 )
 from vio_ros.core.state import NominalState
 from vio_ros.tools import vio_fuse, vio_sweep, vio_synth_imu
-from vio_ros.tools.common import resolve_time_offset
+from vio_ros.tools.common import noise_note, resolve_time_offset
 
 
 def write_inputs(inputs: FusionInputs, d: Path) -> dict[str, str]:
@@ -88,9 +88,49 @@ def test_vio_fuse_writes_every_output_with_sane_metrics(
     assert m["vo_increment_sum_ratio"] < 0.3 and m["vo_increment_count"] > 300
     err = capsys.readouterr().err
     assert "drifts faster" not in err and "increments" not in err  # absolute poses: no note
+    assert "scatter more" not in err  # the default R is wider than the simulated VO's noise
+    assert m["innovation_sqrt_R"][3:] == pytest.approx([0.05] * 3)  # vo_sigma_theta
+    assert max(m["innovation_rms"][3:]) < 0.01  # the simulated 0.003 rad, and the state's
     rows = (out / "scale.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,lambda,sigma_lambda") and len(rows) > 100
     assert len(read_tum(out / "trajectory.tum")) == m["updates"] + m["rejected_updates"]
+
+
+def test_vio_fuse_says_when_the_vo_scatters_more_than_its_noise_option(
+        sim_drive: FusionInputs, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """
+    An R far below the VO's noise (0.02 m, 0.003 rad simulated): one line naming both options.
+
+    Without a truth too (the note reads the innovation split, not the truth).
+    """
+    f = write_inputs(sim_drive, tmp_path)
+    cfg = tmp_path / "tight.yaml"
+    cfg.write_text("filter:\n  vo_sigma_p: 0.004\n  vo_sigma_theta: 0.0005\n")
+    args = fuse_args(f, tmp_path / "o", "--config", str(cfg), "--no-plots")
+    gt = args.index("--gt")
+    assert vio_fuse.main(args[:gt] + args[gt + 2:]) == 0
+    err = capsys.readouterr().err
+    note = [line for line in err.splitlines() if "scatter more than the filter assumes" in line]
+    assert len(note) == 1, err
+    assert "filter.vo_sigma_p (x lambda)" in note[0] and "filter.vo_sigma_theta" in note[0]
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["innovation_rms"][3] > 2 * m["innovation_sqrt_R"][3] and m["nis_mean"] > 6.0
+
+
+def test_the_noise_note_reads_the_innovation_split() -> None:
+    """Residuals above 2x sqrt R, a NIS over 12 or a fifth of the poses gated; else None."""
+    calm = {"innovation_rms": [0.01] * 3 + [0.002] * 3, "innovation_sqrt_R": [0.1] * 3
+            + [0.05] * 3, "nis_mean": 0.3, "updates": 100, "rejection_reasons": {"gated": 3}}
+    assert noise_note("vio_run", calm) is None
+    assert noise_note("vio_run", {}) is None  # no updates: nothing to say
+    gated = dict(calm, rejection_reasons={"gated": 40})
+    assert "40 of 140 poses gated" in (noise_note("vio_run", gated) or "")
+    wide = dict(calm, innovation_rms=[0.3] * 3 + [0.002] * 3, nis_mean=20.0)
+    note = noise_note("vio_fuse", wide)
+    assert note is not None and note.startswith("vio_fuse: the VO's poses scatter more")
+    assert "position residuals 0.3 VO units RMS per axis against 0.1" in note
+    assert "rotation" not in note.split("NIS")[0]
+    assert "NIS 20.00" in (noise_note("vio_run", dict(calm, nis_mean=20.0)) or "")
 
 
 def test_vio_fuse_vo_scale_multiplies_the_true_scale(

@@ -369,8 +369,46 @@ def increment_note(prog: str, m: dict[str, Any], options: FilterOptions,
     return f"{prog}: measured against the truth, " + "; ".join(parts)
 
 
+def noise_note(prog: str, m: dict[str, Any], factor: float = 2.0) -> str | None:
+    """
+    Say when the VO's poses scatter more than the filter's R allows (no truth needed).
+
+    From ``m``'s innovation split (:func:`vio_ros.core.evaluation.fusion.innovation_metrics`):
+    the position or rotation residuals' RMS (mean over the axes) above ``factor`` x the
+    ``sqrt R`` assumed, a NIS mean above 12 (6 dof), or over a fifth of the poses gated
+    (``rejection_reasons``; the split counts the accepted ones only). Then the gate rejects
+    good poses and lambda trusts them too much. None otherwise (an R wider than the residuals
+    is the defaults' choice for VOs whose errors are correlated over seconds: see the README).
+    """
+    parts = []
+    taken, gated = m.get("updates") or 0, (m.get("rejection_reasons") or {}).get("gated", 0)
+    if gated > 0.2 * (taken + gated):
+        parts.append(f"{gated} of {taken + gated} poses gated")
+    rms, sqrt_r = m.get("innovation_rms"), m.get("innovation_sqrt_R")
+    for sl, what, name, scale, unit in ((slice(0, 3), "position", "vo_sigma_p (x lambda)", 1.0,
+                                         "VO units"),
+                                        (slice(3, 6), "rotation", "vo_sigma_theta", 1e3,
+                                         "mrad")):
+        if rms is None or sqrt_r is None:
+            break
+        got, assumed = float(np.mean(rms[sl])), float(np.mean(sqrt_r[sl]))
+        if got > factor * assumed:
+            parts.append(f"{what} residuals {got * scale:.3g} {unit} RMS per axis against "
+                         f"{assumed * scale:.3g} (filter.{name})")
+    nis = m.get("nis_mean")
+    if not parts and (nis is None or nis <= 12.0):
+        return None
+    return (f"{prog}: the VO's poses scatter more than the filter assumes: "
+            + ("; ".join(parts) + "; " if parts else "")
+            + f"NIS {nis if nis is not None else float('nan'):.2f} (6 when consistent; "
+            f"position {m.get('nis_position_mean') or 0.0:.2f}, rotation "
+            f"{m.get('nis_rotation_mean') or 0.0:.2f} of 3 each): the gate drops good poses "
+            f"and lambda trusts them too much; widen filter.vo_sigma_p / vo_sigma_theta")
+
+
 def print_truth_notes(prog: str, m: dict[str, Any], options: FilterOptions) -> None:
-    """Print :func:`drift_note` and :func:`increment_note` to stderr, those that say something."""
-    for note in (drift_note(prog, m, options), increment_note(prog, m, options)):
+    """Print :func:`drift_note`, :func:`increment_note` and :func:`noise_note`, those that speak."""
+    for note in (drift_note(prog, m, options), increment_note(prog, m, options),
+                 noise_note(prog, m)):
         if note:
             print(note, file=sys.stderr)
