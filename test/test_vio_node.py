@@ -157,6 +157,13 @@ def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInput
         # within 3 sigma, sigma below its 0.05 s prior
         td, sd = (float(v) for v in values["time_offset_estimate_s"].split(" +- "))
         assert abs(td) < 3.0 * sd and 0.0 < sd < 0.05
+        # the innovation split up, as vio_fuse's metrics.json has it: the default R (0.1 m x
+        # lambda 2.5, 0.05 rad) is wider than the simulated VO's 0.02 m, 0.003 rad
+        sqrt_r = [float(v) for v in values["innovation_sqrt_R"].split()]
+        rms = [float(v) for v in values["innovation_rms"].split()]
+        assert len(sqrt_r) == len(rms) == 6
+        assert sqrt_r[3:] == pytest.approx([0.05] * 3) and max(rms[3:]) < 0.01
+        assert 0.0 < float(values["nis_rotation_mean"]) < float(values["nis_mean"]) < 3.0
     finally:
         rig.close()
 

@@ -17,6 +17,7 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 
@@ -80,6 +81,29 @@ class PipelineStats:
         self.innovation_sq_sum = self.innovation_sq_sum + r**2
         self.noise_var_sum = self.noise_var_sum + np.diag(R)
         self.innovation_var_sum = self.innovation_var_sum + np.diag(S)
+
+    def innovation_summary(self) -> dict[str, Any]:
+        """
+        Split up the accepted VO updates' innovations: what makes the NIS what it is.
+
+        ``nis_position_mean`` / ``nis_rotation_mean``: the NIS of each 3-dof block (3 each when
+        consistent); per axis (VO-frame position [VO units], then rotation [rad]):
+        ``innovation_rms`` (the residuals), ``innovation_sqrt_R`` (the measurement noise
+        assumed) and ``innovation_sqrt_HPH`` (the filter's own share of S = H P H^T + R), each
+        the square root of the mean over the updates (lists of 6). Residuals well below both say
+        R is too large; H P H^T above the residuals that the filter holds its own state too
+        uncertain. Every value None before the first accepted update.
+        """
+        n = self.innovations
+        if n == 0:
+            return dict.fromkeys(("nis_position_mean", "nis_rotation_mean", "innovation_rms",
+                                  "innovation_sqrt_R", "innovation_sqrt_HPH"))
+        hph = np.maximum(self.innovation_var_sum - self.noise_var_sum, 0.0) / n
+        return {"nis_position_mean": self.nis_position_sum / n,
+                "nis_rotation_mean": self.nis_rotation_sum / n,
+                "innovation_rms": np.sqrt(self.innovation_sq_sum / n).tolist(),
+                "innovation_sqrt_R": np.sqrt(self.noise_var_sum / n).tolist(),
+                "innovation_sqrt_HPH": np.sqrt(hph).tolist()}
 
 
 def vo_velocity(poses: list[PoseMeasurement], span_s: float = 1.0) -> Array:

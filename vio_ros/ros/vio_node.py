@@ -588,6 +588,11 @@ class VioNode(Node):
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),
             "scale_restarts": str(st.reasons.get("scale_restart", 0)),  # lambda0 re-check
+            # the accepted updates' NIS (6 dof) and its split (PipelineStats.innovation_summary):
+            # each block's NIS (3 dof), per axis the residuals' RMS, the sqrt R assumed and the
+            # filter's own sqrt H P H^T (VO-frame position [VO units], then rotation [rad])
+            "nis_mean": f"{st.nis_sum / st.updates:.3f}" if st.updates else "nan",
+            **_innovation_values(st.innovation_summary()),
             "out_of_order_vo": str(st.reasons.get("out_of_order", 0)),
             # the camera calibration in use (vio_calibrate: offset, rotation, focal length)
             "time_offset_s": f"{self._offset_ns * 1e-9:.6f}",
@@ -676,6 +681,19 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
             if rclpy.ok():
                 raise
     return code
+
+
+def _innovation_values(summary: dict[str, Any]) -> dict[str, str]:
+    """Diagnostic strings of :meth:`PipelineStats.innovation_summary` ("nan" before updates)."""
+    out = {}
+    for key, value in summary.items():
+        if value is None:
+            out[key] = "nan"
+        elif isinstance(value, list):
+            out[key] = " ".join(f"{v:.6g}" for v in value)
+        else:
+            out[key] = f"{value:.3f}"
+    return out
 
 
 if __name__ == "__main__":

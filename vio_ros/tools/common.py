@@ -373,7 +373,7 @@ def noise_note(prog: str, m: dict[str, Any], factor: float = 2.0) -> str | None:
     """
     Say when the VO's poses scatter more than the filter's R allows (no truth needed).
 
-    From ``m``'s innovation split (:func:`vio_ros.core.evaluation.fusion.innovation_metrics`):
+    From ``m``'s innovation split (:meth:`vio_ros.core.pipeline.PipelineStats.innovation_summary`):
     the position or rotation residuals' RMS (mean over the axes) above ``factor`` x the
     ``sqrt R`` assumed, a NIS mean above 12 (6 dof), or over a fifth of the poses gated
     (``rejection_reasons``; the split counts the accepted ones only). Then the gate rejects

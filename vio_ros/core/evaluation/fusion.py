@@ -20,7 +20,7 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
-from vio_ros.core.pipeline import FusionPipeline, FusionRecord, Phase, PipelineStats
+from vio_ros.core.pipeline import FusionPipeline, FusionRecord, Phase
 from vio_ros.core.scale_check import ScaleCheck
 from vio_ros.core.trajectory import Trajectory
 
@@ -219,7 +219,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "rejected_updates": stats.rejected_updates,
         "reanchors": stats.reanchors,
         "nis_mean": stats.nis_sum / stats.updates if stats.updates else None,
-        **innovation_metrics(stats),
+        **stats.innovation_summary(),  # the innovation split up (PipelineStats)
         "runtime_s": result.runtime_s,
         "final_scale": recs[-1].scale if recs else None,
         "final_scale_sigma": recs[-1].scale_sigma if recs else None,
@@ -295,29 +295,6 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     out.update(_truth_jumps(gt, span, t0))
     out.update(_mean_unit_metrics(recs, t, lam))
     return out
-
-
-def innovation_metrics(stats: PipelineStats) -> dict[str, Any]:
-    """
-    Split up the accepted VO updates' innovations: what makes the NIS what it is.
-
-    ``nis_position_mean`` / ``nis_rotation_mean``: the NIS of each 3-dof block of the innovation
-    (3 each when consistent); per axis (VO-frame position [VO units], then rotation [rad]):
-    ``innovation_rms`` (the residuals), ``innovation_sqrt_R`` (the measurement noise assumed) and
-    ``innovation_sqrt_HPH`` (the filter's own share of S = H P H^T + R), each the square root of
-    the mean over the updates. Residuals well below both say R is too large; H P H^T above the
-    residuals says the filter's own state is held too uncertain. None without updates.
-    """
-    n = stats.innovations
-    if n == 0:
-        return dict.fromkeys(("nis_position_mean", "nis_rotation_mean", "innovation_rms",
-                              "innovation_sqrt_R", "innovation_sqrt_HPH"))
-    hph = np.maximum(stats.innovation_var_sum - stats.noise_var_sum, 0.0) / n
-    return {"nis_position_mean": stats.nis_position_sum / n,
-            "nis_rotation_mean": stats.nis_rotation_sum / n,
-            "innovation_rms": np.sqrt(stats.innovation_sq_sum / n).tolist(),
-            "innovation_sqrt_R": np.sqrt(stats.noise_var_sum / n).tolist(),
-            "innovation_sqrt_HPH": np.sqrt(hph).tolist()}
 
 
 def _mean_unit_metrics(recs: list[FusionRecord], t: Array, lam: float) -> dict[str, Any]:
