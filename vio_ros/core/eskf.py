@@ -94,6 +94,13 @@ class UpdateResult:
     R: Array | None = None  # the measurement noise used (6x6; S - R = H P H^T), when updated
 
 
+def _restart_dims(P: Array, rows: Array | list[int] | int, var: Array | float) -> None:
+    """Give P's ``rows`` (and columns) the variances ``var``, uncorrelated with the rest."""
+    P[rows, :] = 0.0
+    P[:, rows] = 0.0
+    P[rows, rows] = var
+
+
 def _decay(P: Array, rows: Array, phi: float) -> None:
     """Scale the ``rows`` of P and their columns by ``phi`` in place (a Gauss-Markov step)."""
     P[rows, :] *= phi
@@ -859,10 +866,7 @@ class Eskf:
         x.p_VW = z.p_VC.copy()
         if self._vo_err:  # the anchor pose defines the frame: its error starts again
             x.e_vo = np.zeros(3)
-            e = self._evo_rows
-            self.P[e, :] = 0.0
-            self.P[:, e] = 0.0
-            self.P[e, e] = (self.options.vo_error_sigma * x.scale) ** 2
+            _restart_dims(self.P, self._evo_rows, (self.options.vo_error_sigma * x.scale) ** 2)
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
                  sigma_s: float | None = None, scale: float | None = None) -> None:
@@ -909,15 +913,11 @@ class Eskf:
             sig = self.default_sigmas(1.0)
             for i, dim in enumerate(self.active):
                 if st.TH_VW.start <= dim < st.P_VW.stop:
-                    self.P[i, :] = 0.0
-                    self.P[:, i] = 0.0
-                    self.P[i, i] = sig[dim] ** 2
+                    _restart_dims(self.P, i, sig[dim] ** 2)
             if sigma_s is None:
                 self.P[st.S, st.S] = max(self.P[st.S, st.S], o.reanchor_sigma_s**2)
             else:  # lambda of the new map was measured: its error is independent of the rest
-                self.P[st.S, :] = 0.0
-                self.P[:, st.S] = 0.0
-                self.P[st.S, st.S] = sigma_s**2
+                _restart_dims(self.P, st.S, sigma_s**2)
             if self._wander:  # a new unit: its mean starts again from it
                 if sigma_s is None:
                     self.P[st.S, st.S] = max(self.P[st.S, st.S] - o.scale_wander_sigma**2,

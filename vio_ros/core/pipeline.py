@@ -73,6 +73,11 @@ class PipelineStats:
         """Return a copy whose ``reasons`` is its own (the sums are rebound, never mutated)."""
         return dataclasses.replace(self, reasons=dict(self.reasons))
 
+    @property
+    def nis_mean(self) -> float | None:
+        """Return the accepted VO updates' mean NIS (6 dof), None before the first."""
+        return self.nis_sum / self.updates if self.updates else None
+
     def add_innovation(self, r: Array, S: Array, R: Array) -> None:
         """Add one accepted update's innovation ``r`` (6,), its covariance ``S`` and noise ``R``."""
         self.innovations += 1

@@ -591,8 +591,7 @@ class VioNode(Node):
             # the accepted updates' NIS (6 dof) and its split (PipelineStats.innovation_summary):
             # each block's NIS (3 dof), per axis the residuals' RMS, the sqrt R assumed and the
             # filter's own sqrt H P H^T (VO-frame position [VO units], then rotation [rad])
-            "nis_mean": f"{st.nis_sum / st.updates:.3f}" if st.updates else "nan",
-            **_innovation_values(st.innovation_summary()),
+            **_innovation_values({"nis_mean": st.nis_mean, **st.innovation_summary()}),
             "out_of_order_vo": str(st.reasons.get("out_of_order", 0)),
             # the camera calibration in use (vio_calibrate: offset, rotation, focal length)
             "time_offset_s": f"{self._offset_ns * 1e-9:.6f}",

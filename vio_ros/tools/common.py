@@ -384,13 +384,10 @@ def noise_note(prog: str, m: dict[str, Any], factor: float = 2.0) -> str | None:
     taken, gated = m.get("updates") or 0, (m.get("rejection_reasons") or {}).get("gated", 0)
     if gated > 0.2 * (taken + gated):
         parts.append(f"{gated} of {taken + gated} poses gated")
-    rms, sqrt_r = m.get("innovation_rms"), m.get("innovation_sqrt_R")
-    for sl, what, name, scale, unit in ((slice(0, 3), "position", "vo_sigma_p (x lambda)", 1.0,
-                                         "VO units"),
-                                        (slice(3, 6), "rotation", "vo_sigma_theta", 1e3,
-                                         "mrad")):
-        if rms is None or sqrt_r is None:
-            break
+    rms, sqrt_r = m.get("innovation_rms") or [], m.get("innovation_sqrt_R") or []
+    blocks = ((slice(0, 3), "position", "vo_sigma_p (x lambda)", 1.0, "VO units"),
+              (slice(3, 6), "rotation", "vo_sigma_theta", 1e3, "mrad"))
+    for sl, what, name, scale, unit in blocks if rms and sqrt_r else ():
         got, assumed = float(np.mean(rms[sl])), float(np.mean(sqrt_r[sl]))
         if got > factor * assumed:
             parts.append(f"{what} residuals {got * scale:.3g} {unit} RMS per axis against "

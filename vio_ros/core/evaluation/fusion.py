@@ -218,7 +218,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "updates": stats.updates,
         "rejected_updates": stats.rejected_updates,
         "reanchors": stats.reanchors,
-        "nis_mean": stats.nis_sum / stats.updates if stats.updates else None,
+        "nis_mean": stats.nis_mean,
         **stats.innovation_summary(),  # the innovation split up (PipelineStats)
         "runtime_s": result.runtime_s,
         "final_scale": recs[-1].scale if recs else None,
