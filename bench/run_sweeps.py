@@ -152,7 +152,17 @@ def main() -> int:
         print(f"{name:15s} cases whose truth jumps in speed in the first 30 s: "
               f"{s.get('cases_truth_jump_first_30s')}; slowest t5 among the others: "
               f"{s.get('max_t_within_5pct_without_truth_jump')} s")
+    print()
+    for name, (s, _ok) in table.items():  # where the fused ATE's excess lies
+        print(f"{name:15s} largest fused ATE / VO oracle: every record "
+              f"{_fmt(s.get('max_ate_ratio'))}, causal records "
+              f"{_fmt(s.get('max_ate_ratio_causal'))}, "
+              f"from 10 s after the filter start {_fmt(s.get('max_ate_ratio_after_10s'))}")
     return 0
+
+
+def _fmt(v: object) -> str:
+    return "-" if v is None else f"{float(v):.2f}"  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":

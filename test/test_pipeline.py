@@ -28,6 +28,47 @@ def _feed(p: FusionPipeline, inputs: FusionInputs) -> None:
         p.add_imu(s)
 
 
+def test_the_fused_ate_is_split_into_the_causal_output_and_after_the_start(
+        sim_drive: FusionInputs) -> None:
+    """ate_se3_causal_m leaves the window's replay out; ate_se3_after_10s_m starts 10 s in."""
+    from vio_ros.core.evaluation.alignment import ate_rms, umeyama
+    from vio_ros.core.evaluation.fusion import common_camera_positions, fused_span, metrics
+    from vio_ros.core.evaluation.sweep import CaseResult, SweepCase, summarize
+
+    r = run_fusion(sim_drive, PipelineOptions())
+    m = metrics(r, sim_drive)
+    gt = sim_drive.gt
+    assert gt is not None
+    recs = [x for x in r.records if gt.t_ns[0] <= x.t_ns <= gt.t_ns[-1]]
+    replayed = np.array([x.replayed for x in recs])
+    assert 10 < replayed.sum() < len(recs) - 200  # the drive's start window is replayed
+    t = np.array([x.t_ns for x in recs], dtype=np.int64)
+    P = np.array([x.p_WI for x in recs])
+    G = gt.interpolate(t).p
+
+    def ate(keep: np.ndarray) -> float:
+        return ate_rms(P[keep], G[keep], umeyama(P[keep], G[keep], with_scale=False))
+
+    everything = np.ones(len(recs), dtype=bool)
+    assert m["ate_se3_m"] == pytest.approx(ate(everything), rel=1e-9)
+    assert m["ate_se3_causal_m"] == pytest.approx(ate(~replayed), rel=1e-9)
+    assert m["ate_se3_causal_m"] != pytest.approx(m["ate_se3_m"], rel=1e-6)
+    late = t >= t[0] + 10_000_000_000
+    assert 100 < late.sum() <= len(recs) - 100
+    assert m["ate_se3_after_10s_m"] == pytest.approx(ate(late), rel=1e-9)
+    span = fused_span(sim_drive)
+    assert span is not None
+    vo_c, gt_c = common_camera_positions(r.vo, gt, sim_drive.camera, (int(t[0]) + 10**10, span[1]))
+    assert m["vo_ate_sim3_after_10s_m"] == pytest.approx(
+        ate_rms(vo_c, gt_c, umeyama(vo_c, gt_c)), rel=1e-9)
+    assert m["vo_ate_sim3_after_10s_m"] != pytest.approx(m["vo_ate_sim3_m"], rel=1e-6)
+    s = summarize([CaseResult(SweepCase(1.0, None), m, np.zeros(0), np.zeros(0))])
+    assert s["max_ate_ratio_causal"] == pytest.approx(
+        m["ate_se3_causal_m"] / m["vo_ate_sim3_m"], rel=1e-12)
+    assert s["max_ate_ratio_after_10s"] == pytest.approx(
+        m["ate_se3_after_10s_m"] / m["vo_ate_sim3_after_10s_m"], rel=1e-12)
+
+
 def test_bad_vo_quaternions_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
     p = make(sim_drive)
     for s in list(sim_drive.imu.samples())[:400]:

@@ -256,7 +256,9 @@ def metrics(result: FusionResult, inputs: FusionInputs,
                                   "t_within_5pct", "t_within_2pct", "sigma_coverage",
                                   "sigma_coverage_after_t5", "scale_nees_mean",
                                   "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m",
-                                  "truth_speed_jumps", "truth_first_speed_jump_s")))
+                                  "ate_se3_causal_m", "ate_se3_after_10s_m",
+                                  "vo_ate_sim3_after_10s_m", "truth_speed_jumps",
+                                  "truth_first_speed_jump_s")))
         return out
     span = fused_span(inputs)
     lam = true_scale(result.vo, gt, inputs.camera, span)
@@ -273,6 +275,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     fused = np.array([r.p_WI for r in all_recs]).reshape(-1, 3)
     g_body = gt.interpolate(np.array([r.t_ns for r in all_recs], dtype=np.int64))
     vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera, span)
+    out.update(_ate_split(result, inputs, all_recs, g_body.p, span))
     out.update({
         "true_scale": lam,
         "final_scale_error": float(err[-1]),
@@ -294,6 +297,49 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     })
     out.update(_truth_jumps(gt, span, t0))
     out.update(_mean_unit_metrics(recs, t, lam))
+    return out
+
+
+ATE_LATE_S = 10.0  # ``ate_se3_after_10s_m``: from this long after the first record [s]
+
+
+def _ate_split(result: FusionResult, inputs: FusionInputs, recs: list[FusionRecord],
+               g_p: Array, span: tuple[int, int] | None) -> dict[str, Any]:
+    """
+    Split the fused ATE: the causal records only, and the records from ATE_LATE_S on.
+
+    ``recs``: the records inside the truth, ``g_p`` (N, 3) the truth's body positions at
+    them [m]. ``ate_se3_m`` is over every record, the initialisation window's replay
+    included: that replay re-estimates the past once the filter starts (vio_fuse writes it),
+    while a live node published a dead reckoning then. ``ate_se3_causal_m`` leaves the replay
+    out (as the scale metrics do). ``ate_se3_after_10s_m`` starts ATE_LATE_S after the first
+    record, with the VO's Sim(3) ATE over the same poses (``vo_ate_sim3_after_10s_m``) to
+    compare with: it separates the start's lambda transient from the rest. None where fewer
+    than 3 records (or VO poses) are left.
+    """
+    def ate(keep: NDArray[np.bool_]) -> float | None:
+        if int(keep.sum()) < 3:
+            return None
+        p = np.array([r.p_WI for r in recs]).reshape(-1, 3)[keep]
+        return ate_rms(p, g_p[keep], umeyama(p, g_p[keep], with_scale=False))
+
+    t = np.array([r.t_ns for r in recs], dtype=np.int64)
+    causal = np.array([not r.replayed for r in recs], dtype=bool)
+    out: dict[str, Any] = {"ate_se3_causal_m": ate(causal), "ate_se3_after_10s_m": None,
+                           "vo_ate_sim3_after_10s_m": None}
+    if len(t) == 0 or span is None:
+        return out
+    late_ns = int(t[0]) + int(ATE_LATE_S * 1e9)
+    out["ate_se3_after_10s_m"] = ate(t >= late_ns)
+    gt = inputs.gt
+    assert gt is not None
+    if out["ate_se3_after_10s_m"] is not None and late_ns < span[1]:
+        try:
+            vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera,
+                                                 (max(span[0], late_ns), span[1]))
+        except DataError:
+            return out
+        out["vo_ate_sim3_after_10s_m"] = ate_rms(vo_c, gt_c, umeyama(vo_c, gt_c))
     return out
 
 

@@ -129,8 +129,12 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
     cov = [r.metrics.get("sigma_coverage") for r in results]
     cov_t5 = [r.metrics.get("sigma_coverage_after_t5") for r in results]
     nis, nees = vals("nis_mean"), vals("scale_nees_mean")
-    ate_ratio = [r.metrics["ate_se3_m"] / r.metrics["vo_ate_sim3_m"] for r in results
-                 if r.metrics.get("ate_se3_m") is not None and r.metrics.get("vo_ate_sim3_m")]
+
+    def ratios(ate: str, vo: str) -> list[float]:
+        return [r.metrics[ate] / r.metrics[vo] for r in results
+                if r.metrics.get(ate) is not None and r.metrics.get(vo)]
+
+    ate_ratio = ratios("ate_se3_m", "vo_ate_sim3_m")
     return {
         "cases": len(results),
         "independent_experiments": independent_experiments(results),
@@ -164,6 +168,11 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "min_scale_nees_mean": min(nees) if nees else None,
         "max_scale_nees_mean": max(nees) if nees else None,
         "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
+        # ... the causal records only (no replay of the initialisation window), and from 10 s
+        # after the filter start against the VO's Sim(3) ATE over the same poses
+        "max_ate_ratio_causal": max(ratios("ate_se3_causal_m", "vo_ate_sim3_m"), default=None),
+        "max_ate_ratio_after_10s": max(ratios("ate_se3_after_10s_m", "vo_ate_sim3_after_10s_m"),
+                                       default=None),
         "max_ate_se3_m": max(vals("ate_se3_m")) if vals("ate_se3_m") else None,
         "vo_ate_sim3_m": vals("vo_ate_sim3_m")[0] if vals("vo_ate_sim3_m") else None,
     } | _mean_unit_summary(results)
