@@ -215,6 +215,14 @@ def test_too_old_and_future_measurements_are_rejected_and_counted() -> None:
         f.propagate(ImuSample(k * 5_000_000, samples[0].w, samples[0].a))
     assert f.update_pose(PoseMeasurement(samples[1].t_ns, np.zeros(3), q)).reason == "too_old"
     assert f.rejected == 2
+    # the bound: buffer_duration_s back, and at most one snapshot interval (20 samples, 0.1 s)
+    # more; a pose 0.21 s old is past both, one 0.05 s old is applied
+    t_now = f.t_ns
+    assert t_now is not None
+    assert f.update_pose(PoseMeasurement(t_now - 210_000_000, np.zeros(3), q)).reason \
+        == "too_old"
+    p_pred, q_pred = measurement.predict(f.x)
+    assert f.update_pose(PoseMeasurement(t_now - 50_000_000, p_pred, q_pred)).accepted
 
 
 def test_nis_gate_rejects_a_spike() -> None:

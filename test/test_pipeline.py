@@ -76,7 +76,12 @@ def test_bad_vo_quaternions_are_counted_not_fatal(sim_drive: FusionInputs) -> No
     t = int(sim_drive.imu.t_ns[10])
     p.add_vo(PoseMeasurement(t, np.zeros(3), np.zeros(4)))
     p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([2.0, 0.0, 0.0, 0.0])))
-    assert p.stats.reasons["bad_quaternion"] == 2 and p.stats.vo_poses == 0
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([0.85, 0.0, 0.0, 0.0])))
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([1.15, 0.0, 0.0, 0.0])))
+    assert p.stats.reasons["bad_quaternion"] == 4 and p.stats.vo_poses == 0
+    p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([np.nan, 0.0, 0.0, 0.0])))
+    p.add_vo(PoseMeasurement(t, np.array([0.0, np.inf, 0.0]), np.array([1.0, 0.0, 0.0, 0.0])))
+    assert p.stats.reasons["non_finite"] == 2 and p.stats.vo_poses == 0
     p.add_vo(PoseMeasurement(t, np.zeros(3), np.array([1.0001, 0.0, 0.0, 0.0])))
     assert p.stats.vo_poses == 1  # rounding is normalised, not rejected
 
@@ -148,6 +153,26 @@ def test_vo_spike_is_gated_and_counted(sim_drive: FusionInputs) -> None:
         p.add_imu(s)
     assert p.stats.rejected_updates == 1 and p.stats.reasons == {"gated": 1}
     assert p.stats.reanchors == 0
+
+
+@pytest.mark.parametrize("limit", [5, 2])
+def test_a_vo_jump_is_gated_that_many_times_then_reanchored(sim_drive: FusionInputs,
+                                                            limit: int) -> None:
+    """From pose 300 on the VO sits 20 m off: max_consecutive_rejections gated, then one anchor."""
+    o = PipelineOptions()
+    o.filter.max_consecutive_rejections = limit
+    p = make(sim_drive, o)
+    vo = sim_drive.vo
+    j = 0
+    for s in sim_drive.imu.samples():
+        while j < len(vo) and vo.t_ns[j] <= s.t_ns:
+            pos = vo.p[j] + (np.array([20.0, 0, 0]) if j >= 300 else 0.0)
+            p.add_vo(PoseMeasurement(int(vo.t_ns[j]), pos, vo.q[j]))
+            j += 1
+        p.add_imu(s)
+    assert p.stats.reasons == {"gated": limit} and p.stats.rejected_updates == limit
+    assert p.stats.reanchors == 1
+    assert p.records[-1].accepted
 
 
 def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None:

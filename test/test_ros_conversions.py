@@ -92,9 +92,18 @@ def test_vo_pose_conversion() -> None:
     R = cv.pose_from_msg(msg).R
     assert R is not None
     np.testing.assert_allclose(R, cov)
-    msg.pose.pose.orientation.w = 2.0
-    with pytest.raises(cv.MessageError, match="orientation: quaternion norm"):
-        cv.pose_from_msg(msg)
+    msg.pose.pose.orientation.w = 1.005  # rounding: normalised
+    np.testing.assert_allclose(cv.pose_from_msg(msg).q_VC, [1.0, 0.0, 0.0, 0.0])
+    for w in (2.0, 1.05, 0.95):
+        msg.pose.pose.orientation.w = w
+        with pytest.raises(cv.MessageError, match="orientation: quaternion norm"):
+            cv.pose_from_msg(msg)
+    msg.pose.pose.orientation.w = 1.0
+    for bad, problem in ((np.diag([0.01, -0.01, 0.01, 1e-3, 1e-3, 1e-3]), "not positive definite"),
+                         (np.diag([0.01] * 5 + [np.nan]), "NaN or Inf")):
+        msg.pose.covariance = bad.reshape(-1).tolist()
+        with pytest.raises(cv.MessageError, match=f"vo_pose: pose.covariance: {problem}"):
+            cv.pose_from_msg(msg)
 
 
 def test_odometry_covariances_follow_rep103() -> None:
@@ -115,6 +124,12 @@ def test_odometry_covariances_follow_rep103() -> None:
     np.testing.assert_allclose([tw.x, tw.y, tw.z], quat_to_rot(q).T @ v_W)
     tc = np.array(msg.twist.covariance).reshape(6, 6)
     assert np.all(np.linalg.eigvalsh(tc) > 0)
+    R = quat_to_rot(q)
+    np.testing.assert_allclose(tc[0:3, 0:3], R.T @ P[3:6, 3:6] @ R, atol=1e-12)  # body frame
+    np.testing.assert_allclose(tc[3:6, 3:6], 1e-4 * np.eye(3))
+    for w in (1.001, float("nan")):
+        msg.pose.pose.orientation.w = w
+        assert not cv.quaternion_is_valid(msg)
 
 
 def test_vo_pose_message_round_trip() -> None:

@@ -297,8 +297,7 @@ class FusionPipeline:
             return
         self._last_vo_ns = pose.t_ns
         self.stats.vo_poses += 1
-        self._pending.append(pose)
-        self._pending.sort(key=lambda p: p.t_ns)
+        self._pending.append(pose)  # in stamp order: an older one was dropped above
         self._flush_pending()
 
     def finish(self) -> None:
