@@ -182,3 +182,41 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path: Path) -> None:
         raise RuntimeError("interrupted")
     assert target.read_text() == "previous\n"
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+
+
+def test_kitti_folder_calib_speed_and_rate(tmp_path: Path) -> None:
+    """calib.txt with or without keys (other keys skipped), speed_yawrate.csv, the frame rate."""
+    import cv2
+
+    from vio_ros.core.io.kitti import read_kitti_calib, read_kitti_dataset, read_speed_csv
+
+    (tmp_path / "image_0").mkdir()
+    for k in range(3):  # upper-case suffixes are images too
+        cv2.imwrite(str(tmp_path / "image_0" / f"{k:06d}.PNG"), np.zeros((40, 60), np.uint8))
+    (tmp_path / "times.txt").write_text("0.0\n0.05\n0.1\n")
+    calib = tmp_path / "calib.txt"
+    calib.write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\nP0: 700 0 30 0 0 710 20 0 0 0 1 0\n"
+                     "P1: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    np.testing.assert_allclose(read_kitti_calib(calib), [[700, 0, 30], [0, 710, 20], [0, 0, 1]])
+    calib.write_text("500 0 30 0 0 500 20 0 0 0 1 0\n")
+    assert read_kitti_calib(calib)[0, 0] == 500.0
+    ds = read_kitti_dataset(tmp_path)
+    assert len(ds.frame_ns) == 3 and ds.camera.rate_hz == pytest.approx(20.0)
+    assert ds.camera.resolution == (60, 40) and ds.speed is None
+    calib.write_text("P0: 700 0 30 0 0 710 20 0 0 0 2 0\n")
+    with pytest.raises(DataError, match=r"calib.txt:1: P0's 3x3 block is not an intrinsic"):
+        read_kitti_calib(calib)
+    calib.write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    with pytest.raises(DataError, match="no P0 projection matrix"):
+        read_kitti_calib(calib)
+    speed = tmp_path / "speed_yawrate.csv"
+    speed.write_text("t_s,speed_mps,yaw_rate_radps\n0.0,5.0,0.0\n0.05,5.5,0.01\n")
+    ref = read_speed_csv(speed)
+    np.testing.assert_array_equal(ref.t_ns, [0, 50_000_000])
+    np.testing.assert_allclose(ref.speed, [5.0, 5.5])
+    speed.write_text("t_s,speed_mps,yaw_rate_radps\n0.0,5.0,0.0\n0.0,5.5,0.01\n")
+    with pytest.raises(DataError, match=r"speed_yawrate.csv:3: time stamp 0 ns does not increase"):
+        read_speed_csv(speed)
+    speed.write_text("t_s,speed_mps,yaw_rate_radps\n0.0,-1.0,0.0\n")
+    with pytest.raises(DataError, match=r"speed_yawrate.csv:2: speed -1.0 m/s is negative"):
+        read_speed_csv(speed)

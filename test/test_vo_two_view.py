@@ -324,3 +324,16 @@ def test_the_homography_is_estimated_only_where_it_can_decide(
     assert last.homography_estimated and last.reason.startswith("a homography explains")
     assert last.homography_ratio > o.init_max_homography_ratio
     assert len(calls_h) == 1  # the first one's 210 were enough to wait: the rest not run
+
+
+def test_opencv_answers_split_into_finite_models() -> None:
+    """None, one 3x3, several stacked (the 5-point solver's up to 10), a non-finite one dropped."""
+    a, b, c = np.eye(3), 2.0 * np.eye(3), np.full((3, 3), np.nan)
+    assert two_view._models(None) == []
+    assert len(two_view._models(a)) == 1
+    got = two_view._models(np.vstack([a, c, b]))
+    assert len(got) == 2
+    np.testing.assert_array_equal(got[0], a)
+    np.testing.assert_array_equal(got[1], b)
+    for bad in (np.zeros((4, 3)), np.zeros((3, 4)), np.zeros(9), np.zeros((0, 3))):
+        assert two_view._models(bad) == []
