@@ -220,3 +220,28 @@ def test_kitti_folder_calib_speed_and_rate(tmp_path: Path) -> None:
     speed.write_text("t_s,speed_mps,yaw_rate_radps\n0.0,-1.0,0.0\n")
     with pytest.raises(DataError, match=r"speed_yawrate.csv:2: speed -1.0 m/s is negative"):
         read_speed_csv(speed)
+
+
+def test_euroc_frame_list_and_window(tmp_path: Path) -> None:
+    """cam0/data.csv's lines need exactly two fields; a window keeps 1 s of IMU before it."""
+    from vio_ros.core.io.euroc import EurocDataset, read_frame_list
+
+    csv = tmp_path / "data.csv"
+    csv.write_text("#timestamp [ns],filename\n100,a.png\n200,b.png,extra\n")
+    with pytest.raises(DataError, match=r"data.csv:3: expected 'timestamp,filename', found 3"):
+        read_frame_list(csv)
+    csv.write_text("#timestamp [ns],filename\n100,a.png\n200,b.png\n")
+    stamps, files = read_frame_list(csv)
+    assert stamps == [100, 200] and files == [tmp_path / "data" / "a.png",
+                                             tmp_path / "data" / "b.png"]
+    s = 1_000_000_000
+    frames = [10 * s + k * s // 10 for k in range(50)]  # 10 Hz from 10 s to 14.9 s
+    t_imu = np.arange(0, 20 * s, s // 100, dtype=np.int64)  # 100 Hz from 0 to 20 s
+    imu = ImuData(t_imu, np.zeros((len(t_imu), 3)), np.zeros((len(t_imu), 3)))
+    ds = EurocDataset(tmp_path, frames, [tmp_path / f"{k}.png" for k in range(50)],
+                      CameraConfig(), imu, ImuNoise(), None)
+    w = ds.window(1.0, 2.0)
+    assert w.frame_ns[0] == 11 * s and w.frame_ns[-1] == 13 * s and len(w.frame_ns) == 21
+    assert w.imu.t_ns[0] == 10 * s and w.imu.t_ns[-1] == 13 * s  # 1 s before the first frame
+    with pytest.raises(DataError, match="fewer than 2 frames"):
+        ds.window(10.0, 1.0)
