@@ -776,3 +776,51 @@ def test_keyframe_when_few_mapped_tracks_are_left() -> None:
         vo._frames_since_kf, vo._kf_mapped = 1, 60
         assert vo._need_keyframe(45) is expected  # 45 of 60: above the ratio's 0.5
         assert vo._need_keyframe(29) is True  # below the ratio
+
+
+def test_a_lost_map_is_not_looked_for_after_relocalize_max_s(drive: EurocDataset) -> None:
+    """The same 0.4 s gap with relocalize_max_s 0.2 s: the lost map is given up, a new one made."""
+    n = len(drive.frame_ns)
+    gap = set(range(n // 2, n // 2 + 8))
+    vo = VisualOdometry(CameraModel.from_config(drive.camera), VoOptions(relocalize_max_s=0.2))
+    res = run_vo(drive, blank=gap, vo=vo)
+    tracked = [r for r in res[max(gap) + 1:] if r.state is VoState.TRACKING]
+    assert tracked and {r.map_id for r in tracked} == {1}
+    assert vo.stats.relocalizations == 0 and vo.stats.reinitializations == 1
+
+
+def test_keyframe_after_keyframe_max_frames() -> None:
+    """With enough tracks and no parallax, a keyframe still comes every keyframe_max_frames."""
+    cam = CameraModel(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), 640, 480)
+    vo = VisualOdometry(cam, VoOptions(keyframe_max_frames=15))
+    vo._kf_mapped = 60
+    for since, expected in ((14, False), (15, True)):
+        vo._frames_since_kf = since
+        assert vo._need_keyframe(60) is expected
+
+
+def test_pose_covariance_is_the_reprojection_information_in_p_vc_and_theta_v() -> None:
+    """(p_VC, theta in V) covariance = inflation x (J^T J / sigma^2)^-1, J by finite differences."""
+    K = np.array([[500.0, 0, 320], [0, 520.0, 240], [0, 0, 1]])
+    cam = CameraModel(K, 640, 480)
+    o = VoOptions(pixel_sigma=0.7, covariance_inflation=3.0)
+    vo = VisualOdometry(cam, o)
+    rng = np.random.default_rng(4)
+    R_VC0, p_VC0 = so3_exp(np.array([0.1, -0.3, 0.2])), np.array([2.0, -1.0, 0.5])
+    X = p_VC0 + rng.uniform([-4, -3, 4], [4, 3, 12], (40, 3)) @ R_VC0.T  # in front, in V
+
+    def project(params: np.ndarray) -> np.ndarray:
+        R_VC = so3_exp(params[3:]) @ R_VC0
+        p_C = (X - (p_VC0 + params[:3])) @ R_VC  # R_CV (X - p_VC)
+        return (p_C[:, :2] / p_C[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]).ravel()
+
+    J = np.zeros((80, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1e-6
+        J[:, i] = (project(d) - project(-d)) / 2e-6
+    expected = np.linalg.inv(J.T @ J / o.pixel_sigma**2) * o.covariance_inflation
+    vo._R_CV, vo._t_CV = R_VC0.T, -R_VC0.T @ p_VC0
+    uv = project(np.zeros(6)).reshape(-1, 2)
+    np.testing.assert_allclose(vo._pose_covariance(X, uv), expected, rtol=1e-4,
+                               atol=1e-6 * np.max(np.abs(expected)))
