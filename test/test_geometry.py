@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vio_ros.core import geometry as g
 
@@ -62,3 +63,40 @@ def test_rot_between_maps_vectors() -> None:
                                    atol=1e-9)
     R = g.rot_between(np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))
     np.testing.assert_allclose(R @ [0, 0, 1.0], [0, 0, -1.0], atol=1e-9)
+
+
+def test_slerp_takes_the_short_way_whatever_the_quaternions_sign() -> None:
+    """q and -q are one rotation: the midpoint of a 20 deg turn is 10 deg from both ends."""
+    q0 = g.quat_exp(np.array([0.3, -0.2, 0.1]))
+    q1 = g.quat_multiply(q0, g.quat_exp(np.radians([0.0, 0.0, 20.0])))
+    for end in (q1, -q1):
+        mid = g.quat_slerp(q0, end, 0.5)
+        assert np.linalg.norm(g.small_angle_error(mid, q0)) == pytest.approx(np.radians(10.0))
+
+
+def test_batch_so3_matches_the_single_versions_small_large_and_near_pi() -> None:
+    phis = [np.array([1e-7, -2e-7, 3e-8]), np.array([3e-5, 1e-5, -2e-5]),
+            np.array([0.4, -1.0, 0.3])]
+    axis = np.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    phis += [axis * (np.pi - 1e-4), axis * (np.pi - 1e-6)]
+    R = g.so3_exp_batch(np.array(phis))
+    for k, phi in enumerate(phis):
+        np.testing.assert_allclose(R[k], g.so3_exp(phi), atol=1e-14)
+    back = g.so3_log_batch(R)
+    for k, phi in enumerate(phis):
+        np.testing.assert_allclose(back[k], phi, atol=1e-9)
+    # tiny rotations: Exp's first-order term is exact to the angle squared
+    np.testing.assert_allclose(g.quat_log(g.quat_exp(phis[0])), phis[0], rtol=1e-9)
+
+
+def test_interpolation_is_linear_and_refuses_outside_its_span() -> None:
+    from vio_ros.core.trajectory import Trajectory
+
+    q = np.array([g.quat_exp(np.array([0.0, 0.0, a])) for a in (0.0, 0.2, 0.4)])
+    tr = Trajectory(np.array([0, 10, 20]), np.array([[0.0, 0, 0], [1, 0, 0], [1, 2, 0]]), q)
+    at = tr.interpolate(np.array([0, 5, 10, 15, 20]))
+    np.testing.assert_allclose(at.p, [[0, 0, 0], [0.5, 0, 0], [1, 0, 0], [1, 1, 0], [1, 2, 0]])
+    np.testing.assert_allclose(g.quat_log(at.q[3]), [0.0, 0.0, 0.3], atol=1e-12)
+    for bad in ([-1], [21]):
+        with pytest.raises(ValueError, match="outside"):
+            tr.interpolate(np.array(bad))
