@@ -325,3 +325,24 @@ def test_gyro_bias_fit_solves_the_vo_clock_offset_with_it() -> None:
     held = fit_gyro_bias(samples, poses, q_IC=q_IC, time_offset_sigma_s=1e-6)
     assert held is not None
     assert np.abs(held.b_g - b).max() > 5e-3, held.b_g
+
+
+def test_standstill_needs_ten_samples_and_a_steady_specific_force_norm() -> None:
+    """
+    Ten samples at least; a norm that varies is motion even when no axis varies enough alone.
+
+    Gravity along the diagonal, its magnitude oscillating with std 0.3 m/s^2 (the limit 0.2):
+    each axis varies by 0.3 / sqrt(3) = 0.17 m/s^2, under the per-axis limit.
+    """
+    g = np.ones(3) / np.sqrt(3.0)
+
+    def samples(n: int, amp: float) -> list[ImuSample]:
+        wave = amp * np.sqrt(2.0) * np.sin(np.arange(n) * 0.7)  # std amp
+        return [ImuSample(k * 5_000_000, np.zeros(3), (9.81 + wave[k]) * g) for k in range(n)]
+
+    assert detect_static(samples(200, 0.0), InitOptions(), 9.81) is not None
+    assert detect_static(samples(9, 0.0), InitOptions(), 9.81) is None
+    shaking = samples(200, 0.3)
+    a = np.array([s.a for s in shaking])
+    assert np.max(np.std(a, axis=0)) < 0.2 < np.std(np.linalg.norm(a, axis=1))
+    assert detect_static(shaking, InitOptions(), 9.81) is None
