@@ -62,6 +62,13 @@ def test_the_fused_ate_is_split_into_the_causal_output_and_after_the_start(
     assert m["vo_ate_sim3_after_10s_m"] == pytest.approx(
         ate_rms(vo_c, gt_c, umeyama(vo_c, gt_c)), rel=1e-9)
     assert m["vo_ate_sim3_after_10s_m"] != pytest.approx(m["vo_ate_sim3_m"], rel=1e-6)
+    # the scale figures over the causal records, by hand: NEES, 3 sigma coverage, t5
+    causal = [x for x in r.records if not x.replayed]
+    lam = m["true_scale"]
+    sc = np.array([x.scale for x in causal])
+    sg = np.array([x.scale_sigma for x in causal])
+    assert m["scale_nees_mean"] == pytest.approx(float(np.mean(((sc - lam) / sg) ** 2)))
+    assert m["sigma_coverage"] == pytest.approx(float(np.mean(np.abs(sc - lam) <= 3 * sg)))
     s = summarize([CaseResult(SweepCase(1.0, None), m, np.zeros(0), np.zeros(0))])
     assert s["max_ate_ratio_causal"] == pytest.approx(
         m["ate_se3_causal_m"] / m["vo_ate_sim3_m"], rel=1e-12)
@@ -671,3 +678,12 @@ def test_a_moving_start_fits_the_gyro_bias_to_the_vo_rotations(
     assert m_on["sigma_coverage"] == 1.0
     # a standstill gives the bias itself: no fit
     assert run_fusion(sim_drive, PipelineOptions()).pipeline.gyro_bias_fit is None
+
+
+def test_t_within_is_the_start_of_the_last_stretch_inside_the_band() -> None:
+    from vio_ros.core.evaluation.fusion import _t_within
+
+    t = np.arange(6, dtype=float)
+    assert _t_within(t, np.array([0.1, 0.01, 0.06, 0.01, 0.01, 0.0]), 0.05) == 3.0
+    assert _t_within(t, np.full(6, 0.01), 0.05) == 0.0  # inside from the start
+    assert _t_within(t, np.array([0.0, 0, 0, 0, 0, 0.05]), 0.05) is None  # outside at the end

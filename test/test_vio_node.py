@@ -644,8 +644,10 @@ def test_bad_images_are_counted_and_the_node_survives(context: Context,
         assert rig.send_image(t + 1, np.ascontiguousarray(rgb[:, :, ::-1]), "bgr8")
         assert rig.send_image(t + 2, (img.astype(np.uint16) << 8), "mono16")
         assert c.bad_images == 4 and c.images >= 23
+        assert rig.send_image(t + 2, img)  # the same stamp again: a duplicate
+        assert c.bad_images == 5
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
-        assert values["bad_images"] == "4" and "image" in values["last_error"]
+        assert values["bad_images"] == "5" and "does not increase" in values["last_error"]
     finally:
         rig.close()
 
