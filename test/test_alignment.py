@@ -34,7 +34,7 @@ def test_sim3_se3_and_yaw_recover_a_known_transform() -> None:
 
 
 def test_a_mirrored_point_set_still_gets_a_rotation() -> None:
-    """y a reflection of x: the best proper rotation (det +1), not the reflection."""
+    """Mirrored points get the best proper rotation (det +1), not the reflection."""
     rng = np.random.default_rng(8)
     x = rng.normal(size=(30, 3)) * [5.0, 3.0, 1.0]
     y = x * [1.0, 1.0, -1.0]

@@ -66,7 +66,7 @@ def test_rot_between_maps_vectors() -> None:
 
 
 def test_slerp_takes_the_short_way_whatever_the_quaternions_sign() -> None:
-    """q and -q are one rotation: the midpoint of a 20 deg turn is 10 deg from both ends."""
+    """The same rotation as q or -q: a 20 deg turn's midpoint is 10 deg from both ends."""
     q0 = g.quat_exp(np.array([0.3, -0.2, 0.1]))
     q1 = g.quat_multiply(q0, g.quat_exp(np.radians([0.0, 0.0, 20.0])))
     for end in (q1, -q1):
@@ -95,7 +95,8 @@ def test_interpolation_is_linear_and_refuses_outside_its_span() -> None:
     q = np.array([g.quat_exp(np.array([0.0, 0.0, a])) for a in (0.0, 0.2, 0.4)])
     tr = Trajectory(np.array([0, 10, 20]), np.array([[0.0, 0, 0], [1, 0, 0], [1, 2, 0]]), q)
     at = tr.interpolate(np.array([0, 5, 10, 15, 20]))
-    np.testing.assert_allclose(at.p, [[0, 0, 0], [0.5, 0, 0], [1, 0, 0], [1, 1, 0], [1, 2, 0]])
+    np.testing.assert_allclose(at.p, np.array([[0.0, 0, 0], [0.5, 0, 0], [1, 0, 0], [1, 1, 0],
+                                              [1, 2, 0]]))
     np.testing.assert_allclose(g.quat_log(at.q[3]), [0.0, 0.0, 0.3], atol=1e-12)
     for bad in ([-1], [21]):
         with pytest.raises(ValueError, match="outside"):

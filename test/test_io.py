@@ -232,8 +232,8 @@ def test_euroc_frame_list_and_window(tmp_path: Path) -> None:
         read_frame_list(csv)
     csv.write_text("#timestamp [ns],filename\n100,a.png\n200,b.png\n")
     stamps, files = read_frame_list(csv)
-    assert stamps == [100, 200] and files == [tmp_path / "data" / "a.png",
-                                             tmp_path / "data" / "b.png"]
+    assert stamps == [100, 200]
+    assert files == [tmp_path / "data" / "a.png", tmp_path / "data" / "b.png"]
     s = 1_000_000_000
     frames = [10 * s + k * s // 10 for k in range(50)]  # 10 Hz from 10 s to 14.9 s
     t_imu = np.arange(0, 20 * s, s // 100, dtype=np.int64)  # 100 Hz from 0 to 20 s
