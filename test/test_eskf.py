@@ -450,12 +450,21 @@ def test_a_delayed_reanchor_anchors_at_the_poses_stamp(new_map: bool) -> None:
     map's origin 4 cm off.) A delayed re-anchor equals one made in order.
     """
     f_a, samples = _filter_with_motion()
+    f_a.consecutive_rejections = 3
+    k = list(f_a.active).index(st.S)
+    f_a.P[3, k] = f_a.P[k, 3] = 0.5 * np.sqrt(f_a.P[3, 3] * f_a.P[k, k])  # a lambda-v link
     f_b = copy.deepcopy(f_a)
     q = np.array([1.0, 0.0, 0.0, 0.0])
     z = PoseMeasurement(samples[100].t_ns, np.array([7.0, 3.0, -1.0]), q, map_id=1)
     for s in samples[1:101]:
         f_a.propagate(s)
     f_a.reanchor(z, new_map=new_map, sigma_s=0.1, scale=2.0)
+    assert f_a.consecutive_rejections == 0
+    if new_map:  # the new map's measured lambda: its own error, sigma_s, no links
+        assert f_a.P[k, k] == pytest.approx(0.01)
+        assert np.count_nonzero(f_a.P[k]) == 1 and np.count_nonzero(f_a.P[:, k]) == 1
+    else:  # opened to sigma_s, the links kept
+        assert f_a.P[k, k] >= 0.01 and f_a.P[3, k] != 0.0
     p_pred, _ = measurement.predict(f_a.x)  # in order: the state at the stamp predicts z
     np.testing.assert_allclose(p_pred, z.p_VC, atol=1e-12)
     for s in samples[101:]:
