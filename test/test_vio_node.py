@@ -80,6 +80,13 @@ class Rig:
                or self.pub_vo.get_subscription_count() == 0) and time.monotonic() < deadline:
             self.ex.spin_once(timeout_sec=0.01)
 
+    def fresh_diagnostics(self) -> DiagnosticArray:
+        """Publish the diagnostics now and return that message (not an earlier periodic one)."""
+        n = len(self.diag)
+        self.node.publish_diagnostics()
+        assert self.wait(lambda: len(self.diag) > n)
+        return self.diag[-1]
+
     def wait(self, cond, timeout: float | None = None) -> bool:  # type: ignore[no-untyped-def]
         deadline = time.monotonic() + (self.WAIT_S if timeout is None else timeout)
         while not cond() and time.monotonic() < deadline:
@@ -148,10 +155,13 @@ def test_odometry_scale_and_diagnostics(context: Context, sim_drive: FusionInput
         # the scale converges; the diagnostic says so
         last = rig.scale[-1].vector
         assert abs(last.x / 2.5 - 1.0) < 0.03 and last.y < 0.05 * last.x and last.z == 1.0
-        rig.node.publish_diagnostics()
-        assert rig.wait(lambda: rig.diag[-1].status[0].level == DiagnosticStatus.OK)
-        values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
-        assert values["converged"] == "true" and int(values["updates"]) > 300
+        # a diagnostic published now, after the whole drive (a periodic one from before would
+        # count less, the more so the busier the machine: 288 updates once)
+        status = rig.fresh_diagnostics().status[0]
+        assert status.level == DiagnosticStatus.OK
+        values = {kv.key: kv.value for kv in status.values}
+        assert values["converged"] == "true"
+        assert int(values["updates"]) == rig.node.pipeline.stats.updates > 350  # of 400 poses
         assert 150.0 < float(values["imu_rate_hz"]) < 250.0
         # the VO's clock offset, estimated by default: the simulated VO is on time, so 0
         # within 3 sigma, sigma below its 0.05 s prior
@@ -190,9 +200,7 @@ def _wrong_initial_scale_run(context: Context, sim_drive: FusionInputs, refine: 
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom]
         assert len(stamps) > 1000 and all(b > a for a, b in itertools.pairwise(stamps))
         assert abs(rig.scale[-1].vector.x / 2.5 - 1.0) < 0.03
-        rig.node.publish_diagnostics()
-        assert rig.wait(lambda: len(rig.diag) > 0)
-        values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
+        values = {kv.key: kv.value for kv in rig.fresh_diagnostics().status[0].values}
         assert values["scale_restarts"] == restarts, refine
     finally:
         rig.close()
@@ -441,9 +449,7 @@ def test_use_sim_time_follows_clock(context: Context, sim_drive: FusionInputs) -
         assert rig.wait(lambda: pub.get_subscription_count() > 0, 5.0)
         pub.publish(Clock(clock=ns_to_stamp(1_234_000_000_000)))
         assert rig.wait(lambda: rig.node.get_clock().now().nanoseconds == 1_234_000_000_000)
-        rig.node.publish_diagnostics()
-        assert rig.wait(lambda: len(rig.diag) > 0)
-        assert rig.diag[-1].header.stamp.sec == 1234
+        assert rig.fresh_diagnostics().header.stamp.sec == 1234
     finally:
         rig.close()
 
@@ -863,9 +869,7 @@ def test_tf_carries_odom_to_base_link(context: Context, sim_drive: FusionInputs,
         # the body moved: the transforms are not a constant identity
         last = tfs[-1].transforms[0].transform.translation
         assert np.hypot(last.x, last.y) > 5.0
-        rig.node.publish_diagnostics()
-        assert rig.wait(lambda: len(rig.diag) > 0)
-        values = {kv.key: kv.value for kv in rig.diag[-1].status[0].values}
+        values = {kv.key: kv.value for kv in rig.fresh_diagnostics().status[0].values}
         assert values["tf"].startswith("tf2_msgs (")
     finally:
         rig.close()
