@@ -147,3 +147,78 @@ def test_vio_replay_warns_of_a_damaged_bag(tmp_path: Path) -> None:
     assert "/imu/data: 3 of the 203 messages metadata.yaml lists could not be read" in res.stderr
     assert "/camera/image_raw" not in res.stderr  # whole
     assert "Traceback" not in res.stderr
+
+
+def _camera_info(fx: float) -> Any:
+    return T["sensor_msgs/msg/CameraInfo"](
+        header=_header(0), height=48, width=64, distortion_model="plumb_bob",
+        d=np.zeros(5), k=np.array([fx, 0, 32, 0, fx, 24, 0, 0, 1], dtype=np.float64),
+        r=np.eye(3).ravel(), p=np.zeros(12), binning_x=0, binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                  do_rectify=False))
+
+
+def _odometry(t_ns: int, x: float, q: tuple[float, float, float, float]) -> Any:
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=x, y=0.0, z=0.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](w=q[0], x=q[1], y=q[2], z=q[3]))
+    v3 = T["geometry_msgs/msg/Vector3"]
+    return T["nav_msgs/msg/Odometry"](
+        header=_header(t_ns), child_frame_id="b",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=v3(x=0, y=0, z=0), angular=v3(x=0, y=0, z=0)),
+            covariance=np.zeros(36)))
+
+
+def test_what_the_pipeline_would_reject_is_left_out_of_a_bag_dataset(
+        tmp_path: Path, camera: CameraConfig) -> None:
+    """
+    IMU samples that are not finite or do not advance, frames and truth going back: left out.
+
+    The first camera_info is the one used; a truth pose with a zero quaternion gets identity.
+    """
+    ms = 1_000_000
+    imu_t = [1000 * ms + k * 5 * ms for k in range(20)]
+    imu_t[7] = imu_t[6]  # a repeated stamp
+    frame_t = [1000 * ms, 1050 * ms, 1040 * ms, 1100 * ms]  # the third goes back
+    root = tmp_path / "bag"
+    with Writer(root, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c_imu = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=TS)
+        for k, t in enumerate(imu_t):
+            msg = _imu(t)
+            if k == 3:
+                msg.linear_acceleration.x = float("nan")
+            w.write(c_imu, t, TS.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
+        c_img = w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=TS)
+        for k, t in enumerate(frame_t):  # logged in order, the header stamps as given
+            w.write(c_img, 1000 * ms + k, TS.serialize_cdr(_image(t), "sensor_msgs/msg/Image"))
+        c_info = w.add_connection("/camera/camera_info", "sensor_msgs/msg/CameraInfo",
+                                  typestore=TS)
+        for k, fx in enumerate((70.0, 90.0)):
+            raw = TS.serialize_cdr(_camera_info(fx), "sensor_msgs/msg/CameraInfo")
+            w.write(c_info, 1000 * ms + k, raw)
+        c_gt = w.add_connection("/ground_truth/odometry", "nav_msgs/msg/Odometry", typestore=TS)
+        for k, (t, x, q) in enumerate(((1000 * ms, 0.0, (1.0, 0, 0, 0)),
+                                       (1050 * ms, 1.0, (0.0, 0, 0, 0)),
+                                       (1020 * ms, 9.0, (1.0, 0, 0, 0)),
+                                       (1100 * ms, 2.0, (0.0, 0, 0, 2.0)))):
+            w.write(c_gt, 1000 * ms + k, TS.serialize_cdr(_odometry(t, x, q),
+                                                          "nav_msgs/msg/Odometry"))
+    ds = read_bag_dataset(root, camera, ImuNoise())
+    assert len(ds.imu.t_ns) == 18 and np.all(np.diff(ds.imu.t_ns) > 0)
+    assert np.all(np.isfinite(ds.imu.a))
+    assert ds.frame_ns == [1000 * ms, 1050 * ms, 1100 * ms]
+    assert ds.camera.intrinsics[0] == 70.0
+    assert ds.gt is not None
+    np.testing.assert_array_equal(ds.gt.t_ns, [1000 * ms, 1050 * ms, 1100 * ms])
+    np.testing.assert_allclose(ds.gt.p[:, 0], [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(ds.gt.q, [[1, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+
+
+def test_a_bag_with_too_little_data_is_one_error(tmp_path: Path, camera: CameraConfig) -> None:
+    write_bag(tmp_path / "bag", 0.05, {})  # 10 IMU samples, 1 frame
+    with pytest.raises(DataError, match="too little data: 10 IMU samples on /imu/data, 1 frames"):
+        read_bag_dataset(tmp_path / "bag", camera, ImuNoise())
+    write_bag(tmp_path / "bag2", 0.1, {})  # 20 samples, 2 frames: enough
+    assert len(read_bag_dataset(tmp_path / "bag2", camera, ImuNoise()).frame_ns) == 2
