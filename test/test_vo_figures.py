@@ -67,3 +67,39 @@ def test_unit_stability_is_per_map_in_whole_windows() -> None:
     out = unit_stability([Trajectory(t[:51], p, np.tile(Q, (51, 1)))], speed, window_s=2.0)
     np.testing.assert_allclose(out["units"], [2.0, 2.2])
     assert out["unit_max_deviation"] == pytest.approx(0.2 / 4.2)
+
+
+def test_local_units_and_lambdas_coverage_of_them() -> None:
+    """A VO whose unit steps from 2 to 3 at 10 s; lambda held at 2 +- 0.1 covers the first half."""
+    from vio_ros.core.evaluation.fusion import _local_coverage, local_units
+    from vio_ros.core.records import FusionRecord
+
+    t = np.arange(0, 201, dtype=np.int64) * S // 10  # 20 s at 10 Hz
+    u = t / S
+    gt_c = np.column_stack([5.0 * u, np.sin(u), 0.0 * u])
+    unit = np.where(u <= 10.0, 2.0, 3.0)
+    steps = np.diff(gt_c, axis=0) * unit[1:, None]
+    vo_c = np.vstack([2.0 * gt_c[:1], 2.0 * gt_c[:1] + np.cumsum(steps, axis=0)])
+    w = 2 * S
+    centres, units = local_units(t, vo_c, gt_c, w)
+    np.testing.assert_array_equal(centres, np.arange(2, 19) * S)  # every 1 s, w from the ends
+    clear = np.abs(centres - 10 * S) >= w  # the window does not cross 10 s
+    np.testing.assert_allclose(units[clear], np.where(centres[clear] < 10 * S, 2.0, 3.0),
+                               rtol=1e-9)
+    assert np.all((units[~clear] > 2.0) & (units[~clear] < 3.0))
+    # the GT -> VO similarity's scale (as true_scale): with noise on the VO it differs from the
+    # inverse of the VO -> GT one
+    from vio_ros.core.evaluation.alignment import umeyama
+
+    noisy = vo_c + np.random.default_rng(5).normal(0.0, 0.5, vo_c.shape)
+    _, u_noisy = local_units(t, noisy, gt_c, w)
+    sel = np.abs(t - 5 * S) <= w
+    assert u_noisy[3] == pytest.approx(umeyama(gt_c[sel], noisy[sel]).scale, rel=1e-12)
+    assert abs(u_noisy[3] * umeyama(noisy[sel], gt_c[sel]).scale - 1.0) > 1e-3
+    recs = [FusionRecord(int(tk), np.zeros(3), Q, np.zeros(3), np.zeros(3), np.zeros(3),
+                         np.zeros(28), 2.0, 0.1, 1.0, True, False) for tk in t]
+    out = _local_coverage(recs, t, vo_c, gt_c, w)
+    inside = np.abs(units - 2.0) <= 0.3
+    assert out["local_samples"] == len(units) == 17
+    assert out["local_sigma_coverage"] == pytest.approx(float(np.mean(inside)))
+    assert out["local_scale_nees_mean"] == pytest.approx(float(np.mean(((2.0 - units) / 0.1) ** 2)))

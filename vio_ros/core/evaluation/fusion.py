@@ -463,7 +463,7 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     return out
 
 
-def local_units(t_vo: Array, vo_c: Array, gt_c: Array, w: int,
+def local_units(t_vo: NDArray[np.int64], vo_c: Array, gt_c: Array, w: int,
                 from_ns: int | None = None) -> tuple[Array, Array]:
     """
     Fit the VO's local unit every 1 s: the Sim(3) scale of its positions over +-``w`` ns.
@@ -484,8 +484,8 @@ def local_units(t_vo: Array, vo_c: Array, gt_c: Array, w: int,
     return np.array(centres, dtype=np.int64), np.array(units)
 
 
-def _local_coverage(recs: list[FusionRecord], t_vo: Array, vo_c: Array, gt_c: Array,
-                    w: int) -> dict[str, Any]:
+def _local_coverage(recs: list[FusionRecord], t_vo: NDArray[np.int64], vo_c: Array,
+                    gt_c: Array, w: int) -> dict[str, Any]:
     """
     Lambda's 3 sigma against the VO's local unit: every 1 s, the Sim(3) scale over +-``w`` ns.
 
