@@ -687,3 +687,26 @@ def test_t_within_is_the_start_of_the_last_stretch_inside_the_band() -> None:
     assert _t_within(t, np.array([0.1, 0.01, 0.06, 0.01, 0.01, 0.0]), 0.05) == 3.0
     assert _t_within(t, np.full(6, 0.01), 0.05) == 0.0  # inside from the start
     assert _t_within(t, np.array([0.0, 0, 0, 0, 0, 0.05]), 0.05) is None  # outside at the end
+
+
+def test_the_innovation_split_uses_each_blocks_full_covariance() -> None:
+    """NIS per 3-dof block with its correlations; per axis sqrt(mean r^2), sqrt R, sqrt(S - R)."""
+    from vio_ros.core.pipeline import PipelineStats
+
+    st = PipelineStats()
+    assert st.innovation_summary()["nis_position_mean"] is None
+    A = np.array([[1.0, 0.8, 0.0], [0.8, 1.0, 0.3], [0.0, 0.3, 2.0]])
+    S = np.zeros((6, 6))
+    S[:3, :3], S[3:, 3:] = A, 0.5 * A
+    R = np.diag([0.25, 0.25, 0.25, 0.1, 0.1, 0.1])
+    r1, r2 = np.array([0.5, -0.5, 1.0, 0.1, 0.2, -0.3]), np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    for r in (r1, r2):
+        st.add_innovation(r, S, R)
+    out = st.innovation_summary()
+    nis = [float(r[:3] @ np.linalg.solve(A, r[:3])) for r in (r1, r2)]
+    assert out["nis_position_mean"] == pytest.approx(np.mean(nis))
+    nis_rot = [float(r[3:] @ np.linalg.solve(0.5 * A, r[3:])) for r in (r1, r2)]
+    assert out["nis_rotation_mean"] == pytest.approx(np.mean(nis_rot))
+    np.testing.assert_allclose(out["innovation_rms"], np.sqrt((r1**2 + r2**2) / 2))
+    np.testing.assert_allclose(out["innovation_sqrt_R"], np.sqrt(np.diag(R)))
+    np.testing.assert_allclose(out["innovation_sqrt_HPH"], np.sqrt(np.diag(S) - np.diag(R)))
