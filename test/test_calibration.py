@@ -12,6 +12,7 @@ from conftest import real_folder
 from scipy.spatial.transform import Rotation
 
 from vio_ros.core.calibration import align_axis, axis_ratio, kabsch, vo_clock
+from vio_ros.core.geometry import so3_exp
 from vio_ros.core.io.formats import CameraConfig, read_camera_yaml, read_tum, write_camera_yaml
 from vio_ros.core.options import ImuNoise
 from vio_ros.core.sim.imu_synth import (
@@ -334,3 +335,24 @@ def test_vo_clock_on_a_straight_drive_is_not_reliable() -> None:
     r = vo_clock(vo.t_ns, vo.q, imu, CameraConfig(T_BS=T_BS))
     assert r is not None and not r.reliable and r.sigma_s > 0.005
     assert vo_clock(vo.t_ns[:10], vo.q[:10], imu, CameraConfig(T_BS=T_BS)) is None
+
+
+def test_kabsch_weights_and_a_proper_rotation() -> None:
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(30, 3))
+    R = so3_exp(np.array([0.4, -1.1, 0.7]))
+    b = a @ R.T
+    np.testing.assert_allclose(kabsch(a, b), R, atol=1e-12)
+    b_out = b.copy()
+    b_out[0] = [50.0, -40.0, 30.0]  # one wild pair, weighted out
+    w = np.ones(30)
+    w[0] = 0.0
+    np.testing.assert_allclose(kabsch(a, b_out, w), R, atol=1e-12)
+    assert np.abs(kabsch(a, b_out) - R).max() > 1e-3
+    M = kabsch(a, a * [1.0, 1.0, -1.0])  # a mirror: still a rotation
+    assert np.linalg.det(M) == pytest.approx(1.0)
+    # rotation vectors about one axis, then spread over two and three
+    assert axis_ratio(np.outer(rng.normal(size=20), [0.0, 0.0, 1.0])) == pytest.approx(0.0,
+                                                                                        abs=1e-12)
+    three = np.diag([3.0, 2.0, 1.0])
+    assert axis_ratio(three) == pytest.approx(2.0 / 3.0)
