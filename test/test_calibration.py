@@ -352,7 +352,7 @@ def test_kabsch_weights_and_a_proper_rotation() -> None:
     M = kabsch(a, a * [1.0, 1.0, -1.0])  # a mirror: still a rotation
     assert np.linalg.det(M) == pytest.approx(1.0)
     # rotation vectors about one axis, then spread over two and three
-    assert axis_ratio(np.outer(rng.normal(size=20), [0.0, 0.0, 1.0])) == pytest.approx(0.0,
-                                                                                        abs=1e-12)
+    one_axis = np.outer(rng.normal(size=20), [0.0, 0.0, 1.0])
+    assert axis_ratio(one_axis) == pytest.approx(0.0, abs=1e-12)
     three = np.diag([3.0, 2.0, 1.0])
     assert axis_ratio(three) == pytest.approx(2.0 / 3.0)
