@@ -401,3 +401,30 @@ def test_the_automatic_time_offset_is_estimated_and_applied_when_reliable() -> N
     moved = resolve_time_offset(inputs, "auto")
     assert moved.vo_time_offset_s == pytest.approx(0.07, abs=0.002)
     assert np.abs(moved.vo.t_ns - (vo.t_ns + 70_000_000)).max() < 2_000_000
+
+
+def test_vio_fuse_rejects_a_truth_that_misses_the_vo(sim_drive: FusionInputs,
+                                                     tmp_path: Path) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    gt = read_tum(f["gt"])
+    gt.t_ns = gt.t_ns + 10**12
+    write_tum(f["gt"], gt)
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "out"))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "ground truth and VO overlap by fewer than 3 VO poses" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_parameter_files_camera_section() -> None:
+    from vio_ros.core.io.errors import DataError
+    from vio_ros.tools.common import camera_from_parameters
+
+    cam = camera_from_parameters({"resolution": [752, 480], "intrinsics": [458, 457, 367, 248],
+                                  "distortion": [-0.28, 0.07, 0.0, 0.0],
+                                  "distortion_model": "radtan",
+                                  "T_BS": np.eye(4).ravel().tolist()}, "p.yaml")
+    assert cam.resolution == (752, 480)
+    np.testing.assert_allclose(cam.intrinsics, [458, 457, 367, 248])
+    np.testing.assert_allclose(cam.distortion, [-0.28, 0.07, 0.0, 0.0])
+    with pytest.raises(DataError, match=r"p\.yaml: camera: T_BS needs 16 numbers"):
+        camera_from_parameters({"T_BS": [1, 2, 3]}, "p.yaml")
