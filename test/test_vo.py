@@ -824,3 +824,54 @@ def test_pose_covariance_is_the_reprojection_information_in_p_vc_and_theta_v() -
     uv = project(np.zeros(6)).reshape(-1, 2)
     np.testing.assert_allclose(vo._pose_covariance(X, uv), expected, rtol=1e-4,
                                atol=1e-6 * np.max(np.abs(expected)))
+
+
+def test_cull_keeps_what_a_window_keyframe_sees_and_revives_only_old_retirees() -> None:
+    """A point no track follows but a window keyframe sees stays; reuse_min_keyframes holds."""
+    from vio_ros.core.vo.local_map import LocalMap
+    from vio_ros.core.vo.tracks import Keyframe
+
+    opts = VoOptions(reuse_map_points=True, reuse_min_views=1, reuse_min_keyframes=3)
+    lm = LocalMap(opts)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    cam = CameraModel(K, 640, 480, np.zeros(4), "radtan")
+    desc = np.zeros(32, np.uint8)
+    seen, gone = lm.add_point(np.array([0.0, 0.0, 5.0]), desc), lm.add_point(
+        np.array([0.5, 0.0, 5.0]), desc)
+    kf = Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3))
+    kf.obs[seen] = np.array([320.0, 240.0])
+    lm.push_keyframe(kf)
+    lm.views[gone] = 1
+    lm.cull(live=set())
+    assert set(lm.points) == {seen} and list(lm.retired) == [gone]
+    for ahead, expected in ((2, []), (3, [gone])):  # keyframes since it was retired
+        while lm.kfs[-1].id < kf.id + ahead:
+            lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+        assert list(lm.retired_in_view(cam)[0]) == expected
+
+
+def test_a_feature_revives_one_retired_point_at_most() -> None:
+    """Two retired points near one feature: the closer descriptor takes it, the other waits."""
+    from vio_ros.core.vo.local_map import LocalMap
+    from vio_ros.core.vo.tracks import Keyframe
+
+    lm = LocalMap(VoOptions(reuse_map_points=True, reuse_radius_px=20.0))
+    lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+    d = np.random.default_rng(2).integers(0, 256, 32, dtype=np.uint8)
+    near = d.copy()
+    near[0] ^= 0b111  # 3 bits off
+    lm.retired[7] = (np.array([0.0, 0.0, 5.0]), near, 0)
+    lm.retired[8] = (np.array([0.01, 0.0, 5.0]), d, 0)
+    uv = np.array([[320.0, 240.0], [321.0, 240.0]])
+    pairs = lm.match_retired(np.array([7, 8]), uv, np.array([[320.5, 240.0]]), d[None, :])
+    assert pairs == [(0, 8)] and list(lm.retired) == [7]
+
+
+def test_the_ba_window_keeps_the_newest_ba_window_keyframes() -> None:
+    from vio_ros.core.vo.local_map import LocalMap
+    from vio_ros.core.vo.tracks import Keyframe
+
+    lm = LocalMap(VoOptions(ba_window=4))
+    for _ in range(7):
+        lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
+    assert [k.id for k in lm.kfs] == [3, 4, 5, 6]
