@@ -565,6 +565,15 @@ def test_ground_scale_holds_the_reference_height() -> None:
     assert g.factor(GroundPlane(n, 2.0, 50, 0.0)) == 1.0 and g.ignored == 1  # not the road
     # the median of the last fits kept (1.0996 and 1.0) asks for 2.4 %: clipped to 2 %
     assert g.factor(GroundPlane(n, 1.0, 50, 0.0)) == pytest.approx(1.02)
+    # the median of the last three: 1.1, 1.1 and then 1.0 still read 1.1 (no correction)
+    g.factor(GroundPlane(n, 1.1, 50, 0.0))
+    g.factor(GroundPlane(n, 1.1, 50, 0.0))
+    assert g.factor(GroundPlane(n, 1.0, 50, 0.0)) == pytest.approx(1.0)
+    # the reference is the median of the first fits, not the last of them
+    g2 = GroundScale(reference_keyframes=3, gain=0.5, max_step=0.02)
+    for h in (1.2, 1.0, 1.3):
+        g2.factor(GroundPlane(n, h, 50, 0.0))
+    assert g2.reference == pytest.approx(1.2)
 
 
 def test_ground_scale_undoes_a_jump_of_the_maps_unit(drive: EurocDataset) -> None:
