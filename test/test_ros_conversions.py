@@ -52,6 +52,8 @@ def test_every_encoding_becomes_the_same_grey_image() -> None:
         "rgba8": image("rgba8", np.concatenate([rgb, np.full((6, 9, 1), 255, np.uint8)], 2)),
         "bgra8": image("bgra8", np.concatenate([rgb, np.zeros((6, 9, 1), np.uint8)], 2)),
     }
+    cases["MONO8"] = image("MONO8", grey)  # the encoding's case does not matter
+    cases["Bgr8"] = image("Bgr8", rgb)
     for name, msg in cases.items():
         _, out = cv.image_from_msg(msg)
         assert out.dtype == np.uint8 and out.shape == (6, 9), name
