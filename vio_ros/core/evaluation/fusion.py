@@ -273,9 +273,11 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     cov_t5 = float(np.mean(inside[t >= t5])) if t5 is not None else None
     all_recs = [r for r in result.records if gt.t_ns[0] <= r.t_ns <= gt.t_ns[-1]]
     fused = np.array([r.p_WI for r in all_recs]).reshape(-1, 3)
-    g_body = gt.interpolate(np.array([r.t_ns for r in all_recs], dtype=np.int64))
+    t_all = np.array([r.t_ns for r in all_recs], dtype=np.int64)
+    g_body = gt.interpolate(t_all)
     vo_c, gt_c = common_camera_positions(result.vo, gt, inputs.camera, span)
-    out.update(_ate_split(result, inputs, all_recs, g_body.p, span))
+    replayed = np.array([r.replayed for r in all_recs], dtype=bool)
+    out.update(_ate_split(result, inputs, t_all, fused, g_body.p, replayed, span))
     out.update({
         "true_scale": lam,
         "final_scale_error": float(err[-1]),
@@ -303,13 +305,15 @@ def metrics(result: FusionResult, inputs: FusionInputs,
 ATE_LATE_S = 10.0  # ``ate_se3_after_10s_m``: from this long after the first record [s]
 
 
-def _ate_split(result: FusionResult, inputs: FusionInputs, recs: list[FusionRecord],
-               g_p: Array, span: tuple[int, int] | None) -> dict[str, Any]:
+def _ate_split(result: FusionResult, inputs: FusionInputs, t: NDArray[np.int64], p_WI: Array,
+               g_p: Array, replayed: NDArray[np.bool_],
+               span: tuple[int, int] | None) -> dict[str, Any]:
     """
     Split the fused ATE: the causal records only, and the records from ATE_LATE_S on.
 
-    ``recs``: the records inside the truth, ``g_p`` (N, 3) the truth's body positions at
-    them [m]. ``ate_se3_m`` is over every record, the initialisation window's replay
+    The records inside the truth: stamps ``t`` (N,) [ns], fused positions ``p_WI`` (N, 3) [m],
+    the truth's body positions at them ``g_p`` (N, 3) [m], which were ``replayed`` (N,).
+    ``ate_se3_m`` is over every record, the initialisation window's replay
     included: that replay re-estimates the past once the filter starts (vio_fuse writes it),
     while a live node published a dead reckoning then. ``ate_se3_causal_m`` leaves the replay
     out (as the scale metrics do). ``ate_se3_after_10s_m`` starts ATE_LATE_S after the first
@@ -320,12 +324,10 @@ def _ate_split(result: FusionResult, inputs: FusionInputs, recs: list[FusionReco
     def ate(keep: NDArray[np.bool_]) -> float | None:
         if int(keep.sum()) < 3:
             return None
-        p = np.array([r.p_WI for r in recs]).reshape(-1, 3)[keep]
+        p = p_WI[keep]
         return ate_rms(p, g_p[keep], umeyama(p, g_p[keep], with_scale=False))
 
-    t = np.array([r.t_ns for r in recs], dtype=np.int64)
-    causal = np.array([not r.replayed for r in recs], dtype=bool)
-    out: dict[str, Any] = {"ate_se3_causal_m": ate(causal), "ate_se3_after_10s_m": None,
+    out: dict[str, Any] = {"ate_se3_causal_m": ate(~replayed), "ate_se3_after_10s_m": None,
                            "vo_ate_sim3_after_10s_m": None}
     if len(t) == 0 or span is None:
         return out

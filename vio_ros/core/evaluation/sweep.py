@@ -134,7 +134,6 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         return [r.metrics[ate] / r.metrics[vo] for r in results
                 if r.metrics.get(ate) is not None and r.metrics.get(vo)]
 
-    ate_ratio = ratios("ate_se3_m", "vo_ate_sim3_m")
     return {
         "cases": len(results),
         "independent_experiments": independent_experiments(results),
@@ -167,7 +166,7 @@ def summarize(results: Sequence[CaseResult]) -> dict[str, Any]:
         "max_nis_rotation_mean": max(vals("nis_rotation_mean"), default=None),
         "min_scale_nees_mean": min(nees) if nees else None,
         "max_scale_nees_mean": max(nees) if nees else None,
-        "max_ate_ratio": max(ate_ratio) if ate_ratio else None,
+        "max_ate_ratio": max(ratios("ate_se3_m", "vo_ate_sim3_m"), default=None),
         # ... the causal records only (no replay of the initialisation window), and from 10 s
         # after the filter start against the VO's Sim(3) ATE over the same poses
         "max_ate_ratio_causal": max(ratios("ate_se3_causal_m", "vo_ate_sim3_m"), default=None),
