@@ -48,6 +48,8 @@ filter:
   diverged_window_s: 10.0
   reanchor_metric_sigma_s: 0.1
   buffer_duration_s: 5.0
+  max_gyro_rad_s: 100.0
+  max_accel_m_s2: 5000.0
 init:
   initial_scale: 0.0
   static_window_s: 0.5

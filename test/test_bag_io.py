@@ -45,11 +45,13 @@ def _image(t_ns: int) -> Any:
                                       is_bigendian=0, step=w, data=data)
 
 
-def write_bag(root: Path, seconds: float, garbage: dict[str, list[int]]) -> None:
+def write_bag(root: Path, seconds: float, garbage: dict[str, list[int]],
+              wild_imu: tuple[int, ...] = ()) -> None:
     """
     Write IMU at 200 Hz and 64x48 mono8 frames at 20 Hz for ``seconds``.
 
-    ``garbage``: topic -> indices of the messages written as bytes that do not decode.
+    ``garbage``: topic -> indices of the messages written as bytes that do not decode;
+    ``wild_imu``: indices of IMU messages with a rate no IMU measures (1e300 rad/s).
     """
     t0 = 1_000_000_000
     with Writer(root, version=9, storage_plugin=StoragePlugin.MCAP) as w:
@@ -59,8 +61,11 @@ def write_bag(root: Path, seconds: float, garbage: dict[str, list[int]]) -> None
             conn = w.add_connection(topic, typ, typestore=TS)
             for k in range(int(seconds * rate)):
                 t = t0 + k * 1_000_000_000 // rate
+                msg = make(t)
+                if topic == "/imu/data" and k in wild_imu:
+                    msg.angular_velocity.z = 1e300
                 raw = b"\x00\x01\x00\x00\xff\xff\xff\x7f" if k in garbage.get(topic, []) \
-                    else TS.serialize_cdr(make(t), typ)
+                    else TS.serialize_cdr(msg, typ)
                 w.write(conn, t, raw)
 
 
@@ -97,7 +102,7 @@ def test_messages_that_do_not_decode_are_skipped_and_counted(
 
 
 def test_vio_run_warns_of_a_damaged_bag_and_records_it(tmp_path: Path) -> None:
-    write_bag(tmp_path / "bag", 3.0, {"/camera/image_raw": [7]})
+    write_bag(tmp_path / "bag", 3.0, {"/camera/image_raw": [7]}, wild_imu=(5, 9))
     cfg = tmp_path / "cam.yaml"
     cfg.write_text("vio_node:\n  ros__parameters:\n    camera:\n"
                    "      intrinsics: [50.0, 50.0, 32.0, 24.0]\n      resolution: [64, 48]\n")
@@ -108,8 +113,10 @@ def test_vio_run_warns_of_a_damaged_bag_and_records_it(tmp_path: Path) -> None:
     assert "Traceback" not in res.stderr
     assert "/camera/image_raw: 1 of the messages metadata.yaml lists could not be read" \
         in res.stderr
+    assert "2 IMU messages left out (a value not finite or beyond an IMU's range" in res.stderr
     m = json.loads((out / "metrics.json").read_text())  # a still camera: the filter waits
     assert m["bag_unreadable_messages"] == {"/camera/image_raw": 1}
+    assert m["bag_imu_dropped"] == 2
 
 
 def test_a_bag_rosbags_cannot_open_is_one_error_naming_it(
@@ -174,7 +181,9 @@ def _odometry(t_ns: int, x: float, q: tuple[float, float, float, float]) -> Any:
 def test_what_the_pipeline_would_reject_is_left_out_of_a_bag_dataset(
         tmp_path: Path, camera: CameraConfig) -> None:
     """
-    IMU samples that are not finite or do not advance, frames and truth going back: left out.
+    Unusable IMU samples (counted), frames and truth going back: left out.
+
+    IMU samples are unusable when not finite, beyond an IMU's range or not advancing.
 
     The first camera_info is the one used; a truth pose with a zero quaternion gets identity.
     """
@@ -189,6 +198,8 @@ def test_what_the_pipeline_would_reject_is_left_out_of_a_bag_dataset(
             msg = _imu(t)
             if k == 3:
                 msg.linear_acceleration.x = float("nan")
+            if k == 11:  # finite, but no IMU measures it
+                msg.angular_velocity.y = 1e300
             w.write(c_imu, t, TS.serialize_cdr(msg, "sensor_msgs/msg/Imu"))
         c_img = w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=TS)
         for k, t in enumerate(frame_t):  # logged in order, the header stamps as given
@@ -206,8 +217,9 @@ def test_what_the_pipeline_would_reject_is_left_out_of_a_bag_dataset(
             w.write(c_gt, 1000 * ms + k, TS.serialize_cdr(_odometry(t, x, q),
                                                           "nav_msgs/msg/Odometry"))
     ds = read_bag_dataset(root, camera, ImuNoise())
-    assert len(ds.imu.t_ns) == 18 and np.all(np.diff(ds.imu.t_ns) > 0)
-    assert np.all(np.isfinite(ds.imu.a))
+    assert len(ds.imu.t_ns) == 17 and np.all(np.diff(ds.imu.t_ns) > 0)
+    assert np.all(np.isfinite(ds.imu.a)) and np.max(np.abs(ds.imu.w)) < 100.0
+    assert ds.imu_dropped == 3 and ds.window(0.0, None).imu_dropped == 3
     assert ds.frame_ns == [1000 * ms, 1050 * ms, 1100 * ms]
     assert ds.camera.intrinsics[0] == 70.0
     assert ds.gt is not None

@@ -115,6 +115,18 @@ def test_imu_and_groundtruth_errors(tmp_path: Path) -> None:
     p.write_text("1.5,0,0,0,0,0,9.8\n")
     with pytest.raises(DataError, match=r"integer nanosecond"):
         read_euroc_imu(p)
+    # finite, but beyond any IMU's range (integrated, 1e300 rad/s overflowed the attitude step)
+    p.write_text("100,0,0,0,0,0,9.8\n105,0,1e300,0,0,0,9.8\n")
+    with pytest.raises(DataError, match=r"imu.csv:2: angular rate 1e\+300 rad/s beyond 100"):
+        read_euroc_imu(p)
+    p.write_text("100,0,0,0,0,0,9.8\n105,0,0,0,0,0,9.8\n110,100.001,0,0,0,0,9.8\n")
+    with pytest.raises(DataError, match=r"imu.csv:3: angular rate 100 rad/s beyond 100"):
+        read_euroc_imu(p)  # just above the bound
+    p.write_text("100,0,0,0,0,0,9.8\n105,0,0,0,0,-5001,9.8\n")
+    with pytest.raises(DataError, match=r"imu.csv:2: specific force 5001 m/s\^2 beyond 5000"):
+        read_euroc_imu(p)
+    p.write_text("100,100,-100,0,5000,0,-5000\n")  # the bounds themselves are accepted
+    assert len(read_euroc_imu(p).t_ns) == 1
     g = tmp_path / "gt.csv"
     g.write_text("100,0,0,0,1,0,0\n")
     with pytest.raises(DataError, match=r"gt.csv:1: expected at least 8"):

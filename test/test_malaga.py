@@ -122,6 +122,8 @@ def test_flipped_gyro_axis_is_reported_and_nothing_written(extract: Path, tmp_pa
     ("imu_line", "IMU.txt:3: expected 16 columns"),
     ("imu_nan", "IMU.txt:4: NaN or Inf"),
     ("imu_back", "IMU.txt:5: time stamp"),
+    ("imu_gyro_range", "IMU.txt:6: angular rate 1e+04 rad/s beyond 100 rad/s"),
+    ("imu_accel_range", "IMU.txt:7: specific force 1e+06 m/s^2 beyond 5000 m/s^2"),
     ("no_images", "_rectified_800x600_Images (or"),
     ("no_imu", "no *_all-sensors_IMU.txt"),
 ])
@@ -138,6 +140,11 @@ def test_malformed_extracts_name_file_and_line(extract: Path, tmp_path: Path, ed
         lines[3] = " ".join(f)
     elif edit == "imu_back":
         lines[4] = lines[2]
+    elif edit in ("imu_gyro_range", "imu_accel_range"):  # finite, but no IMU measures it
+        k, col, value = (5, 4, "1e4") if edit == "imu_gyro_range" else (6, 1, "-1e6")
+        f = lines[k].split()
+        f[col] = value  # column 4: ROLL_VEL (a gyro axis); column 1: accel x
+        lines[k] = " ".join(f)
     elif edit == "no_images":
         shutil.rmtree(root / f"{NAME}_rectified_800x600_Images")
     elif edit == "no_imu":

@@ -8,7 +8,7 @@ import pytest
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs, FusionResult, run_fusion
 from vio_ros.core.measurement import PoseMeasurement
-from vio_ros.core.options import OptionsError, PipelineOptions
+from vio_ros.core.options import FilterOptions, OptionsError, PipelineOptions
 from vio_ros.core.pipeline import FusionPipeline, Phase
 
 
@@ -99,8 +99,21 @@ def test_bad_imu_samples_are_counted_not_fatal(sim_drive: FusionInputs) -> None:
     assert p.add_imu(s[0])
     assert not p.add_imu(s[0])  # duplicate stamp
     assert not p.add_imu(ImuSample(s[1].t_ns, np.array([np.nan, 0, 0]), s[1].a))
+    assert "NaN" in p.last_imu_problem
+    # finite but beyond any IMU's range: 1e300 rad/s overflowed the attitude step (a
+    # traceback), 1e10 would have poisoned the attitude and P for good
+    assert not p.add_imu(ImuSample(s[1].t_ns, np.array([0.0, 1e300, 0.0]), s[1].a))
+    assert "angular rate 1e+300 rad/s beyond 100" in p.last_imu_problem
+    assert not p.add_imu(ImuSample(s[1].t_ns, s[1].w, np.array([0.0, 0.0, 6e3])))
+    assert "specific force 6000 m/s^2" in p.last_imu_problem
     assert p.add_imu(s[1])
-    assert p.stats.imu_rejected == 2 and p.stats.imu_samples == 2
+    assert p.stats.imu_rejected == 4 and p.stats.imu_samples == 2
+    assert p.stats.imu_reasons == {"stamp": 1, "non_finite": 1, "out_of_range": 2}
+    assert p.stats.copy().imu_reasons is not p.stats.imu_reasons
+    tight = make(sim_drive, PipelineOptions(filter=FilterOptions(max_gyro_rad_s=0.5)))
+    assert tight.add_imu(s[0])
+    assert not tight.add_imu(ImuSample(s[1].t_ns, np.array([0.0, 0.0, 0.6]), s[1].a))
+    assert "beyond 0.5 rad/s" in tight.last_imu_problem
 
 
 def test_initialises_runs_and_detects_the_standstill(sim_drive: FusionInputs) -> None:

@@ -218,6 +218,13 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
         assert rig.send_imu(t - 1_000_000, np.zeros(3), g)  # stamp going back
         assert rig.send_imu(t, np.zeros(3), g)  # duplicate stamp
         assert c.bad_imu == 3
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert "header.stamp" in values["last_error"] and "does not increase" in \
+            values["last_error"]
+        assert rig.send_imu(t + 2_000_000, np.array([0.0, 0.0, 1e300]), g)  # no IMU measures it
+        assert c.bad_imu == 4
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert "angular rate 1e+300 rad/s beyond 100 rad/s" in values["last_error"]
         assert rig.send_vo(t, np.array([np.inf, 0, 0]), np.array([1.0, 0, 0, 0]))
         assert rig.send_vo(t, np.zeros(3), np.array([2.0, 0, 0, 0]))
         assert c.bad_vo == 2
@@ -227,7 +234,7 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
         assert rig.wait(lambda: len(rig.odom) > n)  # still publishing
         status = rig.node.diagnostic_status()
         values = {kv.key: kv.value for kv in status.values}
-        assert values["bad_imu_messages"] == "3" and values["bad_vo_messages"] == "2"
+        assert values["bad_imu_messages"] == "4" and values["bad_vo_messages"] == "2"
         assert "vo_pose" in values["last_error"]
     finally:
         rig.close()

@@ -43,7 +43,7 @@ from vio_ros.core.geometry import (
     skew,
 )
 from vio_ros.core.measurement import PoseMeasurement
-from vio_ros.core.options import FilterOptions, ImuNoise
+from vio_ros.core.options import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S, FilterOptions, ImuNoise
 from vio_ros.core.state import Clone, NominalState
 
 NS = 1e-9  # seconds per nanosecond: the one place int ns become float seconds in the filter
@@ -79,6 +79,25 @@ class ImuSample(NamedTuple):
     t_ns: int
     w: Array
     a: Array
+
+    def problem(self, max_gyro_rad_s: float = MAX_GYRO_RAD_S,
+                max_accel_m_s2: float = MAX_ACCEL_M_S2) -> str | None:
+        """
+        Say what makes this sample unusable (non-finite, or beyond an IMU's range), else None.
+
+        A rate or specific force beyond the bounds (any axis) is a sensor, driver or file fault,
+        not motion: integrated, it would poison the attitude and the covariance for good.
+        """
+        w, a = np.asarray(self.w, dtype=np.float64), np.asarray(self.a, dtype=np.float64)
+        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(a))):
+            return "NaN or Inf value"
+        if float(np.max(np.abs(w))) > max_gyro_rad_s:
+            return (f"angular rate {float(np.max(np.abs(w))):.4g} rad/s beyond "
+                    f"{max_gyro_rad_s:g} rad/s (no IMU measures that: a fault)")
+        if float(np.max(np.abs(a))) > max_accel_m_s2:
+            return (f"specific force {float(np.max(np.abs(a))):.4g} m/s^2 beyond "
+                    f"{max_accel_m_s2:g} m/s^2 (no IMU measures that: a fault)")
+        return None
 
 
 @dataclass

@@ -17,6 +17,15 @@ class OptionsError(ValueError):
     """An option has an invalid value; the message names it."""
 
 
+# The largest angular rate and specific force any IMU sample may hold (per axis). Beyond them a
+# sample is a sensor, driver or file fault, not motion: MEMS gyros saturate at 35-70 rad/s
+# (2000-4000 deg/s), accelerometers at 160-4000 m/s^2 (16-400 g). The readers refuse a file
+# with one (naming the line); the pipeline drops and counts one (FilterOptions.max_gyro_rad_s,
+# max_accel_m_s2, these by default).
+MAX_GYRO_RAD_S = 100.0  # [rad/s]
+MAX_ACCEL_M_S2 = 5000.0  # [m/s^2]
+
+
 @dataclass
 class ImuNoise:
     """Continuous-time IMU noise densities (Kalibr / EuRoC ``imu.yaml`` convention)."""
@@ -117,10 +126,14 @@ class FilterOptions:
     reanchor_metric_sigma_s: float = 0.1  # ... when the new unit was measured from the
     # filter's own trajectory (the VO reports its initial frames) [-]
     buffer_duration_s: float = 5.0  # how far back a delayed VO pose may be applied [s]
+    max_gyro_rad_s: float = MAX_GYRO_RAD_S  # an IMU sample with an angular rate beyond this
+    # (any axis) is a fault, not motion: dropped and counted (imu_rejection_reasons) [rad/s]
+    max_accel_m_s2: float = MAX_ACCEL_M_S2  # ... or with a specific force beyond this [m/s^2]
 
     def validate(self) -> None:
         """Raise OptionsError naming the first invalid field."""
         for name in ("gravity", "imu_noise_inflation", "vo_sigma_p", "vo_sigma_theta",
+                     "max_gyro_rad_s", "max_accel_m_s2",
                      "vo_increment_sigma_p", "vo_increment_sigma_theta",
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",

@@ -54,6 +54,8 @@ class PipelineStats:
 
     imu_samples: int = 0
     imu_rejected: int = 0
+    # the IMU samples dropped, by reason: "stamp" (not increasing), "non_finite", "out_of_range"
+    imu_reasons: dict[str, int] = field(default_factory=dict)
     vo_poses: int = 0
     updates: int = 0
     rejected_updates: int = 0
@@ -71,7 +73,8 @@ class PipelineStats:
 
     def copy(self) -> PipelineStats:
         """Return a copy whose ``reasons`` is its own (the sums are rebound, never mutated)."""
-        return dataclasses.replace(self, reasons=dict(self.reasons))
+        return dataclasses.replace(self, reasons=dict(self.reasons),
+                                   imu_reasons=dict(self.imu_reasons))
 
     @property
     def nis_mean(self) -> float | None:
@@ -168,6 +171,7 @@ class FusionPipeline:
         self.recheck = ScaleRecheck(self.aligner)
         self._replaying_after: int | None = None  # a restart replays: no records up to here
         self.started_at_end = False  # the filter was started by :meth:`finish`
+        self.last_imu_problem = ""  # why the last IMU sample add_imu refused was refused
         # no standstill: the gyro bias fitted to the VO's rotations (init.gyro_bias_from_vo),
         # with the window's first stamp and span [s] it was fitted over
         self.gyro_bias_fit: GyroBiasFit | None = None
@@ -178,11 +182,22 @@ class FusionPipeline:
         """
         Add one IMU sample.
 
-        Returns False (and counts it) if its stamp does not increase or its values are not finite.
+        Returns False (and counts it, with the reason in ``stats.imu_reasons`` and the problem
+        in :attr:`last_imu_problem`) if its stamp does not increase, or its values are not
+        finite or beyond an IMU's range (``FilterOptions.max_gyro_rad_s`` / ``max_accel_m_s2``).
         """
-        if (self._last_imu_ns is not None and sample.t_ns <= self._last_imu_ns) or not (
-                np.all(np.isfinite(sample.w)) and np.all(np.isfinite(sample.a))):
+        fo = self.options.filter
+        problem: str | None
+        if self._last_imu_ns is not None and sample.t_ns <= self._last_imu_ns:
+            problem, reason = (f"header.stamp: {sample.t_ns} ns does not increase (last "
+                               f"{self._last_imu_ns} ns)"), "stamp"
+        else:
+            problem = sample.problem(fo.max_gyro_rad_s, fo.max_accel_m_s2)
+            reason = "non_finite" if problem and problem.startswith("NaN") else "out_of_range"
+        if problem is not None:
             self.stats.imu_rejected += 1
+            self.stats.imu_reasons[reason] = self.stats.imu_reasons.get(reason, 0) + 1
+            self.last_imu_problem = problem
             return False
         self._last_imu_ns = sample.t_ns
         self.stats.imu_samples += 1

@@ -307,7 +307,7 @@ class VioNode(Node):
                 sample.t_ns - self._last_imu_ns > 5 * self._imu_period_ns:
             self.counters.imu_gaps += 1
         if not self.pipeline.add_imu(sample):
-            self._bad("imu", f"imu: header.stamp: {sample.t_ns} ns does not increase")
+            self._bad("imu", f"imu: {self.pipeline.last_imu_problem}")
             return
         self._last_imu_ns = sample.t_ns
         self.gyro.add(sample.t_ns, sample.w)

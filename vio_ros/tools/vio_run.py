@@ -337,11 +337,20 @@ def camera_summary(cam: CameraConfig) -> dict[str, Any]:
 
 
 def warn_unreadable(ds: EurocDataset) -> dict[str, int]:
-    """Warn per topic of a damaged bag (messages listed but unreadable); return those counts."""
+    """
+    Warn per topic of a damaged bag (messages listed but unreadable); return those counts.
+
+    Also warns of the IMU messages the bag reader left out as unusable (``imu_dropped``).
+    """
     damaged: dict[str, int] = dict(getattr(ds, "unreadable", {}))
     for topic, n in damaged.items():
         print(f"vio_run: warning: {ds.root}: {topic}: {n} of the messages metadata.yaml lists "
               "could not be read or decoded (the bag is damaged); running on the rest",
+              file=sys.stderr)
+    dropped = int(getattr(ds, "imu_dropped", 0))
+    if dropped:
+        print(f"vio_run: warning: {ds.root}: {dropped} IMU messages left out (a value not "
+              "finite or beyond an IMU's range, or a stamp that does not increase)",
               file=sys.stderr)
     return damaged
 
@@ -413,6 +422,9 @@ def main(argv: list[str] | None = None) -> int:
                                   "samples": len(orientation)}
     if damaged:
         m["bag_unreadable_messages"] = damaged
+    dropped = int(getattr(ds, "imu_dropped", 0))  # a bag's (BagDataset)
+    if dropped:
+        m["bag_imu_dropped"] = dropped
     if noise_check is not None:
         m["imu_noise_from_data"] = dataclasses.asdict(noise_check) | {
             "adopted": adopted, "used": dataclasses.asdict(ds.noise)}

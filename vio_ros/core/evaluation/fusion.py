@@ -229,6 +229,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "initial_scale_rel_sigma": pipe.alignment.rel_sigma if pipe.alignment else None,
         "init_at_end_of_data": pipe.started_at_end,
         "rejection_reasons": dict(stats.reasons),
+        "imu_rejected": stats.imu_rejected,  # IMU samples dropped, by reason (PipelineStats)
+        "imu_rejection_reasons": dict(stats.imu_reasons),
         "scale_check": _scale_check(pipe, pipe.scale_check),
         "scale_recheck": _scale_check(pipe, pipe.scale_recheck),
         "scale_restarted": any(c.restarted for c in checks) if checks else None,

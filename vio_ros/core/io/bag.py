@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio_ros.core.distortion import check_distortion, distortion_model
+from vio_ros.core.eskf import ImuSample
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, check_image_size
 from vio_ros.core.io.formats import CameraConfig, ImuData
@@ -93,10 +94,13 @@ class BagDataset(EurocDataset):
 
     ``unreadable``: per topic read, how many of the messages its metadata.yaml lists could not
     be read or decoded (a damaged file: rosbags skips what it cannot parse); empty when whole.
+    ``imu_dropped``: IMU messages left out as unusable (a value not finite or beyond an IMU's
+    range, :meth:`ImuSample.problem`; or a stamp that does not increase).
     """
 
     topics: BagTopics = field(default_factory=BagTopics)
     unreadable: dict[str, int] = field(default_factory=dict)
+    imu_dropped: int = 0
 
     def image(self, k: int) -> NDArray[np.uint8]:
         """Read frame k (a scan through the bag: use :meth:`images` to go through them all)."""
@@ -126,7 +130,8 @@ class BagDataset(EurocDataset):
         """Cut to the frames and IMU from ``start_s`` after the first frame, for ``duration_s``."""
         cut = EurocDataset.window(self, start_s, duration_s)
         return BagDataset(self.root, cut.frame_ns, cut.frame_files, self.camera, cut.imu,
-                          self.noise, self.gt, topics=self.topics, unreadable=self.unreadable)
+                          self.noise, self.gt, topics=self.topics, unreadable=self.unreadable,
+                          imu_dropped=self.imu_dropped)
 
 
 def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int,
@@ -163,6 +168,7 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
     imu_t: list[int] = []
     imu_w: list[list[float]] = []
     imu_a: list[list[float]] = []
+    imu_dropped = 0
     frames: list[int] = []
     gt_t: list[int] = []
     gt_p: list[list[float]] = []
@@ -190,8 +196,10 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
             if conn.topic == tp.imu:
                 w, a = msg.angular_velocity, msg.linear_acceleration
                 vals = [w.x, w.y, w.z, a.x, a.y, a.z]
-                if not np.all(np.isfinite(vals)) or (imu_t and t <= imu_t[-1]):
-                    continue  # the pipeline would reject it too; the count is in the stats
+                if (ImuSample(t, np.array(vals[:3]), np.array(vals[3:])).problem() is not None
+                        or (imu_t and t <= imu_t[-1])):
+                    imu_dropped += 1  # non-finite, beyond an IMU's range, or not increasing
+                    continue
                 imu_t.append(t)
                 imu_w.append(vals[:3])
                 imu_a.append(vals[3:])
@@ -239,4 +247,4 @@ def read_bag_dataset(path: str | Path, camera: CameraConfig, noise: ImuNoise,
                         q / np.linalg.norm(q, axis=1, keepdims=True))
     imu = ImuData(np.array(imu_t, dtype=np.int64), np.array(imu_w), np.array(imu_a))
     return BagDataset(root, frames, [root] * len(frames), cam, imu, noise, gt, topics=tp,
-                      unreadable=unreadable)
+                      unreadable=unreadable, imu_dropped=imu_dropped)

@@ -171,7 +171,11 @@ def read_euroc_imu(path: str | Path) -> ImuData:
         if len(f) != 7:
             raise DataError(path, f"expected 7 values (t[ns], w xyz, a xyz), found {len(f)}", n)
         t.append(_stamp_ns_int(path, n, f[0]))
-        rows.append(parse_floats(path, n, f[1:], 6, "w xyz, a xyz"))
+        row = parse_floats(path, n, f[1:], 6, "w xyz, a xyz")
+        problem = ImuSample(t[-1], np.array(row[:3]), np.array(row[3:])).problem()
+        if problem is not None:
+            raise DataError(path, problem, n)
+        rows.append(row)
         nums.append(n)
     _check_increasing(path, t, nums)
     arr = np.array(rows)
