@@ -13,6 +13,7 @@ from vio_ros.core.io.formats import (
     CameraConfig,
     ImuData,
     atomic_write,
+    load_yaml,
     read_camera_yaml,
     read_euroc_groundtruth,
     read_euroc_imu,
@@ -184,6 +185,27 @@ def test_yaml_errors(tmp_path: Path) -> None:
     c.write_text("T_BS: {data: [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}\n")
     with pytest.raises(DataError, match="not a rotation"):
         read_camera_yaml(c)
+    c.write_text("T_BS: {data: [1,0,0,0, 0,1,0,0, 0,0,1,101, 0,0,0,1]}\n")
+    with pytest.raises(DataError, match="translation of 101 m is not a camera-IMU lever arm"):
+        read_camera_yaml(c)
+    c.write_text("T_BS: {data: [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,1,1]}\n")
+    with pytest.raises(DataError, match=r"last row is \[0.0, 0.0, 1.0, 1.0\]"):
+        read_camera_yaml(c)
+    # a key given twice is an error naming its line (PyYAML would keep the last silently)
+    c.write_text("time_offset_s: 0.1\n\ntime_offset_s: 0.2\n")
+    with pytest.raises(DataError, match=r"cam.yaml:3: invalid YAML: key 'time_offset_s' given "
+                                        "twice"):
+        read_camera_yaml(c)
+    c.write_text("base: &b {a: 1, b: 2}\nx:\n  <<: *b\n  b: 3\n")  # a merge may be overridden
+    assert load_yaml(c) == {"base": {"a": 1, "b": 2}, "x": {"a": 1, "b": 3}}
+    with pytest.raises(DataError, match=r"cam.yaml:1: invalid YAML: found character '\\t'"):
+        c.write_text("\tT_BS: 1\n")
+        read_camera_yaml(c)
+    (tmp_path / "bin.yaml").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(DataError, match=r"bin\.yaml: cannot read"):
+        load_yaml(tmp_path / "bin.yaml")
+    with pytest.raises(DataError, match="cannot read"):
+        load_yaml(tmp_path)  # a directory
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path: Path) -> None:

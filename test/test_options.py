@@ -18,6 +18,14 @@ from vio_ros.core.records import bound_records
     ({"filter": {"vo_sigma_p": "a lot"}}, "cfg.filter.vo_sigma_p = 'a lot': expected a number"),
     ({"filter": 3}, "cfg.filter: expected a mapping"),
     ({"filter": {"no_such": 1}}, "cfg.filter: unknown option 'no_such'"),
+    # beyond any meaningful value (1e200 overflowed the noise's square with a traceback)
+    ({"filter": {"imu_noise_inflation": 1e200}},
+     "cfg.filter.imu_noise_inflation = 1e+200: expected a finite number within +-1e+09"),
+    ({"init": {"align_max_window_s": float("inf")}},
+     "cfg.init.align_max_window_s = inf: expected a finite number"),
+    ({"filter": {"vo_sigma_p": "nan"}}, "cfg.filter.vo_sigma_p = nan: expected a finite"),
+    ({"vo": {"max_features": 10**10}}, "cfg.vo.max_features = 10000000000: expected a finite"),
+    ({"filter": {"gravity": -2e9}}, "cfg.filter.gravity = -2000000000.0: expected a finite"),
 ])
 def test_a_wrong_option_is_named_with_what_it_expects(
         values: dict[str, object], says: str) -> None:
@@ -32,6 +40,13 @@ def test_numbers_are_taken_as_yaml_writes_them() -> None:
                         "vo": {"max_features": 300}}, "cfg")
     assert o.filter.vo_sigma_p == 1e-3 and o.filter.vo_sigma_theta == 2.0
     assert isinstance(o.filter.vo_sigma_theta, float) and o.vo.max_features == 300
+
+
+def test_the_largest_magnitude_is_accepted() -> None:
+    o = PipelineOptions()
+    apply_overrides(o, {"filter": {"buffer_duration_s": 1e9}, "vo": {"max_features": 10**9}},
+                    "cfg")
+    assert o.filter.buffer_duration_s == 1e9 and o.vo.max_features == 10**9
 
 
 def test_records_are_bound_in_halves_keeping_the_newest() -> None:

@@ -179,6 +179,17 @@ def test_vio_fuse_option_errors_name_the_option(sim_drive: FusionInputs, tmp_pat
     cfg.write_text("filter:\n  no_such_option: 1\n")
     res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "o", "--config", str(cfg)))
     assert res.returncode == 2 and "unknown option 'no_such_option'" in res.stderr
+    # a directory, bytes that are not UTF-8, a key given twice: one line each, no traceback
+    cfg.write_bytes(b"\xff\xfe\x00")
+    for bad, says in ((tmp_path, "cannot read"), (cfg, "cannot read: 'utf-8' codec")):
+        res = run_cli("vio_ros.tools.vio_fuse",
+                      *fuse_args(f, tmp_path / "o", "--config", str(bad)))
+        assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr
+    cfg.write_text("filter:\n  vo_sigma_p: 0.1\n  vo_sigma_p: 0.2\n")
+    res = run_cli("vio_ros.tools.vio_fuse", *fuse_args(f, tmp_path / "o", "--config", str(cfg)))
+    assert res.returncode == 2 and "params.yaml:3: invalid YAML: key 'vo_sigma_p' given twice" \
+        in res.stderr
+    assert not (tmp_path / "o").exists()
     res = run_cli("vio_ros.tools.vio_fuse", "--imu", f["imu"], "--vo", f["vo"],
                   "--imu-config", f["imu_yaml"], "--out", str(tmp_path / "o"),
                   "--initial-scale-offset", "0.8")
@@ -428,3 +439,18 @@ def test_a_parameter_files_camera_section() -> None:
     np.testing.assert_allclose(cam.distortion, [-0.28, 0.07, 0.0, 0.0])
     with pytest.raises(DataError, match=r"p\.yaml: camera: T_BS needs 16 numbers"):
         camera_from_parameters({"T_BS": [1, 2, 3]}, "p.yaml")
+    T = np.eye(4)
+    T[0, 3] = 1e300  # a lever arm no rig has
+    for bad, says in (({"T_BS": T.ravel().tolist()}, r"camera.T_BS: translation of 1e\+300 m"),
+                      ({"T_BS": (2 * np.eye(4)).ravel().tolist()}, "not a rotation matrix"),
+                      ({"T_BS": [1.0] + [0.0] * 15}, "not a rotation matrix"),
+                      ({"T_BS": np.diag([1.0, 1, 1, 0]).ravel().tolist()},
+                       r"last row is \[0.0, 0.0, 0.0, 0.0\]"),
+                      ({"intrinsics": [0, 457, 367, 248]}, "camera.intrinsics"),
+                      ({"intrinsics": [458, float("nan"), 367, 248]}, "camera.intrinsics"),
+                      ({"distortion": [float("inf"), 0, 0, 0]}, "camera.distortion: NaN"),
+                      ({"resolution": [752, 0]}, r"camera.resolution: \[752, 0\]")):
+        with pytest.raises(DataError, match=says):
+            camera_from_parameters(bad, "p.yaml")
+    T[0, 3] = 100.0  # the largest lever arm taken
+    assert camera_from_parameters({"T_BS": T.ravel().tolist()}, "p.yaml").T_BS[0, 3] == 100.0

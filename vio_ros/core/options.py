@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -24,6 +25,10 @@ class OptionsError(ValueError):
 # max_accel_m_s2, these by default).
 MAX_GYRO_RAD_S = 100.0  # [rad/s]
 MAX_ACCEL_M_S2 = 5000.0  # [m/s^2]
+# No option of the filter, the initialisation or the VO means anything beyond this magnitude
+# in its unit; a value there (or inf, nan) is refused where it is set (a YAML file, a ROS
+# parameter): an imu_noise_inflation of 1e200 overflowed the noise's square with a traceback.
+MAX_OPTION_MAGNITUDE = 1e9
 
 
 @dataclass
@@ -443,6 +448,10 @@ def apply_overrides(obj: Any, values: dict[str, Any], where: str) -> None:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise OptionsError(f"{where}.{key} = {value!r}: expected a number")
             value = float(value)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and not (
+                math.isfinite(value) and abs(value) <= MAX_OPTION_MAGNITUDE):
+            raise OptionsError(f"{where}.{key} = {value!r}: expected a finite number within "
+                               f"+-{MAX_OPTION_MAGNITUDE:g} (a typo or a unit mistake)")
         setattr(obj, key, value)
 
 

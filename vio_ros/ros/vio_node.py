@@ -51,7 +51,7 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from vio_ros.core.distortion import distortion_model
 from vio_ros.core.geometry import quat_normalize, rot_to_quat, so3_log
 from vio_ros.core.io.errors import DataError
-from vio_ros.core.io.formats import MAX_TIME_OFFSET_S
+from vio_ros.core.io.formats import MAX_TIME_OFFSET_S, transform_problem
 from vio_ros.core.latency import LatencyHistogram
 from vio_ros.core.options import ImuNoise, OptionsError, apply_overrides
 from vio_ros.core.pipeline import FusionPipeline, Phase
@@ -180,9 +180,10 @@ class VioNode(Node):
         if T.shape != (16,) or not np.all(np.isfinite(T)):
             raise OptionsError("parameter camera.T_BS: needs 16 finite numbers (4x4 row-major)")
         T = T.reshape(4, 4)
+        problem = transform_problem(T)
+        if problem is not None:
+            raise OptionsError(f"parameter camera.T_BS: {problem}")
         R = T[:3, :3]
-        if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-3 or np.linalg.det(R) < 0.0:
-            raise OptionsError("parameter camera.T_BS: the rotation block is not a rotation")
         odom_rate = float(self.get_parameter("odometry_rate_hz").value)
         if not odom_rate >= 0.0:
             raise OptionsError(f"parameter odometry_rate_hz = {odom_rate}: must be >= 0")

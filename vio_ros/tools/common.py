@@ -28,10 +28,12 @@ from vio_ros.core.io.formats import (
     MAX_TIME_OFFSET_S,
     CameraConfig,
     atomic_write,
+    load_yaml,
     read_camera_yaml,
     read_euroc_imu,
     read_imu_yaml,
     read_trajectory,
+    transform_problem,
     write_tum,
 )
 from vio_ros.core.options import FilterOptions, OptionsError, PipelineOptions, apply_overrides
@@ -110,15 +112,8 @@ class PrintOptions(argparse.Action):
 
 
 def _read_yaml(path: str) -> Any:
-    """Parse a YAML file (DataError naming it when missing or malformed)."""
-    import yaml
-
-    try:
-        return yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except yaml.YAMLError as exc:
-        raise DataError(path, f"invalid YAML: {exc}") from None
+    """Parse a YAML file ({} when empty; DataError naming it, and the line, when unreadable)."""
+    return load_yaml(path) or {}
 
 
 def _ros_parameters(data: Any) -> dict[str, Any] | None:
@@ -156,6 +151,17 @@ def camera_from_parameters(cam: dict[str, Any], where: str) -> CameraConfig:
     except (TypeError, ValueError):
         raise DataError(where, "camera: T_BS needs 16 numbers, intrinsics 4, resolution 2") \
             from None
+    problem = transform_problem(cfg.T_BS)
+    if problem is not None:
+        raise DataError(where, f"camera.T_BS: {problem}")
+    if "intrinsics" in cam and not (np.all(np.isfinite(cfg.intrinsics))
+                                    and min(cfg.intrinsics[0], cfg.intrinsics[1]) > 0.0):
+        raise DataError(where, f"camera.intrinsics: {cfg.intrinsics.tolist()}: needs finite "
+                               "numbers with fx, fy > 0")
+    if "distortion" in cam and not np.all(np.isfinite(cfg.distortion)):
+        raise DataError(where, "camera.distortion: NaN or Inf")
+    if "resolution" in cam and min(cfg.resolution) <= 0:
+        raise DataError(where, f"camera.resolution: {list(cfg.resolution)}: must be > 0")
     return cfg
 
 

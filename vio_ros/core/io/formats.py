@@ -50,6 +50,29 @@ class ImuData:
 
 
 MAX_TIME_OFFSET_S = 10.0  # a larger camera-IMU time offset is a unit or clock error [s]
+MAX_LEVER_ARM_M = 100.0  # a camera farther from the IMU than this is a unit or typing error [m]
+
+
+def transform_problem(T: Array) -> str | None:
+    """
+    Say what makes ``T`` (4x4) no camera-in-IMU transform T_BS, else None.
+
+    Finite, a rotation block (orthonormal to 1e-3, det > 0), [0 0 0 1] as its last row, and a
+    lever arm within ``MAX_LEVER_ARM_M``.
+    """
+    if not np.all(np.isfinite(T)):
+        return "has NaN or Inf"
+    R = T[:3, :3]
+    if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-3 or np.linalg.det(R) < 0.0:
+        return "rotation block is not a rotation matrix"
+    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-9:
+        return f"last row is {T[3].tolist()}, not [0, 0, 0, 1]"
+    big = float(np.max(np.abs(T[:3, 3])))  # (the norm of 1e300 overflows)
+    lever = big * float(np.linalg.norm(T[:3, 3] / big)) if big > 0.0 else 0.0
+    if lever > MAX_LEVER_ARM_M:
+        return (f"translation of {lever:.4g} m is not a camera-IMU lever arm (at most "
+                f"{MAX_LEVER_ARM_M:g} m)")
+    return None
 
 
 @dataclass
@@ -298,15 +321,46 @@ def read_trajectory(path: str | Path, fmt: str, times_path: str | Path | None = 
     raise DataError(path, f"unknown trajectory format '{fmt}' (tum, kitti, euroc)")
 
 
-def _load_yaml(path: Path) -> dict[str, Any]:
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but a key given twice in one mapping is an error (not the last)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:  # the keys written here (a merge's may be overridden)
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                twice = key in seen
+            except TypeError:  # an unhashable key: the base class names it
+                break
+            if twice:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+def load_yaml(path: str | Path) -> Any:
+    """
+    Parse a YAML file: DataError naming it (and the line) when unreadable or malformed.
+
+    A key given twice in one mapping is malformed (PyYAML would keep the last silently); an
+    OpenCV ``%YAML:1.0`` header is accepted. Returns the document (None when empty).
+    """
+    path = Path(path)
     text = read_text(path)
     text = re.sub(r"^%YAML:1\.0\s*$", "", text, count=1, flags=re.MULTILINE)  # OpenCV header
     try:
-        data = yaml.safe_load(text)
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no arbitrary objects
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
         raise DataError(path, f"invalid YAML: {getattr(exc, 'problem', exc)}", line) from None
+
+
+def _load_yaml(path: Path) -> dict[str, Any]:
+    data = load_yaml(path)
     if not isinstance(data, dict):
         raise DataError(path, "expected a mapping at the top level")
     return data
@@ -335,11 +389,9 @@ def _matrix4(path: Path, data: dict[str, Any], key: str) -> Array:
         arr = np.array(values, dtype=np.float64).reshape(4, 4)
     except (TypeError, ValueError):
         raise DataError(path, f"'{key}' must hold 16 numbers (4x4, row-major)") from None
-    if not np.all(np.isfinite(arr)):
-        raise DataError(path, f"'{key}' has NaN or Inf")
-    R = arr[:3, :3]
-    if np.max(np.abs(R @ R.T - np.eye(3))) > 1e-3 or np.linalg.det(R) < 0.0:
-        raise DataError(path, f"'{key}' rotation block is not a rotation matrix")
+    problem = transform_problem(arr)
+    if problem is not None:
+        raise DataError(path, f"'{key}' {problem}")
     return arr
 
 
