@@ -289,6 +289,29 @@ def test_synth_imu_bad_trajectory_names_the_file(tmp_path: Path) -> None:
     assert res.returncode == 2 and "p.txt:1: expected 12 values" in res.stderr
 
 
+@pytest.mark.parametrize(("extra", "poses", "says"), [
+    (["--lever", "nan,0,0"], 10, "--lever: 'nan,0,0' is not x,y,z (finite"),
+    (["--lever", "0,0,500"], 10, "--lever: '0,0,500' is not a camera-IMU lever arm"),
+    (["--initial-accel-bias", "-1"], 10, "--initial-accel-bias: -1.0 is not a standard dev"),
+    (["--initial-gyro-bias", "inf"], 10, "--initial-gyro-bias: inf is not a standard dev"),
+    (["--seed", "-1"], 10, "--seed: -1 must be >= 0"),
+    (["--rate", "1e9"], 10, "--rate: 1000000000.0 must be > 0 and at most 10000 Hz"),
+    ([], 3, "3 poses: at least 4 are needed"),
+])
+def test_synth_imu_bad_arguments_are_one_line_and_write_nothing(
+        tmp_path: Path, extra: list[str], poses: int, says: str) -> None:
+    """Each of these was a traceback (or, inf, an IMU file of inf), found by mutating them."""
+    line = "1 0 0 0 0 1 0 0 0 0 1 {z}\n"
+    (tmp_path / "p.txt").write_text("".join(line.format(z=0.5 * k) for k in range(poses)))
+    (tmp_path / "t.txt").write_text("".join(f"{0.1 * k:.1f}\n" for k in range(poses)))
+    res = run_cli("vio_ros.tools.vio_synth_imu", str(tmp_path / "p.txt"), "--times",
+                  str(tmp_path / "t.txt"), "--imu-config", "config/xsens_mti.yaml", "--out",
+                  str(tmp_path / "o"), *extra)
+    assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, \
+        res.stderr
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("argv", [["--duration", "60"]])
 def test_vio_demo_runs_and_converges(tmp_path: Path, argv: list[str]) -> None:
     res = run_cli("vio_ros.tools.vio_demo", "--out", str(tmp_path / "demo"), *argv)

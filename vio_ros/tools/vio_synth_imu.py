@@ -8,12 +8,14 @@ the camera whose poses were given, in the body), imu.yaml (the noise used).
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
 
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import (
+    MAX_LEVER_ARM_M,
     CameraConfig,
     read_imu_yaml,
     read_trajectory,
@@ -24,6 +26,8 @@ from vio_ros.core.io.formats import (
 )
 from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
 from vio_ros.tools.common import cli
+
+MAX_RATE_HZ = 10_000.0  # a faster IMU is not one: --rate beyond is a typo (1e9 asked 154 GiB)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,15 +54,27 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     args = build_parser().parse_args(argv)
-    if not args.rate > 0:
-        raise DataError("--rate", f"{args.rate} must be > 0")
+    if not 0 < args.rate <= MAX_RATE_HZ:
+        raise DataError("--rate", f"{args.rate} must be > 0 and at most {MAX_RATE_HZ:g} Hz")
     try:
         lever = np.array([float(v) for v in args.lever.split(",")])
     except ValueError:
         raise DataError("--lever", f"{args.lever!r} is not x,y,z") from None
-    if lever.shape != (3,):
-        raise DataError("--lever", f"{args.lever!r} is not x,y,z")
+    if lever.shape != (3,) or not np.all(np.isfinite(lever)):
+        raise DataError("--lever", f"{args.lever!r} is not x,y,z (finite, in metres)")
+    if float(np.max(np.abs(lever))) > MAX_LEVER_ARM_M:
+        raise DataError("--lever", f"{args.lever!r} is not a camera-IMU lever arm (at most "
+                                   f"{MAX_LEVER_ARM_M:g} m)")
+    for flag, value in (("--initial-accel-bias", args.initial_accel_bias),
+                        ("--initial-gyro-bias", args.initial_gyro_bias)):
+        if not (math.isfinite(value) and value >= 0.0):
+            raise DataError(flag, f"{value} is not a standard deviation (finite, >= 0)")
+    if args.seed < 0:
+        raise DataError("--seed", f"{args.seed} must be >= 0")
     traj = read_trajectory(args.trajectory, args.format, args.times)
+    if len(traj) < 4:
+        raise DataError(args.trajectory, f"{len(traj)} poses: at least 4 are needed to "
+                                         "synthesise an IMU")
     noise = read_imu_yaml(args.imu_config)
     noise.rate_hz = args.rate
     if args.format == "kitti":
