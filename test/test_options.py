@@ -42,6 +42,15 @@ def test_numbers_are_taken_as_yaml_writes_them() -> None:
     assert isinstance(o.filter.vo_sigma_theta, float) and o.vo.max_features == 300
 
 
+@pytest.mark.parametrize("value", [1e7, 1e-7, -1.0])
+def test_a_configured_lambda0_no_vo_has_is_refused(value: float) -> None:
+    o = PipelineOptions()
+    apply_overrides(o, {"init": {"initial_scale": value}}, "cfg")
+    with pytest.raises(OptionsError, match=r"InitOptions.initial_scale = .*: must be 0 \(auto\) "
+                                           r"or in \[1e-06, 1e\+06\]"):
+        o.validate()
+
+
 def test_the_largest_magnitude_is_accepted() -> None:
     o = PipelineOptions()
     apply_overrides(o, {"filter": {"buffer_duration_s": 1e9}, "vo": {"max_features": 10**9}},

@@ -196,6 +196,25 @@ def test_vio_fuse_option_errors_name_the_option(sim_drive: FusionInputs, tmp_pat
     assert res.returncode == 2 and "needs --gt" in res.stderr
 
 
+@pytest.mark.parametrize(("tool", "extra", "says"), [
+    ("vio_fuse", ["--vo-scale", "inf"], "--vo-scale: inf is not a VO unit in [1e-06, 1e+06]"),
+    ("vio_fuse", ["--vo-scale", "1e300"], "--vo-scale: 1e+300 is not a VO unit"),  # a traceback
+    ("vio_fuse", ["--initial-scale", "1e300"], "--initial-scale: 1e+300 is not a VO unit"),
+    ("vio_fuse", ["--initial-scale", "1e-7"], "--initial-scale: 1e-07 is not a VO unit"),
+    ("vio_fuse", ["--initial-scale-offset", "nan"],
+     "--initial-scale-offset: nan: must be > 0 and at most 1000"),
+    ("vio_sweep", ["--true-scales", "1,nan"], "--true-scales: '1,nan': need"),
+    ("vio_sweep", ["--offsets", "inf"], "--offsets: 'inf': need positive"),
+])
+def test_a_scale_no_vo_has_is_one_line(sim_drive: FusionInputs, tmp_path: Path, tool: str,
+                                       extra: list[str], says: str) -> None:
+    f = write_inputs(sim_drive, tmp_path)
+    res = run_cli(f"vio_ros.tools.{tool}", *fuse_args(f, tmp_path / "o", *extra))
+    assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, \
+        res.stderr
+    assert not (tmp_path / "o").exists()
+
+
 def test_vio_sweep_small_grid(sim_drive: FusionInputs, tmp_path: Path) -> None:
     f = write_inputs(sim_drive, tmp_path)
     out = tmp_path / "sweep"

@@ -29,6 +29,16 @@ MAX_ACCEL_M_S2 = 5000.0  # [m/s^2]
 # in its unit; a value there (or inf, nan) is refused where it is set (a YAML file, a ROS
 # parameter): an imu_noise_inflation of 1e200 overflowed the noise's square with a traceback.
 MAX_OPTION_MAGNITUDE = 1e9
+# A VO's unit: VO units per metre. Beyond this range it is a unit mistake (and its square or
+# inverse leaves the floats: --initial-scale 1e300 overflowed with a traceback) [VO units/m]
+MIN_SCALE, MAX_SCALE = 1e-6, 1e6
+
+
+def scale_problem(value: float) -> str | None:
+    """Say why ``value`` is no VO unit (VO units per metre), else None."""
+    if not (math.isfinite(value) and MIN_SCALE <= value <= MAX_SCALE):
+        return f"{value} is not a VO unit in [{MIN_SCALE:g}, {MAX_SCALE:g}] VO units per metre"
+    return None
 
 
 @dataclass
@@ -233,7 +243,9 @@ class InitOptions:
                  "must be >= 0 (0 = off)")
         _require(self, "moving_start_tilt_sigma", self.moving_start_tilt_sigma > 0.0,
                  "must be > 0")
-        _require(self, "initial_scale", self.initial_scale >= 0.0, "must be >= 0 (0 = auto)")
+        _require(self, "initial_scale", self.initial_scale == 0.0
+                 or scale_problem(self.initial_scale) is None,
+                 f"must be 0 (auto) or in [{MIN_SCALE:g}, {MAX_SCALE:g}] VO units per metre")
         for name in ("static_window_s", "static_gyro_std", "static_accel_std", "static_max_vo_rate",
                      "align_min_window_s", "align_target_rel_sigma", "align_sigma_inflation",
                      "align_accel_bias_prior", "align_min_sigma_s", "align_position_sigma",

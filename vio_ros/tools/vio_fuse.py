@@ -11,6 +11,7 @@ from vio_ros.core.evaluation.fusion import fused_span, metrics, run_fusion, scal
 from vio_ros.core.evaluation.plots import fusion_plots
 from vio_ros.core.evaluation.vo import drift_rates, increment_noise
 from vio_ros.core.io.errors import DataError
+from vio_ros.core.options import scale_problem
 from vio_ros.core.pipeline import FusionPipeline, Phase
 from vio_ros.tools.common import (
     add_input_args,
@@ -37,13 +38,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+MAX_OFFSET = 1e3  # --initial-scale-offset: lambda0 at most this many times the true scale [-]
+
+
 def resolve_initial_scale(args: argparse.Namespace, lam_true: float | None) -> float:
     """lambda0 from the flags; 0 means automatic."""
     if args.initial_scale_offset is not None:
         if lam_true is None:
             raise DataError("--initial-scale-offset", "needs --gt to know the true scale")
-        if args.initial_scale_offset <= 0:
-            raise DataError("--initial-scale-offset", "must be > 0")
+        if not 0.0 < args.initial_scale_offset <= MAX_OFFSET:
+            raise DataError("--initial-scale-offset", f"{args.initial_scale_offset}: must be "
+                                                      f"> 0 and at most {MAX_OFFSET:g}")
         return float(args.initial_scale_offset * lam_true)
     if args.initial_scale is None or args.initial_scale == "auto":
         return 0.0
@@ -51,8 +56,9 @@ def resolve_initial_scale(args: argparse.Namespace, lam_true: float | None) -> f
         value = float(args.initial_scale)
     except ValueError:
         raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") from None
-    if not value > 0.0:
-        raise DataError("--initial-scale", f"{value} must be > 0")
+    problem = scale_problem(value)
+    if problem is not None:
+        raise DataError("--initial-scale", problem)
     return value
 
 
@@ -76,8 +82,9 @@ def summary_line(m: dict[str, Any], lam_true: float | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     args = build_parser().parse_args(argv)
-    if not args.vo_scale > 0.0:
-        raise DataError("--vo-scale", f"{args.vo_scale} must be > 0")
+    problem = scale_problem(args.vo_scale)
+    if problem is not None:
+        raise DataError("--vo-scale", problem)
     options = load_options(args.config)
     inputs = load_inputs(args)
     lam_true = (true_scale(scaled(inputs.vo, args.vo_scale), inputs.gt, inputs.camera,

@@ -44,7 +44,7 @@ from vio_ros.core.io.formats import (
     write_tum,
 )
 from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
-from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
+from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides, scale_problem
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vio import VisualInertialOdometry, image_rotation_lookup
@@ -392,8 +392,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") \
                 from None
-        if not options.init.initial_scale > 0:
-            raise DataError("--initial-scale", "must be > 0")
+        problem = scale_problem(options.init.initial_scale)
+        if problem is not None:
+            raise DataError("--initial-scale", problem)
     elif args.initial_scale == "auto":
         options.init.initial_scale = 0.0
     if args.start < 0 or (args.duration is not None and args.duration <= 0):

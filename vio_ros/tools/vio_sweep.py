@@ -20,6 +20,7 @@ from vio_ros.core.evaluation.sweep import (
 )
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import atomic_write
+from vio_ros.core.options import MAX_SCALE
 from vio_ros.tools.common import add_input_args, cli, jsonable, load_inputs, load_options
 
 COLUMNS = ["vo_scale", "offset", "true_scale", "initial_scale", "final_scale",
@@ -39,8 +40,8 @@ def _floats(text: str, name: str) -> list[float]:
         vals = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise DataError(name, f"{text!r} is not a comma-separated list of numbers") from None
-    if not vals or any(v <= 0 for v in vals):
-        raise DataError(name, f"{text!r}: need positive numbers")
+    if not vals or any(not 0.0 < v <= MAX_SCALE for v in vals):  # (nan fails too)
+        raise DataError(name, f"{text!r}: need positive numbers, at most {MAX_SCALE:g}")
     return vals
 
 
