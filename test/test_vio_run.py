@@ -103,17 +103,26 @@ def test_vio_run_window_and_bad_inputs(rendered_drive: Path, tmp_path: Path) -> 
     csv.write_text("\n".join(lines) + "\n")
     r = run("--dataset", str(broken))
     assert r.returncode == 2 and "does not increase" in r.stderr
-    png = sorted((broken / "mav0" / "cam0" / "data").glob("*.png"))[3]
+    import cv2
+
     shutil.copytree(rendered_drive, tmp_path / "b2")
-    png = sorted((tmp_path / "b2" / "mav0" / "cam0" / "data").glob("*.png"))[3]
-    png.write_bytes(b"not a png")
+    pngs = sorted((tmp_path / "b2" / "mav0" / "cam0" / "data").glob("*.png"))
+    cv2.imwrite(str(pngs[3]), np.zeros((10, 10), np.uint8))  # not the camera's size: an error
     r = run("--dataset", str(tmp_path / "b2"))
-    assert r.returncode == 2 and png.name in r.stderr and "Traceback" not in r.stderr
-    # a window of the drive runs, reports its frames, and the filter starts inside it
-    r = run("--dataset", str(rendered_drive), "--start", "1", "--duration", "8")
+    assert r.returncode == 2 and pngs[3].name in r.stderr and "Traceback" not in r.stderr
+    shutil.copy(rendered_drive / "mav0" / "cam0" / "data" / pngs[3].name, pngs[3])
+    # a window of the drive runs, reports its frames, and the filter starts inside it; a frame
+    # that cannot be read (here 6 s into the window) is passed over, named and counted
+    pngs[140].write_bytes(b"not a png")
+    pngs[141].unlink()
+    r = run("--dataset", str(tmp_path / "b2"), "--start", "1", "--duration", "8")
     assert r.returncode == 0, r.stderr
+    assert "2 of " in r.stderr and "frames could not be read" in r.stderr
+    assert pngs[140].name in r.stderr and pngs[141].name in r.stderr
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    assert 155 <= m["vo"]["frames"] <= 162
+    assert m["unreadable_frames"] == 2
+    assert m["unreadable_frame_files"] == [str(pngs[140]), str(pngs[141])]
+    assert 153 <= m["vo"]["frames"] <= 160
     assert np.isfinite(m["realtime_factor"])
     assert m["init_delay_s"] is not None and m["final_scale_error"] < 0.03  # 0.7 % measured
     # 4 s: the motion starts 1 s in; too short for the alignment: exit 1, nothing invented

@@ -190,15 +190,22 @@ def vo_statistics(vo: VisualOdometry, results: list[VoResult],
     }
 
 
-def run_vo_only(ds: EurocDataset, options: PipelineOptions,
-                progress: bool = True) -> tuple[VisualOdometry, list[VoResult], list[float]]:
-    """Run the VO alone over every frame (a folder without IMU): VO, results, seconds per frame."""
+def run_vo_only(ds: EurocDataset, options: PipelineOptions, progress: bool = True,
+                skipped: list[Path] | None = None,
+                ) -> tuple[VisualOdometry, list[VoResult], list[float]]:
+    """
+    Run the VO alone over every frame (a folder without IMU): VO, results, seconds per frame.
+
+    ``skipped``: the unreadable frames' files are appended to it (passed over; see
+    :meth:`EurocDataset.stamped_images`).
+    """
+    skipped = [] if skipped is None else skipped
     vo = VisualOdometry(CameraModel.from_config(ds.camera), options.vo)
     results: list[VoResult] = []
     frame_s: list[float] = []
     with tqdm(total=len(ds.frame_ns), desc="vio_run (VO only)", unit="frame",
               disable=not progress, mininterval=1.0) as bar:
-        for t, image in zip(ds.frame_ns, ds.images()):
+        for t, image in ds.stamped_images(skipped):
             start = time.perf_counter()
             results.append(vo.process(image, t))
             frame_s.append(time.perf_counter() - start)
@@ -230,8 +237,10 @@ def vo_only_metrics(vo: VisualOdometry, results: list[VoResult], frame_s: list[f
 
 def main_vo_only(ds: EurocDataset, options: PipelineOptions, out: Path, progress: bool) -> int:
     """vio_run on a folder without IMU: vo.tum and metrics.json; exit 0."""
-    vo, results, frame_s = run_vo_only(ds, options, progress)
+    skipped: list[Path] = []
+    vo, results, frame_s = run_vo_only(ds, options, progress, skipped)
     m = vo_only_metrics(vo, results, frame_s, ds)
+    m.update(report_skipped(skipped, len(ds.frame_ns)))
     out.mkdir(parents=True, exist_ok=True)
     write_tum(out / "vo.tum", vo_trajectory(results))
     write_json(out / "metrics.json", m)
@@ -254,13 +263,16 @@ def main_vo_only(ds: EurocDataset, options: PipelineOptions, out: Path, progress
 
 def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
         progress: bool = True, image_orientation: Trajectory | None = None,
-        ) -> tuple[VisualInertialOdometry, float]:
+        skipped: list[Path] | None = None) -> tuple[VisualInertialOdometry, float]:
     """
     Feed every IMU sample and frame in stamp order; return the run and its wall time [s].
 
     One thread processes (deterministic); a reader thread decodes the next frames meanwhile.
     ``image_orientation``: a stabilised video's per-frame camera-to-image rotation (IORI).
+    ``skipped``: the unreadable frames' files are appended to it (passed over, the IMU goes
+    on; see :meth:`EurocDataset.stamped_images`).
     """
+    skipped = [] if skipped is None else skipped
     off_ns = round(ds.camera.time_offset_s * 1e9)  # frames onto the IMU clock
     lookup = image_rotation_lookup(image_orientation, off_ns) \
         if image_orientation is not None else None
@@ -270,7 +282,7 @@ def run(ds: EurocDataset, options: PipelineOptions, use_gyro_prior: bool = True,
     start = time.perf_counter()
     with tqdm(total=len(ds.frame_ns), desc="vio_run", unit="frame", disable=not progress,
               mininterval=1.0) as bar:
-        for t_cam, image in zip(ds.frame_ns, ds.images()):
+        for t_cam, image in ds.stamped_images(skipped):
             t = t_cam + off_ns
             while j < len(imu_t) and imu_t[j] <= t:
                 vio.add_imu(ImuSample(imu_t[j], ds.imu.w[j], ds.imu.a[j]))
@@ -334,6 +346,21 @@ def camera_summary(cam: CameraConfig) -> dict[str, Any]:
             "time_offset_s": cam.time_offset_s,
             "R_IC_rotvec_rad": [float(v) for v in so3_log(R)],
             "p_IC_m": [float(v) for v in cam.T_BS[:3, 3]]}
+
+
+def report_skipped(skipped: list[Path], frames: int) -> dict[str, Any]:
+    """
+    Warn of the frames passed over as unreadable; return their metrics.json entries.
+
+    ``unreadable_frames``: how many; ``unreadable_frame_files``: the first ten of them.
+    """
+    if not skipped:
+        return {}
+    names = ", ".join(str(p) for p in skipped[:3]) + (", ..." if len(skipped) > 3 else "")
+    print(f"vio_run: warning: {len(skipped)} of {frames} frames could not be read (missing, "
+          f"empty, truncated or not an image) and were passed over: {names}", file=sys.stderr)
+    return {"unreadable_frames": len(skipped),
+            "unreadable_frame_files": [str(p) for p in skipped[:10]]}
 
 
 def warn_unreadable(ds: EurocDataset) -> dict[str, int]:
@@ -416,8 +443,11 @@ def main(argv: list[str] | None = None) -> int:
         ds.noise = noise_check.adopted(ds.noise, options.filter.imu_noise_inflation)
     orientation = read_covering_orientation(args.image_orientation, ds.frame_ns, "vio_run") \
         if args.image_orientation else None
-    vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet, orientation)
+    skipped: list[Path] = []
+    vio, runtime = run(ds, options, not args.no_gyro_prior, not args.quiet, orientation,
+                       skipped)
     m, result, inputs, lam = evaluate(vio, ds, runtime)
+    m.update(report_skipped(skipped, len(ds.frame_ns)))
     if orientation is not None:
         m["image_orientation"] = {"file": str(args.image_orientation),
                                   "samples": len(orientation)}

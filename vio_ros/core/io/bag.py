@@ -109,6 +109,16 @@ class BagDataset(EurocDataset):
                 return img
         raise DataError(self.root, f"no frame {k}")
 
+    def stamped_images(self, skipped: list[Path], prefetch: int = 0,
+                       ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        """
+        Yield (stamp [ns], frame) in order, read sequentially from the bag.
+
+        ``skipped`` stays as it is: the messages that do not decode were left out of
+        ``frame_ns`` when the bag was indexed (``unreadable``).
+        """
+        yield from zip(self.frame_ns, self.images(prefetch))
+
     def images(self, prefetch: int = 0) -> Iterator[NDArray[np.uint8]]:
         """Yield the frames in stamp order as grey (H, W) uint8 arrays."""
         from rosbags.typesys import Stores, get_typestore

@@ -33,6 +33,10 @@ from vio_ros.core.options import ImuNoise
 from vio_ros.core.trajectory import Trajectory
 
 
+class UnreadableImageError(DataError):
+    """A frame's file is missing, empty, truncated or not an image (the error names it)."""
+
+
 @dataclass
 class SpeedReference:
     """A vehicle's speed channel: ``t_ns`` (N,) int64 stamps, ``speed`` (N,) [m/s]."""
@@ -82,7 +86,7 @@ class EurocDataset:
         path = self.frame_files[k]
         img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if img is None:
-            raise DataError(path, "missing or not a readable image")
+            raise UnreadableImageError(path, "missing or not a readable image")
         return check_image_size(np.asarray(img, dtype=np.uint8), self.camera, path)
 
     def images(self, prefetch: int = 4) -> Iterator[NDArray[np.uint8]]:
@@ -92,7 +96,26 @@ class EurocDataset:
         PNG decoding (cv2 releases the GIL) then overlaps the processing of earlier frames. A
         reader error is raised here, at the frame it concerns.
         """
-        q: queue.Queue[NDArray[np.uint8] | DataError | None] = queue.Queue(maxsize=prefetch)
+        for _, img in self._read(prefetch, None):
+            yield img
+
+    def stamped_images(self, skipped: list[Path], prefetch: int = 4,
+                       ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        """
+        Yield (stamp [ns], frame) in order, passing over the files that cannot be read.
+
+        Each unreadable frame's file (:class:`UnreadableImageError`: missing, empty, truncated, not
+        an image) is appended to ``skipped`` instead; a frame of another size is still an
+        error (the camera does not match). As :meth:`images` otherwise.
+        """
+        for k, img in self._read(prefetch, skipped):
+            yield self.frame_ns[k], img
+
+    def _read(self, prefetch: int, skipped: list[Path] | None,
+              ) -> Iterator[tuple[int, NDArray[np.uint8]]]:
+        """Yield (index, frame), decoded ahead on a reader thread (see :meth:`stamped_images`)."""
+        q: queue.Queue[tuple[int, NDArray[np.uint8]] | DataError | None] = \
+            queue.Queue(maxsize=prefetch)
         stop = threading.Event()
 
         def read() -> None:
@@ -100,7 +123,12 @@ class EurocDataset:
                 if stop.is_set():
                     return
                 try:
-                    item: NDArray[np.uint8] | DataError | None = self.image(k)
+                    item: tuple[int, NDArray[np.uint8]] | DataError | None = (k, self.image(k))
+                except UnreadableImageError as exc:
+                    if skipped is not None:
+                        skipped.append(self.frame_files[k])
+                        continue
+                    item = exc
                 except DataError as exc:
                     item = exc
                 while not stop.is_set():
