@@ -144,6 +144,20 @@ def test_vio_run_on_a_broken_kitti_folder_exits_2_naming_the_file(
     assert not (tmp_path / "o" / "metrics.json").exists()
 
 
+def test_vio_run_passes_over_a_kitti_frame_it_cannot_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A frame file cut short (or missing) is named, counted and passed over: the VO goes on."""
+    root = _kitti_folder(tmp_path / "k", P0, n=5)
+    (root / "image_0" / "000002.png").write_bytes(b"\x89PNG\r\n")
+    out = tmp_path / "o"
+    assert vio_run.main(["--dataset", str(root), "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "1 of 5 frames could not be read" in err and "000002.png" in err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["unreadable_frames"] == 1 and m["unreadable_frame_files"][0].endswith("000002.png")
+    assert m["vo"]["frames"] == 4
+
+
 def test_speed_reference_integrates_the_trapezoid(tmp_path: Path) -> None:
     root = _kitti_folder(tmp_path, P0, n=3)
     (root / "speed_yawrate.csv").write_text("t_s,speed_mps,yaw_rate_radps\n0.0,10.0,0\n"
