@@ -157,6 +157,22 @@ def test_malformed_extracts_name_file_and_line(extract: Path, tmp_path: Path, ed
     assert not bag.exists()
 
 
+@pytest.mark.parametrize(("window", "says"), [
+    (["--start", "-1"], "--start: -1.0: seconds from the extract's start, >= 0"),
+    (["--start", "nan"], "--start: nan"),  # nan and inf were tracebacks
+    (["--duration", "inf"], "--duration: inf: seconds, >= 0"),
+    (["--duration", "-5"], "--duration: -5.0"),  # converted everything before
+    (["--start", "1e9"], "--start: 1000000000.0 s: past the extract's end (30.0 s of IMU)"),
+    (["--start", "29.8"], "the window [29.8 s, end] holds 21 IMU samples and 0 images"),
+])
+def test_a_window_with_nothing_to_convert_is_one_line_and_no_bag(
+        extract: Path, tmp_path: Path, window: list[str], says: str) -> None:
+    bag = tmp_path / "bag"
+    rc, err = run([str(extract), "-o", str(bag), *window])
+    assert rc == 2 and says in err, err
+    assert not bag.exists() and not list(tmp_path.glob(".bag*"))
+
+
 def test_existing_output_is_refused(extract: Path, tmp_path: Path) -> None:
     bag = tmp_path / "bag"
     bag.mkdir()

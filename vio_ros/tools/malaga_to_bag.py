@@ -11,6 +11,7 @@ no half bag.
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -90,6 +91,10 @@ def _write(writer: Writer, conn: Any, t_ns: int, msg: Any) -> None:
 def convert(args: argparse.Namespace) -> dict[str, int]:
     """Convert; returns the message count per topic."""
     ext = find_extract(args.extract)
+    if not (math.isfinite(args.start) and args.start >= 0.0):
+        raise DataError("--start", f"{args.start}: seconds from the extract's start, >= 0")
+    if not (math.isfinite(args.duration) and args.duration >= 0.0):
+        raise DataError("--duration", f"{args.duration}: seconds, >= 0 (0: to the end)")
     try:
         cols = tuple(int(c) for c in args.gyro_axes.split(","))
     except ValueError:
@@ -115,6 +120,9 @@ def convert(args: argparse.Namespace) -> dict[str, int]:
     # the first IMU sample and image of an extract
     t_start = int(imu.t_ns[0]) + round(args.start * 1e9)
     t_end = int(imu.t_ns[-1]) if args.duration <= 0 else t_start + round(args.duration * 1e9)
+    if t_start > int(imu.t_ns[-1]):
+        span = (int(imu.t_ns[-1]) - int(imu.t_ns[0])) * 1e-9
+        raise DataError("--start", f"{args.start} s: past the extract's end ({span:.1f} s of IMU)")
     out = Path(args.output)
     if out.exists():
         raise DataError(out, "exists already (rosbag2 refuses to overwrite)")
@@ -199,6 +207,11 @@ def convert(args: argparse.Namespace) -> dict[str, int]:
                     _write(writer, c_gt, t, odom)
                     counts["/gps/fix"] += 1
                     counts["/ground_truth/odometry"] += 1
+        if min(counts["/imu/data"], counts[c_img["left"].topic]) < 2:  # no bag to run on
+            raise DataError("--start/--duration", f"the window [{args.start:g} s, "
+                            f"{'end' if args.duration <= 0 else f'+{args.duration:g} s'}] holds "
+                            f"{counts['/imu/data']} IMU samples and "
+                            f"{counts[c_img['left'].topic]} images: need 2 of each")
         tmp.rename(out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
