@@ -159,8 +159,8 @@ def test_malformed_extracts_name_file_and_line(extract: Path, tmp_path: Path, ed
 
 @pytest.mark.parametrize(("window", "says"), [
     (["--start", "-1"], "--start: -1.0: seconds from the extract's start, >= 0"),
-    (["--start", "nan"], "--start: nan"),  # nan and inf were tracebacks
-    (["--duration", "inf"], "--duration: inf: seconds, >= 0"),
+    (["--start", "nan"], "argument --start: 'nan' is not a finite number"),  # were tracebacks
+    (["--duration", "inf"], "argument --duration: 'inf' is not a finite number"),
     (["--duration", "-5"], "--duration: -5.0"),  # converted everything before
     (["--start", "1e9"], "--start: 1000000000.0 s: past the extract's end (30.0 s of IMU)"),
     (["--start", "29.8"], "the window [29.8 s, end] holds 21 IMU samples and 0 images"),

@@ -197,12 +197,15 @@ def test_vio_fuse_option_errors_name_the_option(sim_drive: FusionInputs, tmp_pat
 
 
 @pytest.mark.parametrize(("tool", "extra", "says"), [
-    ("vio_fuse", ["--vo-scale", "inf"], "--vo-scale: inf is not a VO unit in [1e-06, 1e+06]"),
-    ("vio_fuse", ["--vo-scale", "1e300"], "--vo-scale: 1e+300 is not a VO unit"),  # a traceback
+    ("vio_fuse", ["--vo-scale", "inf"], "argument --vo-scale: 'inf' is not a finite number"),
+    ("vio_fuse", ["--vo-scale", "1e7"], "--vo-scale: 10000000.0 is not a VO unit in [1e-06, 1e+"),
+    ("vio_fuse", ["--vo-scale", "1e300"], "argument --vo-scale: '1e300' is not a finite"),
     ("vio_fuse", ["--initial-scale", "1e300"], "--initial-scale: 1e+300 is not a VO unit"),
     ("vio_fuse", ["--initial-scale", "1e-7"], "--initial-scale: 1e-07 is not a VO unit"),
     ("vio_fuse", ["--initial-scale-offset", "nan"],
-     "--initial-scale-offset: nan: must be > 0 and at most 1000"),
+     "argument --initial-scale-offset: 'nan' is not a finite number"),
+    ("vio_fuse", ["--initial-scale-offset", "2000"],
+     "--initial-scale-offset: 2000.0: must be > 0 and at most 1000"),
     ("vio_sweep", ["--true-scales", "1,nan"], "--true-scales: '1,nan': need"),
     ("vio_sweep", ["--offsets", "inf"], "--offsets: 'inf': need positive"),
 ])
@@ -312,8 +315,8 @@ def test_synth_imu_bad_trajectory_names_the_file(tmp_path: Path) -> None:
     (["--lever", "nan,0,0"], 10, "--lever: 'nan,0,0' is not x,y,z (finite"),
     (["--lever", "0,0,500"], 10, "--lever: '0,0,500' is not a camera-IMU lever arm"),
     (["--initial-accel-bias", "-1"], 10, "--initial-accel-bias: -1.0 is not a standard dev"),
-    (["--initial-gyro-bias", "inf"], 10, "--initial-gyro-bias: inf is not a standard dev"),
-    (["--seed", "-1"], 10, "--seed: -1 must be >= 0"),
+    (["--initial-gyro-bias", "inf"], 10, "argument --initial-gyro-bias: 'inf' is not a finite"),
+    (["--seed", "-1"], 10, "argument --seed: -1 is not a seed (an integer >= 0)"),
     (["--rate", "1e9"], 10, "--rate: 1000000000.0 must be > 0 and at most 10000 Hz"),
     ([], 3, "3 poses: at least 4 are needed"),
 ])

@@ -25,6 +25,7 @@ from vio_ros.core.io.bag import open_bag, unread_counts
 from vio_ros.core.io.errors import DataError
 from vio_ros.ros.conversions import ns_to_stamp
 from vio_ros.ros.parameters import init_ros
+from vio_ros.tools.args import finite_float
 
 
 def message_class(msgtype: str) -> Any:
@@ -40,10 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_replay", description=__doc__)
     p.add_argument("bag", help="rosbag2 directory (mcap or sqlite3)")
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--rate", type=finite_float, default=1.0, help="playback speed factor")
     p.add_argument("--clock", action="store_true", help="publish /clock with the bag time")
     p.add_argument("--topics", nargs="+", help="only these topics")
-    p.add_argument("--start", type=float, default=0.0, help="skip the first S seconds")
+    p.add_argument("--start", type=finite_float, default=0.0, help="skip the first S seconds")
     p.add_argument("--wait-for-subscribers", action="store_true",
                    help="wait (up to 10 s) until every topic has a subscriber before playing")
     return p
@@ -82,6 +83,8 @@ def play(args: argparse.Namespace) -> dict[str, int]:
     """Publish the bag; returns the count per topic."""
     if not args.rate > 0:
         raise DataError("--rate", f"{args.rate} must be > 0")
+    if args.start < 0:
+        raise DataError("--start", f"{args.start} s: seconds into the bag, >= 0")
     path = Path(args.bag)
     if not (path / "metadata.yaml").exists():
         raise DataError(path, "not a rosbag2 directory (no metadata.yaml)")

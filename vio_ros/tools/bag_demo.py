@@ -32,6 +32,7 @@ from vio_ros.core.io.formats import CameraConfig, read_imu_yaml
 from vio_ros.core.sim.imu_synth import SynthOptions, builtin_drive, synthesize_imu
 from vio_ros.core.sim.malaga_writer import write_malaga_extract
 from vio_ros.core.trajectory import Trajectory
+from vio_ros.tools.args import finite_float, seed_int
 from vio_ros.tools.common import cli, jsonable
 from vio_ros.tools.datasets import REPO, XSENS_YAML
 from vio_ros.tools.vio_simulate import default_camera, frame_renderer, load_photos
@@ -44,9 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_bag_demo", description=__doc__)
     p.add_argument("--out", default="build/demo/ros")
-    p.add_argument("--duration", type=float, default=40.0, help="drive length [s]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
+    p.add_argument("--duration", type=finite_float, default=40.0, help="drive length [s]")
+    p.add_argument("--seed", type=seed_int, default=0)
+    p.add_argument("--rate", type=finite_float, default=1.0, help="replay speed factor")
     return p
 
 

@@ -36,6 +36,7 @@ from vio_ros.core.io.malaga import (
     sanity_checks,
 )
 from vio_ros.core.options import ImuNoise
+from vio_ros.tools.args import finite_float
 from vio_ros.tools.common import cli
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -49,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("extract", help="the extract folder (e.g. malaga-urban-dataset-extract-07)")
     p.add_argument("-o", "--output", required=True, help="the bag directory to create")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
-    p.add_argument("--start", type=float, default=0.0, help="skip the first S seconds")
-    p.add_argument("--duration", type=float, default=0.0, help="convert D seconds (0: all)")
+    p.add_argument("--start", type=finite_float, default=0.0, help="skip the first S seconds")
+    p.add_argument("--duration", type=finite_float, default=0.0, help="convert D seconds (0: all)")
     p.add_argument("--stereo", action="store_true", help="also write the right camera")
     p.add_argument("--compressed", action="store_true", help="JPEG passthrough")
     p.add_argument("--gyro-axes", default=",".join(str(c) for c in DEFAULT_GYRO_COLUMNS),

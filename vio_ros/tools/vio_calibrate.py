@@ -24,6 +24,7 @@ from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import read_euroc_dataset
 from vio_ros.core.io.formats import read_camera_yaml, write_camera_yaml
 from vio_ros.core.vio import image_rotation_lookup
+from vio_ros.tools.args import finite_float
 from vio_ros.tools.common import cli, read_covering_orientation, write_json
 
 
@@ -32,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vio_calibrate", description=__doc__)
     p.add_argument("--dataset", required=True, help="EuRoC/ASL folder with cam0/ and imu0/")
     p.add_argument("--camera-config", help="starting camera yaml (default: the dataset's)")
-    p.add_argument("--max-offset", type=float, default=0.2,
+    p.add_argument("--max-offset", type=finite_float, default=0.2,
                    help="search the time offset within +- this [s]")
     p.add_argument("--no-focal", action="store_true", help="keep the focal length")
     p.add_argument("--image-orientation", metavar="IORI.csv",

@@ -32,6 +32,7 @@ from vio_ros.core.sim.imu_synth import (
     simulate_vo,
     synthesize_imu,
 )
+from vio_ros.tools.args import finite_float, seed_int
 from vio_ros.tools.common import cli, write_outputs
 
 
@@ -39,9 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_demo", description=__doc__)
     p.add_argument("--out", default="build/demo")
-    p.add_argument("--duration", type=float, default=90.0, help="drive length [s]")
-    p.add_argument("--scale", type=float, default=2.5, help="true VO scale [VO units / m]")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=finite_float, default=90.0, help="drive length [s]")
+    p.add_argument("--scale", type=finite_float, default=2.5, help="true VO scale [VO units / m]")
+    p.add_argument("--seed", type=seed_int, default=0)
     return p
 
 

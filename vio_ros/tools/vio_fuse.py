@@ -13,6 +13,7 @@ from vio_ros.core.evaluation.vo import drift_rates, increment_noise
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.options import scale_problem
 from vio_ros.core.pipeline import FusionPipeline, Phase
+from vio_ros.tools.args import finite_float
 from vio_ros.tools.common import (
     add_input_args,
     cli,
@@ -27,12 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
     """Command-line interface."""
     p = argparse.ArgumentParser(prog="vio_fuse", description=__doc__)
     add_input_args(p)
-    p.add_argument("--vo-scale", type=float, default=1.0,
+    p.add_argument("--vo-scale", type=finite_float, default=1.0,
                    help="multiply the VO positions by S (sets the true scale, thesis protocol)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--initial-scale", default=None,
                    help="lambda0 [VO units per metre], or 'auto' (VO-IMU alignment)")
-    g.add_argument("--initial-scale-offset", type=float,
+    g.add_argument("--initial-scale-offset", type=finite_float,
                    help="lambda0 = K x true lambda (needs --gt)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     return p

@@ -50,6 +50,7 @@ from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vio import VisualInertialOdometry, image_rotation_lookup
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
+from vio_ros.tools.args import finite_float
 from vio_ros.tools.common import (
     PrintOptions,
     camera_from_parameters,
@@ -82,8 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-topic", default="/ground_truth/odometry",
                    help="bag input: nav_msgs/Odometry ground truth (if present)")
     p.add_argument("--config", help="YAML with 'filter:', 'init:' and 'vo:' option sections")
-    p.add_argument("--start", type=float, default=0.0, help="skip this many seconds [s]")
-    p.add_argument("--duration", type=float, help="process this many seconds [s]")
+    p.add_argument("--start", type=finite_float, default=0.0, help="skip this many seconds [s]")
+    p.add_argument("--duration", type=finite_float, help="process this many seconds [s]")
     p.add_argument("--initial-scale", default=None,
                    help="lambda0 [VO units per metre], or 'auto' (default: the config's)")
     p.add_argument("--imu-noise", choices=["config", "auto"], default="config",

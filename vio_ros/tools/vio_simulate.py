@@ -55,6 +55,7 @@ from vio_ros.core.sim.renderer import (
 )
 from vio_ros.core.sim.world import StreetOptions, planes_near, room_world, street_world
 from vio_ros.core.trajectory import Trajectory
+from vio_ros.tools.args import finite_float, seed_int
 from vio_ros.tools.common import cli
 from vio_ros.tools.datasets import data_dir
 
@@ -65,29 +66,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", help="KITTI/TUM/EuRoC trajectory (default: built-in drive)")
     p.add_argument("--format", choices=["kitti", "tum", "euroc"], default="kitti")
     p.add_argument("--times", help="KITTI times file")
-    p.add_argument("--start", type=float, default=0.0, help="skip this much of the trajectory [s]")
-    p.add_argument("--duration", type=float, default=60.0,
+    p.add_argument("--start", type=finite_float, default=0.0,
+                   help="skip this much of the trajectory [s]")
+    p.add_argument("--duration", type=finite_float, default=60.0,
                    help="seconds (built-in drive, or a cap for a given trajectory)")
     p.add_argument("--motion", choices=["drive", "dance", "shuttle"], default="drive",
                    help="built-in trajectory: a car-like drive, a calibration dance (turns "
                         "about all axes, little travel), or a haul truck's shuttle (60 s laps: "
                         "out, stop, back in reverse, stop)")
-    p.add_argument("--speed", type=float, default=7.0,
+    p.add_argument("--speed", type=finite_float, default=7.0,
                    help="built-in drive: mean speed; shuttle: top speed [m/s]")
-    p.add_argument("--standstill", type=float, default=2.0,
+    p.add_argument("--standstill", type=finite_float, default=2.0,
                    help="built-in drive: seconds at rest before it drives; shuttle: at each "
                         "stop [s]")
-    p.add_argument("--street-width", type=float, default=16.0,
+    p.add_argument("--street-width", type=finite_float, default=16.0,
                    help="street world: facade to facade [m]")
     p.add_argument("--camera", choices=["malaga", "vga"], default="malaga",
                    help="camera without --camera-config: the Málaga left camera (800x600, "
                         "f 621 px) or a 640x480 camera with f 500 px, looking forward")
-    p.add_argument("--rate", type=float, default=20.0, help="camera rate [Hz]")
-    p.add_argument("--time-offset", type=float, default=0.0,
+    p.add_argument("--rate", type=finite_float, default=20.0, help="camera rate [Hz]")
+    p.add_argument("--time-offset", type=finite_float, default=0.0,
                    help="camera clock behind the IMU's by this much: image stamps are "
                         "t_imu - offset (t_imu = t_cam + offset, as vio_calibrate reports it); "
                         "not written into the camera yaml [s]")
-    p.add_argument("--imu-rate", type=float, default=200.0, help="synthesised IMU rate [Hz]")
+    p.add_argument("--imu-rate", type=finite_float, default=200.0, help="synthesised IMU rate [Hz]")
     p.add_argument("--imu-config", help="Kalibr imu.yaml for the IMU noise (default MEMS)")
     p.add_argument("--imu", help="real IMU (EuRoC CSV, same clock as the trajectory) instead of "
                                  "a synthesised one")
@@ -96,11 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world", choices=["street", "room"], default="street")
     p.add_argument("--texture", choices=["auto", "photo", "procedural"], default="auto",
                    help="photo: EuRoC V1_01 frames from VIO_DATA_DIR (auto: if present)")
-    p.add_argument("--noise", type=float, default=0.0, help="image noise std [grey levels]")
-    p.add_argument("--blur", type=float, default=0.0, help="Gaussian blur std [px]")
-    p.add_argument("--brightness", type=float, default=0.0,
+    p.add_argument("--noise", type=finite_float, default=0.0, help="image noise std [grey levels]")
+    p.add_argument("--blur", type=finite_float, default=0.0, help="Gaussian blur std [px]")
+    p.add_argument("--brightness", type=finite_float, default=0.0,
                    help="per-frame gain random-walk std (auto-exposure changes) [-]")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--out", required=True)
     return p
 

@@ -25,6 +25,7 @@ from vio_ros.core.io.formats import (
     write_tum,
 )
 from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
+from vio_ros.tools.args import finite_float, seed_int
 from vio_ros.tools.common import cli
 
 MAX_RATE_HZ = 10_000.0  # a faster IMU is not one: --rate beyond is a typo (1e9 asked 154 GiB)
@@ -37,13 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["kitti", "tum"], default="kitti")
     p.add_argument("--times", help="KITTI times file")
     p.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise to add")
-    p.add_argument("--rate", type=float, default=100.0, help="IMU rate [Hz] (default 100)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rate", type=finite_float, default=100.0, help="IMU rate [Hz] (default 100)")
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--lever", default="0,0,0",
                    help="KITTI: camera position in the body, x,y,z [m] (default 0,0,0)")
-    p.add_argument("--initial-accel-bias", type=float, default=0.05,
+    p.add_argument("--initial-accel-bias", type=finite_float, default=0.05,
                    help="std of the initial accelerometer bias [m/s^2]")
-    p.add_argument("--initial-gyro-bias", type=float, default=0.002,
+    p.add_argument("--initial-gyro-bias", type=finite_float, default=0.002,
                    help="std of the initial gyro bias [rad/s]")
     p.add_argument("--noise-free", action="store_true", help="exact IMU: no noise, no bias")
     p.add_argument("--out", required=True)
@@ -69,8 +70,6 @@ def main(argv: list[str] | None = None) -> int:
                         ("--initial-gyro-bias", args.initial_gyro_bias)):
         if not (math.isfinite(value) and value >= 0.0):
             raise DataError(flag, f"{value} is not a standard deviation (finite, >= 0)")
-    if args.seed < 0:
-        raise DataError("--seed", f"{args.seed} must be >= 0")
     traj = read_trajectory(args.trajectory, args.format, args.times)
     if len(traj) < 4:
         raise DataError(args.trajectory, f"{len(traj)} poses: at least 4 are needed to "
