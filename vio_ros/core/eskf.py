@@ -88,15 +88,18 @@ class ImuSample(NamedTuple):
         A rate or specific force beyond the bounds (any axis) is a sensor, driver or file fault,
         not motion: integrated, it would poison the attitude and the covariance for good.
         """
-        w, a = np.asarray(self.w, dtype=np.float64), np.asarray(self.a, dtype=np.float64)
-        if not (np.all(np.isfinite(w)) and np.all(np.isfinite(a))):
+        # Python floats: this runs for every sample the pipeline takes (numpy calls on
+        # 3-vectors cost more than the arithmetic)
+        w = [abs(float(v)) for v in np.ravel(self.w)]
+        a = [abs(float(v)) for v in np.ravel(self.a)]
+        if not all(map(math.isfinite, w + a)):
             return "NaN or Inf value"
-        if float(np.max(np.abs(w))) > max_gyro_rad_s:
-            return (f"angular rate {float(np.max(np.abs(w))):.4g} rad/s beyond "
-                    f"{max_gyro_rad_s:g} rad/s (no IMU measures that: a fault)")
-        if float(np.max(np.abs(a))) > max_accel_m_s2:
-            return (f"specific force {float(np.max(np.abs(a))):.4g} m/s^2 beyond "
-                    f"{max_accel_m_s2:g} m/s^2 (no IMU measures that: a fault)")
+        if max(w) > max_gyro_rad_s:
+            return (f"angular rate {max(w):.4g} rad/s beyond {max_gyro_rad_s:g} rad/s (no IMU "
+                    "measures that: a fault)")
+        if max(a) > max_accel_m_s2:
+            return (f"specific force {max(a):.4g} m/s^2 beyond {max_accel_m_s2:g} m/s^2 (no IMU "
+                    "measures that: a fault)")
         return None
 
 
