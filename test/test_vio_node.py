@@ -816,7 +816,9 @@ def test_parameters_carry_descriptions_and_ranges(context: Context) -> None:
     try:
         d = node.describe_parameter("filter.gravity")
         assert "gravitational" in d.description and d.additional_constraints == "> 0"
-        assert node.describe_parameter("init.initial_scale").additional_constraints == ">= 0"
+        # 0 (automatic) or a VO unit up to 1e6 VO units per metre
+        assert node.describe_parameter("init.initial_scale").additional_constraints == \
+            ">= 0, bounded above"
         assert "bounded above" in node.describe_parameter(
             "filter.nis_gate_probability").additional_constraints
         assert node.describe_parameter("vo.max_features").description
