@@ -69,6 +69,9 @@ _F_IDX = np.array(_block_idx(0, 3, True) + _block_idx(3, 6) + _block_idx(3, 9)
                   + _block_idx(6, 12) + _block_idx(0, 6) + _block_idx(0, 9))
 
 
+IMU_NON_FINITE = "NaN or Inf value"  # ImuSample.problem's text for a value not finite
+
+
 class ImuSample(NamedTuple):
     """
     One IMU sample.
@@ -93,7 +96,7 @@ class ImuSample(NamedTuple):
         w = [abs(float(v)) for v in np.ravel(self.w)]
         a = [abs(float(v)) for v in np.ravel(self.a)]
         if not all(map(math.isfinite, w + a)):
-            return "NaN or Inf value"
+            return IMU_NON_FINITE
         if max(w) > max_gyro_rad_s:
             return (f"angular rate {max(w):.4g} rad/s beyond {max_gyro_rad_s:g} rad/s (no IMU "
                     "measures that: a fault)")

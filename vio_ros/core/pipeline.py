@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from vio_ros.core import state as st
-from vio_ros.core.eskf import NS, Eskf, ImuSample, interpolate_imu
+from vio_ros.core.eskf import IMU_NON_FINITE, NS, Eskf, ImuSample, interpolate_imu
 from vio_ros.core.geometry import Array, quat_to_rot, rot_to_quat
 from vio_ros.core.initialization import (
     AlignmentResult,
@@ -193,7 +193,7 @@ class FusionPipeline:
                                f"{self._last_imu_ns} ns)"), "stamp"
         else:
             problem = sample.problem(fo.max_gyro_rad_s, fo.max_accel_m_s2)
-            reason = "non_finite" if problem and problem.startswith("NaN") else "out_of_range"
+            reason = "non_finite" if problem == IMU_NON_FINITE else "out_of_range"
         if problem is not None:
             self.stats.imu_rejected += 1
             self.stats.imu_reasons[reason] = self.stats.imu_reasons.get(reason, 0) + 1

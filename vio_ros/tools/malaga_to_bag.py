@@ -11,7 +11,6 @@ no half bag.
 from __future__ import annotations
 
 import argparse
-import math
 import shutil
 import sys
 from pathlib import Path
@@ -92,9 +91,9 @@ def _write(writer: Writer, conn: Any, t_ns: int, msg: Any) -> None:
 def convert(args: argparse.Namespace) -> dict[str, int]:
     """Convert; returns the message count per topic."""
     ext = find_extract(args.extract)
-    if not (math.isfinite(args.start) and args.start >= 0.0):
+    if args.start < 0.0:  # (finite_float refused nan and inf)
         raise DataError("--start", f"{args.start}: seconds from the extract's start, >= 0")
-    if not (math.isfinite(args.duration) and args.duration >= 0.0):
+    if args.duration < 0.0:
         raise DataError("--duration", f"{args.duration}: seconds, >= 0 (0: to the end)")
     try:
         cols = tuple(int(c) for c in args.gyro_axes.split(","))

@@ -8,7 +8,6 @@ the camera whose poses were given, in the body), imu.yaml (the noise used).
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
@@ -68,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                                    f"{MAX_LEVER_ARM_M:g} m)")
     for flag, value in (("--initial-accel-bias", args.initial_accel_bias),
                         ("--initial-gyro-bias", args.initial_gyro_bias)):
-        if not (math.isfinite(value) and value >= 0.0):
+        if value < 0.0:  # (finite_float refused nan and inf)
             raise DataError(flag, f"{value} is not a standard deviation (finite, >= 0)")
     traj = read_trajectory(args.trajectory, args.format, args.times)
     if len(traj) < 4:

@@ -8,6 +8,7 @@ Writers write to a temporary name and rename, so an interrupted write leaves not
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import tempfile
@@ -67,8 +68,7 @@ def transform_problem(T: Array) -> str | None:
         return "rotation block is not a rotation matrix"
     if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-9:
         return f"last row is {T[3].tolist()}, not [0, 0, 0, 1]"
-    big = float(np.max(np.abs(T[:3, 3])))  # (the norm of 1e300 overflows)
-    lever = big * float(np.linalg.norm(T[:3, 3] / big)) if big > 0.0 else 0.0
+    lever = math.hypot(*T[:3, 3].tolist())  # (numpy's norm of 1e300 overflows; hypot's not)
     if lever > MAX_LEVER_ARM_M:
         return (f"translation of {lever:.4g} m is not a camera-IMU lever arm (at most "
                 f"{MAX_LEVER_ARM_M:g} m)")

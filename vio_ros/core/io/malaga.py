@@ -19,7 +19,6 @@ from vio_ros.core.eskf import ImuSample
 from vio_ros.core.geometry import Array
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import parse_floats, read_text, stamp_ns_from_seconds
-from vio_ros.core.options import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S
 
 IMAGE_RE = re.compile(r"^img_CAMERA1_(\d+\.\d+)_(left|right)\.jpg$")
 DEFAULT_GYRO_COLUMNS = (6, 5, 4)  # gyro x, y, z = ROLL_VEL, PITCH_VEL, YAW_VEL (Time = 0)
@@ -138,13 +137,11 @@ def read_malaga_imu(path: str | Path,
     cols = [abs(c) - 1 for c in gyro_columns]
     signs = np.array([1.0 if c > 0 else -1.0 for c in gyro_columns])
     imu = MalagaImu(t, a[:, cols] * signs, a[:, 0:3])
-    bad = np.nonzero((np.max(np.abs(imu.gyro), axis=1) > MAX_GYRO_RAD_S)
-                     | (np.max(np.abs(imu.accel), axis=1) > MAX_ACCEL_M_S2))[0]
-    if len(bad):  # name the line (the data rows are the table's rows, in order)
-        k = int(bad[0])
-        n = next(line for i, (line, _) in enumerate(_rows(path, 16)) if i == k)
+    for k in range(len(t)):
         problem = ImuSample(int(t[k]), imu.gyro[k], imu.accel[k]).problem()
-        raise DataError(path, problem or "IMU sample beyond an IMU's range", n)
+        if problem is not None:  # name the line: the table's rows are the data lines, in order
+            n = next(line for i, (line, _) in enumerate(_rows(path, 16)) if i == k)
+            raise DataError(path, problem, n)
     return imu
 
 
