@@ -51,3 +51,12 @@ def test_a_flag_no_number_can_mean_is_one_line(tmp_path: object, module: str, ar
                          timeout=120)
     assert res.returncode == 2 and says in res.stderr and "Traceback" not in res.stderr, \
         res.stderr
+
+
+def test_initial_scale_takes_auto_or_a_vo_unit() -> None:
+    from vio_ros.tools.args import initial_scale
+
+    assert initial_scale("auto") == 0.0 and initial_scale("2.5") == 2.5
+    for bad in ("1e7", "0", "-1", "nan", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            initial_scale(bad)

@@ -34,3 +34,24 @@ def seed_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} is not a seed (an integer >= 0)")
     return value
+
+
+def initial_scale(text: str) -> float:
+    """
+    Parse ``--initial-scale``: 'auto' (0.0, the VO-IMU alignment) or lambda0 [VO units/m].
+
+    A lambda0 no VO has (:func:`vio_ros.core.options.scale_problem`) is refused (an argparse
+    type: one line naming the flag).
+    """
+    from vio_ros.core.options import scale_problem
+
+    if text == "auto":
+        return 0.0
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number or 'auto'") from None
+    problem = scale_problem(value)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(problem)
+    return value

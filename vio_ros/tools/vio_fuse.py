@@ -13,7 +13,7 @@ from vio_ros.core.evaluation.vo import drift_rates, increment_noise
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.options import scale_problem
 from vio_ros.core.pipeline import FusionPipeline, Phase
-from vio_ros.tools.args import finite_float
+from vio_ros.tools.args import finite_float, initial_scale
 from vio_ros.tools.common import (
     add_input_args,
     cli,
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vo-scale", type=finite_float, default=1.0,
                    help="multiply the VO positions by S (sets the true scale, thesis protocol)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--initial-scale", default=None,
+    g.add_argument("--initial-scale", type=initial_scale, default=None,
                    help="lambda0 [VO units per metre], or 'auto' (VO-IMU alignment)")
     g.add_argument("--initial-scale-offset", type=finite_float,
                    help="lambda0 = K x true lambda (needs --gt)")
@@ -51,16 +51,7 @@ def resolve_initial_scale(args: argparse.Namespace, lam_true: float | None) -> f
             raise DataError("--initial-scale-offset", f"{args.initial_scale_offset}: must be "
                                                       f"> 0 and at most {MAX_OFFSET:g}")
         return float(args.initial_scale_offset * lam_true)
-    if args.initial_scale is None or args.initial_scale == "auto":
-        return 0.0
-    try:
-        value = float(args.initial_scale)
-    except ValueError:
-        raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") from None
-    problem = scale_problem(value)
-    if problem is not None:
-        raise DataError("--initial-scale", problem)
-    return value
+    return 0.0 if args.initial_scale is None else float(args.initial_scale)  # 'auto': 0.0
 
 
 def _num(v: float | None, fmt: str, unit: str = "") -> str:

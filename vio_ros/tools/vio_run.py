@@ -44,13 +44,13 @@ from vio_ros.core.io.formats import (
     write_tum,
 )
 from vio_ros.core.io.kitti import is_kitti_folder, read_kitti_dataset
-from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides, scale_problem
+from vio_ros.core.options import ImuNoise, PipelineOptions, apply_overrides
 from vio_ros.core.pipeline import Phase
 from vio_ros.core.trajectory import Trajectory
 from vio_ros.core.vio import VisualInertialOdometry, image_rotation_lookup
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.odometry import VisualOdometry, VoResult, VoState
-from vio_ros.tools.args import finite_float
+from vio_ros.tools.args import finite_float, initial_scale
 from vio_ros.tools.common import (
     PrintOptions,
     camera_from_parameters,
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="YAML with 'filter:', 'init:' and 'vo:' option sections")
     p.add_argument("--start", type=finite_float, default=0.0, help="skip this many seconds [s]")
     p.add_argument("--duration", type=finite_float, help="process this many seconds [s]")
-    p.add_argument("--initial-scale", default=None,
+    p.add_argument("--initial-scale", type=initial_scale, default=None,
                    help="lambda0 [VO units per metre], or 'auto' (default: the config's)")
     p.add_argument("--imu-noise", choices=["config", "auto"], default="config",
                    help="config: the configured IMU noise (the data's white-noise density is "
@@ -414,17 +414,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     args = build_parser().parse_args(argv)
     options = load_options(args.config)
-    if args.initial_scale not in (None, "auto"):
-        try:
-            options.init.initial_scale = float(args.initial_scale)
-        except ValueError:
-            raise DataError("--initial-scale", f"{args.initial_scale!r}: a number or 'auto'") \
-                from None
-        problem = scale_problem(options.init.initial_scale)
-        if problem is not None:
-            raise DataError("--initial-scale", problem)
-    elif args.initial_scale == "auto":
-        options.init.initial_scale = 0.0
+    if args.initial_scale is not None:  # 0.0 for 'auto' (tools.args.initial_scale)
+        options.init.initial_scale = args.initial_scale
     if args.start < 0 or (args.duration is not None and args.duration <= 0):
         raise DataError("--start/--duration", "start must be >= 0 and duration > 0")
     ds = open_dataset(args).window(args.start, args.duration)
