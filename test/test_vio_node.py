@@ -312,9 +312,19 @@ except:
     pass
 Path(sys.argv[1]).write_text("import finished")
 
-def main(argv=None):
-    print("node ran", flush=True)
-    return 3
+def start(argv):
+    from vio_ros.ros.parameters import init_ros
+    failed = init_ros(argv, "stand-in")
+    return failed if failed is not None else "an executor"
+
+def run(executor, stop_grace_s=None):
+    import rclpy
+    deadline = time.monotonic() + 5.0  # rclpy's handler shuts the context down on its thread
+    while rclpy.ok() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    print("node ran" if rclpy.ok() else "stopped", flush=True)
+    rclpy.try_shutdown()
+    return 0
 """
 
 _SLOW_IMPORT_RUNNER = """
@@ -359,7 +369,61 @@ def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
     assert proc.returncode == 0, err
     assert "Traceback" not in err
     assert marker.read_text() == "import finished"  # the import was not cut short
-    assert "node ran" not in out  # ... and the stop was taken right after it
+    assert out.splitlines()[-1] == "stopped"  # ... and the stop was taken, by rclpy, after it
+
+
+_DEL_DURING_STOP_MODULE = """
+import time
+
+class SlowToDie:
+    def __del__(self):
+        print("in __del__", flush=True)
+        time.sleep(1.0)  # the stop arrives here
+
+def start(argv):
+    from vio_ros.ros.parameters import init_ros
+    failed = init_ros(argv, "stand-in")
+    return failed if failed is not None else "an executor"
+
+def run(executor, stop_grace_s=None):
+    import rclpy
+    thing = SlowToDie()
+    del thing
+    deadline = time.monotonic() + 5.0
+    while rclpy.ok() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    print("node ran on" if rclpy.ok() else "stopped", flush=True)
+    rclpy.try_shutdown()
+    return 0
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_inside_a_destructor_is_taken_by_rclpy_without_a_traceback(
+        tmp_path: Path, sig: signal.Signals) -> None:
+    """
+    A stop once rclpy has its handlers raises nothing in Python; rclpy's handler stops the node.
+
+    rclpy's handler calls the Python one after it. When that raised ``SystemExit`` and the
+    main thread was inside a ``__del__`` or a weakref callback, Python printed "Exception
+    ignored ... Traceback" (1 of 20 random stops in a CI run).
+    """
+    module = tmp_path / "del_vio_node.py"
+    module.write_text(_DEL_DURING_STOP_MODULE)
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT_RUNNER, "unused", str(module)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1",
+                                     ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "in __del__"
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    assert out.splitlines()[-1] == "stopped"
 
 
 _HANGING_STOP_RUNNER = """
@@ -370,9 +434,39 @@ def stuck_destroy(self):
     threading.Event().wait()  # a teardown that never ends
 
 vio_node.VioNode.destroy_node = stuck_destroy
-rclpy.spin = lambda node: None  # the spin ends at once, as after a stop
+rclpy.spin = lambda node, executor=None: None  # the spin ends at once, as after a stop
 sys.exit(vio_node.main([], stop_grace_s=1.0))
 """
+
+
+_STOP_AFTER_BUILD_RUNNER = """
+import sys, rclpy
+from vio_ros.ros import vio_node
+
+built = vio_node.VioNode.__init__
+
+def build_then_stop(self, *args, **kwargs):
+    built(self, *args, **kwargs)
+    rclpy.shutdown()  # a stop right after the node is built, before its spin
+
+vio_node.VioNode.__init__ = build_then_stop
+sys.exit(vio_node.main([]))
+"""
+
+
+def test_a_stop_between_building_and_spinning_is_quiet() -> None:
+    """
+    A stop just before the spin ends the process with 0 and no traceback.
+
+    ``rclpy.spin`` built its executor then, on the shut-down context; rclpy's
+    ``Executor.__init__`` raised half-way and its ``__del__`` printed "Exception ignored ...
+    AttributeError" (1 of 12 stops 2 s after the start, under load).
+    """
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    res = subprocess.run([sys.executable, "-c", _STOP_AFTER_BUILD_RUNNER], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, res.stderr
 
 
 def test_a_stop_that_hangs_ends_the_process_with_every_threads_traceback() -> None:

@@ -43,7 +43,7 @@ from geometry_msgs.msg import (
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, Imu
@@ -634,24 +634,47 @@ class VioNode(Node):
 STOP_GRACE_S = 10.0  # longest a stop may take, VO thread and ROS teardown included [s]
 
 
-def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_S) -> int:
+def start(argv: list[str]) -> SingleThreadedExecutor | int:
     """
-    Run the node: init, spin, clean shutdown on Ctrl-C/SIGTERM; bad parameters exit 2.
+    Run ``rclpy.init`` with ``argv`` and build the node's executor; an exit code on bad arguments.
 
-    A process entry point: once the spin has ended, a stop still unfinished after
+    The executor comes before the node so that a stop can end its spin at any moment after
+    this. :mod:`vio_ros.ros.node_main` runs this with SIGINT and SIGTERM blocked: rclpy's
+    ``Executor.__init__`` on a context that a stop has just shut down raises half-way, and the
+    half-built executor's and guard condition's ``__del__`` printed "Exception ignored ...
+    AttributeError" tracebacks (1 of 12 stops 2 s after the start and 1 of 200 random stops,
+    under load).
+    """
+    failed = init_ros(argv, "vio_node")
+    if failed is not None:
+        return failed
+    return SingleThreadedExecutor()
+
+
+def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_S) -> int:
+    """Run the node: :func:`start` with ``argv`` (default ``sys.argv``), then :func:`run`."""
+    started = start(argv if argv is not None else sys.argv)
+    if isinstance(started, int):
+        return started
+    return run(started, stop_grace_s)
+
+
+def run(executor: SingleThreadedExecutor, stop_grace_s: float | None = STOP_GRACE_S) -> int:
+    """
+    Build the node and spin it on ``executor`` until a stop; bad parameters exit 2.
+
+    A stop (Ctrl-C, SIGTERM) is rclpy's signal handler shutting the context down, wherever
+    the node is. A process entry point: once the spin has ended, a stop still unfinished after
     ``stop_grace_s`` ends the process (exit 1, every thread's traceback on stderr); None turns
     that off (in-process callers).
     """
-    failed = init_ros(argv if argv is not None else sys.argv, "vio_node")
-    if failed is not None:
-        return failed
     blas = limit_blas_threads()  # the VO thread and the filter share two cores
     node: VioNode | None = None
     code = 0
     try:
         node = VioNode()
         node.get_logger().info(f"BLAS: {blas}")
-        rclpy.spin(node)
+        rclpy.spin(node, executor)
     except (OptionsError, ParameterException) as exc:  # ours, and rclpy's type checks
         print(f"vio_node: error: {exc}", file=sys.stderr)
         code = 2
@@ -673,6 +696,8 @@ def main(argv: list[str] | None = None, stop_grace_s: float | None = STOP_GRACE_
         if node is not None:
             with contextlib.suppress(Exception):  # the context may be gone already
                 node.destroy_node()
+        with contextlib.suppress(Exception):
+            executor.shutdown()
         try:
             rclpy.try_shutdown()
         except Exception:
