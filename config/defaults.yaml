@@ -44,6 +44,9 @@ filter:
   nis_gate_probability: 0.999
   update_iterations: 1
   max_consecutive_rejections: 5
+  jump_min_ratio: 0.2
+  jump_max_ratio: 5.0
+  jump_max_residual: 0.1
   reanchor_sigma_s: 0.5
   diverged_window_s: 10.0
   reanchor_metric_sigma_s: 0.1

@@ -195,6 +195,35 @@ def test_a_vo_jump_is_gated_that_many_times_then_reanchored(sim_drive: FusionInp
     assert p.records[-1].accepted
 
 
+@pytest.mark.parametrize("junk", ["frozen", "zeros"])
+def test_a_faulty_vo_is_coasted_through_not_reanchored_on(sim_drive: FusionInputs,
+                                                          junk: str) -> None:
+    """
+    4 s of a VO stuck at its last pose, or at zeros, mid-drive: gated, V kept, lambda kept.
+
+    Re-anchoring on such poses (every max_consecutive_rejections of them) moved V onto junk,
+    and the VO's return then gated again: 2 s of them ended lambda 22 % off (16 re-anchors),
+    4 s 99 % off (38).
+    """
+    import dataclasses
+
+    from vio_ros.core.trajectory import Trajectory
+
+    clean = run_fusion(sim_drive, PipelineOptions()).records[-1].scale
+    vo = sim_drive.vo
+    i0 = len(vo) // 2
+    p = vo.p.copy()
+    p[i0:i0 + 40] = p[i0 - 1] if junk == "frozen" else 0.0
+    bad = dataclasses.replace(sim_drive, vo=Trajectory(vo.t_ns, p, vo.q))
+    r = run_fusion(bad, PipelineOptions())
+    st = r.pipeline.stats
+    assert st.reanchors == 0 and st.faulty_vo_runs == 1
+    # every junk pose (the first frozen one may pass: 0.1 s of motion off), nothing after them
+    assert 39 <= st.rejected_updates <= 40
+    assert abs(r.records[-1].scale / clean - 1.0) < 0.005
+    assert r.records[-1].accepted
+
+
 def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None:
     o = PipelineOptions()
     o.filter.nis_gate_probability = 1.5

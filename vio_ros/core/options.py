@@ -135,6 +135,13 @@ class FilterOptions:
     update_iterations: int = 1  # VO pose update: 1 = EKF, more = iterated EKF (re-linearised
     # at each iterate; a precise VO with a wide prior on lambda needs it) [-]
     max_consecutive_rejections: int = 5  # this many gated updates in a row -> re-anchor V [-]
+    # (absolute pose updates: only when those poses agree with the filter's predictions up to
+    # one similarity, see jump_is_coherent; else the VO is taken for faulty, not jumped)
+    jump_min_ratio: float = 0.2  # ... that similarity's scale at least this (a VO frozen or
+    # stuck at one value moves 0 while the filter moves) [-]
+    jump_max_ratio: float = 5.0  # ... and at most this [-]
+    jump_max_residual: float = 0.1  # ... and its RMS residual at most this share of the
+    # poses' own RMS spread, plus 3 measurement sigmas [-]
     reanchor_sigma_s: float = 0.5  # std of s after the VO starts a new map (new unit), and
     # after a second re-anchor for persistent rejections within diverged_window_s [-]
     diverged_window_s: float = 10.0  # ... that window [s]
@@ -167,6 +174,9 @@ class FilterOptions:
             _require(self, name, getattr(self, name) >= 0.0, "must be >= 0")
         _require(self, "nis_gate_probability", 0.0 <= self.nis_gate_probability < 1.0,
                  "must be in [0, 1)")
+        _require(self, "jump_min_ratio", 0.0 < self.jump_min_ratio < 1.0, "must be in (0, 1)")
+        _require(self, "jump_max_ratio", self.jump_max_ratio > 1.0, "must be > 1")
+        _require(self, "jump_max_residual", self.jump_max_residual > 0.0, "must be > 0")
         _require(self, "max_consecutive_rejections", self.max_consecutive_rejections >= 1,
                  "must be >= 1")
         _require(self, "update_iterations", self.update_iterations >= 1, "must be >= 1")

@@ -31,6 +31,7 @@ from vio_ros.core.initialization import (
     fit_gyro_bias,
     world_from_vision,
 )
+from vio_ros.core.jumps import jump_is_coherent
 from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.records import FusionRecord as FusionRecord
@@ -60,6 +61,11 @@ class PipelineStats:
     updates: int = 0
     rejected_updates: int = 0
     reanchors: int = 0
+    # runs of gated poses not re-anchored on (each counted once): the last
+    # max_consecutive_rejections of them did not follow the filter's predictions through one
+    # similarity (jumps.jump_is_coherent), so the VO was taken for faulty, not jumped, and the
+    # filter coasted on the IMU
+    faulty_vo_runs: int = 0
     nis_sum: float = 0.0
     reasons: dict[str, int] = field(default_factory=dict)
     # the accepted VO updates' innovations split up (position in VO units, rotation in rad):
@@ -163,6 +169,11 @@ class FusionPipeline:
         self._map_id: int | None = None
         self._map_start_ns = 0
         self._last_jump_ns: int | None = None  # the last re-anchor for persistent rejections
+        # the gated poses since the last accepted one: (VO position, its prediction) [VO units]
+        # and the position's measurement std, for telling a jump from a faulty VO
+        self._gated: deque[tuple[Array, Array, float]] = deque(
+            maxlen=options.filter.max_consecutive_rejections)
+        self._faulty_run = False  # this run of gated poses is counted in faulty_vo_runs
         self._cam_hist: deque[tuple[int, Array]] = deque()  # (t_ns, p_WC) while running
         # before the filter proper: standstill, its attitude, zero-velocity hold, dead reckoning
         self.still = Standstill(options, self.q_IC, self.p_IC, self._count, keep_records)
@@ -682,6 +693,8 @@ class FusionPipeline:
         f = self.filter
         if self._map_id is not None and pose.map_id != self._map_id:
             self._map_id = pose.map_id
+            self._gated.clear()
+            self._faulty_run = False
             lam = self.new_map_scale(pose)
             # the new unit, measured (else lambda keeps its value, its variance opened)
             f.reanchor(pose, sigma_s=self.options.filter.reanchor_metric_sigma_s
@@ -691,6 +704,8 @@ class FusionPipeline:
             return
         result = f.update_pose(pose)
         if result.accepted:
+            self._gated.clear()
+            self._faulty_run = False
             self.stats.updates += 1
             self.stats.nis_sum += result.nis
             if result.R is not None:
@@ -698,8 +713,20 @@ class FusionPipeline:
         else:
             self.stats.rejected_updates += 1
             self._count(result.reason)
-            if f.consecutive_rejections >= self.options.filter.max_consecutive_rejections:
-                fo = self.options.filter
+            if result.reason == "gated" and not self.options.filter.vo_relative:
+                sigma = math.sqrt(float(np.trace(result.R[:3, :3])) / 3.0) \
+                    if result.R is not None else 0.0
+                self._gated.append((pose.p_VC.copy(), pose.p_VC - result.r[:3], sigma))
+            fo = self.options.filter
+            if f.consecutive_rejections < fo.max_consecutive_rejections:
+                pass
+            elif not self._gated_are_coherent():  # a faulty VO: coast on the IMU, keep V
+                if not self._faulty_run:
+                    self.stats.faulty_vo_runs += 1
+                    self._faulty_run = True
+            else:  # the VO jumped: re-anchor V on it
+                self._gated.clear()
+                self._faulty_run = False
                 last, self._last_jump_ns = self._last_jump_ns, pose.t_ns
                 # a second jump soon after the first: the filter, not the VO, is off (a
                 # wrong lambda gates every update): lambda's variance is opened
@@ -708,6 +735,19 @@ class FusionPipeline:
                            sigma_s=fo.reanchor_sigma_s if diverged else None)
                 self.stats.reanchors += 1
         self._record(pose.t_ns, result.nis, result.accepted, replayed)
+
+    def _gated_are_coherent(self) -> bool:
+        """
+        Whether the last gated poses look like a VO jump (re-anchor) rather than a faulty VO.
+
+        True without gated absolute poses to judge by (relative updates, other reasons).
+        """
+        if not self._gated:
+            return True
+        z = np.array([g[0] for g in self._gated])
+        h = np.array([g[1] for g in self._gated])
+        sigma = max(g[2] for g in self._gated)
+        return jump_is_coherent(z, h, sigma, self.options.filter)
 
     def _record(self, t_ns: int, nis: float, accepted: bool, replayed: bool) -> None:
         """Record the state at the pose's stamp (not the newer, re-propagated one)."""

@@ -588,6 +588,7 @@ class VioNode(Node):
             "updates": str(st.updates),
             "rejected_updates": str(st.rejected_updates),
             "reanchors": str(st.reanchors),
+            "faulty_vo_runs": str(st.faulty_vo_runs),  # gated runs not re-anchored on
             "scale_restarts": str(st.reasons.get("scale_restart", 0)),  # lambda0 re-check
             # the accepted updates' NIS (6 dof) and its split (PipelineStats.innovation_summary):
             # each block's NIS (3 dof), per axis the residuals' RMS, the sqrt R assumed and the

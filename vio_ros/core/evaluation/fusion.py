@@ -218,6 +218,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
         "updates": stats.updates,
         "rejected_updates": stats.rejected_updates,
         "reanchors": stats.reanchors,
+        "faulty_vo_runs": stats.faulty_vo_runs,
         "nis_mean": stats.nis_mean,
         **stats.innovation_summary(),  # the innovation split up (PipelineStats)
         "runtime_s": result.runtime_s,
