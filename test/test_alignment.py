@@ -54,3 +54,44 @@ def test_alignment_needs_three_matching_points() -> None:
         umeyama(np.zeros((2, 3)), np.zeros((2, 3)))
     with pytest.raises(ValueError, match="N >= 3"):
         umeyama(np.zeros((4, 3)), np.zeros((5, 3)))
+
+
+def _drifting_vo(n: int = 400, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Return truth positions (n, 3) [m] of a curving drive and a VO of them (unit 2.5, drift)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 40.0, n)
+    gt = np.column_stack([100.0 * np.sin(t / 15.0), 60.0 * (1.0 - np.cos(t / 15.0)), 0.2 * t])
+    drift = np.cumsum(rng.normal(0.0, 0.02, (n, 3)), axis=0)  # a random walk [m]
+    R = so3_exp(np.array([0.1, -0.2, 0.7]))
+    return gt, 2.5 * (gt + drift) @ R.T + [3.0, 1.0, -2.0]
+
+
+@pytest.mark.parametrize("junk", ["frozen", "zeros", "far", "huge", "quarter_frozen"])
+def test_consistent_pairs_drop_a_vo_s_junk_and_only_that(junk: str) -> None:
+    from vio_ros.core.evaluation.alignment import consistent_pairs
+
+    gt, vo = _drifting_vo()
+    assert np.all(consistent_pairs(gt, vo))  # a drifting VO loses nothing
+    clean = umeyama(gt, vo).scale
+    k = 100 if junk == "quarter_frozen" else 20
+    bad = vo.copy()
+    bad[200:200 + k] = {"frozen": vo[199], "zeros": 0.0, "far": 1e3, "huge": 1e300,
+                        "quarter_frozen": vo[199]}[junk]
+    keep = consistent_pairs(gt, bad)
+    assert np.all(keep[:200]) and np.all(keep[200 + k:])
+    # a frozen VO's first poses are within its own error of the truth (1.7 units a pose, the
+    # drift's residuals ~1 unit): those may stay
+    assert int(np.count_nonzero(keep[200:200 + k])) <= (10 if "frozen" in junk else 0)
+    assert umeyama(gt[keep], bad[keep]).scale == pytest.approx(clean, rel=1e-3)
+    if junk in ("zeros", "far", "quarter_frozen"):  # without the cleaning: far off
+        assert abs(umeyama(gt, bad).scale / clean - 1.0) > 0.01
+
+
+def test_consistent_pairs_take_few_points_and_non_finite_ones() -> None:
+    from vio_ros.core.evaluation.alignment import consistent_pairs
+
+    gt, vo = _drifting_vo(20)
+    assert consistent_pairs(gt[:2], vo[:2]).tolist() == [True, True]
+    vo[5] = np.nan
+    keep = consistent_pairs(gt, vo)
+    assert not keep[5] and int(keep.sum()) == 19

@@ -207,6 +207,7 @@ def test_a_faulty_vo_is_coasted_through_not_reanchored_on(sim_drive: FusionInput
     """
     import dataclasses
 
+    from vio_ros.core.evaluation.fusion import metrics
     from vio_ros.core.trajectory import Trajectory
 
     clean = run_fusion(sim_drive, PipelineOptions()).records[-1].scale
@@ -222,6 +223,10 @@ def test_a_faulty_vo_is_coasted_through_not_reanchored_on(sim_drive: FusionInput
     assert 39 <= st.rejected_updates <= 40
     assert abs(r.records[-1].scale / clean - 1.0) < 0.005
     assert r.records[-1].accepted
+    # the truth metrics leave the junk out of the GT -> VO similarity (else: -0.2 % / -6.8 %)
+    m, m_clean = metrics(r, bad), metrics(run_fusion(sim_drive, PipelineOptions()), sim_drive)
+    assert 30 <= m["truth_outlier_vo_poses"] <= 40 and m_clean["truth_outlier_vo_poses"] == 0
+    assert m["true_scale"] == pytest.approx(m_clean["true_scale"], rel=1e-3)
 
 
 def test_invalid_options_fail_naming_the_option(sim_drive: FusionInputs) -> None:

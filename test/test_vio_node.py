@@ -342,6 +342,25 @@ sys.exit(node_main.main([]))
 """
 
 
+def _stop_a_stand_in(tmp_path: Path, module_text: str, arg: str, first_line: str,
+                     sig: signal.Signals) -> tuple[int, str, str]:
+    """Run node_main on a stand-in vio_node; signal it once it prints ``first_line``."""
+    module = tmp_path / "stand_in_vio_node.py"
+    module.write_text(module_text)
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT_RUNNER, arg, str(module)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1",
+                                     ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == first_line
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    return proc.returncode, out, err
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
         tmp_path: Path, sig: signal.Signals) -> None:
@@ -354,19 +373,10 @@ def test_a_stop_during_the_imports_waits_for_them_then_exits_0(
     slow stand-in for vio_node with such a block: the import is not interrupted, and the stop
     is taken right after it (the node never runs).
     """
-    module, marker = tmp_path / "slow_vio_node.py", tmp_path / "imported"
-    module.write_text(_SLOW_NODE_MODULE)
-    proc = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT_RUNNER, str(marker), str(module)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == "import started"
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=20)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, err
+    marker = tmp_path / "imported"
+    code, out, err = _stop_a_stand_in(tmp_path, _SLOW_NODE_MODULE, str(marker), "import started",
+                                      sig)
+    assert code == 0, err
     assert "Traceback" not in err
     assert marker.read_text() == "import finished"  # the import was not cut short
     assert out.splitlines()[-1] == "stopped"  # ... and the stop was taken, by rclpy, after it
@@ -408,20 +418,9 @@ def test_a_stop_inside_a_destructor_is_taken_by_rclpy_without_a_traceback(
     main thread was inside a ``__del__`` or a weakref callback, Python printed "Exception
     ignored ... Traceback" (1 of 20 random stops in a CI run).
     """
-    module = tmp_path / "del_vio_node.py"
-    module.write_text(_DEL_DURING_STOP_MODULE)
-    proc = subprocess.Popen([sys.executable, "-c", _SLOW_IMPORT_RUNNER, "unused", str(module)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1",
-                                     ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST"))
-    try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == "in __del__"
-        proc.send_signal(sig)
-        out, err = proc.communicate(timeout=20)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, err
+    code, out, err = _stop_a_stand_in(tmp_path, _DEL_DURING_STOP_MODULE, "unused", "in __del__",
+                                      sig)
+    assert code == 0, err
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert out.splitlines()[-1] == "stopped"
 

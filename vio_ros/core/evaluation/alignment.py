@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vio_ros.core.geometry import Array
 
@@ -58,3 +59,61 @@ def ate_rms(x: Array, y: Array, alignment: Alignment) -> float:
     """RMS of |alignment(x) - y| over (N, 3) point sets."""
     d = alignment.apply(x) - y
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def consistent_pairs(x: Array, y: Array, ratio: float = 30.0, floor_share: float = 0.01,
+                     rounds: int = 10) -> NDArray[np.bool_]:
+    """
+    Which pairs of (N, 3) point sets x -> y agree with one Sim(3) (N,) bool; all for N < 3.
+
+    For truth metrics over a VO that put out junk for a while (frozen, zeros, far off): such
+    poses would pull the GT -> VO similarity, hence the "true" scale, wherever they are.
+
+    - Pairs that are not finite, or whose x or y lies beyond 100 times the median distance
+      from the median point, are out from the start.
+    - A start junk cannot pull (least trimmed squares, concentration steps): the half of the
+      pairs that fits its own similarity best.
+    - Then, in turns until nothing changes, a pair is in when its residual against the fit of
+      those in is within ``ratio`` times their median residual, or ``floor_share`` of their RMS
+      spread in y if more.
+
+    A VO without junk loses nothing: its residuals are a smooth drift (EuRoC V1_02's and KITTI
+    00 S-PTAM's poses, whole and the sweeps' segments: the largest 5.0 medians).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    keep = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(y), axis=1)
+    if len(x) < 3:
+        return np.ones(len(x), dtype=bool)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for pts in (x, y):
+            if int(keep.sum()) < 3:
+                return keep
+            d = np.linalg.norm(pts - np.median(pts[keep], axis=0), axis=1)
+            keep &= d <= 100.0 * max(float(np.median(d[keep])), 1e-12)
+    idx = np.nonzero(keep)[0]
+    if len(idx) < 3:
+        return keep
+    half = max(3, (len(idx) + 1) // 2)
+    sub = idx
+    for _ in range(rounds):
+        fit = umeyama(x[sub], y[sub])
+        res = np.linalg.norm(fit.apply(x[idx]) - y[idx], axis=1)
+        best = np.sort(idx[np.argsort(res)[:half]])
+        if np.array_equal(best, sub):
+            break
+        sub = best
+    keep = np.zeros(len(x), dtype=bool)
+    keep[sub] = True
+    for _ in range(rounds):
+        fit = umeyama(x[keep], y[keep])
+        with np.errstate(over="ignore", invalid="ignore"):  # junk beyond float range: inf
+            res = np.linalg.norm(fit.apply(x) - y, axis=1)
+        yc = y[keep] - y[keep].mean(axis=0)
+        spread = float(np.sqrt(np.mean(np.sum(yc * yc, axis=1))))
+        limit = max(ratio * float(np.median(res[keep])), floor_share * spread)
+        new = np.isfinite(res) & (res <= limit)
+        if int(new.sum()) < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return keep

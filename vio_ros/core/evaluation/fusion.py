@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from vio_ros.core.calibration import VoClockOptions, VoClockResult, vo_clock
 from vio_ros.core.eskf import ImuSample
-from vio_ros.core.evaluation.alignment import ate_rms, umeyama
+from vio_ros.core.evaluation.alignment import ate_rms, consistent_pairs, umeyama
 from vio_ros.core.evaluation.truth import speed_jumps
 from vio_ros.core.geometry import Array, quat_to_rot, quats_to_rots
 from vio_ros.core.io.errors import DataError
@@ -132,8 +132,31 @@ def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
     ``span_ns`` (first, last stamp [ns]) when given: the span the filter fused, i.e. the IMU's
     (:func:`fused_span`). Every tool and test uses this one definition.
     """
-    vo_c, gt_c = common_camera_positions(vo, gt, camera, span_ns)
+    vo_c, gt_c = common_camera_positions(truth_consistent_vo(vo, gt, camera)[0], gt, camera,
+                                         span_ns)
     return umeyama(gt_c, vo_c, with_scale=True).scale
+
+
+def truth_consistent_vo(vo: Trajectory, gt: Trajectory, camera: CameraConfig
+                        ) -> tuple[Trajectory, int]:
+    """
+    Return ``vo`` without the poses inside the truth that no GT -> VO Sim(3) explains, and how many.
+
+    :func:`alignment.consistent_pairs` over the VO poses inside the truth's span (the rest are
+    kept; the truth metrics do not use them): junk a VO put out for a while (frozen, zeros, far
+    off) would otherwise pull the similarity, hence the true scale and every error against it.
+    The truth metrics (:func:`true_scale`, :func:`metrics`) all use this one cleaned VO.
+    """
+    inside = np.nonzero((vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1]))[0]
+    if len(inside) < 3:
+        return vo, 0
+    vo_c, gt_c = common_camera_positions(vo, gt, camera)
+    ok = consistent_pairs(gt_c, vo_c)
+    if bool(np.all(ok)):
+        return vo, 0
+    keep = np.ones(len(vo), dtype=bool)
+    keep[inside[~ok]] = False
+    return Trajectory(vo.t_ns[keep], vo.p[keep], vo.q[keep]), int(np.count_nonzero(~ok))
 
 
 def segment(inputs: FusionInputs, start_s: float, duration_s: float | None) -> FusionInputs:
@@ -261,9 +284,11 @@ def metrics(result: FusionResult, inputs: FusionInputs,
                                   "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m",
                                   "ate_se3_causal_m", "ate_se3_after_10s_m",
                                   "vo_ate_sim3_after_10s_m", "truth_speed_jumps",
-                                  "truth_first_speed_jump_s")))
+                                  "truth_first_speed_jump_s", "truth_outlier_vo_poses")))
         return out
     span = fused_span(inputs)
+    vo, out["truth_outlier_vo_poses"] = truth_consistent_vo(result.vo, gt, inputs.camera)
+    result = dataclasses.replace(result, vo=vo)  # for the truth metrics below
     lam = true_scale(result.vo, gt, inputs.camera, span)
     t0 = pipe.first_vo_ns if scale_from_ns is None else max(pipe.first_vo_ns, scale_from_ns)
     t = np.array([(r.t_ns - t0) * 1e-9 for r in recs])
@@ -432,6 +457,7 @@ def scale_diagnostics(records: list[FusionRecord], vo: Trajectory, gt: Trajector
     from vio_ros.core.evaluation.alignment import umeyama
 
     recs = [r for r in records if not r.replayed and r.t_ns >= start_ns]
+    vo = truth_consistent_vo(vo, gt, camera)[0]
     vo_c, gt_c = common_camera_positions(vo, gt, camera)
     mask = (vo.t_ns >= gt.t_ns[0]) & (vo.t_ns <= gt.t_ns[-1])
     t_vo = vo.t_ns[mask]
