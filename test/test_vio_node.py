@@ -705,6 +705,28 @@ def test_internal_vo_gives_metric_odometry_from_images(context: Context,
         rig.close()
 
 
+def test_a_frozen_external_vo_is_coasted_through(context: Context,
+                                                 sim_drive: FusionInputs) -> None:
+    """2 s of a VO stuck at one pose on the vo_pose topic: gated, counted, no re-anchor."""
+    import dataclasses
+
+    from vio_ros.core.trajectory import Trajectory
+
+    vo = sim_drive.vo
+    i0 = len(vo) // 2
+    p = vo.p.copy()
+    p[i0:i0 + 20] = p[i0 - 1]
+    frozen = dataclasses.replace(sim_drive, vo=Trajectory(vo.t_ns, p, vo.q))
+    rig = Rig(context, frozen)
+    try:
+        rig.play(frozen)
+        values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
+        assert values["faulty_vo_runs"] == "1" and values["reanchors"] == "0", values
+        assert abs(float(values["lambda"]) / 2.5 - 1.0) < 0.02, values
+    finally:
+        rig.close()
+
+
 def test_black_frames_lose_the_map_and_the_node_finds_it_again(context: Context,
                                                                rendered_drive: Path) -> None:
     """Three black frames mid-drive: the VO (in its process) finds its map; no re-anchor."""
@@ -718,6 +740,7 @@ def test_black_frames_lose_the_map_and_the_node_finds_it_again(context: Context,
         values = {kv.key: kv.value for kv in node.diagnostic_status().values}
         assert values["vo_lost"] == "1" and values["vo_relocalizations"] == "1", values
         assert values["vo_reinitializations"] == "0" and values["reanchors"] == "0", values
+        assert values["faulty_vo_runs"] == "0", values
         assert values["vo_state"] == "tracking"
         # odometry through the blackout, without a gap
         t = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in rig.odom])
