@@ -526,6 +526,8 @@ class FusionPipeline:
         scale = self.filter.x.scale
         (self._window, self._imu, n, self.stats, self._pending, self.phase,
          self.init_ns, self._map_id, self._last_jump_ns) = saved
+        self._gated.clear()  # the pass's gated poses are undone with the rest
+        self._faulty_run = False
         del self.records[n:]
         self.filter = Eskf(self.options.filter, self.noise)
         return dataclasses.replace(a, scale=scale, v0_V=self._body_velocity_from_vo(scale))
