@@ -722,6 +722,8 @@ def test_a_frozen_external_vo_is_coasted_through(context: Context,
         rig.play(frozen)
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["faulty_vo_runs"] == "1" and values["reanchors"] == "0", values
+        assert "not following the motion" in values["last_error"] and "faulty_vo_runs 1" in \
+            values["last_error"], values
         assert abs(float(values["lambda"]) / 2.5 - 1.0) < 0.02, values
     finally:
         rig.close()

@@ -204,6 +204,7 @@ class VioNode(Node):
         self._imu_period_ns = int(1e9 / noise.rate_hz)
         self._imu_rate_window: list[int] = []
         self._n_updates = 0
+        self._faulty_vo_runs = 0  # the pipeline's faulty_vo_runs already warned about
         self.pub_odom = self.create_publisher(Odometry, "odometry", 50)
         self.pub_scale = self.create_publisher(Vector3Stamped, "~/scale", 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -474,6 +475,19 @@ class VioNode(Node):
         if n != self._n_updates:
             self._n_updates = n
             self._publish_scale()
+            self._warn_if_vo_faulty()
+
+    def _warn_if_vo_faulty(self) -> None:
+        """Log at WARN (and as last_error) each run of gated VO poses taken for a faulty VO."""
+        runs = self.pipeline.stats.faulty_vo_runs
+        if runs == self._faulty_vo_runs:
+            return
+        self._faulty_vo_runs = runs
+        text = (f"vo: {self.options.filter.max_consecutive_rejections} poses in a row gated and "
+                "not following the motion (frozen, zeros or junk, not a jump): the filter "
+                f"coasts on the IMU and keeps its VO frame (faulty_vo_runs {runs})")
+        self.counters.last_error = text
+        self.get_logger().warning(text)
 
     def _bad(self, kind: str, text: str) -> None:
         if kind == "imu":
