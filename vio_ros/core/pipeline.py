@@ -526,8 +526,7 @@ class FusionPipeline:
         scale = self.filter.x.scale
         (self._window, self._imu, n, self.stats, self._pending, self.phase,
          self.init_ns, self._map_id, self._last_jump_ns) = saved
-        self._gated.clear()  # the pass's gated poses are undone with the rest
-        self._faulty_run = False
+        self._end_gated_run()  # the pass's gated poses are undone with the rest
         del self.records[n:]
         self.filter = Eskf(self.options.filter, self.noise)
         return dataclasses.replace(a, scale=scale, v0_V=self._body_velocity_from_vo(scale))
@@ -695,8 +694,7 @@ class FusionPipeline:
         f = self.filter
         if self._map_id is not None and pose.map_id != self._map_id:
             self._map_id = pose.map_id
-            self._gated.clear()
-            self._faulty_run = False
+            self._end_gated_run()
             lam = self.new_map_scale(pose)
             # the new unit, measured (else lambda keeps its value, its variance opened)
             f.reanchor(pose, sigma_s=self.options.filter.reanchor_metric_sigma_s
@@ -706,8 +704,7 @@ class FusionPipeline:
             return
         result = f.update_pose(pose)
         if result.accepted:
-            self._gated.clear()
-            self._faulty_run = False
+            self._end_gated_run()
             self.stats.updates += 1
             self.stats.nis_sum += result.nis
             if result.R is not None:
@@ -727,8 +724,7 @@ class FusionPipeline:
                     self.stats.faulty_vo_runs += 1
                     self._faulty_run = True
             else:  # the VO jumped: re-anchor V on it
-                self._gated.clear()
-                self._faulty_run = False
+                self._end_gated_run()
                 last, self._last_jump_ns = self._last_jump_ns, pose.t_ns
                 # a second jump soon after the first: the filter, not the VO, is off (a
                 # wrong lambda gates every update): lambda's variance is opened
@@ -737,6 +733,11 @@ class FusionPipeline:
                            sigma_s=fo.reanchor_sigma_s if diverged else None)
                 self.stats.reanchors += 1
         self._record(pose.t_ns, result.nis, result.accepted, replayed)
+
+    def _end_gated_run(self) -> None:
+        """Forget the current run of gated poses (an accepted pose, a re-anchor, a new map)."""
+        self._gated.clear()
+        self._faulty_run = False
 
     def _gated_are_coherent(self) -> bool:
         """

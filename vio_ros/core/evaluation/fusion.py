@@ -132,8 +132,13 @@ def true_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
     ``span_ns`` (first, last stamp [ns]) when given: the span the filter fused, i.e. the IMU's
     (:func:`fused_span`). Every tool and test uses this one definition.
     """
-    vo_c, gt_c = common_camera_positions(truth_consistent_vo(vo, gt, camera)[0], gt, camera,
-                                         span_ns)
+    return _sim3_scale(truth_consistent_vo(vo, gt, camera)[0], gt, camera, span_ns)
+
+
+def _sim3_scale(vo: Trajectory, gt: Trajectory, camera: CameraConfig,
+                span_ns: tuple[int, int] | None) -> float:
+    """:func:`true_scale` of a VO already through :func:`truth_consistent_vo`."""
+    vo_c, gt_c = common_camera_positions(vo, gt, camera, span_ns)
     return umeyama(gt_c, vo_c, with_scale=True).scale
 
 
@@ -289,7 +294,7 @@ def metrics(result: FusionResult, inputs: FusionInputs,
     span = fused_span(inputs)
     vo, out["truth_outlier_vo_poses"] = truth_consistent_vo(result.vo, gt, inputs.camera)
     result = dataclasses.replace(result, vo=vo)  # for the truth metrics below
-    lam = true_scale(result.vo, gt, inputs.camera, span)
+    lam = _sim3_scale(vo, gt, inputs.camera, span)
     t0 = pipe.first_vo_ns if scale_from_ns is None else max(pipe.first_vo_ns, scale_from_ns)
     t = np.array([(r.t_ns - t0) * 1e-9 for r in recs])
     s = np.array([r.scale for r in recs])
