@@ -884,3 +884,52 @@ def test_the_ba_window_keeps_the_newest_ba_window_keyframes() -> None:
     for _ in range(7):
         lm.push_keyframe(Keyframe(lm.new_keyframe_id(), np.eye(3), np.zeros(3)))
     assert [k.id for k in lm.kfs] == [3, 4, 5, 6]
+
+
+def test_unique_ints_is_numpys_unique() -> None:
+    from vio_ros.core.vo.arrays import unique_ints
+
+    rng = np.random.default_rng(3)
+    for a in (rng.integers(-5, 3000, 2000), rng.integers(0, 4, 50), np.zeros(0, np.int64),
+              np.array([7]), np.full(9, 2)):
+        want, counts = np.unique(a, return_counts=True)
+        got = unique_ints(a)
+        got_v, got_c = unique_ints(a, return_counts=True)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        assert np.array_equal(got_v, want) and np.array_equal(got_c, counts)
+
+
+def _descriptors_one_by_one(orb: object, image: np.ndarray, raw: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Compute ORB descriptors with one key point per pixel carrying its index (the reference)."""
+    import cv2
+
+    kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i) for i, (x, y) in enumerate(raw)]
+    out, desc = orb.compute(image, kps)  # type: ignore[attr-defined]
+    if desc is None or not out:
+        return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+    return np.array([k.class_id for k in out], dtype=np.int64), desc
+
+
+def test_descriptors_at_match_one_key_point_per_pixel_also_at_the_border() -> None:
+    import cv2
+
+    from vio_ros.core.vo import features
+
+    orb = cv2.ORB.create(nlevels=1)
+    rng = np.random.default_rng(0)
+    image = np.asarray(cv2.GaussianBlur((rng.random((370, 1226)) * 255).astype(np.uint8),
+                                        (5, 5), 1.5), dtype=np.uint8)
+    size = np.array([1226.0, 370.0])
+    border = 0
+    for _ in range(50):
+        pts = np.concatenate([rng.random((40, 2)) * size, 29 + rng.random((15, 2)) * 4,
+                              size - 34 + rng.random((15, 2)) * 5]).astype(np.float32)
+        rng.shuffle(pts)
+        got = features.descriptors_at(orb, image, pts)
+        want = _descriptors_one_by_one(orb, image, pts)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        border += len(pts) - len(want[0])
+    assert border > 100  # the border band was exercised: ORB left those pixels out
+    empty = features.descriptors_at(orb, image, np.zeros((0, 2), np.float32))
+    assert empty[0].shape == (0,) and empty[1].shape == (0, 32)

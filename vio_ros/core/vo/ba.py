@@ -33,6 +33,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
 from vio_ros.core.geometry import so3_exp, so3_log_batch
+from vio_ros.core.vo.arrays import unique_ints
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
 
@@ -315,7 +316,7 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
     # (point, free keyframe) cells: a point's blocks for every free keyframe, in S's order; a
     # point seen once per keyframe (as LocalMap builds it) fills each cell once: a scatter
     cells = pb.obs_pt[free_obs] * nf + obs_slot[free_obs]
-    to_cell = None if len(np.unique(cells)) == len(cells) else _summer(cells, npt * nf)
+    to_cell = None if len(unique_ints(cells)) == len(cells) else _summer(cells, npt * nf)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
     p_C, RX, r = _project(R, t, X, pb, groups)
     pr = pb.rot_priors

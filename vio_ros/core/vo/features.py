@@ -13,7 +13,7 @@ Pixels are raw image pixels (N, 2) float32 ``(x, y)``.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -149,11 +149,25 @@ def descriptors_at(orb: Any, image: NDArray[np.uint8], raw: Array) -> tuple[Arra
     ORB descriptors at raw pixels (N, 2): (indices that got one, (n, 32) uint8 descriptors).
 
     Computed at the base level with a fixed patch size, so a keyframe's check compares like
-    with like; pixels too near the edge get none.
+    with like; pixels too near the edge get none (ORB's border, ``orb.getEdgeThreshold()``).
+    The key points are made in one call for the pixels inside a band one pixel wider than
+    that border; when ORB keeps them all (it keeps their order) they are the answer, else
+    each key point carries its index through ORB (the same descriptors either way).
     """
-    kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i) for i, (x, y) in enumerate(raw)]
-    if not kps:
+    raw = np.asarray(raw, dtype=np.float32).reshape(-1, 2)
+    h, w = image.shape[:2]
+    edge = int(orb.getEdgeThreshold())
+    r = np.rint(raw)
+    idx = np.flatnonzero((r[:, 0] >= edge - 1) & (r[:, 0] <= w - edge)
+                         & (r[:, 1] >= edge - 1) & (r[:, 1] <= h - edge))
+    if not len(idx):
         return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+    kps = cv2.KeyPoint.convert(cast(Any, raw[idx]), size=31.0, response=0.0, octave=0)
+    out, desc = orb.compute(image, kps)
+    if desc is not None and len(out) == len(idx):
+        return idx.astype(np.int64), np.asarray(desc, np.uint8)
+    kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, int(i))
+           for i, (x, y) in zip(idx, raw[idx])]
     out, desc = orb.compute(image, kps)
     if desc is None or not out:
         return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)

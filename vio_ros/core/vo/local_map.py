@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from vio_ros.core.options import VoOptions
 from vio_ros.core.vo import ba
+from vio_ros.core.vo.arrays import unique_ints
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.retired import RetiredPoints
 from vio_ros.core.vo.tracks import Keyframe
@@ -114,7 +115,7 @@ class LocalMap:
         # each keyframe's observations as arrays (its dict's order): point ids and ideal pixels
         kf_ids = [np.fromiter(k.obs.keys(), np.int64, len(k.obs)) for k in kfs]
         kf_uvs = [np.array(list(k.obs.values()), dtype=np.float64).reshape(-1, 2) for k in kfs]
-        ids, count = np.unique(np.concatenate(kf_ids), return_counts=True)
+        ids, count = unique_ints(np.concatenate(kf_ids), return_counts=True)
         live = np.isin(ids, np.fromiter(self.points.keys(), np.int64, len(self.points)))
         anchored = np.isin(ids, np.fromiter(self.anchored, np.int64, len(self.anchored)))
         # a point needs two views to be refined; an anchored (revived, held) one constrains the

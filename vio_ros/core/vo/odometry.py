@@ -49,6 +49,7 @@ from vio_ros.core.measurement import PoseMeasurement
 from vio_ros.core.options import VoOptions
 from vio_ros.core.threads import HelperThreads
 from vio_ros.core.vo import ba, features, ground, two_view
+from vio_ros.core.vo.arrays import unique_ints
 from vio_ros.core.vo.camera import CameraModel
 from vio_ros.core.vo.initializer import InitAttempt, Initializer
 from vio_ros.core.vo.local_map import LocalMap
@@ -558,7 +559,7 @@ class VisualOdometry:
         # triangulate unmapped tracks against their first keyframe
         new_obs: list[tuple[int, Array]] = []  # this keyframe's views of the new points
         cand = np.nonzero((tr.mp < 0) & (tr.anchor_kf >= 0))[0]
-        for a in np.unique(tr.anchor_kf[cand]):
+        for a in unique_ints(tr.anchor_kf[cand]):
             anchor = kfs.get(int(a))
             sel = cand[tr.anchor_kf[cand] == a]
             if anchor is None:
