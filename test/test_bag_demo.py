@@ -8,13 +8,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
-def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path, compressed: bool) -> None:
+    """The raw path, and the JPEG frames as sensor_msgs/CompressedImage (image_transport)."""
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                ROS_LOG_DIR=str(tmp_path / "ros_log"))
     r = subprocess.run([sys.executable, "-m", "vio_ros.tools.bag_demo", "--duration", "14",
-                        "--out", str(tmp_path / "demo")], env=env, capture_output=True,
-                       text=True, timeout=300)
+                        "--out", str(tmp_path / "demo")] + (["--compressed"] if compressed else []),
+                       env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "true lambda" in r.stdout and "ATE" in r.stdout
     m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
@@ -38,4 +42,6 @@ def test_bag_demo_runs_the_ros_path_and_reports(tmp_path: Path) -> None:
     assert m["ate_se3_m"] < 0.04 * m["path_length_m"]
     for name in ("scale.png", "topview.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 0
-    assert (tmp_path / "demo" / "demo_bag" / "metadata.yaml").is_file()
+    meta = (tmp_path / "demo" / "demo_bag" / "metadata.yaml").read_text()
+    assert ("sensor_msgs/msg/CompressedImage" in meta) == compressed
+    assert int(d["bad_images"]) == 0, d

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from sensor_msgs.msg import Image, Imu
+from sensor_msgs.msg import CompressedImage, Image, Imu
 
 from vio_ros.core.geometry import quat_exp, quat_to_rot
 from vio_ros.ros import conversions as cv
@@ -80,6 +80,32 @@ def test_bad_images_name_the_field(change: dict[str, object], field: str) -> Non
     with pytest.raises(cv.MessageError) as err:
         cv.image_from_msg(msg, "camera/image_raw")
     assert err.value.field == field and str(err.value).startswith("camera/image_raw: ")
+
+
+def test_compressed_images_png_jpeg_and_16_bit_and_bad_bytes() -> None:
+    import cv2
+
+    grey = (np.random.default_rng(0).random((30, 40)) * 255).astype(np.uint8)
+    msg = CompressedImage()
+    msg.header.stamp = cv.ns_to_stamp(7)
+    msg.format = "png"
+    msg.data = cv2.imencode(".png", grey)[1].tobytes()
+    t, out = cv.compressed_image_from_msg(msg)
+    assert t == 7 and np.array_equal(out, grey)  # lossless, and rclpy's uint8[] as it comes
+    msg.data = cv2.imencode(".png", (grey.astype(np.uint16) << 8) | 0x55)[1].tobytes()
+    assert np.array_equal(cv.compressed_image_from_msg(msg)[1], grey)  # 16 bit: the high byte
+    colour = np.repeat(grey[:, :, None], 3, axis=2)
+    msg.format = "jpeg"
+    msg.data = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_QUALITY, 100])[1].tobytes()
+    out = cv.compressed_image_from_msg(msg)[1]
+    assert out.shape == grey.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - grey).mean() < 3.0
+    for bad in (b"", b"\x89PNG\r\n\x1a\n", b"no image at all"):
+        msg.data = bad
+        with pytest.raises(cv.MessageError) as err:
+            cv.compressed_image_from_msg(msg, "camera/image_raw/compressed")
+        assert err.value.field == "data"
+        assert str(err.value).startswith("camera/image_raw/compressed: data: ")
 
 
 def test_vo_pose_conversion() -> None:

@@ -28,7 +28,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image, Imu
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 
 from vio_ros.core.evaluation.alignment import ate_rms, umeyama
 from vio_ros.core.evaluation.fusion import FusionInputs
@@ -247,6 +247,7 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
                      0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
      "parameter camera.T_BS: translation of 500 m"),
     ("vo_source", "orb_slam", "parameter vo_source"),
+    ("image_transport", "theora", "parameter image_transport"),
     ("camera.intrinsics", [1.0, 2.0], "parameter camera.intrinsics"),
     ("camera.resolution", [0, 600], "parameter camera.resolution"),
     ("image_queue_size", 0, "parameter image_queue_size"),
@@ -563,12 +564,16 @@ class ImageRig(Rig):
     WAIT_S = 3.0
 
     def __init__(self, ctx: Context, ds: EurocDataset,
-                 overrides: list[Parameter] | None = None) -> None:
+                 overrides: list[Parameter] | None = None, compressed: str = "") -> None:
+        """``compressed``: "" (sensor_msgs/Image), ".png" or ".jpg" (CompressedImage)."""
         cam = ds.camera
         params = [Parameter("camera.T_BS", value=[float(v) for v in cam.T_BS.reshape(-1)]),
                   Parameter("camera.intrinsics", value=[float(v) for v in cam.intrinsics]),
                   Parameter("camera.resolution", value=list(cam.resolution)),
                   Parameter("imu.rate_hz", value=200.0), *(overrides or [])]
+        if compressed:
+            params.append(Parameter("image_transport", value="compressed"))
+        self.compressed = compressed
         self.ds = ds
         self.node = VioNode(context=ctx, parameter_overrides=params)
         self.helper = Node("vio_test_image_helper", context=ctx)
@@ -576,7 +581,9 @@ class ImageRig(Rig):
         self.ex.add_node(self.node)
         self.ex.add_node(self.helper)
         self.pub_imu = self.helper.create_publisher(Imu, "imu", 50)
-        self.pub_img = self.helper.create_publisher(Image, "image", qos_profile_sensor_data)
+        self.pub_img = self.helper.create_publisher(
+            CompressedImage if compressed else Image,
+            "image/compressed" if compressed else "image", qos_profile_sensor_data)
         self.odom: list[Odometry] = []
         self.helper.create_subscription(Odometry, "odometry", self.odom.append, 100)
         deadline = time.monotonic() + 5.0
@@ -585,13 +592,23 @@ class ImageRig(Rig):
             self.ex.spin_once(timeout_sec=0.01)
 
     def send_image(self, t_ns: int, img: np.ndarray, encoding: str = "mono8") -> bool:
-        msg = Image()
+        msg: Image | CompressedImage
+        if self.compressed:
+            import cv2
+
+            ok, buf = cv2.imencode(self.compressed, img)
+            assert ok
+            msg = CompressedImage()
+            msg.format = self.compressed[1:]
+            msg.data = buf.tobytes()
+        else:
+            msg = Image()
+            msg.height, msg.width = img.shape[:2]
+            msg.encoding = encoding
+            msg.step = img.shape[1] * (img.shape[2] if img.ndim == 3 else 1) * img.itemsize
+            msg.data = img.tobytes()
         msg.header.stamp = ns_to_stamp(t_ns)
         msg.header.frame_id = "camera"
-        msg.height, msg.width = img.shape[:2]
-        msg.encoding = encoding
-        msg.step = img.shape[1] * (img.shape[2] if img.ndim == 3 else 1) * img.itemsize
-        msg.data = img.tobytes()
         c = self.node.counters
         n = c.images + c.bad_images
         self.pub_img.publish(msg)
@@ -782,6 +799,53 @@ def test_bad_images_are_counted_and_the_node_survives(context: Context,
         assert c.bad_images == 5
         values = {kv.key: kv.value for kv in rig.node.diagnostic_status().values}
         assert values["bad_images"] == "5" and "does not increase" in values["last_error"]
+    finally:
+        rig.close()
+
+
+def test_compressed_images_track_as_raw_ones_do(context: Context, rendered_drive: Path) -> None:
+    """PNG frames on image/compressed (image_transport: compressed): the same VO poses as raw."""
+    ds = read_euroc_dataset(rendered_drive)
+    # no gyro prior, so that a VO here given the raw frames must match the node's to the bit
+    rig = ImageRig(context, ds, [Parameter("use_gyro_prior", value=False)], compressed=".png")
+    vo_poses: list[PoseWithCovarianceStamped] = []
+    rig.helper.create_subscription(PoseWithCovarianceStamped, "/vio_node/vo_pose",
+                                   vo_poses.append, 100)
+    try:
+        rig.play_images(until_s=10.0)
+        rig.wait(lambda: False, 0.2)
+        node = rig.node
+        assert node.pipeline.phase is Phase.RUNNING
+        c = node.counters
+        n = int(np.sum((np.asarray(ds.frame_ns) - ds.frame_ns[0]) * 1e-9 <= 10.0))
+        assert c.bad_images == 0 and c.images == n
+        # PNG is lossless: the node's VO poses are those of a VO given the raw frames
+        vo = VisualOdometry(node.camera, node.options.vo)
+        want = {}
+        for k in range(n):  # as the node's VO: each keyframe's mapping after its pose
+            res = vo.process(ds.image(k), ds.frame_ns[k], defer_mapping=True)
+            if res.state is VoState.TRACKING and res.T_VC is not None:
+                want[int(ds.frame_ns[k])] = res.T_VC[:3, 3]
+        got = {}
+        for m in vo_poses:
+            p = m.pose.pose.position
+            got[stamp_to_ns(m.header.stamp)] = np.array([p.x, p.y, p.z])
+        common = sorted(set(got) & set(want))
+        assert len(want) > 100 and len(common) >= 0.9 * len(want), (len(common), len(want))
+        err = max(float(np.linalg.norm(got[t] - want[t])) for t in common)
+        assert err < 1e-6, err
+        # a JPEG frame decodes too; bytes that are no image are counted, naming the topic
+        rig.compressed = ".jpg"
+        t = int(ds.frame_ns[n])
+        assert rig.send_image(t, ds.image(n)) and c.bad_images == 0 and c.images == n + 1
+        msg = CompressedImage()
+        msg.header.stamp = ns_to_stamp(t + 1)
+        msg.format = "png"
+        msg.data = b"\x89PNG\r\n\x1a\n broken"
+        rig.pub_img.publish(msg)
+        assert rig.wait(lambda: c.bad_images == 1)
+        values = {kv.key: kv.value for kv in node.diagnostic_status().values}
+        assert "image/compressed: data:" in values["last_error"], values
     finally:
         rig.close()
 

@@ -14,11 +14,11 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
-from sensor_msgs.msg import Image, Imu
+from sensor_msgs.msg import CompressedImage, Image, Imu
 
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.geometry import Array, quat_normalize, quat_to_rot
-from vio_ros.core.io.images import ImageError, decode_grey
+from vio_ros.core.io.images import ImageError, decode_compressed_grey, decode_grey
 from vio_ros.core.measurement import PoseMeasurement
 
 
@@ -61,6 +61,16 @@ def image_from_msg(msg: Image, topic: str = "image") -> tuple[int, NDArray[np.ui
     try:
         grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
                            bool(msg.is_bigendian))
+    except ImageError as exc:
+        raise MessageError(topic, exc.field, exc.problem) from None
+    return stamp_to_ns(msg.header.stamp), grey
+
+
+def compressed_image_from_msg(msg: CompressedImage, topic: str = "image/compressed"
+                              ) -> tuple[int, NDArray[np.uint8]]:
+    """sensor_msgs/CompressedImage (JPEG, PNG) -> (stamp [ns], grey image (H, W) uint8)."""
+    try:
+        grey = decode_compressed_grey(msg.data)
     except ImageError as exc:
         raise MessageError(topic, exc.field, exc.problem) from None
     return stamp_to_ns(msg.header.stamp), grey

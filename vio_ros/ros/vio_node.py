@@ -10,7 +10,9 @@ the oldest frame and counts it), and fuses its camera poses with the IMU through
 convert messages and hand them on; bad messages are counted, never fatal. Topics (all remappable):
 
 - in: ``imu`` (sensor_msgs/Imu), ``image`` (sensor_msgs/Image, mono8/mono16/rgb8/bgr8/rgba8/
-  bgra8), optional ``camera_info`` (sensor_msgs/CameraInfo, else the ``camera.*`` parameters),
+  bgra8; or, with ``image_transport: compressed``, ``image/compressed``: sensor_msgs/
+  CompressedImage, JPEG or PNG), optional ``camera_info`` (sensor_msgs/CameraInfo, else the
+  ``camera.*`` parameters),
   ``vo_pose`` (geometry_msgs/PoseWithCovarianceStamped, external VO only)
 - out: ``odometry`` (nav_msgs/Odometry), ``/diagnostics`` (diagnostic_msgs/DiagnosticArray),
   ``~/scale`` (geometry_msgs/Vector3Stamped: x = lambda, y = sigma_lambda [VO units / m],
@@ -41,12 +43,13 @@ from geometry_msgs.msg import (
     Vector3Stamped,
 )
 from nav_msgs.msg import Odometry, Path
+from numpy.typing import NDArray
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image, Imu
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 
 from vio_ros.core.distortion import distortion_model
 from vio_ros.core.geometry import quat_normalize, rot_to_quat, so3_log
@@ -64,6 +67,7 @@ from vio_ros.core.vo.process import VoProcess, VoProcessError
 from vio_ros.core.vo.worker import VoProcessWorker, VoWorker, WorkerOutput
 from vio_ros.ros.conversions import (
     MessageError,
+    compressed_image_from_msg,
     image_from_msg,
     imu_from_msg,
     ns_to_stamp,
@@ -117,6 +121,10 @@ class VioNode(Node):
         self.declare_parameter("vo_source", "internal", ParameterDescriptor(
             description="'internal': the in-process monocular VO on 'image'; 'external': VO "
                         "camera poses on 'vo_pose'"))
+        self.declare_parameter("image_transport", "raw", ParameterDescriptor(
+            description="'raw': sensor_msgs/Image on 'image'; 'compressed': sensor_msgs/"
+                        "CompressedImage (JPEG, PNG) on 'image/compressed', as image_transport "
+                        "names it"))
         self.declare_parameter("camera.T_BS", [float(v) for v in np.eye(4).reshape(-1)],
                                ParameterDescriptor(description="camera pose in the body, "
                                                                "4x4 row-major (16 numbers)"))
@@ -162,6 +170,10 @@ class VioNode(Node):
         if self.vo_source not in ("internal", "external"):
             raise OptionsError(f"parameter vo_source = {self.vo_source!r}: 'internal' or "
                                "'external'")
+        self.image_transport = str(self.get_parameter("image_transport").value)
+        if self.image_transport not in ("raw", "compressed"):
+            raise OptionsError(f"parameter image_transport = {self.image_transport!r}: 'raw' "
+                               "or 'compressed'")
         self.options = options
         self.camera = self._read_camera()
         offset = float(self.get_parameter("time_offset_s").value)
@@ -249,7 +261,11 @@ class VioNode(Node):
         if self.vo_source == "external":
             self.create_subscription(PoseWithCovarianceStamped, "vo_pose", self._on_vo, VO_QOS)
         else:
-            self.create_subscription(Image, "image", self._on_image, qos_profile_sensor_data)
+            if self.image_transport == "compressed":
+                self.create_subscription(CompressedImage, "image/compressed",
+                                         self._on_compressed_image, qos_profile_sensor_data)
+            else:
+                self.create_subscription(Image, "image", self._on_image, qos_profile_sensor_data)
             self.create_subscription(CameraInfo, "camera_info", self._on_camera_info,
                                      qos_profile_sensor_data)
         self.create_timer(period, self.publish_diagnostics)
@@ -370,6 +386,18 @@ class VioNode(Node):
         except MessageError as exc:
             self._bad("image", str(exc))
             return
+        self._take_image(t_ns, grey)
+
+    def _on_compressed_image(self, msg: CompressedImage) -> None:
+        try:
+            t_ns, grey = compressed_image_from_msg(msg, "image/compressed")
+        except MessageError as exc:
+            self._bad("image", str(exc))
+            return
+        self._take_image(t_ns, grey)
+
+    def _take_image(self, t_ns: int, grey: NDArray[np.uint8]) -> None:
+        """Check a decoded frame (stamp [ns] on the camera clock) and hand it to the VO."""
         t_ns += self._offset_ns  # onto the IMU clock
         cam = self.camera
         if grey.shape != (cam.height, cam.width):

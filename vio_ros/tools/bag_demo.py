@@ -3,7 +3,8 @@ vio_bag_demo: the whole ROS path on data the project generates itself.
 
 1. Renders a car drive (street world, Málaga left camera 800x600 at 20 Hz) with a synthesised
    Xsens-class IMU (100 Hz) and writes it in the Málaga extract's own file layout;
-2. converts it with ``malaga_to_bag`` (mcap);
+2. converts it with ``malaga_to_bag`` (mcap; ``--compressed``: the images as
+   sensor_msgs/CompressedImage, which the node then takes with ``image_transport: compressed``);
 3. starts ``vio_node`` (config/malaga.yaml, topics remapped to the bag's), replays the bag into
    it with ``vio_replay`` in real time, and records odometry, ~/scale, ~/vo_pose, /diagnostics;
 4. prints the scale convergence and the ATE against the truth and writes plots
@@ -48,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=finite_float, default=40.0, help="drive length [s]")
     p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--rate", type=finite_float, default=1.0, help="replay speed factor")
+    p.add_argument("--compressed", action="store_true",
+                   help="the images as sensor_msgs/CompressedImage (the extract's JPEG files, "
+                        "malaga_to_bag --compressed), the node with image_transport compressed")
     return p
 
 
@@ -210,16 +214,20 @@ def main(argv: list[str] | None = None) -> int:
 
         shutil.rmtree(bag)
     subprocess.run([sys.executable, "-m", "vio_ros.tools.malaga_to_bag", str(extract), "-o",
-                    str(bag), "--imu-config", str(XSENS_YAML)], check=True, env=env)
+                    str(bag), "--imu-config", str(XSENS_YAML)]
+                   + (["--compressed"] if args.compressed else []), check=True, env=env)
+    image_topic = "/camera/image_raw/compressed" if args.compressed else "/camera/image_raw"
+    image_args = ["-p", "image_transport:=compressed", "-r", f"image/compressed:={image_topic}"] \
+        if args.compressed else ["-r", f"image:={image_topic}"]
     node = subprocess.Popen(
         [sys.executable, "-m", "vio_ros.ros.vio_node", "--ros-args", "--params-file",
-         str(CONFIG), "-r", "image:=/camera/image_raw", "-r", "imu:=/imu/data", "-r",
+         str(CONFIG), *image_args, "-r", "imu:=/imu/data", "-r",
          "camera_info:=/camera/camera_info"], env=env)
     rec = Recorder()
     try:
         replay = subprocess.Popen(
             [sys.executable, "-m", "vio_ros.ros.replay", str(bag), "--rate", str(args.rate),
-             "--topics", "/imu/data", "/camera/image_raw", "/camera/camera_info",
+             "--topics", "/imu/data", image_topic, "/camera/camera_info",
              "--wait-for-subscribers"], env=env)
         print(f"vio_bag_demo: replaying {bag} into vio_node (real time x{args.rate}) ...")
         rec.spin_while(replay, 2.0)

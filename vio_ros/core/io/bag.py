@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -24,7 +23,7 @@ from vio_ros.core.eskf import ImuSample
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.euroc import EurocDataset, check_image_size
 from vio_ros.core.io.formats import CameraConfig, ImuData
-from vio_ros.core.io.images import ImageError, decode_grey
+from vio_ros.core.io.images import ImageError, decode_compressed_grey, decode_grey
 from vio_ros.core.options import ImuNoise
 from vio_ros.core.trajectory import Trajectory
 
@@ -148,14 +147,12 @@ def _grey(msg: Any, msgtype: str, root: Path, topic: str, t: int,
           camera: CameraConfig) -> NDArray[np.uint8]:
     """Decode an image message to grey (H, W) uint8; DataError names the topic and stamp."""
     where = f"{root}: {topic} at {t} ns"
-    if msgtype.endswith("CompressedImage"):
-        img = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise DataError(where, "data: not a decodable compressed image")
-        return check_image_size(np.asarray(img, dtype=np.uint8), camera, where)
     try:
-        grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
-                           bool(msg.is_bigendian))
+        if msgtype.endswith("CompressedImage"):
+            grey = decode_compressed_grey(msg.data)
+        else:
+            grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
+                               bool(msg.is_bigendian))
     except ImageError as exc:
         raise DataError(where, str(exc)) from None
     return check_image_size(grey, camera, where)

@@ -1,9 +1,15 @@
-"""Raw image buffers (sensor_msgs/Image layout) -> grey uint8 arrays, numpy only."""
+"""
+Image message buffers -> grey uint8 arrays.
+
+Raw buffers (sensor_msgs/Image layout) by numpy only; compressed ones (sensor_msgs/
+CompressedImage: JPEG, PNG, as image_transport's ``compressed`` writes them) by OpenCV.
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -55,3 +61,31 @@ def decode_grey(encoding: str, height: int, width: int, step: int, data: Any,
         (px[..., 2], px[..., 1], px[..., 0])
     grey = 0.299 * r + 0.587 * g + 0.114 * b  # ITU-R BT.601 luma
     return np.clip(grey + 0.5, 0, 255).astype(np.uint8)
+
+
+def decode_compressed_grey(data: Any) -> NDArray[np.uint8]:
+    """
+    Decode a compressed image buffer (sensor_msgs/CompressedImage ``data``) to grey (H, W) uint8.
+
+    JPEG, PNG and the other formats OpenCV reads; the ``format`` field is not needed, the type
+    is in the bytes (a 16-bit PNG is taken by its high byte, as mono16 is). Raises ImageError
+    naming ``data`` when the bytes do not decode.
+    """
+    if isinstance(data, np.ndarray):
+        buf = np.ascontiguousarray(data, dtype=np.uint8).ravel()
+    else:
+        try:  # bytes, array.array('B') (rclpy's uint8[]): no copy
+            buf = np.frombuffer(data, dtype=np.uint8)
+        except TypeError:  # a list of ints
+            buf = np.asarray(data, dtype=np.uint8).ravel()
+    if buf.size == 0:
+        raise ImageError("data", "empty")
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # bad bytes: ours, below
+    try:
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+    if img is None or img.size == 0:
+        raise ImageError("data", f"{buf.size} bytes that are not a decodable compressed image")
+    return np.ascontiguousarray(img, dtype=np.uint8)
