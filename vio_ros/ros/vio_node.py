@@ -381,23 +381,22 @@ class VioNode(Node):
         self.counters.camera_info += 1
 
     def _on_image(self, msg: Image) -> None:
-        try:
-            t_ns, grey = image_from_msg(msg, "image")
-        except MessageError as exc:
-            self._bad("image", str(exc))
-            return
-        self._take_image(t_ns, grey)
+        self._take_image(lambda: image_from_msg(msg, "image"))
 
     def _on_compressed_image(self, msg: CompressedImage) -> None:
+        self._take_image(lambda: compressed_image_from_msg(msg, "image/compressed"))
+
+    def _take_image(self, convert: Callable[[], tuple[int, NDArray[np.uint8]]]) -> None:
+        """
+        Decode a frame, check it and hand it to the VO; a bad one is counted.
+
+        ``convert`` returns the frame's stamp [ns] on the camera clock and its grey image.
+        """
         try:
-            t_ns, grey = compressed_image_from_msg(msg, "image/compressed")
+            t_ns, grey = convert()
         except MessageError as exc:
             self._bad("image", str(exc))
             return
-        self._take_image(t_ns, grey)
-
-    def _take_image(self, t_ns: int, grey: NDArray[np.uint8]) -> None:
-        """Check a decoded frame (stamp [ns] on the camera clock) and hand it to the VO."""
         t_ns += self._offset_ns  # onto the IMU clock
         cam = self.camera
         if grey.shape != (cam.height, cam.width):
