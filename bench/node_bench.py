@@ -82,12 +82,20 @@ def _keys(prefix: str, counts: dict[str, int], res: dict[str, Any]) -> dict[str,
     return {prefix + k[len("node"):]: v for k, v in out.items()}
 
 
-if __name__ == "__main__":
+def main(argv: list[str] | None = None) -> int:
+    """Run the node bench and print its figures."""
     import argparse
 
     ap = argparse.ArgumentParser(description="the node fed in real time (or faster) by a bag")
     ap.add_argument("--rate", type=float, default=1.0, help="replay speed factor")
     ap.add_argument("--process-only", action="store_true", help="no vo_process false run")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     for k, v in run(thread_too=not a.process_only, rate=a.rate).items():
         print(f"{k:36s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    from vio_ros.tools.common import cli
+
+    raise SystemExit(cli(main, "node_bench")())

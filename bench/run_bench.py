@@ -107,13 +107,13 @@ def bench_render(frames: int = 120) -> dict[str, float]:
     return out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the benchmarks and write the JSON (BLAS on one thread, as the tools and the node)."""
     limit_blas_threads()
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="build/bench.json")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     res: dict[str, object] = {}
     res["eskf_propagate_us"] = bench_propagate()
     res["imu_samples_per_s"] = 1e6 / float(res["eskf_propagate_us"])  # type: ignore[arg-type]
@@ -157,4 +157,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from vio_ros.tools.common import cli
+
+    raise SystemExit(cli(main, "run_bench")())

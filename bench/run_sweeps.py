@@ -33,7 +33,7 @@ from vio_ros.core.evaluation.sweep import (
     summarize,
 )
 from vio_ros.core.io.formats import atomic_write
-from vio_ros.tools.common import jsonable, load_options
+from vio_ros.tools.common import cli, jsonable, load_options
 from vio_ros.tools.datasets import euroc_v102, kitti00
 from vio_ros.tools.vio_sweep import COLUMNS
 
@@ -92,14 +92,14 @@ def clock_inputs(dataset: str, inputs: FusionInputs
     return out, offsets
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the sweeps."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="build/sweeps")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--only", choices=["euroc", "kitti"])
     ap.add_argument("--config", help="options YAML (as vio_fuse's --config; default: defaults)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     options = load_options(args.config)
     out = Path(args.out)
     offsets = [SweepCase(s, o) for s in DEFAULT_TRUE_SCALES for o in DEFAULT_OFFSETS]
@@ -166,4 +166,4 @@ def _fmt(v: object) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(cli(main, "run_sweeps")())

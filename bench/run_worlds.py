@@ -236,4 +236,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from vio_ros.tools.common import cli
+
+    raise SystemExit(cli(main, "run_worlds")())

@@ -185,4 +185,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from vio_ros.tools.common import cli
+
+    raise SystemExit(cli(main, "soak_bench")())

@@ -168,6 +168,18 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
     return out
 
 
-if __name__ == "__main__":
+def main(argv: list[str] | None = None) -> int:
+    """Print the figures (no arguments but --help)."""
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
     for k, v in run().items():
         print(f"{k:32s} {v:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    from vio_ros.tools.common import cli
+
+    raise SystemExit(cli(main, "vo_bench")())

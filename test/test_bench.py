@@ -1,8 +1,19 @@
-"""The benches' own bookkeeping: a case passes only if every run of it does; worst over runs."""
+"""
+The benches' own bookkeeping, and their entry points' errors.
+
+A case passes only if every run of it does, the worst over runs is reported; a bench without
+its data says so in one line, with no traceback.
+"""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
+
+import pytest
 
 from bench.run_worlds import summarize
 
@@ -38,3 +49,15 @@ def test_worlds_summary_fails_a_case_on_any_run_and_takes_the_worst_over_runs() 
     # every run passing: the case passes
     assert summarize([r for r in rows if r["final_scale_error"] < 0.03], ["a", "b"],
                      [0.0, 0.5])["passed"] == 2
+
+
+@pytest.mark.parametrize("bench", ["run_sweeps", "run_renders"])
+def test_a_bench_without_its_data_says_so_in_one_line(bench: str, tmp_path: Path) -> None:
+    env = dict(os.environ, VIO_DATA_DIR=str(tmp_path / "no_data"))
+    r = subprocess.run([sys.executable, "-m", f"bench.{bench}", "--out", str(tmp_path / "out")],
+                       env=env, capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode in (1, 2), r
+    assert "Traceback" not in r.stderr, r.stderr
+    assert str(tmp_path / "no_data") in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(f"{bench}: "), r.stderr

@@ -41,9 +41,12 @@ from vio_ros.core.threads import limit_blas_threads
 from vio_ros.core.trajectory import Trajectory
 
 
-def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
+def cli(fn: Callable[[list[str] | None], int], prog: str | None = None) -> Callable[..., int]:
     """
     Turn input errors into one clear line on stderr and exit code 2 (no traceback).
+
+    ``prog`` names the program in that line (default: ``fn``'s module, which for a script run
+    with ``python -m`` is ``__main__``: the bench scripts pass theirs).
 
     Ctrl-C exits 130 with one line, and running out of memory (a window or duration far
     beyond the machine) exits 1 with numpy's account of the allocation. BLAS runs on one thread
@@ -52,18 +55,18 @@ def cli(fn: Callable[[list[str] | None], int]) -> Callable[..., int]:
 
     @functools.wraps(fn)
     def wrapper(argv: list[str] | None = None) -> int:
-        prog = fn.__module__.rsplit(".", 1)[-1]
+        name = prog or fn.__module__.rsplit(".", 1)[-1]
         limit_blas_threads()
         try:
             return fn(argv)
         except (DataError, OptionsError) as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
+            print(f"{name}: error: {exc}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print(f"{prog}: interrupted", file=sys.stderr)
+            print(f"{name}: interrupted", file=sys.stderr)
             return 130
         except MemoryError as exc:  # an input far larger than the machine (numpy says how much)
-            print(f"{prog}: error: out of memory: {exc or 'an allocation failed'}",
+            print(f"{name}: error: out of memory: {exc or 'an allocation failed'}",
                   file=sys.stderr)
             return 1
 
