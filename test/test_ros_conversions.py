@@ -60,6 +60,21 @@ def test_every_encoding_becomes_the_same_grey_image() -> None:
         assert np.abs(out.astype(int) - grey).max() <= 1, name
 
 
+def test_mono16_of_fewer_significant_bits() -> None:
+    grey = np.random.default_rng(1).integers(0, 256, (5, 7)).astype(np.uint8)
+    twelve = (grey.astype(np.uint16) << 4) | 0x0f  # a 12-bit camera's values, unshifted
+    assert np.array_equal(cv.image_from_msg(image("mono16", twelve), mono16_bits=12)[1], grey)
+    assert cv.image_from_msg(image("mono16", twelve))[1].max() <= 15  # the high byte: near black
+    ten = grey.astype(np.uint16) << 2
+    assert np.array_equal(cv.image_from_msg(image("mono16", ten, big_endian=True),
+                                            mono16_bits=10)[1], grey)
+    over = np.full((2, 2), 4096 + 100, np.uint16)  # beyond 12 bits: clipped, not wrapped
+    assert np.all(cv.image_from_msg(image("mono16", over), mono16_bits=12)[1] == 255)
+    for bits in (8, 17):
+        with pytest.raises(ValueError, match="mono16_bits"):
+            cv.image_from_msg(image("mono16", ten), mono16_bits=bits)
+
+
 def test_colour_weights_follow_bt601() -> None:
     red = np.zeros((1, 1, 3), np.uint8)
     red[..., 0] = 200

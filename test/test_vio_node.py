@@ -248,6 +248,7 @@ def test_bad_messages_are_counted_and_the_node_survives(context: Context,
      "parameter camera.T_BS: translation of 500 m"),
     ("vo_source", "orb_slam", "parameter vo_source"),
     ("image_transport", "theora", "parameter image_transport"),
+    ("mono16_bits", 8, "parameter mono16_bits"),
     ("camera.intrinsics", [1.0, 2.0], "parameter camera.intrinsics"),
     ("camera.resolution", [0, 600], "parameter camera.resolution"),
     ("image_queue_size", 0, "parameter image_queue_size"),
@@ -848,6 +849,24 @@ def test_compressed_images_track_as_raw_ones_do(context: Context, rendered_drive
         assert "image/compressed: data:" in values["last_error"], values
     finally:
         rig.close()
+
+
+def test_mono16_bits_and_the_dark_mono16_warning(context: Context) -> None:
+    """12-bit values in mono16: taken with mono16_bits 12; with 16 the node warns once."""
+    grey = np.random.default_rng(2).integers(0, 256, (4, 6)).astype(np.uint8)
+    msg = Image(height=4, width=6, encoding="mono16", step=12)
+    msg.data = (grey.astype(np.uint16) << 4).astype("<u2").tobytes()
+    node = VioNode(context=context, parameter_overrides=[Parameter("mono16_bits", value=12)])
+    try:
+        assert np.array_equal(node._mono16_checked(msg)[1], grey)
+        assert not node._dark_mono16_warned
+    finally:
+        node.destroy_node()
+    node = VioNode(context=context)
+    try:
+        assert node._mono16_checked(msg)[1].max() <= 15 and node._dark_mono16_warned
+    finally:
+        node.destroy_node()
 
 
 def _camera_info(ds: EurocDataset) -> CameraInfo:

@@ -56,11 +56,16 @@ def imu_from_msg(msg: Imu, topic: str = "imu") -> ImuSample:
     return ImuSample(stamp_to_ns(msg.header.stamp), w, a)
 
 
-def image_from_msg(msg: Image, topic: str = "image") -> tuple[int, NDArray[np.uint8]]:
-    """sensor_msgs/Image -> (stamp [ns], grey image (H, W) uint8); numpy only, no cv_bridge."""
+def image_from_msg(msg: Image, topic: str = "image",
+                   mono16_bits: int = 16) -> tuple[int, NDArray[np.uint8]]:
+    """
+    sensor_msgs/Image -> (stamp [ns], grey image (H, W) uint8); numpy only, no cv_bridge.
+
+    ``mono16_bits``: the significant bits of mono16 pixels (see :func:`decode_grey`).
+    """
     try:
         grey = decode_grey(msg.encoding, msg.height, msg.width, msg.step, msg.data,
-                           bool(msg.is_bigendian))
+                           bool(msg.is_bigendian), mono16_bits)
     except ImageError as exc:
         raise MessageError(topic, exc.field, exc.problem) from None
     return stamp_to_ns(msg.header.stamp), grey

@@ -125,6 +125,10 @@ class VioNode(Node):
             description="'raw': sensor_msgs/Image on 'image'; 'compressed': sensor_msgs/"
                         "CompressedImage (JPEG, PNG) on 'image/compressed', as image_transport "
                         "names it"))
+        self.declare_parameter("mono16_bits", 16, ParameterDescriptor(
+            description="significant bits of mono16 images: 16, or 9-15 for a camera that "
+                        "publishes its 10- or 12-bit values unshifted in mono16 [-]",
+            additional_constraints="9 to 16"))
         self.declare_parameter("camera.T_BS", [float(v) for v in np.eye(4).reshape(-1)],
                                ParameterDescriptor(description="camera pose in the body, "
                                                                "4x4 row-major (16 numbers)"))
@@ -174,6 +178,11 @@ class VioNode(Node):
         if self.image_transport not in ("raw", "compressed"):
             raise OptionsError(f"parameter image_transport = {self.image_transport!r}: 'raw' "
                                "or 'compressed'")
+        self.mono16_bits = self.get_parameter("mono16_bits").value
+        if not (isinstance(self.mono16_bits, int) and 9 <= self.mono16_bits <= 16):
+            raise OptionsError(f"parameter mono16_bits = {self.mono16_bits!r}: an integer from "
+                               "9 to 16")
+        self._dark_mono16_warned = False
         self.options = options
         self.camera = self._read_camera()
         offset = float(self.get_parameter("time_offset_s").value)
@@ -381,7 +390,18 @@ class VioNode(Node):
         self.counters.camera_info += 1
 
     def _on_image(self, msg: Image) -> None:
-        self._take_image(lambda: image_from_msg(msg, "image"))
+        self._take_image(lambda: self._mono16_checked(msg))
+
+    def _mono16_checked(self, msg: Image) -> tuple[int, NDArray[np.uint8]]:
+        """Convert an Image; warn once when mono16 frames look like unshifted 12-bit ones."""
+        t_ns, grey = image_from_msg(msg, "image", self.mono16_bits)
+        if msg.encoding.lower() == "mono16" and self.mono16_bits == 16 \
+                and not self._dark_mono16_warned and grey.size and int(grey.max()) < 16:
+            self._dark_mono16_warned = True
+            self.get_logger().warn(
+                "image: mono16 values all below 4096 (grey 0-15 after the high byte): a 12-bit "
+                "camera publishing unshifted values? Set the parameter mono16_bits (12)")
+        return t_ns, grey
 
     def _on_compressed_image(self, msg: CompressedImage) -> None:
         self._take_image(lambda: compressed_image_from_msg(msg, "image/compressed"))

@@ -27,13 +27,17 @@ class ImageError(ValueError):
 
 
 def decode_grey(encoding: str, height: int, width: int, step: int, data: Any,
-                is_bigendian: bool = False) -> NDArray[np.uint8]:
+                is_bigendian: bool = False, mono16_bits: int = 16) -> NDArray[np.uint8]:
     """
     Convert one image buffer to a grey (H, W) uint8 array.
 
-    mono8 as is, mono16 by its high byte, colour by ITU-R BT.601 luma. Raises ImageError naming
-    the field (encoding, height/width, step, data).
+    mono8 as is, mono16 by the top 8 of its ``mono16_bits`` significant bits (16: the high
+    byte; 12 for a 12-bit camera that publishes its values unshifted in mono16, whose high byte
+    alone would be 0-15: a black frame), clipped to 255; colour by ITU-R BT.601 luma. Raises
+    ImageError naming the field (encoding, height/width, step, data).
     """
+    if not 9 <= int(mono16_bits) <= 16:
+        raise ValueError(f"mono16_bits = {mono16_bits}: 9 to 16")
     enc = encoding.lower()
     if enc not in _BYTES:
         raise ImageError("encoding", f"'{encoding}' is not one of {', '.join(ENCODINGS)}")
@@ -55,7 +59,7 @@ def decode_grey(encoding: str, height: int, width: int, step: int, data: Any,
     if enc == "mono16":
         v = rows.reshape(h, w, 2).astype(np.uint16)
         v16 = (v[..., 0] << 8 | v[..., 1]) if is_bigendian else (v[..., 1] << 8 | v[..., 0])
-        return (v16 >> 8).astype(np.uint8)
+        return np.minimum(v16 >> (int(mono16_bits) - 8), 255).astype(np.uint8)
     px = rows.reshape(h, w, channels).astype(np.float32)
     r, g, b = (px[..., 0], px[..., 1], px[..., 2]) if enc.startswith("rgb") else \
         (px[..., 2], px[..., 1], px[..., 0])
