@@ -183,6 +183,8 @@ class VioNode(Node):
             raise OptionsError(f"parameter mono16_bits = {self.mono16_bits!r}: an integer from "
                                "9 to 16")
         self._dark_mono16_warned = False
+        # the first mono16 frame decides whether to warn; none is checked after it
+        self._mono16_undecided = self.mono16_bits == 16
         self.options = options
         self.camera = self._read_camera()
         offset = float(self.get_parameter("time_offset_s").value)
@@ -393,14 +395,20 @@ class VioNode(Node):
         self._take_image(lambda: self._mono16_checked(msg))
 
     def _mono16_checked(self, msg: Image) -> tuple[int, NDArray[np.uint8]]:
-        """Convert an Image; warn once when mono16 frames look like unshifted 12-bit ones."""
+        """
+        Convert an Image; warn once when mono16 frames look like unshifted 12-bit ones.
+
+        Judged on the first mono16 frame only: no pass over every frame after it.
+        """
         t_ns, grey = image_from_msg(msg, "image", self.mono16_bits)
-        if msg.encoding.lower() == "mono16" and self.mono16_bits == 16 \
-                and not self._dark_mono16_warned and grey.size and int(grey.max()) < 16:
-            self._dark_mono16_warned = True
-            self.get_logger().warn(
-                "image: mono16 values all below 4096 (grey 0-15 after the high byte): a 12-bit "
-                "camera publishing unshifted values? Set the parameter mono16_bits (12)")
+        if self._mono16_undecided and msg.encoding.lower() == "mono16" and grey.size:
+            self._mono16_undecided = False
+            if int(grey.max()) < 16:
+                self._dark_mono16_warned = True
+                self.get_logger().warn(
+                    "image: mono16 values all below 4096 (grey 0-15 after the high byte): a "
+                    "12-bit camera publishing unshifted values? Set the parameter mono16_bits "
+                    "(12)")
         return t_ns, grey
 
     def _on_compressed_image(self, msg: CompressedImage) -> None:
