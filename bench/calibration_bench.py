@@ -79,13 +79,9 @@ def run() -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     """Print the figures (no arguments but --help)."""
-    import argparse
+    from bench import print_figures  # (as run_renders takes run_worlds: inside the function)
 
-    argparse.ArgumentParser(description=__doc__,
-                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
-    for k, v in run().items():
-        print(f"{k:44s} {v:.3f}")
-    return 0
+    return print_figures(run, 44, __doc__, argv)
 
 
 if __name__ == "__main__":

@@ -170,13 +170,9 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
 
 def main(argv: list[str] | None = None) -> int:
     """Print the figures (no arguments but --help)."""
-    import argparse
+    from bench import print_figures  # (as run_renders takes run_worlds: inside the function)
 
-    argparse.ArgumentParser(description=__doc__,
-                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
-    for k, v in run().items():
-        print(f"{k:32s} {v:.3f}")
-    return 0
+    return print_figures(run, 32, __doc__, argv)
 
 
 if __name__ == "__main__":
