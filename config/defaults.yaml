@@ -33,6 +33,8 @@ filter:
   repivot: false
   vo_error_sigma: 0.0
   vo_error_tau_s: 2.0
+  vo_rotation_error_sigma: 0.0
+  vo_rotation_error_tau_s: 10.0
   use_vo_covariance: false
   vo_relative: false
   vo_increment_sigma_p: 0.02

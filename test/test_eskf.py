@@ -62,7 +62,7 @@ def predicted_error(x0: NominalState, dx: np.ndarray) -> np.ndarray:
 
 BLOCKS = {"p": st.P, "theta": st.TH, "s": slice(st.S, st.S + 1), "theta_VW": st.TH_VW,
           "p_VW": st.P_VW, "theta_IC": st.TH_IC, "p_IC": st.P_IC, "v": st.V, "b_a": st.BA,
-          "b_g": st.BG, "e_vo": st.E_VO}
+          "b_g": st.BG, "e_vo": st.E_VO, "e_th": st.E_TH}
 
 
 @pytest.mark.parametrize("block", list(BLOCKS))
@@ -77,6 +77,26 @@ def test_measurement_jacobian_block_matches_numerical(block: str) -> None:
         num = (predicted_error(x, dx) - predicted_error(x, -dx)) / (2 * eps)
         np.testing.assert_allclose(H[:, i], num, atol=1e-6, rtol=1e-5,
                                    err_msg=f"column {i} ({block})")
+
+
+def test_measurement_jacobian_with_an_orientation_error_matches_numerical() -> None:
+    """With e_th away from zero every rotation row turns by Exp(e_th) and its own block is J_l."""
+    x = random_state()
+    x.e_th = np.array([0.04, -0.03, 0.05])
+    x.e_vo = np.array([0.2, -0.1, 0.3])
+    H = measurement.jacobian(x)
+    eps = 1e-6
+    num = np.zeros_like(H)
+    for i in range(st.N_ERR):
+        dx = np.zeros(st.N_ERR)
+        dx[i] = eps
+        num[:, i] = (predicted_error(x, dx) - predicted_error(x, -dx)) / (2 * eps)
+    np.testing.assert_allclose(H, num, atol=1e-6, rtol=1e-5)
+    assert np.abs(H[3:6, st.TH] - quat_to_rot(x.q_VW)).max() > 1e-3  # turned, not R_VW alone
+    z_q = measurement.predict(x)[1]
+    x.e_th = np.zeros(3)
+    np.testing.assert_allclose(small_angle_error(z_q, measurement.predict(x)[1]),
+                               [0.04, -0.03, 0.05], atol=1e-12)
 
 
 def imu_error(x1: NominalState, x0: NominalState) -> np.ndarray:
@@ -259,7 +279,8 @@ def _monte_carlo_scale(options: PipelineOptions) -> tuple[list[float], list[floa
         r = result.records[-1]
         nees.append(float((np.log(r.scale) - np.log(lam)) ** 2 / (r.sigma[st.S] ** 2)))
         stats = result.pipeline.stats
-        nis.append(stats.nis_sum / stats.updates)
+        assert stats.nis_mean is not None
+        nis.append(stats.nis_mean)
     return nees, nis
 
 
@@ -1025,3 +1046,47 @@ def test_the_vo_position_error_is_gauss_markov_and_measured_with_the_pose() -> N
     np.testing.assert_allclose(f.x.e_vo - before, K[rows] @ r, rtol=1e-6)  # ... its gain's
     g = Eskf(FilterOptions(vo_error_sigma=0.1, vo_relative=True), ImuNoise())
     assert not set(range(st.E_VO.start, st.E_VO.stop)) & set(g.active.tolist())
+
+
+def test_the_vo_orientation_error_is_gauss_markov_and_measured_with_the_rotation() -> None:
+    """
+    e_th decays as exp(-dt / tau) at its stationary variance sigma^2 between poses.
+
+    A pose turned from the prediction moves e_th by its share of the rotation residual, a pose
+    moved from it all but leaves e_th alone (no position row), a new anchor restarts it, and
+    the state is only active with absolute poses.
+    """
+    o = FilterOptions(vo_rotation_error_sigma=0.02, vo_rotation_error_tau_s=0.5,
+                      vo_sigma_theta=0.002)
+    f, samples = _driving_filter(o, 1.0)
+    rows = [list(f.active).index(i) for i in range(st.E_TH.start, st.E_TH.stop)]
+    np.testing.assert_allclose(np.diag(f.P)[rows], 0.02**2)
+    f.x.e_th = np.array([0.02, -0.01, 0.005])
+    e0 = f.x.e_th.copy()
+    for s in samples[1:]:
+        f.propagate(s)
+    np.testing.assert_allclose(f.x.e_th, e0 * math.exp(-1.0 / 0.5), rtol=1e-9)
+    np.testing.assert_allclose(np.diag(f.P)[rows], 0.02**2, rtol=1e-2)
+    z_p, z_q = measurement.predict(f.x)
+    H = measurement.jacobian(f.x, f._rate(f.x), f.td_position_weight())
+    assert not H[0:3, st.E_TH].any()  # the positions do not see it
+    moved = copy.deepcopy(f)
+    before = f.x.e_th.copy()
+    assert moved.update_pose(PoseMeasurement(samples[-1].t_ns, z_p + np.array([0.1, 0, 0]),
+                                             z_q)).accepted
+    # ... a moved pose moves it only through S's coupling of the blocks (the attitude's)
+    assert np.abs(moved.x.e_th - before).max() < 1e-4
+    turned = quat_multiply(quat_exp(np.array([0.0, 0.0, 0.01])), z_q)
+    res = f.update_pose(PoseMeasurement(samples[-1].t_ns, z_p, turned))
+    assert res.accepted
+    d = f.x.e_th - before
+    assert 0.002 < d[2] < 0.01 and abs(d[0]) < 1e-3  # its share of the 10 mrad turn
+    f.anchor(PoseMeasurement(samples[-1].t_ns, *measurement.predict(f.x)))
+    assert not f.x.e_th.any()
+    np.testing.assert_allclose(np.diag(f.P)[rows], 0.02**2)
+    g = Eskf(FilterOptions(vo_rotation_error_sigma=0.02, vo_relative=True), ImuNoise())
+    assert not set(range(st.E_TH.start, st.E_TH.stop)) & set(g.active.tolist())
+    with pytest.raises(OptionsError, match="vo_rotation_error_sigma"):
+        FilterOptions(vo_rotation_error_sigma=-0.1).validate()
+    with pytest.raises(OptionsError, match="vo_rotation_error_tau_s"):
+        FilterOptions(vo_rotation_error_tau_s=0.0).validate()

@@ -195,6 +195,9 @@ class Eskf:
                             and options.estimate_vision_position)
         if self._vo_err:
             active += list(range(st.E_VO.start, st.E_VO.stop))
+        self._vo_rot_err = not self._rel and options.vo_rotation_error_sigma > 0.0  # poses only
+        if self._vo_rot_err:
+            active += list(range(st.E_TH.start, st.E_TH.stop))
         self._td = options.estimate_time_offset and not self._rel  # poses only
         if self._td:
             active += [st.TD]
@@ -232,6 +235,11 @@ class Eskf:
                                    if st.E_VO.start <= d < st.E_VO.stop], dtype=int)
         self._tau_e = options.vo_error_tau_s
         self._qdiag[self._evo_rows] = 2.0 * options.vo_error_sigma**2 / self._tau_e
+        # e_th: Gauss-Markov [rad], driving density 2 sigma^2 / tau
+        self._eth_rows = np.array([i for i, d in enumerate(active)
+                                   if st.E_TH.start <= d < st.E_TH.stop], dtype=int)
+        self._tau_th = options.vo_rotation_error_tau_s
+        self._qdiag[self._eth_rows] = 2.0 * options.vo_rotation_error_sigma**2 / self._tau_th
         self._n = n  # active error dims; with relative updates the clone's 6 follow in P
         # td is learned from the orientation only: the position's dependence on it (p + v td)
         # stays in the model, hence in S and in every other state's gain, but the position
@@ -359,6 +367,7 @@ class Eskf:
         sig[st.B_VO] = o.vo_increment_bias_sigma  # its stationary std
         sig[st.TD] = o.sigma_time_offset0
         sig[st.E_VO] = o.vo_error_sigma  # metric: the anchor sets it in VO units
+        sig[st.E_TH] = o.vo_rotation_error_sigma  # its stationary std
         return sig
 
     # ------------------------------------------------------------------ propagation
@@ -460,6 +469,10 @@ class Eskf:
             phi_e = math.exp(-dt / self._tau_e)
             x.e_vo = phi_e * x.e_vo
             _decay(P, self._evo_rows, phi_e)
+        if self._vo_rot_err:  # e_th -> exp(-dt / tau) e_th
+            phi_th = math.exp(-dt / self._tau_th)
+            x.e_th = phi_th * x.e_th
+            _decay(P, self._eth_rows, phi_th)
         if self._vo_bias:  # b_vo -> exp(-dt / tau) b_vo
             phi_b = math.exp(-dt / self._tau_b)
             x.b_vo = phi_b * x.b_vo
@@ -892,6 +905,9 @@ class Eskf:
         if self._vo_err:  # the anchor pose defines the frame: its error starts again
             x.e_vo = np.zeros(3)
             _restart_dims(self.P, self._evo_rows, (self.options.vo_error_sigma * x.scale) ** 2)
+        if self._vo_rot_err and rotation:  # ... and so does its orientation error
+            x.e_th = np.zeros(3)
+            _restart_dims(self.P, self._eth_rows, self.options.vo_rotation_error_sigma**2)
 
     def reanchor(self, z: PoseMeasurement, new_map: bool = True,
                  sigma_s: float | None = None, scale: float | None = None) -> None:

@@ -137,6 +137,20 @@ def so3_exp_batch(phi: Array) -> Array:
     return np.asarray(np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K))
 
 
+def so3_left_jacobian(phi: Array) -> Array:
+    """
+    Left Jacobian J_l (3x3) of SO(3) at the rotation vector ``phi`` (3,) [rad].
+
+    ``Exp(phi + d) = Exp(J_l(phi) d) Exp(phi)`` to first order in ``d``.
+    """
+    th = float(np.linalg.norm(phi))
+    K = skew(phi)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * K
+    return (np.eye(3) + (1.0 - math.cos(th)) / th**2 * K
+            + (th - math.sin(th)) / th**3 * (K @ K))
+
+
 def so3_log(R: Array) -> Array:
     """Rotation vector (3,) [rad] of a rotation matrix."""
     return quat_log(rot_to_quat(R))

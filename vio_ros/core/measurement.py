@@ -3,7 +3,8 @@ The VO pose measurement model: camera pose in the VO frame V, position in VO uni
 
 ``z_p = lambda * R_VW (p_WC - p_pivot) + p_VW + e_vo`` with ``p_WC = p_WI + R_WI p_IC`` (``e_vo``
 the VO's correlated position error when modelled, else 0), and
-``z_q = q_VW ⊗ q_WI ⊗ q_IC``. Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
+``z_q = Exp(e_th) ⊗ q_VW ⊗ q_WI ⊗ q_IC`` (``e_th`` the VO's correlated orientation error in V
+when modelled, else 0). Residual ``r = [z_p - ẑ_p, Log(z_q ⊗ ẑ_q⁻¹)]`` (6,), the
 rotation part expressed in V. With the VO's clock offset td estimated, the body pose is the one
 td after the stamp, to first order (``p_WI + v_WI td``, ``q_WI ⊗ Exp(w td)``); the position's
 share of it may be weighted by ``f`` in [0, 1] (``p_WI + f v_WI td``: the filter phases td into
@@ -31,6 +32,7 @@ from vio_ros.core.geometry import (
     quat_to_rot,
     skew,
     small_angle_error,
+    so3_left_jacobian,
     so3_log,
 )
 from vio_ros.core.state import Clone, NominalState
@@ -88,6 +90,8 @@ def predict(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> tuple[
     p_WC, _, q_WI = camera_at_pose_time(x, w_I, f)
     z_p = x.scale * (R_VW @ (p_WC - x.p_pivot)) + x.p_VW + x.e_vo
     z_q = quat_multiply(quat_multiply(x.q_VW, q_WI), x.q_IC)
+    if x.e_th.any():
+        z_q = quat_multiply(quat_exp(x.e_th), z_q)
     return z_p, z_q
 
 
@@ -129,6 +133,9 @@ def jacobian(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> Array
     H[0:3, st.V] = (lam * f * x.td) * R_VW  # dr_p/ddv (the motion over td)
     H[0:3, st.TD] = lam * (R_VW @ (f * x.v_WI + R_WI @ np.cross(w, x.p_IC)))  # dr_p/ddtd
     H[3:6, st.TD] = R_VW @ (R_WI @ w)  # dr_th/ddtd
+    if x.e_th.any():  # the orientation error turns every rotation row: Exp(e) Exp(d) q
+        H[3:6, :] = quat_to_rot(quat_exp(x.e_th)) @ H[3:6, :]
+    H[3:6, st.E_TH] = so3_left_jacobian(x.e_th)  # dr_th/dde_th: Exp(e + d) = Exp(J_l d) Exp(e)
     return H
 
 

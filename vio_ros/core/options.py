@@ -115,6 +115,13 @@ class FilterOptions:
     # camera's position, with this stationary std [m], scaled by lambda into VO units; absolute
     # pose updates only; 0 = off (vo_sigma_p alone, white)
     vo_error_tau_s: float = 2.0  # ... and its correlation time [s]
+    vo_rotation_error_sigma: float = 0.0  # the VO's orientation error, correlated over seconds:
+    # a first-order Gauss-Markov rotation e_th (in V, left) that each pose's orientation
+    # measures beside the camera's, with this stationary std [rad]; unlike a walk of q_VW's
+    # tilt it leaves the positions alone, so the VO's slow tilt error does not tilt the IMU
+    # (gravity into the acceleration); absolute pose updates only; 0 = off (vo_sigma_theta
+    # alone, white)
+    vo_rotation_error_tau_s: float = 10.0  # ... and its correlation time [s]
     use_vo_covariance: bool = False  # use the covariance supplied with each VO pose instead
     vo_relative: bool = False  # measure the VO's motion between consecutive poses (the
     # previous pose's state cloned) instead of each pose in V: the VO's accumulated drift and
@@ -160,12 +167,13 @@ class FilterOptions:
                      "sigma_p0", "sigma_v0", "sigma_rollpitch0", "sigma_yaw0", "sigma_ba0",
                      "sigma_bg0", "sigma_s0", "reanchor_sigma_s", "buffer_duration_s",
                      "reanchor_metric_sigma_s", "vo_increment_bias_tau_s", "vo_error_tau_s",
+                     "vo_rotation_error_tau_s",
                      "sigma_time_offset0", "time_offset_hold_scale_sigma",
                      "time_offset_position_sigma"):
             _require(self, name, getattr(self, name) > 0.0, "must be > 0")
         _require(self, "scale_wander_tau_s", self.scale_wander_tau_s > 0.0, "must be > 0")
         for name in ("scale_random_walk", "scale_wander_sigma", "vo_increment_bias_sigma",
-                     "vo_error_sigma",
+                     "vo_error_sigma", "vo_rotation_error_sigma",
                      "diverged_window_s",
                      "vo_increment_sigma_rel",
                      "vision_rollpitch_random_walk",

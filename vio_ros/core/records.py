@@ -17,7 +17,7 @@ class FusionRecord:
     v_WI: Array  # (3,) [m/s]
     b_a: Array  # (3,) [m/s^2]
     b_g: Array  # (3,) [rad/s]
-    sigma: Array  # (28,) std devs of the error state
+    sigma: Array  # (N_ERR,) std devs of the error state (state.py)
     scale: float  # lambda [VO units / m]
     scale_sigma: float  # std of lambda
     nis: float

@@ -1,8 +1,8 @@
 """
 Nominal state and error-state layout of the ESKF.
 
-Error state (36): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
-dm, db_vo, dtd, de_vo.
+Error state (39): dp, dv, dth (global, in W), dba, dbg, ds, dth_VW, dp_VW, dth_IC (local), dp_IC,
+dm, db_vo, dtd, de_vo, de_th.
 
 ``s`` is the log of the VO's unit now (what a pose measures); ``m`` the slowly varying mean it
 wanders about (first-order Gauss-Markov: s - m decays with a time constant), estimated only when
@@ -12,7 +12,10 @@ increment's first pose (first-order Gauss-Markov), estimated only with relative 
 stamped t shows the camera at IMU time t + td), only with ``estimate_time_offset``. ``e_vo`` is
 the VO's position error in V (VO units), correlated over seconds (first-order Gauss-Markov): a
 pose measures the camera's position plus it; estimated only with absolute pose updates and
-``vo_error_sigma`` > 0.
+``vo_error_sigma`` > 0. ``e_th`` is the VO's orientation error (a rotation vector in V, left:
+a pose's orientation is ``Exp(e_th) ⊗`` the camera's), correlated over seconds (first-order
+Gauss-Markov), estimated only with absolute pose updates and ``vo_rotation_error_sigma`` > 0:
+unlike a tilt of q_VW it leaves the positions alone.
 
 ``dth_VW`` is a right perturbation expressed in W: ``q_VW = q_VW_hat ⊗ Exp(dth_VW)``, so its third
 component is the (unobservable) yaw of the vision frame about gravity and can be fixed on its own,
@@ -41,7 +44,8 @@ M = 28  # m: the mean of s the VO's unit wanders about [-]
 B_VO = slice(29, 32)  # b_vo: the VO's velocity error over an increment (camera frame) [m/s]
 TD = 32  # td: a VO pose stamped t shows the camera at IMU time t + td [s]
 E_VO = slice(33, 36)  # e_vo: the VO's correlated position error in V [VO units]
-N_ERR = 36
+E_TH = slice(36, 39)  # e_th: the VO's correlated orientation error in V (left) [rad]
+N_ERR = 39
 N_CLONE = 6  # the clone's error [dp, dth] after the active dims in P (relative updates)
 
 
@@ -89,6 +93,7 @@ class NominalState:
     b_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO velocity error, camera [m/s]
     td: float = 0.0  # the VO's clock offset: a pose stamped t is the camera at t + td [s]
     e_vo: Array = field(default_factory=lambda: np.zeros(3))  # VO position error, V [VO units]
+    e_th: Array = field(default_factory=lambda: np.zeros(3))  # VO orientation error, V [rad]
 
     @property
     def scale(self) -> float:
@@ -101,7 +106,7 @@ class NominalState:
                             self.b_a.copy(), self.b_g.copy(), self.s, self.q_VW.copy(),
                             self.p_VW.copy(), self.q_IC.copy(), self.p_IC.copy(),
                             self.p_pivot.copy(), self.m, self.clone, self.b_vo.copy(),
-                            self.td, self.e_vo.copy())
+                            self.td, self.e_vo.copy(), self.e_th.copy())
 
     def inject(self, dx: Array) -> None:
         """Apply an error-state correction ``dx`` (N_ERR,) to the nominal state in place."""
@@ -119,6 +124,7 @@ class NominalState:
         self.b_vo = self.b_vo + dx[B_VO]
         self.td = self.td + float(dx[TD])
         self.e_vo = self.e_vo + dx[E_VO]
+        self.e_th = self.e_th + dx[E_TH]
 
     @property
     def R_WI(self) -> Array:
