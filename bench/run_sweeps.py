@@ -9,6 +9,9 @@ segments that start at several times of each sequence (mid-drive, no standstill)
 synthesised KITTI IMU, several noise seeds; each with the 7 offsets and automatic lambda0.
 The ``*_imu_clock`` sweeps are the variety's seed-0 segments with the VO moved onto the IMU's
 clock by its own estimate (:func:`clock_inputs`: S-PTAM's poses are stamped 113 ms early).
+``kitti_clean`` holds the windows of KITTI 00 whose truth is free of its own flaws (held
+angular rates, speed jumps: :func:`vio_ros.core.evaluation.truth.clean_windows`), which the
+synthesised IMU would inherit, for the three seeds (:func:`clean_inputs`).
 
 Writes build/sweeps/<name>/{summary.json,summary.csv,convergence.png} and prints a table of the
 acceptance criteria, every case: final error < 2 %, t_within_5pct <= 10 s, 3 sigma coverage from
@@ -32,6 +35,7 @@ from vio_ros.core.evaluation.sweep import (
     run_sweep,
     summarize,
 )
+from vio_ros.core.evaluation.truth import clean_windows
 from vio_ros.core.io.formats import atomic_write
 from vio_ros.tools.common import cli, jsonable, load_options
 from vio_ros.tools.datasets import euroc_v102, kitti00
@@ -71,6 +75,29 @@ def variety_inputs(dataset: str, inputs: FusionInputs,
         full = inputs if seed == 0 else kitti00(seed=seed)
         for t in (0.0, 150.0, 300.0):
             out.append((f"seed {seed} from {t:g} s", segment(full, t, 150.0)))
+    return out
+
+
+CLEAN_WINDOW_S = 120.0  # a clean window's length: KITTI 00 has two flawless stretches this long
+
+
+def clean_inputs(inputs: FusionInputs, seeds: tuple[int, ...] = (0, 1, 2),
+                 duration_s: float = CLEAN_WINDOW_S) -> list[tuple[str, FusionInputs]]:
+    """
+    Return KITTI 00's windows of ``duration_s`` [s] free of the truth's flaws, per IMU seed.
+
+    The windows come from the truth alone (:func:`clean_windows`: no held angular rate, no
+    speed jump within 1 s), not from any result; ``inputs`` is seed 0.
+    """
+    gt = inputs.gt
+    assert gt is not None
+    t0 = max(int(inputs.imu.t_ns[0]), int(inputs.vo.t_ns[0]))  # as segment() counts
+    starts = [(int(gt.t_ns[0]) - t0) * 1e-9 + w for w in clean_windows(gt, duration_s)]
+    out = []
+    for seed in seeds:
+        full = inputs if seed == 0 else kitti00(seed=seed)
+        for t in starts:
+            out.append((f"seed {seed} from {t:.1f} s", segment(full, t, duration_s)))
     return out
 
 
@@ -115,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             ("offsets", [("all", inputs)], offsets), ("auto", [("all", inputs)], auto),
             ("variety", list(variety_inputs(dataset, inputs)), variety),
             ("imu_clock", clocked, variety)]
+        if dataset == "kitti":
+            sweeps.append(("clean", clean_inputs(inputs), variety))
         for mode, segments, cases in sweeps:
             name = f"{dataset}_{mode}"
             t = time.perf_counter()

@@ -8,7 +8,14 @@ import numpy as np
 
 from vio_ros.core.evaluation.fusion import segment
 from vio_ros.core.evaluation.sweep import SweepCase, run_case, summarize
-from vio_ros.core.evaluation.truth import SpeedJumpOptions, gyro_disagreement, speed_jumps
+from vio_ros.core.evaluation.truth import (
+    HeldRateOptions,
+    SpeedJumpOptions,
+    clean_windows,
+    gyro_disagreement,
+    held_rates,
+    speed_jumps,
+)
 from vio_ros.core.geometry import quat_multiply, quats_to_rots, rot_to_quat, so3_exp
 from vio_ros.core.options import ImuNoise, PipelineOptions
 from vio_ros.core.sim.imu_synth import SynthOptions, synthesize_imu
@@ -117,3 +124,65 @@ def test_gyro_disagreement_is_the_noise_for_a_synthesised_imu_and_grows_with_a_w
     # too short for two windows
     short = Trajectory(truth.t_ns[:40], truth.p[:40], truth.q[:40])
     assert gyro_disagreement(imu, short)["gyro_vs_truth_mrad_median"] is None
+
+
+def _turning(t: np.ndarray, rate: np.ndarray) -> Trajectory:
+    """Return a car at 10 m/s along x turning about z at ``rate`` (N,) [rad/s]."""
+    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    q = np.array([rot_to_quat(so3_exp(np.array([0.0, 0.0, a]))) for a in yaw])
+    return Trajectory(np.round(t * 1e9).astype(np.int64),
+                      np.column_stack([10.0 * t, np.zeros_like(t), np.zeros_like(t)]), q)
+
+
+def test_a_gap_bridged_at_one_rate_is_found_and_a_driven_rate_is_not() -> None:
+    """
+    A 1.6 s gap bridged at one rate (KITTI 00 at 202.6 s) is found where it is.
+
+    A recorded truth's rate wanders (here by 0.01 rad/s per 0.1 s, an INS's noise and a
+    driver's steering), so a hold of 0.5 s is not taken for a gap; the windows free of the gap
+    keep 1 s from it.
+    """
+    t = np.arange(0.0, 100.0, 0.1)
+    rate = 0.2 + np.cumsum(np.random.default_rng(4).normal(0.0, 0.01, len(t)))
+    assert held_rates(_turning(t, rate)) == []
+    held = rate.copy()
+    gap = (t >= 40.0) & (t <= 41.6)
+    held[gap] = held[np.argmax(gap)]
+    both = held.copy()
+    both[700:706] = rate[700]  # 0.5 s
+    found = held_rates(_turning(t, both))
+    assert len(found) == 1
+    a, b = (np.array(found[0]) - round(t[0] * 1e9)) * 1e-9
+    assert 39.8 < a < 40.1 and 41.5 < b < 41.8
+    # a shorter min_s finds chance holds of the driven rate too: 1 s is what tells a gap
+    assert len(held_rates(_turning(t, rate), HeldRateOptions(min_s=0.3))) > 10
+    starts = clean_windows(_turning(t, both), 30.0)
+    assert len(starts) == 2 and starts[0] == 0.0 and 42.5 < starts[1] < 43.0
+    assert clean_windows(_turning(t, both), 50.0) == [starts[1]]  # 0-39 s is too short
+
+
+def test_kitti00_truth_holds_its_rate_in_nine_gaps_and_has_two_clean_windows(
+        data_dir: Path) -> None:
+    """
+    KITTI 00's truth holds its angular rate over 9 stretches of 1.5-1.8 s (EuRoC's Vicon never).
+
+    Among them the turns at 202.6 s (0.45 rad/s) and 278.4 s (0.63 rad/s); with the speed
+    jumps they leave two 120 s windows (from 38.4 s and 323.4 s), which ``kitti_clean`` sweeps.
+    """
+    from bench.run_sweeps import CLEAN_WINDOW_S, clean_inputs  # (bench: its own package)
+
+    k = kitti00(data_dir)
+    e = euroc_v102(data_dir)
+    assert k.gt is not None and e.gt is not None
+    t0 = k.gt.t_ns[0]
+    held = [((a - t0) * 1e-9, (b - t0) * 1e-9) for a, b in held_rates(k.gt)]
+    assert len(held) == 9
+    assert all(1.0 <= b - a <= 2.0 for a, b in held)
+    assert any(202.0 < a < 203.5 for a, _ in held) and any(278.0 < a < 279.5 for a, _ in held)
+    assert held_rates(e.gt) == []
+    starts = clean_windows(k.gt, CLEAN_WINDOW_S)
+    assert len(starts) == 2 and 38.0 < starts[0] < 39.0 and 323.0 < starts[1] < 324.0
+    segs = clean_inputs(k, seeds=(0,))
+    assert [len(held_rates(s.gt)) for _, s in segs if s.gt is not None] == [0, 0]
+    r = run_case(SweepCase(1.0, None), segment(k, 195.0, 30.0), PipelineOptions())
+    assert r.metrics["truth_held_rates"] == 3  # from 198.2, 202.6 and 219.1 s

@@ -29,7 +29,7 @@ COLUMNS = ["vo_scale", "offset", "true_scale", "initial_scale", "final_scale",
            "ate_posyaw_m", "vo_ate_sim3_m", "ate_se3_causal_m", "ate_se3_after_10s_m",
            "vo_ate_sim3_after_10s_m", "updates", "rejected_updates", "reanchors",
            "nis_mean", "nis_position_mean", "nis_rotation_mean", "init_delay_s",
-           "scale_restarted", "truth_speed_jumps",
+           "scale_restarted", "truth_speed_jumps", "truth_held_rates",
            "truth_first_speed_jump_s", "mean_scale_final_error", "mean_scale_t_within_5pct",
            "mean_scale_sigma_coverage", "mean_scale_nees_mean", "vo_time_offset_s",
            "runtime_s"]

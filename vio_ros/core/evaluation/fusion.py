@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from vio_ros.core.calibration import VoClockOptions, VoClockResult, vo_clock
 from vio_ros.core.eskf import ImuSample
 from vio_ros.core.evaluation.alignment import ate_rms, consistent_pairs, umeyama
-from vio_ros.core.evaluation.truth import speed_jumps
+from vio_ros.core.evaluation.truth import held_rates, speed_jumps
 from vio_ros.core.geometry import Array, quat_to_rot, quats_to_rots
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import CameraConfig, ImuData
@@ -289,7 +289,8 @@ def metrics(result: FusionResult, inputs: FusionInputs,
                                   "ate_se3_m", "ate_posyaw_m", "vo_ate_sim3_m",
                                   "ate_se3_causal_m", "ate_se3_after_10s_m",
                                   "vo_ate_sim3_after_10s_m", "truth_speed_jumps",
-                                  "truth_first_speed_jump_s", "truth_outlier_vo_poses")))
+                                  "truth_first_speed_jump_s", "truth_held_rates",
+                                  "truth_outlier_vo_poses")))
         return out
     span = fused_span(inputs)
     vo, out["truth_outlier_vo_poses"] = truth_consistent_vo(result.vo, gt, inputs.camera)
@@ -406,12 +407,17 @@ def _truth_jumps(gt: Trajectory, span: tuple[int, int] | None, t0_ns: int) -> di
 
     ``truth_first_speed_jump_s``: the first one's time after ``t0_ns`` (the first VO pose) [s],
     or None. With a synthesised IMU, the IMU has them too, and the images do not.
+    ``truth_held_rates``: the stretches in the span where the truth holds its angular rate
+    (:func:`truth.held_rates`: a gap in its record bridged at one rate).
     """
     jumps = speed_jumps(gt)
+    held = held_rates(gt)
     if span is not None:
         jumps = jumps[(jumps >= span[0]) & (jumps <= span[1])]
+        held = [(a, b) for a, b in held if b >= span[0] and a <= span[1]]
     return {"truth_speed_jumps": len(jumps),
-            "truth_first_speed_jump_s": float((jumps[0] - t0_ns) * 1e-9) if len(jumps) else None}
+            "truth_first_speed_jump_s": float((jumps[0] - t0_ns) * 1e-9) if len(jumps) else None,
+            "truth_held_rates": len(held)}
 
 
 def _scale_check(pipe: FusionPipeline, c: ScaleCheck | None) -> dict[str, Any] | None:

@@ -7,6 +7,11 @@ back (KITTI 00 at 307-310 s: steps of 0.78, 0.50, 0.63, 0.52 m per 0.104 s), giv
 synthesised IMU decelerations of up to 26 m/s^2 that the camera never saw. A filter then has
 to explain an IMU and a VO that disagree; its scale error over such a stretch is the data's.
 :func:`speed_jumps` finds such places, so a sweep can say which of its cases hold one.
+A truth can also hold its angular rate: KITTI 00's holds it constant (to 3e-3 rad/s) over nine
+stretches of 1.5-1.8 s, in turns of up to 0.63 rad/s, the mark of a gap in its INS record
+filled by interpolation; the camera's rotation there varies (S-PTAM's orientation leaves the
+truth's by up to 0.1 rad and comes back). :func:`held_rates` finds them, and
+:func:`clean_windows` the stretches of a truth free of both flaws.
 
 The other way round, a recording rendered along a ground truth with a real IMU (the V1_01
 render) has images that follow the truth and a gyro that follows the real motion:
@@ -61,6 +66,88 @@ def speed_jumps(truth: Trajectory, options: SpeedJumpOptions | None = None) -> N
     speed = np.linalg.norm(np.diff(truth.p[k], axis=0), axis=1) / dt
     accel = np.diff(speed) / (0.5 * (dt[1:] + dt[:-1]))
     return np.asarray(tk[1:-1][np.abs(accel) > o.max_accel], dtype=np.int64)
+
+
+@dataclass
+class HeldRateOptions:
+    """Where a truth's angular rate stays constant for longer than a moving vehicle's does."""
+
+    step_s: float = 0.1  # the truth is resampled at poses at least this far apart (as in
+    # SpeedJumpOptions: at 200 Hz a real rate changes little between samples) [s]
+    rate_tol: float = 3e-3  # consecutive rates within this of each other are "the same"; a
+    # driven car's rate changes by more every 0.1 s (KITTI 00: 9 stretches held, 1.5-1.8 s
+    # each, out of 470 s) [rad/s]
+    min_s: float = 1.0  # a stretch held at least this long is a gap in the record [s]
+
+
+def _resampled(truth: Trajectory, step_s: float) -> NDArray[np.int64]:
+    """Return the indices of ``truth``'s poses at least ``step_s`` [s] apart, from the first."""
+    t = np.asarray(truth.t_ns, dtype=np.int64)
+    step_ns = round(step_s * 1e9)
+    keep = [0]
+    for i in range(1, len(t)):
+        if t[i] - t[keep[-1]] >= step_ns:
+            keep.append(i)
+    return np.array(keep, dtype=np.int64)
+
+
+def held_rates(truth: Trajectory, options: HeldRateOptions | None = None,
+               ) -> list[tuple[int, int]]:
+    """
+    Return the stretches ``(first, last)`` stamps [ns] where ``truth`` holds its angular rate.
+
+    The body rate (3,) [rad/s] between consecutive resampled poses (``step_s`` apart); a
+    stretch is a run of rates each within ``rate_tol`` of the one before, from the first pose
+    of its first rate to the last pose of its last, at least ``min_s`` long. Empty for fewer
+    than 3 poses.
+    """
+    o = options or HeldRateOptions()
+    k = _resampled(truth, o.step_s)
+    if len(k) < 3:
+        return []
+    tk = truth.t_ns[k]
+    R = quats_to_rots(truth.q[k])
+    dt = np.diff(tk) * 1e-9
+    w = so3_log_batch(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt[:, None]  # (M-1, 3) body rate
+    same = np.linalg.norm(np.diff(w, axis=0), axis=1) <= o.rate_tol  # rate i+1 vs rate i
+    out: list[tuple[int, int]] = []
+    i = 0
+    while i < len(same):
+        if not same[i]:
+            i += 1
+            continue
+        j = i
+        while j < len(same) and same[j]:
+            j += 1
+        first, last = int(tk[i]), int(tk[j + 1])  # rates i..j span poses i..j+1
+        if (last - first) * 1e-9 >= o.min_s:
+            out.append((first, last))
+        i = j
+    return out
+
+
+def clean_windows(truth: Trajectory, duration_s: float, margin_s: float = 1.0,
+                  held: HeldRateOptions | None = None,
+                  jumps: SpeedJumpOptions | None = None) -> list[float]:
+    """
+    Return start times [s after the truth's first stamp] of windows free of the truth's flaws.
+
+    A window lasts ``duration_s`` [s] and keeps ``margin_s`` [s] from every held-rate stretch
+    (:func:`held_rates`) and every speed jump (:func:`speed_jumps`); one window per flawless
+    stretch long enough, starting ``margin_s`` after the flaw before it (or at the start).
+    """
+    t0, t1 = int(truth.t_ns[0]), int(truth.t_ns[-1])
+    flaws = held_rates(truth, held) + [(int(j), int(j)) for j in speed_jumps(truth, jumps)]
+    flaws.sort()
+    margin = round(margin_s * 1e9)
+    need = round(duration_s * 1e9)
+    out: list[float] = []
+    start = t0
+    for a, b in [*flaws, (t1 + margin, t1 + margin)]:
+        if a - margin - start >= need:
+            out.append((start - t0) * 1e-9)
+        start = max(start, b + margin)
+    return out
 
 
 def gyro_disagreement(imu: ImuData, truth: Trajectory, window_s: float = 0.25,
