@@ -17,7 +17,7 @@ import pytest
 
 from vio_ros.core.eskf import Eskf, ImuSample
 from vio_ros.core.evaluation.fusion import FusionInputs
-from vio_ros.core.geometry import quat_to_rot, small_angle_error
+from vio_ros.core.geometry import quat_to_rot, rot_to_quat, small_angle_error, so3_exp
 from vio_ros.core.io.formats import (
     CameraConfig,
     read_camera_yaml,
@@ -40,6 +40,7 @@ from vio_ros.core.sim.imu_synth import (
     synthesize_imu,
 )
 from vio_ros.core.state import NominalState
+from vio_ros.core.trajectory import Trajectory
 from vio_ros.tools import vio_fuse, vio_sweep, vio_synth_imu
 from vio_ros.tools.common import noise_note, resolve_time_offset
 
@@ -294,6 +295,37 @@ def test_synth_imu_noise_free_integrates_back_to_the_trajectory(tmp_path: Path) 
     np.testing.assert_allclose(got, drive.interpolate(t).p, atol=1e-6)
     body_off = np.linalg.norm(truth.interpolate(t).p - drive.interpolate(t).p, axis=1)
     np.testing.assert_allclose(body_off, np.hypot(0.5, 1.2), atol=1e-6)
+
+
+def test_synth_imu_says_what_of_the_trajectory_no_vehicle_does(
+        tmp_path: Path, data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """
+    vio_synth_imu warns, naming the file, where the IMU will follow a flaw of its trajectory.
+
+    KITTI 00's truth: its speed jumps and the 9 stretches where it holds its angular rate, with
+    the first of each and the 60 s windows free of them; the built-in (noise-free) drive holds
+    its rate on its straights and steady turns, which the warning says is by construction.
+    """
+    k = data_dir / "kitti00"
+    yaml = str(Path(__file__).resolve().parents[1] / "config" / "xsens_mti.yaml")
+    assert vio_synth_imu.main([str(k / "poses_gt.txt"), "--times", str(k / "times.txt"),
+                               "--imu-config", yaml, "--out", str(tmp_path / "k")]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith(f"vio_synth_imu: warning: {k / 'poses_gt.txt'}: its speed jumps ")
+    assert "first at 35.9 s" in err and "over 9 stretches of at least 1 s" in err
+    assert "windows free of them start at: 38.4" in err and len(err.splitlines()) == 1
+    kitti_file_from_drive(tmp_path)
+    assert vio_synth_imu.main([str(tmp_path / "poses.txt"), "--times",
+                               str(tmp_path / "times.txt"), "--imu-config", yaml,
+                               "--out", str(tmp_path / "d")]) == 0
+    err = capsys.readouterr().err
+    assert "holds its angular rate" in err and "by construction" in err
+    assert "speed jumps" not in err
+    flat = Trajectory(np.arange(50, dtype=np.int64) * 100_000_000,
+                      np.column_stack([np.arange(50.0), np.zeros(50), np.zeros(50)]),
+                      np.array([rot_to_quat(so3_exp(np.array([0.0, 0.0, 0.01 * np.sin(i)])))
+                                for i in range(50)]))
+    assert vio_synth_imu.truth_flaws(flat) == ""  # a rate that keeps changing
 
 
 def read_imu_yaml_free():  # type: ignore[no-untyped-def]

@@ -8,10 +8,18 @@ the camera whose poses were given, in the body), imu.yaml (the noise used).
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from vio_ros.core.evaluation.truth import (
+    HeldRateOptions,
+    SpeedJumpOptions,
+    clean_windows,
+    held_rates,
+    speed_jumps,
+)
 from vio_ros.core.io.errors import DataError
 from vio_ros.core.io.formats import (
     MAX_LEVER_ARM_M,
@@ -24,6 +32,7 @@ from vio_ros.core.io.formats import (
     write_tum,
 )
 from vio_ros.core.sim.imu_synth import SynthOptions, kitti_to_body, synthesize_imu
+from vio_ros.core.trajectory import Trajectory
 from vio_ros.tools.args import finite_float, seed_int
 from vio_ros.tools.common import cli
 
@@ -90,7 +99,39 @@ def main(argv: list[str] | None = None) -> int:
     write_imu_yaml(out / "imu.yaml", noise, "noise used by vio_synth_imu")
     print(f"vio_synth_imu: {len(imu)} samples at {args.rate:g} Hz over "
           f"{(imu.t_ns[-1] - imu.t_ns[0]) * 1e-9:.1f} s -> {out}")
+    flaws = truth_flaws(body)
+    if flaws:
+        print(f"vio_synth_imu: warning: {args.trajectory}: {flaws}", file=sys.stderr)
     return 0
+
+
+def truth_flaws(body: Trajectory) -> str:
+    """
+    Describe what of ``body``'s motion no vehicle does, which the synthesised IMU inherits.
+
+    Speed jumps and held angular rates (:mod:`vio_ros.core.evaluation.truth`), with the first
+    of each [s after the first pose] and the windows of 60 s free of both; "" when none.
+    """
+    t0 = int(body.t_ns[0])
+    held, jumps = held_rates(body), speed_jumps(body)
+    parts = []
+    if len(jumps):
+        parts.append(f"its speed jumps {len(jumps)} times (faster than "
+                     f"{SpeedJumpOptions().max_accel:g} m/s^2; first at "
+                     f"{(int(jumps[0]) - t0) * 1e-9:.1f} s)")
+    if held:
+        parts.append(f"it holds its angular rate over {len(held)} stretches of at least "
+                     f"{HeldRateOptions().min_s:g} s (first at {(held[0][0] - t0) * 1e-9:.1f} s; "
+                     "in a recorded truth a gap bridged at one rate, in a noise-free "
+                     "simulated one by construction)")
+    if not parts:
+        return ""
+    windows = ", ".join(f"{w:.1f}" for w in clean_windows(body, CLEAN_WINDOW_S))
+    return ("; ".join(parts) + ": the IMU follows them, the camera does not; "
+            f"{CLEAN_WINDOW_S:g} s windows free of them start at: {windows or 'none'} s")
+
+
+CLEAN_WINDOW_S = 60.0  # the flawless windows the warning lists [s]
 
 
 if __name__ == "__main__":

@@ -99,7 +99,9 @@ def held_rates(truth: Trajectory, options: HeldRateOptions | None = None,
     The body rate (3,) [rad/s] between consecutive resampled poses (``step_s`` apart); a
     stretch is a run of rates each within ``rate_tol`` of the one before, from the first pose
     of its first rate to the last pose of its last, at least ``min_s`` long. Empty for fewer
-    than 3 poses.
+    than 3 poses. A recorded truth's rate keeps changing, so a held one is a gap bridged at
+    one rate; a noise-free simulated truth holds its rate by construction on every straight
+    and steady turn, so there the stretches mean nothing.
     """
     o = options or HeldRateOptions()
     k = _resampled(truth, o.step_s)
