@@ -126,6 +126,11 @@ def _restart_dims(P: Array, rows: Array | list[int] | int, var: Array | float) -
     P[rows, rows] = var
 
 
+def _rows_in(active: list[int], dims: slice) -> Array:
+    """Return the rows of P (int array) that hold the error dims ``dims`` (the active ones)."""
+    return np.array([i for i, d in enumerate(active) if dims.start <= d < dims.stop], dtype=int)
+
+
 def _decay(P: Array, rows: Array, phi: float) -> None:
     """Scale the ``rows`` of P and their columns by ``phi`` in place (a Gauss-Markov step)."""
     P[rows, :] *= phi
@@ -225,21 +230,19 @@ class Eskf:
             elif dim == st.TD:
                 self._qdiag[i] = options.time_offset_random_walk**2
         self._pvw_rows = [i for i, d in enumerate(active) if st.P_VW.start <= d < st.P_VW.stop]
-        # b_vo: Gauss-Markov, driving density 2 sigma^2 / tau
-        self._bvo_rows = np.array([i for i, d in enumerate(active)
-                                   if st.B_VO.start <= d < st.B_VO.stop], dtype=int)
-        self._tau_b = options.vo_increment_bias_tau_s
-        self._qdiag[self._bvo_rows] = 2.0 * options.vo_increment_bias_sigma**2 / self._tau_b
-        # e_vo: Gauss-Markov in VO units, driving density 2 sigma^2 / tau (x lambda^2 below)
-        self._evo_rows = np.array([i for i, d in enumerate(active)
-                                   if st.E_VO.start <= d < st.E_VO.stop], dtype=int)
-        self._tau_e = options.vo_error_tau_s
-        self._qdiag[self._evo_rows] = 2.0 * options.vo_error_sigma**2 / self._tau_e
-        # e_th: Gauss-Markov [rad], driving density 2 sigma^2 / tau
-        self._eth_rows = np.array([i for i, d in enumerate(active)
-                                   if st.E_TH.start <= d < st.E_TH.stop], dtype=int)
-        self._tau_th = options.vo_rotation_error_tau_s
-        self._qdiag[self._eth_rows] = 2.0 * options.vo_rotation_error_sigma**2 / self._tau_th
+        # b_vo, e_vo, e_th: first-order Gauss-Markov, driving density 2 sigma^2 / tau (e_vo's
+        # in VO units: x lambda^2 in _refresh_noise)
+        self._bvo_rows = _rows_in(active, st.B_VO)
+        self._evo_rows = _rows_in(active, st.E_VO)
+        self._eth_rows = _rows_in(active, st.E_TH)
+        markov = (("e_vo", self._evo_rows, options.vo_error_sigma, options.vo_error_tau_s),
+                  ("e_th", self._eth_rows, options.vo_rotation_error_sigma,
+                   options.vo_rotation_error_tau_s),
+                  ("b_vo", self._bvo_rows, options.vo_increment_bias_sigma,
+                   options.vo_increment_bias_tau_s))
+        self._markov = [(name, rows, tau) for name, rows, _, tau in markov if len(rows)]
+        for _, rows, sigma, tau in markov:
+            self._qdiag[rows] = 2.0 * sigma**2 / tau
         self._n = n  # active error dims; with relative updates the clone's 6 follow in P
         # td is learned from the orientation only: the position's dependence on it (p + v td)
         # stays in the model, hence in S and in every other state's gain, but the position
@@ -465,18 +468,10 @@ class Eskf:
             x.s = phi * x.s + (1.0 - phi) * x.m
             P[15, :] = phi * P[15, :] + (1.0 - phi) * P[im, :]
             P[:, 15] = phi * P[:, 15] + (1.0 - phi) * P[:, im]
-        if self._vo_err:  # e_vo -> exp(-dt / tau) e_vo
-            phi_e = math.exp(-dt / self._tau_e)
-            x.e_vo = phi_e * x.e_vo
-            _decay(P, self._evo_rows, phi_e)
-        if self._vo_rot_err:  # e_th -> exp(-dt / tau) e_th
-            phi_th = math.exp(-dt / self._tau_th)
-            x.e_th = phi_th * x.e_th
-            _decay(P, self._eth_rows, phi_th)
-        if self._vo_bias:  # b_vo -> exp(-dt / tau) b_vo
-            phi_b = math.exp(-dt / self._tau_b)
-            x.b_vo = phi_b * x.b_vo
-            _decay(P, self._bvo_rows, phi_b)
+        for name, rows, tau in self._markov:  # e_vo, e_th, b_vo -> exp(-dt / tau) of each
+            phi = math.exp(-dt / tau)
+            setattr(x, name, phi * getattr(x, name))
+            _decay(P, rows, phi)
         # P += G Qd G^T: the noise is isotropic, so R drops out (Qd = q * dt)
         P.flat[:: P.shape[0] + 1] += self._qdiag_eff * dt
 

@@ -135,7 +135,9 @@ def jacobian(x: NominalState, w_I: Array | None = None, f: float = 1.0) -> Array
     H[3:6, st.TD] = R_VW @ (R_WI @ w)  # dr_th/ddtd
     if x.e_th.any():  # the orientation error turns every rotation row: Exp(e) Exp(d) q
         H[3:6, :] = quat_to_rot(quat_exp(x.e_th)) @ H[3:6, :]
-    H[3:6, st.E_TH] = so3_left_jacobian(x.e_th)  # dr_th/dde_th: Exp(e + d) = Exp(J_l d) Exp(e)
+        H[3:6, st.E_TH] = so3_left_jacobian(x.e_th)  # dr_th/dde_th: Exp(e + d) = Exp(J_l d) Exp(e)
+    else:
+        H[3:6, st.E_TH] = np.eye(3)  # (J_l(0) = I)
     return H
 
 

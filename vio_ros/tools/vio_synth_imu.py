@@ -105,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+WARN_WINDOW_S = 60.0  # the length of the flawless windows the warning lists [s]
+
+
 def truth_flaws(body: Trajectory) -> str:
     """
     Describe what of ``body``'s motion no vehicle does, which the synthesised IMU inherits.
@@ -126,12 +129,10 @@ def truth_flaws(body: Trajectory) -> str:
                      "simulated one by construction)")
     if not parts:
         return ""
-    windows = ", ".join(f"{w:.1f}" for w in clean_windows(body, CLEAN_WINDOW_S))
+    windows = ", ".join(f"{w:.1f}" for w in clean_windows(body, WARN_WINDOW_S, held=held,
+                                                          jumps=jumps))
     return ("; ".join(parts) + ": the IMU follows them, the camera does not; "
-            f"{CLEAN_WINDOW_S:g} s windows free of them start at: {windows or 'none'} s")
-
-
-CLEAN_WINDOW_S = 60.0  # the flawless windows the warning lists [s]
+            f"{WARN_WINDOW_S:g} s windows free of them start at: {windows or 'none'} s")
 
 
 if __name__ == "__main__":

@@ -40,6 +40,17 @@ class SpeedJumpOptions:
     # braking on dry asphalt is about 8 m/s^2 (a flying MAV in EuRoC V1_02 reaches 6) [m/s^2]
 
 
+def _resampled(truth: Trajectory, step_s: float) -> NDArray[np.int64]:
+    """Return the indices of ``truth``'s poses at least ``step_s`` [s] apart, from the first."""
+    t = np.asarray(truth.t_ns, dtype=np.int64)
+    step_ns = round(step_s * 1e9)
+    keep = [0]
+    for i in range(1, len(t)):
+        if t[i] - t[keep[-1]] >= step_ns:
+            keep.append(i)
+    return np.array(keep, dtype=np.int64)
+
+
 def speed_jumps(truth: Trajectory, options: SpeedJumpOptions | None = None) -> NDArray[np.int64]:
     """
     Return the stamps [ns] where ``truth``'s speed changes faster than ``max_accel``.
@@ -50,18 +61,12 @@ def speed_jumps(truth: Trajectory, options: SpeedJumpOptions | None = None) -> N
     fewer than 3 poses.
     """
     o = options or SpeedJumpOptions()
-    t = np.asarray(truth.t_ns, dtype=np.int64)
-    if len(t) < 3:
+    if len(truth.t_ns) < 3:
         return np.zeros(0, np.int64)
-    step_ns = round(o.step_s * 1e9)
-    keep = [0]
-    for i in range(1, len(t)):
-        if t[i] - t[keep[-1]] >= step_ns:
-            keep.append(i)
-    k = np.array(keep)
+    k = _resampled(truth, o.step_s)
     if len(k) < 3:
         return np.zeros(0, np.int64)
-    tk = t[k]
+    tk = np.asarray(truth.t_ns, dtype=np.int64)[k]
     dt = np.diff(tk) * 1e-9
     speed = np.linalg.norm(np.diff(truth.p[k], axis=0), axis=1) / dt
     accel = np.diff(speed) / (0.5 * (dt[1:] + dt[:-1]))
@@ -78,17 +83,6 @@ class HeldRateOptions:
     # driven car's rate changes by more every 0.1 s (KITTI 00: 9 stretches held, 1.5-1.8 s
     # each, out of 470 s) [rad/s]
     min_s: float = 1.0  # a stretch held at least this long is a gap in the record [s]
-
-
-def _resampled(truth: Trajectory, step_s: float) -> NDArray[np.int64]:
-    """Return the indices of ``truth``'s poses at least ``step_s`` [s] apart, from the first."""
-    t = np.asarray(truth.t_ns, dtype=np.int64)
-    step_ns = round(step_s * 1e9)
-    keep = [0]
-    for i in range(1, len(t)):
-        if t[i] - t[keep[-1]] >= step_ns:
-            keep.append(i)
-    return np.array(keep, dtype=np.int64)
 
 
 def held_rates(truth: Trajectory, options: HeldRateOptions | None = None,
@@ -129,18 +123,20 @@ def held_rates(truth: Trajectory, options: HeldRateOptions | None = None,
 
 
 def clean_windows(truth: Trajectory, duration_s: float, margin_s: float = 1.0,
-                  held: HeldRateOptions | None = None,
-                  jumps: SpeedJumpOptions | None = None) -> list[float]:
+                  held: list[tuple[int, int]] | None = None,
+                  jumps: NDArray[np.int64] | None = None) -> list[float]:
     """
     Return start times [s after the truth's first stamp] of windows free of the truth's flaws.
 
     A window lasts ``duration_s`` [s] and keeps ``margin_s`` [s] from every held-rate stretch
-    (:func:`held_rates`) and every speed jump (:func:`speed_jumps`); one window per flawless
-    stretch long enough, starting ``margin_s`` after the flaw before it (or at the start).
+    (``held``, default :func:`held_rates`) and every speed jump (``jumps`` [ns], default
+    :func:`speed_jumps`); one window per flawless stretch long enough, starting ``margin_s``
+    after the flaw before it (or at the start).
     """
     t0, t1 = int(truth.t_ns[0]), int(truth.t_ns[-1])
-    flaws = held_rates(truth, held) + [(int(j), int(j)) for j in speed_jumps(truth, jumps)]
-    flaws.sort()
+    held = held_rates(truth) if held is None else held
+    jumps = speed_jumps(truth) if jumps is None else jumps
+    flaws = sorted(held + [(int(j), int(j)) for j in jumps])
     margin = round(margin_s * 1e9)
     need = round(duration_s * 1e9)
     out: list[float] = []
