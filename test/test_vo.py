@@ -230,9 +230,8 @@ def test_schur_bundle_adjustment_matches_scipy_least_squares() -> None:
 def test_ba_jacobians_match_finite_differences() -> None:
     """The written-out pose and point Jacobians against central differences of the residuals."""
     pb, _, _ = _ba_problem(3)
-    groups = ba._by_keyframe(pb.obs_kf, len(pb.fixed))
     R, t, X = pb.R_CV, pb.t_CV, pb.points
-    p_C, RX, _ = ba._project(R, t, X, pb, groups)
+    p_C, RX, _ = ba._project(R, t, X, pb)
     J_pose, J_pt = ba._jacobians(R, RX, p_C, pb)
     num_pose, num_pt = np.zeros_like(J_pose), np.zeros_like(J_pt)
     h = 1e-6
@@ -242,12 +241,12 @@ def test_ba_jacobians_match_finite_differences() -> None:
         res = []
         for sgn in (1.0, -1.0):
             R2 = np.array([so3_exp(sgn * d[:3]) @ Rk for Rk in R])
-            res.append(ba._project(R2, t + sgn * d[3:], X, pb, groups)[2])
+            res.append(ba._project(R2, t + sgn * d[3:], X, pb)[2])
         num_pose[:, :, a] = (res[0] - res[1]) / (2 * h)  # every pose moved: each obs sees one
     for a in range(3):
         d = np.zeros(3)
         d[a] = h
-        res = [ba._project(R, t, X + sgn * d, pb, groups)[2] for sgn in (1.0, -1.0)]
+        res = [ba._project(R, t, X + sgn * d, pb)[2] for sgn in (1.0, -1.0)]
         num_pt[:, :, a] = (res[0] - res[1]) / (2 * h)
     scale = np.abs(J_pose).max()
     np.testing.assert_allclose(J_pose, num_pose, atol=1e-5 * scale)

@@ -14,8 +14,10 @@ Two solvers minimise the same cost (the scipy reference without rotation priors)
 
 - :func:`solve`: Levenberg-Marquardt on the normal equations with the points eliminated by the
   Schur complement (3x3 point blocks inverted in one vectorised step, a dense reduced camera
-  system). This is what the VO runs: ~2 ms per iteration for 6 keyframes and 400 points (the
-  reduced camera system is one matrix product over the points, W_p stacked per point).
+  system). This is what the VO runs: ~0.7 ms per iteration for 6 keyframes and 400 points on
+  the 2-core machine (the reduced camera system is one matrix product: W_p^T stacked point
+  under point; every point turned by every keyframe in one product; per-point sums by one
+  bincount).
 - :func:`solve_scipy`: scipy ``least_squares`` (TRF, Huber loss) with the same analytic sparse
   Jacobian. Kept as the reference the tests compare against. Measured on the rendered drive it
   takes ~70 ms per local BA with an exact LSMR inner solve; capping LSMR at 10-30 iterations
@@ -32,7 +34,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from vio_ros.core.geometry import so3_exp, so3_log_batch
+from vio_ros.core.geometry import so3_exp, so3_exp_batch, so3_log_batch
 from vio_ros.core.vo.arrays import unique_ints
 
 Array = NDArray[Any]  # float arrays and integer index arrays alike
@@ -151,18 +153,21 @@ def _by_keyframe(obs_kf: Array, n_kf: int) -> list[tuple[int, Array]]:
     return [(k, order[bounds[k]:bounds[k + 1]]) for k in range(n_kf) if bounds[k + 1] > bounds[k]]
 
 
-def _rotate(R: Array, X: Array, pb: BaProblem, groups: list[tuple[int, Array]]) -> Array:
-    """R_CV X of every observation (M, 3): one matrix product per keyframe."""
-    RX = np.empty((len(pb.obs_pt), 3))
-    for k, idx in groups:
-        RX[idx] = X[pb.obs_pt[idx]] @ R[k].T
-    return RX
+def _rotate(R: Array, X: Array, pb: BaProblem) -> Array:
+    """
+    R_CV X of every observation (M, 3).
+
+    One matrix product turns every point by every keyframe, (P, 3) x (3, 3 K), and the
+    observations pick theirs: for a window of a few keyframes that is cheaper than a product
+    per keyframe over gathered points, and each entry is the same three-term dot product.
+    """
+    turned = (X @ R.transpose(2, 0, 1).reshape(3, -1)).reshape(len(X), len(R), 3)
+    return turned[pb.obs_pt, pb.obs_kf]
 
 
-def _project(R: Array, t: Array, X: Array, pb: BaProblem,
-             groups: list[tuple[int, Array]]) -> tuple[Array, Array, Array]:
+def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array, Array]:
     """Camera points (M, 3), their rotated world points R X (M, 3), residuals (M, 2) [px]."""
-    RX = _rotate(R, X, pb, groups)
+    RX = _rotate(R, X, pb)
     p_C = RX + t[pb.obs_kf]
     z = np.maximum(p_C[:, 2], 1e-6)
     r = np.column_stack([pb.K[0, 0] * p_C[:, 0] / z + pb.K[0, 2] - pb.obs_uv[:, 0],
@@ -229,34 +234,56 @@ def _huber_cost(r: Array, k: float) -> float:
     return float(np.sum(np.where(n <= k, 0.5 * n**2, k * n - 0.5 * k**2)))
 
 
-def _apply(pb: BaProblem, R: Array, t: Array, X: Array, free: Array, dp: Array,
+def _apply(R: Array, t: Array, X: Array, free: Array, dp: Array,
            dx: Array) -> tuple[Array, Array, Array]:
+    """Return the poses and points moved by a step: ``dp`` (6 F,) on the ``free`` poses, ``dx``."""
     R2, t2 = R.copy(), t.copy()
-    for i, k in enumerate(free):
-        R2[k] = so3_exp(dp[6 * i:6 * i + 3]) @ R[k]
-        t2[k] = t[k] + dp[6 * i + 3:6 * i + 6]
+    d = dp.reshape(-1, 6)
+    R2[free] = so3_exp_batch(d[:, :3]) @ R[free]
+    t2[free] = t[free] + d[:, 3:]
     return R2, t2, X + dx.reshape(-1, 3)
 
 
-_UPPER3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+class _BinSums:
+    """
+    Sums of rows (M, C) into ``n`` bins by ``index`` (M,), in row order within each bin.
+
+    One ``np.bincount`` over the flattened rows: each bin's values are added in the order of
+    the rows, as a product with a 0/1 CSR matrix would add them, without building one.
+    """
+
+    def __init__(self, index: Array, n: int, cols: int) -> None:
+        self.flat = (index[:, None] * cols + np.arange(cols)).ravel()
+        self.n, self.cols = n, cols
+
+    def __call__(self, values: Array) -> Array:
+        """Return the bins' sums (n, C) of ``values`` (M, C)."""
+        sums = np.bincount(self.flat, values.ravel(), self.n * self.cols)
+        return sums.reshape(self.n, self.cols)
+
+
+# the upper triangle of a symmetric 3x3 block (row-major order) and where each entry of the
+# full block comes from among those six
+_UPPER3_I = np.array([0, 0, 0, 1, 1, 2])
+_UPPER3_K = np.array([0, 1, 2, 1, 2, 2])
+_FULL3 = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 
 
 def _point_normal_equations(J_pt: Array, w: Array, r: Array,
-                            to_pt: csr_matrix) -> tuple[Array, Array]:
+                            to_pt: _BinSums) -> tuple[Array, Array]:
     """
     Per point: V = sum J^T w J (P, 3, 3) and g = sum J^T w r (P, 3) over its observations.
 
     ``J_pt`` (M, 2, 3), ``w`` (M,) Huber weights, ``r`` (M, 2) residuals [px]; the six distinct
-    entries of each symmetric block and g summed in one sparse product.
+    entries of each symmetric block and g summed in one pass (``to_pt``: by point, 9 columns).
     """
     Jw = J_pt * w[:, None, None]
-    cols = [np.einsum("mr,mr->m", Jw[:, :, i], J_pt[:, :, k]) for i, k in _UPPER3]
-    cols += [np.einsum("mr,mr->m", Jw[:, :, i], r) for i in range(3)]
-    sums = np.asarray(to_pt @ np.column_stack(cols))
-    V = np.empty((len(sums), 3, 3))
-    for n, (i, k) in enumerate(_UPPER3):
-        V[:, i, k] = V[:, k, i] = sums[:, n]
-    return V, sums[:, 6:]
+    cols = np.empty((len(w), 9))
+    cols[:, :6] = (Jw[:, 0, _UPPER3_I] * J_pt[:, 0, _UPPER3_K]
+                   + Jw[:, 1, _UPPER3_I] * J_pt[:, 1, _UPPER3_K])
+    cols[:, 6:] = Jw[:, 0] * r[:, 0:1] + Jw[:, 1] * r[:, 1:2]
+    sums = to_pt(cols)
+    return sums[:, _FULL3].reshape(-1, 3, 3), sums[:, 6:]
 
 
 def _inv_sym3(V: Array) -> Array:
@@ -279,27 +306,16 @@ def _inv_sym3(V: Array) -> Array:
     return out
 
 
-def _summer(index: Array, n: int) -> csr_matrix:
-    """Sparse (n, len(index)) matrix that sums rows into ``index`` (faster than np.add.at)."""
-    m = len(index)
-    return csr_matrix((np.ones(m), (index, np.arange(m))), shape=(n, m))
-
-
-def _sum(summer: csr_matrix, values: Array) -> Array:
-    """Sum ``values`` (M, ...) into the summer's bins -> (n, ...)."""
-    flat = values.reshape(len(values), -1)
-    return np.asarray(summer @ flat).reshape((summer.shape[0],) + values.shape[1:])
-
-
 def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
           cost_tolerance: float = 1e-6) -> BaResult:
     """
     Refine the free poses and all points by Schur-complement Levenberg-Marquardt.
 
-    The point-pose blocks are gathered per point, W_p (6 F, 3) over the F free keyframes
-    (zeros where unseen), so the reduced camera system S = U - sum_p W_p V_p^-1 W_p^T is one
-    matrix product over all points. It stops after ``max_iterations`` steps, or at the first
-    accepted step that lowers the cost by less than ``cost_tolerance`` of it.
+    The point-pose blocks are gathered per point as W_p^T (3, 6 F) over the F free keyframes
+    (zeros where unseen), stacked point under point into one (3 P, 6 F) matrix, so the reduced
+    camera system S = U - sum_p W_p V_p^-1 W_p^T and its right-hand side are one matrix product
+    each. It stops after ``max_iterations`` steps, or at the first accepted step that lowers the
+    cost by less than ``cost_tolerance`` of it.
     """
     pb = problem
     free = np.nonzero(np.logical_not(pb.fixed))[0]
@@ -307,23 +323,24 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
     slot[free] = np.arange(len(free))
     nf, npt = len(free), len(pb.points)
     obs_slot = slot[pb.obs_kf]
-    on_free = obs_slot >= 0
-    to_pt = _summer(pb.obs_pt, npt)
-    free_obs = np.nonzero(on_free)[0]
-    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
+    to_pt = _BinSums(pb.obs_pt, npt, 9)
+    free_obs = np.nonzero(obs_slot >= 0)[0]
+    fo_pt, fo_slot = pb.obs_pt[free_obs], obs_slot[free_obs]
     # each free keyframe's observations: its U and gp are one product over them
-    slot_obs = [(int(slot[k]), idx) for k, idx in groups if slot[k] >= 0]
-    # (point, free keyframe) cells: a point's blocks for every free keyframe, in S's order; a
-    # point seen once per keyframe (as LocalMap builds it) fills each cell once: a scatter
-    cells = pb.obs_pt[free_obs] * nf + obs_slot[free_obs]
-    to_cell = None if len(unique_ints(cells)) == len(cells) else _summer(cells, npt * nf)
+    slot_obs = [(int(slot[k]), idx) for k, idx in _by_keyframe(pb.obs_kf, len(pb.fixed))
+                if slot[k] >= 0]
+    # (point, free keyframe) cells: a point seen once per keyframe (as LocalMap builds it)
+    # fills each cell once, a scatter; else the cell's blocks are summed
+    cells = fo_pt * nf + fo_slot
+    to_cell = None if len(unique_ints(cells)) == len(cells) else _BinSums(cells, npt * nf, 18)
     R, t, X = pb.R_CV.copy(), pb.t_CV.copy(), pb.points.copy()
-    p_C, RX, r = _project(R, t, X, pb, groups)
+    p_C, RX, r = _project(R, t, X, pb)
     pr = pb.rot_priors
     if pr is not None:  # only the priors on a free pose move anything (the rest: a constant)
         on = (slot[pr.i] >= 0) | (slot[pr.j] >= 0)
         pr = RotationPriors(pr.i[on], pr.j[on], pr.R[on], pr.w[on]) if np.any(on) else None
     cost, terms = _total_cost(R, r, huber_px, pr)
+    eye3, eye6, diag = np.eye(3), np.eye(6), np.arange(nf)
     mu = 1e-3
     it = 0
     while it < max_iterations:
@@ -333,8 +350,8 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
         w = np.where(n <= huber_px, 1.0, huber_px / np.maximum(n, 1e-12))
         V, gx = _point_normal_equations(J_pt, w, r, to_pt)
         if pb.fixed_points is not None:  # an overwhelming prior: no step, no coupling (V^-1 ~ 0)
-            V[pb.fixed_points] += 1e12 * np.eye(3)
-        V_d = V + mu * np.einsum("nii->ni", V)[:, :, None] * np.eye(3) + 1e-9 * np.eye(3)
+            V[pb.fixed_points] += 1e12 * eye3
+        V_d = V + mu * np.einsum("nii->ni", V)[:, :, None] * eye3 + 1e-9 * eye3
         V_inv = _inv_sym3(V_d)
         if nf:
             Jp_w_all = J_pose * w[:, None, None]
@@ -343,35 +360,37 @@ def solve(problem: BaProblem, max_iterations: int, huber_px: float = 1.5,
                 A = Jp_w_all[idx].reshape(-1, 6)  # (2 m, 6): both rows of every observation
                 U[k] = A.T @ J_pose[idx].reshape(-1, 6)
                 gp[k] = A.T @ r[idx].ravel()
-            S_prior = np.zeros((6 * nf, 6 * nf))
+            S_full = np.zeros((6 * nf, 6 * nf))
             if pr is not None and terms is not None:
-                _add_priors(terms, pr, slot, U, gp, S_prior)
-            blocks = _tt(Jp_w_all[free_obs]) @ J_pt[free_obs]
+                _add_priors(terms, pr, slot, U, gp, S_full)
+            # each free observation's W^T = J_pt^T w J_pose (3, 6), its two rows added
+            Jf, Jwf = J_pt[free_obs], Jp_w_all[free_obs]
+            blocks = Jf[:, 0, :, None] * Jwf[:, 0, None, :] + Jf[:, 1, :, None] * Jwf[:, 1, None, :]
             if to_cell is None:
-                Wp = np.zeros((npt * nf, 6, 3))
-                Wp[cells] = blocks
+                WT = np.zeros((npt, 3, nf, 6))
+                WT[fo_pt, :, fo_slot, :] = blocks
             else:
-                Wp = _sum(to_cell, blocks)
-            Wp = Wp.reshape(npt, 6 * nf, 3)
-            Y = Wp @ V_inv  # W_p V_p^-1 (npt, 6 F, 3)
-            S_full = S_prior - (Y.transpose(1, 0, 2).reshape(6 * nf, 3 * npt)
-                                @ Wp.transpose(1, 0, 2).reshape(6 * nf, 3 * npt).T)
-            for k in range(nf):
-                blk = slice(6 * k, 6 * k + 6)
-                S_full[blk, blk] += U[k] + mu * np.diag(np.diag(U[k])) + 1e-9 * np.eye(6)
-            b = np.einsum("pas,ps->a", Y, gx) - gp.ravel()
+                WT = to_cell(blocks.reshape(-1, 18)).reshape(npt, nf, 3, 6).transpose(0, 2, 1, 3)
+            WT3 = np.ascontiguousarray(WT).reshape(npt, 3, 6 * nf)
+            WT2 = WT3.reshape(3 * npt, 6 * nf)
+            YT = (V_inv @ WT3).reshape(3 * npt, 6 * nf)  # V_p^-1 W_p^T, point under point
+            S_full -= WT2.T @ YT
+            S4 = S_full.reshape(nf, 6, nf, 6)  # a view: its diagonal blocks are S's
+            damped = mu * np.einsum("kii->ki", U)[:, :, None] * eye6
+            S4[diag, :, diag, :] += U + damped + 1e-9 * eye6
+            b = YT.T @ gx.ravel() - gp.ravel()
             try:
                 dp = np.linalg.solve(S_full, b)
             except np.linalg.LinAlgError:
                 break
-            dx = _mv(V_inv, -gx - np.einsum("pas,a->ps", Wp, dp))
+            dx = _mv(V_inv, -gx - (WT2 @ dp).reshape(npt, 3))
         else:
             dp = np.zeros(0)
             dx = _mv(V_inv, -gx)
         if pb.fixed_points is not None:
             dx[pb.fixed_points] = 0.0
-        R2, t2, X2 = _apply(pb, R, t, X, free, dp, dx)
-        p_C2, RX2, r2 = _project(R2, t2, X2, pb, groups)
+        R2, t2, X2 = _apply(R, t, X, free, dp, dx)
+        p_C2, RX2, r2 = _project(R2, t2, X2, pb)
         cost2, terms2 = _total_cost(R2, r2, huber_px, pr)
         if np.isfinite(cost2) and cost2 < cost:
             done = cost - cost2 < cost_tolerance * cost
@@ -428,11 +447,9 @@ def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
             t[k] = x[6 * i + 3:6 * i + 6]
         return R, t, x[n_pose:].reshape(n_pts, 3)
 
-    groups = _by_keyframe(pb.obs_kf, len(pb.fixed))
-
     def fun(x: Array) -> Array:
         R, t, X = unpack(x)
-        return _project(R, t, X, pb, groups)[2].ravel()
+        return _project(R, t, X, pb)[2].ravel()
 
     obs_free = pose_col[pb.obs_kf] >= 0
     rows, cols = [], []
@@ -445,7 +462,7 @@ def solve_scipy(problem: BaProblem, max_evaluations: int = 50,
 
     def jac(x: Array) -> csr_matrix:
         R, t, X = unpack(x)
-        p_C, RX, _ = _project(R, t, X, pb, groups)
+        p_C, RX, _ = _project(R, t, X, pb)
         J_pose, J_pt = _jacobians(R, RX, p_C, pb)
         data = []
         for d in range(2):

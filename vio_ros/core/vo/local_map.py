@@ -113,9 +113,12 @@ class LocalMap:
         if len(kfs) < 3:
             return None
         # each keyframe's observations as arrays (its dict's order): point ids and ideal pixels
-        kf_ids = [np.fromiter(k.obs.keys(), np.int64, len(k.obs)) for k in kfs]
-        kf_uvs = [np.array(list(k.obs.values()), dtype=np.float64).reshape(-1, 2) for k in kfs]
-        ids, count = unique_ints(np.concatenate(kf_ids), return_counts=True)
+        n_obs = [len(k.obs) for k in kfs]
+        all_ids = np.fromiter((p for k in kfs for p in k.obs), np.int64, sum(n_obs))
+        all_uv = np.array([uv for k in kfs for uv in k.obs.values()],
+                          dtype=np.float64).reshape(-1, 2)
+        all_kf = np.repeat(np.arange(len(kfs)), n_obs)
+        ids, count = unique_ints(all_ids, return_counts=True)
         live = np.isin(ids, np.fromiter(self.points.keys(), np.int64, len(self.points)))
         anchored = np.isin(ids, np.fromiter(self.anchored, np.int64, len(self.anchored)))
         # a point needs two views to be refined; an anchored (revived, held) one constrains the
@@ -123,18 +126,15 @@ class LocalMap:
         use = live & ((count >= 2) | anchored)
         pids_arr, count = ids[use], count[use]
         pids = pids_arr.tolist()
-        for p, c in zip(pids, count.tolist()):
-            self.views[p] = max(self.views.get(p, 0), c)
+        views = self.views
+        seen = np.maximum([views.get(p, 0) for p in pids], count).tolist() if pids else []
+        views.update(zip(pids, seen))
         if len(pids) < 10:
             return None
-        obs_kf_l, obs_pt_l, obs_uv_l = [], [], []
-        for ki, (k_ids, k_uv) in enumerate(zip(kf_ids, kf_uvs)):
-            used = np.isin(k_ids, pids_arr)
-            obs_kf_l.append(np.full(int(used.sum()), ki, np.int64))
-            obs_pt_l.append(np.searchsorted(pids_arr, k_ids[used]))
-            obs_uv_l.append(k_uv[used])
-        obs_kf, obs_pt = np.concatenate(obs_kf_l), np.concatenate(obs_pt_l)
-        obs_uv = np.concatenate(obs_uv_l)
+        # the observations of the points used, keyframe by keyframe in each one's dict order
+        at = np.minimum(np.searchsorted(pids_arr, all_ids), len(pids_arr) - 1)
+        used = pids_arr[at] == all_ids
+        obs_kf, obs_pt, obs_uv = all_kf[used], at[used], all_uv[used]
         fixed = np.zeros(len(kfs), dtype=bool)
         fixed[:min(o.ba_fixed, len(kfs) - 1)] = True
         problem = ba.BaProblem(
@@ -144,8 +144,7 @@ class LocalMap:
         res = ba.solve(problem, o.ba_max_iterations, cost_tolerance=o.ba_cost_tolerance)
         for ki, k in enumerate(kfs):
             k.R_CV, k.t_CV = res.R_CV[ki], res.t_CV[ki]
-        for i, p in enumerate(pids):
-            self.points[p] = res.points[i]
+        self.points.update(zip(pids, res.points))  # each a row of the result, as before
         bad = res.errors > o.max_reprojection_px * 2
         for m in np.nonzero(bad)[0]:
             p = pids[int(obs_pt[m])]
