@@ -136,10 +136,20 @@ def _mv(a: Array, v: Array) -> Array:
     return np.asarray((a @ v[:, :, None])[:, :, 0])
 
 
+def _turned(R: Array, X: Array) -> Array:
+    """
+    Every point turned by every rotation: (P, K, 3) = R[k] X[p], for R (K, 3, 3), X (P, 3).
+
+    One matrix product, (P, 3) x (3, 3 K): for a window of a few keyframes that is cheaper than
+    a product per keyframe over gathered points (observations then pick theirs).
+    """
+    return (X @ R.transpose(2, 0, 1).reshape(3, -1)).reshape(len(X), len(R), 3)
+
+
 def reprojection_errors(R_CV: Array, t_CV: Array, points: Array, obs_kf: Array, obs_pt: Array,
                         obs_uv: Array, K: Array) -> Array:
     """Reprojection error norm [px] (M,) of every observation."""
-    p_C = np.einsum("mij,mj->mi", R_CV[obs_kf], points[obs_pt]) + t_CV[obs_kf]
+    p_C = _turned(R_CV, points)[obs_pt, obs_kf] + t_CV[obs_kf]
     z = np.where(np.abs(p_C[:, 2]) < 1e-9, 1e-9, p_C[:, 2])
     uv = np.column_stack([K[0, 0] * p_C[:, 0] / z + K[0, 2], K[1, 1] * p_C[:, 1] / z + K[1, 2]])
     err = np.linalg.norm(uv - obs_uv, axis=1)
@@ -154,15 +164,8 @@ def _by_keyframe(obs_kf: Array, n_kf: int) -> list[tuple[int, Array]]:
 
 
 def _rotate(R: Array, X: Array, pb: BaProblem) -> Array:
-    """
-    R_CV X of every observation (M, 3).
-
-    One matrix product turns every point by every keyframe, (P, 3) x (3, 3 K), and the
-    observations pick theirs: for a window of a few keyframes that is cheaper than a product
-    per keyframe over gathered points, and each entry is the same three-term dot product.
-    """
-    turned = (X @ R.transpose(2, 0, 1).reshape(3, -1)).reshape(len(X), len(R), 3)
-    return turned[pb.obs_pt, pb.obs_kf]
+    """R_CV X of every observation (M, 3)."""
+    return _turned(R, X)[pb.obs_pt, pb.obs_kf]
 
 
 def _project(R: Array, t: Array, X: Array, pb: BaProblem) -> tuple[Array, Array, Array]:
