@@ -14,7 +14,10 @@ VO and whole-pipeline speed on a rendered 800x600 drive (20 Hz camera, 100 Hz IM
 - ``real_<folder>_vo_ms_per_frame_mean`` / ``_orb_ms_per_frame_mean`` / ``_vo_to_orb_mean_ratio``:
   the same on the real KITTI 06, EISATS and GoPro frames (VIO_DATA_DIR), throughput (the mean over
   every frame, keyframes included), with the tracked fraction and maps of that run; the two
-  timed frame by frame in turn, the ratio the median over 3 repeats (:func:`run_real`).
+  timed frame by frame in turn, the ratio the median over 3 repeats (:func:`run_real`; with
+  ``_min`` / ``_max``, the repeats' spread);
+  ``real_<folder>_ba_ms_per_frame_mean`` / ``_ba_time_fraction``: the local BA's time per frame
+  and its share of the VO's, in the fastest repeat.
 """
 
 from __future__ import annotations
@@ -146,7 +149,7 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
             continue
         images = [ds.image(k) for k in range(len(ds.frame_ns))]
         orb = cv2.ORB.create(nfeatures=1000)
-        vo_means, orb_means = [], []
+        vo_means, orb_means, ba_ms = [], [], []
         for _ in range(repeats):
             vo = VisualOdometry(CameraModel.from_config(ds.camera), PipelineOptions().vo)
             states, vo_s, orb_s = [], 0.0, 0.0
@@ -158,11 +161,19 @@ def run_real(folders: tuple[str, ...] = REAL_FOLDERS, repeats: int = 3) -> dict[
                 vo_s, orb_s = vo_s + (m - s), orb_s + (time.perf_counter() - m)
             vo_means.append(vo_s * 1e3 / len(images))
             orb_means.append(orb_s * 1e3 / len(images))
+            ba_ms.append(vo.stats.ba_seconds * 1e3 / len(images))
         key = f"real_{name}"
         out[f"{key}_vo_ms_per_frame_mean"] = min(vo_means)
         out[f"{key}_orb_ms_per_frame_mean"] = min(orb_means)
-        out[f"{key}_vo_to_orb_mean_ratio"] = statistics.median(
-            v / o for v, o in zip(vo_means, orb_means))
+        ratios = [v / o for v, o in zip(vo_means, orb_means)]
+        out[f"{key}_vo_to_orb_mean_ratio"] = statistics.median(ratios)
+        # the repeats' spread: how far the machine moves the ratio within one run
+        out[f"{key}_vo_to_orb_mean_ratio_min"] = min(ratios)
+        out[f"{key}_vo_to_orb_mean_ratio_max"] = max(ratios)
+        # the local BA's share of the VO's time, from the fastest repeat
+        best = int(np.argmin(vo_means))
+        out[f"{key}_ba_ms_per_frame_mean"] = ba_ms[best]
+        out[f"{key}_ba_time_fraction"] = ba_ms[best] / vo_means[best]
         out[f"{key}_tracked_fraction"] = sum(st is VoState.TRACKING for st in states) / len(states)
         out[f"{key}_maps"] = float(vo.map_id + 1)
     return out

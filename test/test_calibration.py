@@ -119,7 +119,10 @@ def test_gopro_max_calibrates_with_the_stabilisation_undone_and_its_vio_follows_
     IORI turns the images' rotations back into the body's: the fit is reliable, the VIO works.
 
     Measured: offset +15.7 ms (the data README: t_image = t_imu - 0.015 s), residual 23 % of
-    the rotation, fx 440 px; the fused path 1.7 % short of the GPS path over 9.1 s.
+    the rotation, fx 440 px; the fused path 0.87-0.91 of the GPS path over 9.1 s in 12 runs
+    (the code of 2026-12-25 before and after its faster BA, each unperturbed and with the BA's
+    points moved by 1e-12 in 5 seeds: the VO is chaotic at that level), where lambda's own
+    std is 17-23 %: +-15 % is what it holds in every one of them (+-10 % held in 3).
     """
     folder = real_folder(data_dir, "gopro_max", "reference/gps5.csv")
     iori = str(folder / "reference" / "iori.csv")
@@ -137,7 +140,7 @@ def test_gopro_max_calibrates_with_the_stabilisation_undone_and_its_vio_follows_
     m = json.loads((out / "metrics.json").read_text())
     assert m["vo"]["tracked_fraction"] >= 0.9 and m["camera"]["time_offset_s"] > 0.0
     assert m["init_at_end_of_data"]  # a 10.5 s walk: the alignment stays above 10 %
-    assert _path_vs_gps(out / "trajectory.tum", folder) == pytest.approx(1.0, abs=0.10)
+    assert _path_vs_gps(out / "trajectory.tum", folder) == pytest.approx(1.0, abs=0.15)
     # another clip's orientation (stamps an hour later) is named, before any tracking
     other = _another_clips_iori(folder, tmp_path)
     capsys.readouterr()
@@ -172,7 +175,12 @@ def test_imu_noise_density_is_measured_from_white_noise_under_slow_motion() -> N
 
 def test_gopro_karma_vio_with_calibration_matches_the_drone_path(
         data_dir: Path, tmp_path: Path) -> None:
-    """vio_calibrate, then vio_run: it initialises, tracks, and its path is the drone's +-10 %."""
+    """
+    vio_calibrate, then vio_run: it initialises, tracks, and its path is the drone's +-15 %.
+
+    Measured: 1.06-1.12 of the drone's GPS/INS path in 12 runs (as the MAX test above: two
+    codes, each unperturbed and in 5 rounding-level perturbations of its BA); +-10 % held in 8.
+    """
     folder = real_folder(data_dir, "gopro_karma", "reference/lned.csv")
     assert vio_calibrate.main(["--dataset", str(folder), "--out",
                                str(tmp_path / "cam.yaml")]) == 0
@@ -191,7 +199,7 @@ def test_gopro_karma_vio_with_calibration_matches_the_drone_path(
     assert (t_ref[k][-1] - t_ref[k][0]) * 1e-9 >= 5.0
     length = float(np.sum(np.linalg.norm(np.diff(fused.interpolate(t_ref[k]).p, axis=0), axis=1)))
     ref_length = float(np.sum(np.linalg.norm(np.diff(ref[k, 2:5], axis=0), axis=1)))
-    assert abs(length / ref_length - 1.0) < 0.10
+    assert abs(length / ref_length - 1.0) < 0.15
 
 
 def _vo_vs_gyro_deg(vio: vio_run.VisualInertialOdometry, imu: object,

@@ -21,6 +21,8 @@ def test_vio_run_on_a_rendered_drive(rendered_drive: Path, tmp_path: Path) -> No
     v = m["vo"]
     assert v["tracked_fraction_after_init"] >= 0.98 and v["reinitializations"] == 0
     assert v["mean_inliers"] > 60 and v["ms_per_frame_median"] > 0
+    # the local BA's time is part of the VO's (a share, not the whole)
+    assert v["ba_ms_per_run"] > 0 and 0.0 < v["ba_time_fraction"] < 1.0
     assert m["updates"] > 100 and m["rejected_updates"] <= 0.02 * m["updates"]
     assert m["final_scale_error"] < 0.05
     assert m["ate_se3_m"] < 0.02 * m["path_length_m"]

@@ -188,6 +188,9 @@ def vo_statistics(vo: VisualOdometry, results: list[VoResult],
         "ms_per_frame_mean": float(np.mean(ms)) if len(ms) else None,
         "ms_per_frame_median": float(np.median(ms)) if len(ms) else None,
         "ms_per_frame_p95": float(np.percentile(ms, 95)) if len(ms) else None,
+        # the local BA's share of it (problem, solve, culling), and its time per run
+        "ba_ms_per_run": st.ba_seconds * 1e3 / st.ba_runs if st.ba_runs else None,
+        "ba_time_fraction": st.ba_seconds / float(np.sum(frame_s)) if len(ms) else None,
     }
 
 

@@ -35,6 +35,7 @@ This file is the frame loop and the keyframe decisions; the work is in its neigh
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -110,6 +111,7 @@ class VoStats:
     relocalizations: int = 0  # lost maps found again (no new map)
     inliers_sum: int = 0
     ba_runs: int = 0
+    ba_seconds: float = 0.0  # wall time in the local BA: problem, solve, culling [s]
     revived_points: int = 0  # retired map points found again at keyframes
     ground_fits: int = 0  # keyframes whose road plane was found (ground_scale)
     ground_log_correction: float = 0.0  # sum of log(rescaling) applied by ground_scale [-]
@@ -675,7 +677,9 @@ class VisualOdometry:
         """Run the window's BA (every ``ba_every_keyframes``); drop its rejected points' tracks."""
         if self._map.kfs[-1].id % self.options.ba_every_keyframes:
             return
+        start = time.perf_counter()
         bad_pts = self._map.bundle_adjust(self.camera.K)
+        self.stats.ba_seconds += time.perf_counter() - start
         if bad_pts is None:
             return
         self.stats.ba_runs += 1
