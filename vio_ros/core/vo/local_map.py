@@ -127,8 +127,7 @@ class LocalMap:
         pids_arr, count = ids[use], count[use]
         pids = pids_arr.tolist()
         views = self.views
-        seen = np.maximum([views.get(p, 0) for p in pids], count).tolist() if pids else []
-        views.update(zip(pids, seen))
+        views.update(zip(pids, np.maximum([views.get(p, 0) for p in pids], count).tolist()))
         if len(pids) < 10:
             return None
         # the observations of the points used, keyframe by keyframe in each one's dict order
